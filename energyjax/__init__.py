@@ -1,0 +1,48 @@
+"""energyjax: energy-space modelling and control of power-system components in JAX."""
+
+import jax
+
+# energyjax is a float64 library: the closed loops are stiff and the energy
+# identities are checked to round-off. Importing it turns on JAX's 64-bit mode.
+jax.config.update("jax_enable_x64", True)
+
+from ._energy import EnergyState as EnergyState
+from ._energy import PortPower as PortPower
+from ._energy import energy_rates as energy_rates
+from ._energy import lift as lift
+from ._energy import port_power as port_power
+from ._energy import stored_energy as stored_energy
+from ._energy_model import energy_matrices as energy_matrices
+from ._energy_model import energy_model as energy_model
+from ._loads import AbstractLoad as AbstractLoad
+from ._loads import ConstantLoad as ConstantLoad
+from ._loads import SigmoidStep as SigmoidStep
+from ._loads import Sinusoid as Sinusoid
+from ._loads import SumLoad as SumLoad
+from ._plants import AbstractPlant as AbstractPlant
+from ._plants import InverterRLC as InverterRLC
+from ._plants import SynchronousGenerator as SynchronousGenerator
+from ._closed_loop import ClosedLoop as ClosedLoop
+from ._closed_loop import simulate as simulate
+from ._controllers import AbstractController as AbstractController
+from ._controllers import AbstractEnergyController as AbstractEnergyController
+from ._controllers import AbstractSwitch as AbstractSwitch
+from ._controllers import BraytonMoser as BraytonMoser
+from ._controllers import ControlQuantities as ControlQuantities
+from ._controllers import DroopGovernor as DroopGovernor
+from ._controllers import ExactSign as ExactSign
+from ._controllers import FeedbackLinearization as FeedbackLinearization
+from ._controllers import Proportional as Proportional
+from ._controllers import SaturationSwitch as SaturationSwitch
+from ._controllers import SlidingMode as SlidingMode
+from ._controllers import TanhSwitch as TanhSwitch
+from ._solution import STATUS_NAMES as STATUS_NAMES
+from ._solution import Solution as Solution
+from ._solution import Status as Status
+from ._solution import status_name as status_name
+from ._closed_loop import default_solver as default_solver
+from ._closed_loop import default_stepsize_controller as default_stepsize_controller
+from ._closed_loop import physical_norm as physical_norm
+from ._metrics import METRIC_NAMES as METRIC_NAMES
+from ._metrics import metrics as metrics
+from ._metrics import settling_time as settling_time

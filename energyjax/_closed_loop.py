@@ -1,0 +1,433 @@
+r"""The closed loop plant + load + controller, and `simulate`.
+
+The data flow is the paper's architecture (section 4.1): measure $x$, lift it to
+energy space, design $u_z$, map back to the physical input, integrate the plant.
+"""
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from ._controllers import AbstractController
+from ._controllers.energy import (
+    ControlQuantities,
+    ExactSign,
+    FilippovSign,
+    FrozenSign,
+    SlidingMode,
+)
+from ._energy import lift
+from ._loads import AbstractLoad, ConstantLoad
+from ._plants import AbstractPlant
+from ._solution import Solution, Status
+from ._validation import check_finite, check_positive
+
+_PORTS = ("port", "control", "exogenous")
+
+
+class ClosedLoop(eqx.Module):
+    """Plant, load, exogenous input, controller and output reference `y_ref`."""
+
+    plant: AbstractPlant
+    load: AbstractLoad
+    controller: AbstractController
+    exogenous: AbstractLoad
+    y_ref: jnp.ndarray
+
+    def __check_init__(self):
+        if not isinstance(self.plant, AbstractPlant):
+            raise TypeError(f"plant must be an AbstractPlant, got {type(self.plant).__name__}")
+        if not isinstance(self.load, AbstractLoad):
+            raise TypeError(f"load must be an AbstractLoad, got {type(self.load).__name__}")
+        if not isinstance(self.controller, AbstractController):
+            raise TypeError(
+                f"controller must be an AbstractController, got {type(self.controller).__name__}"
+            )
+        kind = self.controller.plant_type
+        if kind is not None and not isinstance(self.plant, kind):
+            raise TypeError(
+                f"{type(self.controller).__name__} is written for {kind.__name__}, "
+                f"got plant {type(self.plant).__name__}"
+            )
+        check_positive("y_ref (output reference)", self.y_ref)
+
+    # -- what each layer sees -------------------------------------------------
+    def signals(self, t):
+        r, r_dot, _ = self.load.derivatives(t)
+        m, m_dot, _ = self.exogenous.derivatives(t)
+        return r, r_dot, m, m_dot
+
+    def reference(self, t):
+        r"""$(E^{ref}, p^{ref}, \dot p^{ref})$ at `t`, by AD in time."""
+
+        def e_ref(s):
+            return self.plant.energy_reference(self.y_ref, self.load.power(s))
+
+        def first(s):
+            return jax.jvp(e_ref, (s,), (jnp.ones_like(s),))
+
+        t = jnp.asarray(t, dtype=float)
+        (E, p), (_, p_dot) = jax.jvp(first, (t,), (jnp.ones_like(t),))
+        return E, p, p_dot
+
+    def control_quantities(self, t, x, u) -> ControlQuantities:
+        """Lift for the controller: local energy state and the load's message."""
+        r, r_dot, m, m_dot = self.signals(t)
+        zero = jnp.zeros_like(r)
+        st = lift(self.plant, x, u, r, m, zero, r_dot, m_dot)
+        s, s_dot = jax.jvp(self.plant.port_variable, (x,), (st.xdot,))
+        load_msg = self.load.port_power(t, s, s_dot, self.plant.port_shared)
+        E_ref, p_ref, pdot_ref = self.reference(t)
+        return ControlQuantities(
+            E=st.E,
+            p=st.p,
+            Et=st.Et,
+            Qdot_C=st.Qdot_C,
+            Qdot_load=load_msg.Qdot,
+            E_ref=E_ref,
+            p_ref=p_ref,
+            pdot_ref=pdot_ref,
+            Qdot_m=st.exogenous.Qdot,
+            xdot=st.xdot,
+        )
+
+    def input_rate(self, t, x, c, x_dot, c_dot):
+        """$\\dot u$ along the closed loop, by `jax.jvp` of the controller."""
+
+        def u_of(t, x, c):
+            return self.controller.input_and_rate(t, x, c, self)[0]
+
+        t = jnp.asarray(t, dtype=float)
+        return jax.jvp(u_of, (t, x, c), (jnp.ones_like(t), x_dot, c_dot))[1]
+
+    def observe(self, t, y):
+        """Everything `Solution` reports at one instant."""
+        x, c = y["x"], y["c"]
+        r, r_dot, m, m_dot = self.signals(t)
+        u, c_dot = self.controller.input_and_rate(t, x, c, self)
+        x_dot = self.plant.vector_field(x, u, r, m)
+        u_dot = self.input_rate(t, x, c, x_dot, c_dot)
+        st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
+        E_ref, p_ref, _ = self.reference(t)
+        return dict(
+            u=u, u_dot=u_dot, r=r, y=self.plant.output(x), st=st, E_ref=E_ref, p_ref=p_ref
+        )
+
+    def sigma(self, t, x, c, M1):
+        u, _ = self.controller.input_and_rate(t, x, c, self)
+        q = self.control_quantities(t, x, u)
+        return q.error_rate + M1 * q.error
+
+    def vector_field(self, t, y, args):
+        x, c = y["x"], y["c"]
+        r, r_dot, m, m_dot = self.signals(t)
+        u, c_dot = self.controller.input_and_rate(t, x, c, self)
+        x_dot = self.plant.vector_field(x, u, r, m)
+        out = {"x": x_dot, "c": c_dot}
+        u_dot = self.input_rate(t, x, c, x_dot, c_dot)
+        st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
+        if "z" in y:
+            out["z"] = jnp.stack([getattr(st, k).as_array() for k in _PORTS])
+        E_ref, p_ref, _ = self.reference(t)
+        u_ss = self.plant.steady_input(self.y_ref, r)
+        out["q"] = jnp.stack(
+            [
+                (self.plant.output(x) - self.y_ref) ** 2,
+                (u - u_ss) ** 2,
+                u_dot**2,
+                (st.E - E_ref) ** 2,
+                (st.p - p_ref) ** 2,
+            ]
+        )
+        return out
+
+
+_QUAD = ("tracking", "effort", "wear", "energy", "power")
+
+
+def default_solver():
+    """Kvaerno5: L-stable ESDIRK, for the stiff closed loops (see the README)."""
+    return dfx.Kvaerno5()
+
+
+def physical_norm(error) -> jnp.ndarray:
+    """RMS norm over the physical and controller states only.
+
+    The interaction variables and cost quadratures start at zero with rates of
+    order 1e5 (W, W/s); letting them into the error norm made the solver take
+    40x more steps. They are integrated at the accuracy the physical states set,
+    as SUNDIALS does for quadratures by default.
+    """
+    return optx.rms_norm({"x": error["x"], "c": error["c"]})
+
+
+def default_stepsize_controller(rtol=1e-8, atol=1e-8):
+    """`PIDController(rtol, atol)` with error control on the physical states."""
+    return dfx.PIDController(rtol=rtol, atol=atol, norm=physical_norm)
+
+
+def _solve(loop, y0, t0, t1, ts, *, solver, controller, dt0, max_steps, events, adjoint):
+    saveat = dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)])
+    event = None
+    if events:
+        event = dfx.Event(events, root_finder=optx.Newton(rtol=1e-12, atol=1e-12))
+    return dfx.diffeqsolve(
+        dfx.ODETerm(loop.vector_field),
+        solver,
+        t0,
+        t1,
+        dt0,
+        y0,
+        saveat=saveat,
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        event=event,
+        throw=False,
+        adjoint=adjoint,
+    )
+
+
+def simulate(
+    plant: AbstractPlant,
+    load: AbstractLoad,
+    controller: AbstractController,
+    x0,
+    t1,
+    *,
+    y_ref,
+    u0=None,
+    exogenous: AbstractLoad | None = None,
+    t0=0.0,
+    ts=None,
+    n_save: int = 1001,
+    solver: dfx.AbstractSolver | None = None,
+    stepsize_controller: dfx.AbstractStepSizeController | None = None,
+    dt0=1e-6,
+    max_steps: int = 100_000,
+    interactions: bool = True,
+    adjoint: dfx.AbstractAdjoint | None = None,
+    map_tol=1e-6,
+) -> Solution:
+    r"""Integrate the closed loop plant + load + controller in float64 with diffrax.
+
+    **Arguments:**
+
+    - `plant`, `load`, `controller`: the three layers.
+    - `x0`: initial physical state, shape `(n_x,)`.
+    - `t1`: horizon [s] (from `t0`, default 0).
+    - `y_ref`: output reference (80 V, 377 rad/s).
+    - `u0`: initial physical input where the controller integrates it (the RLC's
+      applied voltage under the energy laws). Default: `plant.steady_input(y(x0), P(t0))`.
+    - `exogenous`: the exogenous input $m(t)$ as a load-like signal (default zero).
+    - `ts` (or `n_save` evenly spaced points): the save grid.
+    - `solver`: default `diffrax.Kvaerno5()`; `stepsize_controller`: default
+      `PIDController(rtol=1e-8, atol=1e-8)`; `dt0`, `max_steps`, `adjoint`: passed on.
+    - `interactions`: integrate the interaction variables $z$ as extra states.
+    - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` when
+      `plant.map_margin(x)` falls below this, and with `PORT_COLLAPSE` when
+      `plant.port_margin(x)` does.
+
+    Exact-sign SMC has a discontinuous right-hand side. It is integrated in two
+    smooth phases: a reaching phase with the sign frozen at $\mathrm{sign}(\sigma(0))$
+    that ends at the event $\sigma = 0$ (located by Newton's method), then the
+    Filippov sliding motion, in which the sign takes its equivalent value
+    $\mathrm{clip}(-\dot Q^m/M_\circ, -1, 1)$ that keeps $\dot\sigma = 0$. No
+    chattering is simulated; the reaching time is returned.
+
+    **Returns:** a `Solution`; failures are reported in `status`, never raised.
+    """
+    x0 = plant.check_state(x0)
+    check_finite("x0", x0)
+    check_finite("t1 (horizon)", t1)
+    if exogenous is None:
+        exogenous = ConstantLoad(0.0)
+    loop = ClosedLoop(plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float))
+    return _simulate(
+        loop, x0, t1, u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
+        stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
+        interactions=interactions, adjoint=adjoint, map_tol=map_tol,
+    )
+
+
+@eqx.filter_jit
+def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, dt0,
+              max_steps, interactions, adjoint, map_tol):
+    plant, load, controller = loop.plant, loop.load, loop.controller
+    t0 = jnp.asarray(t0, dtype=float)
+    t1 = jnp.asarray(t1, dtype=float)
+    if ts is None:
+        ts = jnp.linspace(t0, t1, n_save)
+    ts = jnp.asarray(ts, dtype=float)
+    if u0 is None:
+        u0 = plant.steady_input(plant.output(x0), load.power(t0))
+    c0 = controller.init_state(loop, x0, u0)
+    y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(_QUAD))}
+    if interactions:
+        y0["z"] = jnp.zeros((3, 3))
+    solver = default_solver() if solver is None else solver
+    stepsize_controller = (
+        default_stepsize_controller() if stepsize_controller is None else stepsize_controller
+    )
+
+    events = {"port": lambda t, y, args, **kw: plant.port_margin(y["x"]) - map_tol}
+    if controller.uses_energy_map:
+        events["map"] = lambda t, y, args, **kw: plant.map_margin(y["x"]) - map_tol
+    kw = dict(
+        solver=solver,
+        controller=stepsize_controller,
+        dt0=dt0,
+        max_steps=max_steps,
+        adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
+    )
+
+    exact_smc = isinstance(controller, SlidingMode) and isinstance(controller.switch, ExactSign)
+    if not exact_smc:
+        sol = _solve(loop, y0, t0, t1, ts, events=events, **kw)
+        return _package(loop, ts, [(sol, t0)], events, t1, reaching=jnp.nan)
+
+    # Exact sign: reaching phase, then Filippov sliding.
+    sigma0 = loop.sigma(t0, x0, c0, controller.M1)
+    reach = eqx.tree_at(lambda k: k.switch, controller, FrozenSign(jnp.sign(sigma0)))
+    loop1 = eqx.tree_at(lambda lp: lp.controller, loop, reach)
+    events1 = dict(events)
+    events1["sigma"] = lambda t, y, args, **kw: loop1.sigma(t, y["x"], y["c"], controller.M1)
+    sol1 = _solve(loop1, y0, t0, t1, ts, events=events1, **kw)
+    reached = _event(sol1, "sigma")
+    t_switch = jnp.where(reached, sol1.ts[1][-1], t1)
+    # Not reached: phase 1 ran to t1 (or failed) and phase 2 has zero length.
+    y_end = jax.tree.map(lambda a: a[-1], sol1.ys[1])
+    end_ok = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y_end)]))
+    y_switch = jax.tree.map(lambda a, b: jnp.where(end_ok, a, b), y_end, y0)
+    slide = eqx.tree_at(lambda k: k.switch, controller, FilippovSign())
+    loop2 = eqx.tree_at(lambda lp: lp.controller, loop, slide)
+    ts2 = jnp.clip(ts, t_switch, t1)
+    sol2 = _solve(loop2, y_switch, t_switch, t1, ts2, events=events, **kw)
+    return _package(
+        loop2,
+        ts,
+        [(sol1, t0), (sol2, t_switch)],
+        events,
+        t1,
+        reaching=jnp.where(reached, t_switch, jnp.nan),
+        phase1_events=events1,
+        switch_time=t_switch,
+        reached=reached,
+        loop1=loop1,
+    )
+
+
+def _event(sol, name):
+    if sol.event_mask is None or name not in sol.event_mask:
+        return jnp.array(False)
+    return jnp.asarray(sol.event_mask[name]) & (sol.result == dfx.RESULTS.event_occurred)
+
+
+def _status(sol):
+    y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
+    t_end = sol.ts[1][-1]
+    finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(y_end)]))
+    status = jnp.where(
+        sol.result == dfx.RESULTS.successful,
+        Status.OK,
+        jnp.where(
+            sol.result == dfx.RESULTS.max_steps_reached, Status.OUT_OF_STEPS, Status.SOLVER_FAILED
+        ),
+    )
+    status = jnp.where(_event(sol, "port"), Status.PORT_COLLAPSE, status)
+    status = jnp.where(_event(sol, "map"), Status.SINGULAR_CONTROL_MAP, status)
+    status = jnp.where(finite, status, Status.NONFINITE)
+    return status, t_end
+
+
+def _package(loop, ts, phases, events, t1, *, reaching, phase1_events=None, switch_time=None,
+             reached=None, loop1=None):
+    if len(phases) == 1:
+        sol = phases[0][0]
+        ys = sol.ys[0]
+        status, t_final = _status(sol)
+        loops_at = None
+    else:
+        (sol1, _), (sol2, _) = phases
+        use2 = ts >= switch_time
+        ys = jax.tree.map(
+            lambda a, b: jnp.where(use2.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+            sol1.ys[0],
+            sol2.ys[0],
+        )
+        s1, t1_end = _status(sol1)
+        # A successful reaching phase ends in the sigma event: that is not a failure.
+        s1 = jnp.where(reached & (s1 == Status.SOLVER_FAILED), Status.OK, s1)
+        s2, t2_end = _status(sol2)
+        status = jnp.where(s1 != Status.OK, s1, s2)
+        t_final = jnp.where(s1 != Status.OK, t1_end, t2_end)
+        loops_at = use2
+        sol = None
+
+    def obs(t, y, second):
+        if loops_at is None:
+            return loop.observe(t, y)
+        o2 = loop.observe(t, y)
+        o1 = loop1.observe(t, y)
+        return jax.tree.map(lambda a, b: jnp.where(second, a, b), o2, o1)
+
+    valid = ts <= t_final + 1e-12 * jnp.maximum(1.0, jnp.abs(t_final))
+    # Rows past a failure are replaced by the (finite) first row before observing.
+    safe_ys = jax.tree.map(
+        lambda a: jnp.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, a[:1]), ys
+    )
+    second = loops_at if loops_at is not None else jnp.zeros_like(ts, dtype=bool)
+    o = jax.vmap(obs)(ts, safe_ys, second)
+
+    def mask(a):
+        return jnp.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, jnp.nan)
+
+    st = o["st"]
+    # A quantity that is non-finite where the solve says it is valid is a failure.
+    observed_finite = jnp.all(
+        jnp.array(
+            [jnp.all(jnp.isfinite(jnp.where(valid, v, 0.0))) for v in (o["u"], o["u_dot"], st.E, st.p)]
+        )
+    )
+    status = jnp.where((status == Status.OK) & ~observed_finite, Status.NONFINITE, status)
+    controller = loop.controller
+    if isinstance(controller, SlidingMode):
+        sigma = (st.p - o["p_ref"]) + controller.M1 * (st.E - o["E_ref"])
+    else:
+        sigma = jnp.full_like(ts, jnp.nan)
+    if phases and len(phases) == 2:
+        stats = [p[0].stats for p in phases]
+        n_steps = sum(s["num_steps"] for s in stats)
+        n_acc = sum(s["num_accepted_steps"] for s in stats)
+        n_rej = sum(s["num_rejected_steps"] for s in stats)
+    else:
+        s = sol.stats
+        n_steps, n_acc, n_rej = s["num_steps"], s["num_accepted_steps"], s["num_rejected_steps"]
+    interactions = None
+    if "z" in ys:
+        interactions = {k: mask(ys["z"][:, i, :]) for i, k in enumerate(_PORTS)}
+    return Solution(
+        ts=ts,
+        x=mask(ys["x"]),
+        c=mask(ys["c"]),
+        u=mask(o["u"]),
+        u_dot=mask(o["u_dot"]),
+        y=mask(o["y"]),
+        load_power=o["r"],
+        E=mask(st.E),
+        p=mask(st.p),
+        Et=mask(st.Et),
+        E_ref=o["E_ref"],
+        p_ref=o["p_ref"],
+        sigma=mask(sigma),
+        interactions=interactions,
+        quadratures={k: mask(ys["q"][:, i]) for i, k in enumerate(_QUAD)},
+        y_ref=loop.y_ref,
+        status=jnp.asarray(status),
+        t_final=t_final,
+        reaching_time=jnp.asarray(reaching, dtype=float),
+        num_steps=n_steps,
+        num_accepted_steps=n_acc,
+        num_rejected_steps=n_rej,
+    )

@@ -1,0 +1,14 @@
+from ._base import AbstractController as AbstractController
+from .benchmarks import BraytonMoser as BraytonMoser
+from .benchmarks import DroopGovernor as DroopGovernor
+from .benchmarks import Proportional as Proportional
+from .energy import AbstractEnergyController as AbstractEnergyController
+from .energy import AbstractSwitch as AbstractSwitch
+from .energy import ControlQuantities as ControlQuantities
+from .energy import ExactSign as ExactSign
+from .energy import FeedbackLinearization as FeedbackLinearization
+from .energy import FilippovSign as FilippovSign
+from .energy import FrozenSign as FrozenSign
+from .energy import SaturationSwitch as SaturationSwitch
+from .energy import SlidingMode as SlidingMode
+from .energy import TanhSwitch as TanhSwitch

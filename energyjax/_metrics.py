@@ -1,0 +1,79 @@
+"""Performance metrics of a closed-loop `Solution` (the paper-experiments table).
+
+All are computed on the save grid, so times have its resolution; the integrals
+(effort, wear) are integrated along the solve as extra states, not on the grid.
+Written in `jax.numpy` so that they vmap over a batch of solutions.
+"""
+
+import jax.numpy as jnp
+
+METRIC_NAMES = (
+    "settling_time",
+    "overshoot",
+    "undershoot",
+    "steady_state_error",
+    "effort",
+    "wear",
+    "num_steps",
+)
+
+
+def settling_time(sol, band):
+    """Time after which $|y - y^{ref}|$ stays within `band` (`inf` if it does not
+    end inside, 0 if it never leaves)."""
+    err = jnp.abs(sol.y - sol.y_ref)
+    outside = ~(err <= band)  # nan counts as outside
+    idx = jnp.arange(sol.ts.shape[0])
+    last = jnp.max(jnp.where(outside, idx, -1))
+    n = sol.ts.shape[0]
+    t_next = sol.ts[jnp.clip(last + 1, 0, n - 1)]
+    return jnp.where(last < 0, sol.ts[0], jnp.where(last == n - 1, jnp.inf, t_next))
+
+
+def _after_first_entry(sol, band):
+    err = jnp.abs(sol.y - sol.y_ref)
+    inside = err <= band
+    first = jnp.argmax(inside)
+    entered = jnp.any(inside)
+    idx = jnp.arange(sol.ts.shape[0])
+    return jnp.where(entered, idx >= first, True)
+
+
+def overshoot(sol, band):
+    """Largest excursion above $y^{ref}$ after $y$ first enters the band
+    (whole horizon if it never does)."""
+    keep = _after_first_entry(sol, band)
+    return jnp.max(jnp.where(keep, jnp.maximum(sol.y - sol.y_ref, 0.0), 0.0))
+
+
+def undershoot(sol, band):
+    """Largest excursion below $y^{ref}$ after $y$ first enters the band."""
+    keep = _after_first_entry(sol, band)
+    return jnp.max(jnp.where(keep, jnp.maximum(sol.y_ref - sol.y, 0.0), 0.0))
+
+
+def steady_state_error(sol, fraction=0.1):
+    """Mean $|y - y^{ref}|$ over the last `fraction` of the horizon."""
+    n = sol.ts.shape[0]
+    start = int(n * (1 - fraction))
+    return jnp.mean(jnp.abs(sol.y[start:] - sol.y_ref))
+
+
+def metrics(sol, band) -> dict:
+    r"""Every metric of the table for one solution.
+
+    - `settling_time` [s] into $|y - y^{ref}| \le$ `band`;
+    - `overshoot`, `undershoot` [units of y] after first entry into the band;
+    - `steady_state_error`: mean $|y - y^{ref}|$ over the last 10 % of the horizon;
+    - `effort`: $\int (u - u_{ss})^2 dt$, $u_{ss}$ = `plant.steady_input(y_ref, P(t))`;
+    - `wear`: $\int \dot u^2 dt$; `num_steps`: the solver's steps.
+    """
+    return dict(
+        settling_time=settling_time(sol, band),
+        overshoot=overshoot(sol, band),
+        undershoot=undershoot(sol, band),
+        steady_state_error=steady_state_error(sol),
+        effort=sol.quadratures["effort"][-1],
+        wear=sol.quadratures["wear"][-1],
+        num_steps=sol.num_steps,
+    )

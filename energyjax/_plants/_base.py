@@ -1,0 +1,158 @@
+"""The abstract component of the paper's eq. (StateGeneralDyn)."""
+
+import abc
+from collections.abc import Callable
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .._custom_types import RealScalar, Scalar, State
+
+EffortFlow = tuple[RealScalar, RealScalar]
+
+
+class AbstractPlant(eqx.Module):
+    r"""A single-input component $\Sigma_1$ in the paper's general form
+
+    $\dot x = f(x) + g^r(x)\, r + g^m(x)\, m + g^u(x)\, u$,
+
+    with $u$ the physical control input, $r$ the port input (the load power
+    communicated by $\Sigma_2$) and $m$ an exogenous input.
+
+    A concrete plant declares its vector-field pieces, its inertia and dissipation
+    matrices $H(x)$, $B(x)$ (so that $E = \tfrac12 x^\top H x$ and
+    $D = \tfrac12 x^\top B x$), the effort/flow maps $(e, f)$ of its ports, its
+    energy-space reference map, and how an energy-space control $u_z = \dot Q^u$
+    maps back to the physical input. Everything else (energy-space lifting,
+    controllers, simulation) is generic.
+
+    Port maps take `(x, xdot, input)` and return `(e, f)`; their time derivatives
+    are taken by `jax.jvp` along the dynamics. The capacitor ports must not depend
+    on the input rate $\dot u$ (the capacitor voltage has relative degree two).
+
+    Class attributes:
+
+    - `state_names`: names of the entries of `x`.
+    - `input_name`: name of the physical input `u`.
+    - `output_name`: name of the regulated output `y`.
+    - `port_shared`: `"effort"` if the port variable imposed by $\Sigma_1$ on the
+      load is an effort (a voltage), `"flow"` if it is a flow (a speed).
+    - `n_map_states`: number of states the map back from $u_z$ carries
+      (1 for the RLC's integrated applied voltage, 0 for an algebraic map).
+    """
+
+    state_names: ClassVar[tuple[str, ...]]
+    input_name: ClassVar[str]
+    output_name: ClassVar[str]
+    port_shared: ClassVar[str]
+    n_map_states: ClassVar[int]
+
+    # -- physical model -------------------------------------------------------
+    @abc.abstractmethod
+    def drift(self, x: State) -> State:
+        """$f(x)$."""
+
+    @abc.abstractmethod
+    def g_u(self, x: State) -> State:
+        """$g^u(x)$, the control input vector."""
+
+    @abc.abstractmethod
+    def g_r(self, x: State) -> State:
+        """$g^r(x)$, the port (load) input vector."""
+
+    @abc.abstractmethod
+    def g_m(self, x: State) -> State:
+        """$g^m(x)$, the exogenous input vector."""
+
+    @abc.abstractmethod
+    def inertia(self, x: State):
+        """$H(x)$: stored energy is $E = \\tfrac12 x^\\top H x$."""
+
+    @abc.abstractmethod
+    def dissipation(self, x: State):
+        """$B(x)$: dissipated power is $D = \\tfrac12 x^\\top B x$."""
+
+    @abc.abstractmethod
+    def output(self, x: State) -> RealScalar:
+        """The regulated output $y$."""
+
+    # -- ports (effort, flow) -------------------------------------------------
+    @abc.abstractmethod
+    def control_port(self, x: State, xdot: State, u: Scalar) -> EffortFlow:
+        """$(e^u, f^u)$ of the control port."""
+
+    @abc.abstractmethod
+    def load_port(self, x: State, xdot: State, r: Scalar) -> EffortFlow:
+        """$(e_1^r, f_1^r)$: the port as seen from $\\Sigma_1$ (power *into* it)."""
+
+    @abc.abstractmethod
+    def exogenous_port(self, x: State, xdot: State, m: Scalar) -> EffortFlow:
+        """$(e^m, f^m)$ of the exogenous input."""
+
+    @abc.abstractmethod
+    def capacitor_ports(self, x: State, xdot: State) -> EffortFlow:
+        """$(e^C, f^C)$ of every capacitor, as arrays (shape `(0,)` if none)."""
+
+    @abc.abstractmethod
+    def port_variable(self, x: State) -> RealScalar:
+        """The port variable $\\Sigma_1$ imposes on the load (see `port_shared`)."""
+
+    # -- energy-space control -------------------------------------------------
+    @abc.abstractmethod
+    def energy_reference(self, y_ref: Scalar, load_power: Scalar) -> RealScalar:
+        """$E^{ref}$ as a function of the output reference and the load power.
+
+        $p^{ref}$ and $\\dot p^{ref}$ are its time derivatives, taken by AD.
+        """
+
+    @abc.abstractmethod
+    def steady_input(self, y_ref: Scalar, load_power: Scalar) -> RealScalar:
+        """$u_{ss}$: the physical input that holds $y = y^{ref}$ at this load."""
+
+    @abc.abstractmethod
+    def energy_to_input(
+        self,
+        x: State,
+        c: State,
+        evaluate: Callable[[RealScalar], tuple[RealScalar, State]],
+    ) -> tuple[RealScalar, State]:
+        """Map the energy-space control back to the physical input.
+
+        **Arguments:**
+
+        - `x`: the plant state.
+        - `c`: the map's own state, shape `(n_map_states,)`.
+        - `evaluate`: `u -> (u_z, xdot)`, the energy-space control and the
+          state rate for a candidate physical input `u`.
+
+        **Returns:** `(u, c_dot)`.
+        """
+
+    @abc.abstractmethod
+    def energy_map_init(self, x0: State, u0: Scalar) -> State:
+        """Initial state of the map back, shape `(n_map_states,)`."""
+
+    @abc.abstractmethod
+    def map_margin(self, x: State) -> RealScalar:
+        """Distance to the singularity of the map back (e.g. $|i_1|$)."""
+
+    @abc.abstractmethod
+    def port_margin(self, x: State) -> RealScalar:
+        """Distance to the singularity of the port map (e.g. $v_1$)."""
+
+    # -- final, generic -------------------------------------------------------
+    def vector_field(self, x: State, u: Scalar, r: Scalar, m: Scalar) -> State:
+        """$\\dot x = f(x) + g^r(x) r + g^m(x) m + g^u(x) u$."""
+        return self.drift(x) + self.g_r(x) * r + self.g_m(x) * m + self.g_u(x) * u
+
+    def check_state(self, x, name: str = "x0") -> jnp.ndarray:
+        """Return `x` as a float array, raising `ValueError` on a wrong shape."""
+        x = jnp.asarray(x, dtype=float)
+        n = len(self.state_names)
+        if x.shape != (n,):
+            raise ValueError(
+                f"{name} must have shape ({n},) = {self.state_names} for "
+                f"{type(self).__name__}, got shape {x.shape}"
+            )
+        return x

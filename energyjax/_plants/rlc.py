@@ -1,0 +1,102 @@
+"""Inverter-fed RLC circuit of the paper's section 6.1."""
+
+from typing import ClassVar
+
+import jax.numpy as jnp
+
+from .._validation import as_float, check_positive
+from ._base import AbstractPlant
+
+
+class InverterRLC(AbstractPlant):
+    r"""Inverter-controlled source $u^{vs}$ behind a series $R_1$–$L_1$ feeding a
+    capacitor $C_1$ at the port to a constant-power-type load (section 6.1).
+
+    State $x = (i_1, v_1)$ [A, V], input $u = u^{vs}$ [V], port input
+    $r = P_{load}$ [W], exogenous input $m$ [A] (a disturbance current injected
+    into the capacitor node; zero in the paper).
+
+    $L_1 \dot i_1 = -R_1 i_1 - v_1 + u$, $\;C_1 \dot v_1 = i_1 - P_{load}/v_1 + m$.
+
+    The map back from $u_z = \dot Q^u = u \dot i_1 - i_1 \dot u$ is the paper's
+    $\dot u = (u \dot i_1 - u_z)/i_1$, so the applied voltage is a state of the
+    map, singular where $i_1 = 0$.
+
+    **Arguments:** `R` [Ω], `L` [H], `C` [F], all > 0 (defaults: the paper's).
+    """
+
+    R: jnp.ndarray
+    L: jnp.ndarray
+    C: jnp.ndarray
+
+    state_names: ClassVar[tuple[str, ...]] = ("i1", "v1")
+    input_name: ClassVar[str] = "u1"
+    output_name: ClassVar[str] = "v1"
+    port_shared: ClassVar[str] = "effort"
+    n_map_states: ClassVar[int] = 1
+
+    def __init__(self, R=0.1, L=1.12e-3, C=6.8e-3):
+        self.R, self.L, self.C = as_float(R), as_float(L), as_float(C)
+
+    def __check_init__(self):
+        check_positive("InverterRLC.R (resistance, ohm)", self.R)
+        check_positive("InverterRLC.L (inductance, H)", self.L)
+        check_positive("InverterRLC.C (capacitance, F)", self.C)
+
+    def drift(self, x):
+        i, v = x
+        return jnp.stack([(-self.R * i - v) / self.L, i / self.C])
+
+    def g_u(self, x):
+        return jnp.stack([1 / self.L, jnp.zeros_like(self.L)])
+
+    def g_r(self, x):
+        return jnp.stack([jnp.zeros_like(x[1]), -1 / (self.C * x[1])])
+
+    def g_m(self, x):
+        return jnp.stack([jnp.zeros_like(self.C), 1 / self.C])
+
+    def inertia(self, x):
+        return jnp.diag(jnp.stack([self.L, self.C]))
+
+    def dissipation(self, x):
+        return jnp.diag(jnp.stack([2 * self.R, jnp.zeros_like(self.R)]))
+
+    def output(self, x):
+        return x[1]
+
+    def control_port(self, x, xdot, u):
+        return u, x[0]
+
+    def load_port(self, x, xdot, r):
+        return x[1], -r / x[1]
+
+    def exogenous_port(self, x, xdot, m):
+        return x[1], m
+
+    def capacitor_ports(self, x, xdot):
+        return x[1:2], self.C * xdot[1:2]
+
+    def port_variable(self, x):
+        return x[1]
+
+    def energy_reference(self, y_ref, load_power):
+        i_ref = load_power / y_ref
+        return 0.5 * self.L * i_ref**2 + 0.5 * self.C * y_ref**2
+
+    def steady_input(self, y_ref, load_power):
+        return y_ref + self.R * load_power / y_ref
+
+    def energy_to_input(self, x, c, evaluate):
+        u = c[0]
+        u_z, xdot = evaluate(u)
+        return u, jnp.stack([(u * xdot[0] - u_z) / x[0]])
+
+    def energy_map_init(self, x0, u0):
+        return jnp.reshape(jnp.asarray(u0, dtype=float), (1,))
+
+    def map_margin(self, x):
+        return jnp.abs(x[0])
+
+    def port_margin(self, x):
+        return x[1]

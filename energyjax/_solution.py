@@ -1,0 +1,88 @@
+"""The result of a closed-loop simulation and its status codes."""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+STATUS_NAMES = (
+    "ok",
+    "out_of_steps",
+    "nonfinite",
+    "singular_control_map",
+    "port_collapse",
+    "solver_failed",
+)
+
+
+class Status:
+    """Integer status codes of `Solution.status` (vmap-friendly)."""
+
+    OK = 0
+    OUT_OF_STEPS = 1  #: the solver used `max_steps` before the horizon
+    NONFINITE = 2  #: a state or a saved quantity became non-finite
+    SINGULAR_CONTROL_MAP = 3  #: the map back from u_z crossed its singularity (RLC: i1 = 0)
+    PORT_COLLAPSE = 4  #: the port variable reached zero (RLC: v1 = 0; generator: omega1 = 0)
+    SOLVER_FAILED = 5  #: any other solver failure (e.g. step size underflow)
+
+
+def status_name(code) -> str:
+    """The name of a status code, e.g. `status_name(sol.status)`."""
+    return STATUS_NAMES[int(code)]
+
+
+class Solution(eqx.Module):
+    r"""One closed-loop trajectory (a batch of them is the same object with a
+    leading axis).
+
+    Saved on the grid `ts` [s]:
+
+    - `x`: physical state, shape `(n, n_x)`; `c`: controller state `(n, n_c)`.
+    - `u`, `u_dot`: physical control input and its rate; `y`: regulated output.
+    - `load_power`: $P_{load}(t)$.
+    - `E`, `p`, `Et`: energy state; `E_ref`, `p_ref`: its references.
+    - `sigma`: the SMC sliding variable (`nan` for other controllers).
+    - `interactions`: dict `port`/`control`/`exogenous` of $z = \int (P, \dot Q, P_t)$,
+      shape `(n, 3)` each, or `None` when not integrated.
+    - `quadratures`: dict of running integrals, shape `(n,)` each: `tracking`
+      $\int (y - y^{ref})^2$, `effort` $\int (u - u_{ss})^2$, `wear` $\int \dot u^2$,
+      `energy` $\int (E - E^{ref})^2$, `power` $\int (p - p^{ref})^2$.
+
+    Scalars: `y_ref`; `status` (see `Status`); `t_final`, where the solve stopped
+    (the failure time when `status != 0`); `reaching_time`, when exact-sign SMC first
+    reached $\sigma = 0$ (`nan` otherwise or if never); `num_steps`,
+    `num_accepted_steps`, `num_rejected_steps`. Values saved past `t_final` are `nan`.
+    """
+
+    ts: jnp.ndarray
+    x: jnp.ndarray
+    c: jnp.ndarray
+    u: jnp.ndarray
+    u_dot: jnp.ndarray
+    y: jnp.ndarray
+    load_power: jnp.ndarray
+    E: jnp.ndarray
+    p: jnp.ndarray
+    Et: jnp.ndarray
+    E_ref: jnp.ndarray
+    p_ref: jnp.ndarray
+    sigma: jnp.ndarray
+    interactions: dict | None
+    quadratures: dict
+    y_ref: jnp.ndarray
+    status: jnp.ndarray
+    t_final: jnp.ndarray
+    reaching_time: jnp.ndarray
+    num_steps: jnp.ndarray
+    num_accepted_steps: jnp.ndarray
+    num_rejected_steps: jnp.ndarray
+
+    @property
+    def ok(self):
+        return self.status == Status.OK
+
+    @property
+    def message(self) -> str:
+        """A human-readable status line (unbatched solutions only)."""
+        name = status_name(self.status)
+        if int(self.status) == Status.OK:
+            return "ok"
+        return f"{name} at t = {float(self.t_final):.6g} s"

@@ -1,0 +1,1 @@
+"""Runnable studies: the paper's three experiments (`experiments.paper`)."""

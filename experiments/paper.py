@@ -1,0 +1,272 @@
+"""The paper's three studies of section 6, with its parameters and gains.
+
+What the paper leaves open is a field of `PaperConfig`, with a documented default
+and a flag of `energyjax paper`.
+"""
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+import energyjax as ej
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperConfig:
+    """Choices the paper leaves open (defaults documented in the README).
+
+    - `rlc_constant_horizon`, `rlc_timevarying_horizon`, `generator_horizon` [s].
+    - Time-varying RLC load: 1 kW + a +400 W sigmoid step at 2 s and a −600 W
+      step at 6 s (rate 4 1/s each) + a 100 W, 0.25 Hz sinusoid (0.5–1.5 kW).
+    - Generator load: 1 kW + `gen_step` W sigmoid step at `gen_step_time` s with
+      rate `gen_step_rate` 1/s.
+    - `droop_Tg`: governor time constant [s]; `droop_a0`: initial valve [cm]
+      (`None`: turbine equilibrium $P_m(0)/K_t$ = 1 cm).
+    - `smc_switch`: `exact`, `tanh` or `sat`; `smc_width`: boundary layer [W].
+    - `rlc_band` [V], `generator_band` [rad/s]: settling bands.
+    - `n_save`: points on the save grid.
+    - `solver`: `kvaerno5` (default; fewest steps) or `tsit5` (cheaper to compile).
+    """
+
+    rlc_constant_horizon: float = 5.0
+    rlc_timevarying_horizon: float = 10.0
+    generator_horizon: float = 15.0
+    gen_step: float = 1000.0
+    gen_step_time: float = 5.0
+    gen_step_rate: float = 5.0
+    droop_Tg: float = 0.2
+    droop_a0: float | None = None
+    smc_switch: str = "exact"
+    smc_width: float = 0.01
+    rlc_band: float = 0.1
+    generator_band: float = 0.1
+    n_save: int = 2001
+    solver: str = "kvaerno5"
+
+
+def _switch(cfg):
+    if cfg.smc_switch == "exact":
+        return ej.ExactSign()
+    if cfg.smc_switch == "tanh":
+        return ej.TanhSwitch(cfg.smc_width)
+    if cfg.smc_switch == "sat":
+        return ej.SaturationSwitch(cfg.smc_width)
+    raise ValueError(f"smc_switch must be exact, tanh or sat, got {cfg.smc_switch!r}")
+
+
+def timevarying_load():
+    return (
+        ej.ConstantLoad(1000.0)
+        + ej.SigmoidStep(400.0, 2.0, 4.0)
+        + ej.SigmoidStep(-600.0, 6.0, 4.0)
+        + ej.Sinusoid(100.0, 0.25)
+    )
+
+
+def experiments(cfg: PaperConfig = PaperConfig()):
+    """The three studies as `name -> dict` of plant, load, x0, horizon, band and
+    `{controller label: (controller, u0)}`."""
+    rlc, gen = ej.InverterRLC(), ej.SynchronousGenerator()
+    rlc_x0 = jnp.array([12.8, 79.0])
+    gen_x0 = jnp.array([373.23, 1000.0])
+    smc_rlc = ej.SlidingMode(5.4, 2.9, _switch(cfg))
+    return {
+        "rlc_constant": dict(
+            title="RLC, constant 1 kW load",
+            plant=rlc,
+            load=ej.ConstantLoad(1000.0),
+            x0=rlc_x0,
+            y_ref=80.0,
+            horizon=cfg.rlc_constant_horizon,
+            band=cfg.rlc_band,
+            controllers={
+                "proportional": (ej.Proportional(5.0, 0.5), None),
+                "FBLC": (ej.FeedbackLinearization(10.0, 10.0), 79.0),
+                "SMC": (smc_rlc, 79.0),
+            },
+        ),
+        "rlc_timevarying": dict(
+            title="RLC, time-varying load",
+            plant=rlc,
+            load=timevarying_load(),
+            x0=rlc_x0,
+            y_ref=80.0,
+            horizon=cfg.rlc_timevarying_horizon,
+            band=cfg.rlc_band,
+            controllers={
+                "Brayton-Moser": (ej.BraytonMoser(8.0, 1.0, 2.0, 3000.0), None),
+                "FBLC": (ej.FeedbackLinearization(10.0, 10.0), 79.0),
+                "SMC": (smc_rlc, 79.0),
+            },
+        ),
+        "generator_step": dict(
+            title="Generator, sigmoid load step",
+            plant=gen,
+            load=ej.ConstantLoad(1000.0)
+            + ej.SigmoidStep(cfg.gen_step, cfg.gen_step_time, cfg.gen_step_rate),
+            x0=gen_x0,
+            y_ref=377.0,
+            horizon=cfg.generator_horizon,
+            band=cfg.generator_band,
+            controllers={
+                "droop": (ej.DroopGovernor(0.2, cfg.droop_Tg, cfg.droop_a0), None),
+                "FBLC": (ej.FeedbackLinearization(10.0, 10.0), None),
+                "SMC": (ej.SlidingMode(10.0, 1.0, _switch(cfg)), None),
+            },
+        ),
+    }
+
+
+def make_solver(name):
+    import diffrax as dfx
+
+    solvers = {"kvaerno5": dfx.Kvaerno5, "tsit5": dfx.Tsit5}
+    if name not in solvers:
+        raise ValueError(f"solver must be one of {sorted(solvers)}, got {name!r}")
+    return solvers[name]()
+
+
+def run_experiment(spec, n_save, solver="kvaerno5"):
+    out = {}
+    for label, (controller, u0) in spec["controllers"].items():
+        start = time.perf_counter()
+        sol = ej.simulate(
+            spec["plant"],
+            spec["load"],
+            controller,
+            spec["x0"],
+            spec["horizon"],
+            y_ref=spec["y_ref"],
+            u0=u0,
+            n_save=n_save,
+            solver=make_solver(solver),
+        )
+        sol.y.block_until_ready()
+        out[label] = (sol, time.perf_counter() - start)
+    return out
+
+
+def _row(sol, band, wall):
+    m = {k: float(v) for k, v in ej.metrics(sol, band).items()}
+    m["status"] = ej.status_name(sol.status)
+    m["t_final"] = float(sol.t_final)
+    m["reaching_time"] = float(sol.reaching_time)
+    m["wall_time_s"] = wall
+    return m
+
+
+def _fmt(v):
+    if isinstance(v, str):
+        return v
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    if isinstance(v, float) and math.isinf(v):
+        return "not settled"
+    if abs(v) >= 1e4 or (0 < abs(v) < 1e-3):
+        return f"{v:.3e}"
+    return f"{v:.4g}"
+
+
+COLUMNS = (
+    ("settling_time", "settling [s]"),
+    ("overshoot", "overshoot"),
+    ("undershoot", "undershoot"),
+    ("steady_state_error", "steady-state error"),
+    ("effort", "effort ∫(u−u_ss)²dt"),
+    ("wear", "wear ∫u̇²dt"),
+    ("num_steps", "steps"),
+    ("reaching_time", "SMC reaching [s]"),
+    ("status", "status"),
+)
+
+
+def markdown_table(results, specs) -> str:
+    lines = []
+    for name, rows in results.items():
+        spec = specs[name]
+        unit = "V" if spec["plant"].output_name == "v1" else "rad/s"
+        lines.append(
+            f"**{spec['title']}** (band ±{spec['band']} {unit}, horizon {spec['horizon']} s; "
+            f"overshoot/undershoot/error in {unit})\n"
+        )
+        lines.append("| controller | " + " | ".join(c[1] for c in COLUMNS) + " |")
+        lines.append("|---" * (len(COLUMNS) + 1) + "|")
+        for label, m in rows.items():
+            lines.append(f"| {label} | " + " | ".join(_fmt(m[c[0]]) for c in COLUMNS) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+_PANELS = {
+    "InverterRLC": (
+        ("load", "load power P [W]"),
+        ("x0", "inductor current i1 [A]"),
+        ("x1", "capacitor voltage v1 [V]"),
+        ("u", "applied voltage u1 [V]"),
+    ),
+    "SynchronousGenerator": (
+        ("load", "load power P [W]"),
+        ("x0", "rotor speed ω1 [rad/s]"),
+        ("x1", "mechanical power Pm1 [W]"),
+        ("u", "valve position a1 [cm]"),
+    ),
+}
+
+
+def plot_experiment(spec, sols, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = _PANELS[type(spec["plant"]).__name__]
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    for ax, (key, label) in zip(axes.flat, panels):
+        for name, (sol, _) in sols.items():
+            ts = np.asarray(sol.ts)
+            if key == "load":
+                val = sol.load_power
+            elif key == "u":
+                val = sol.u
+            else:
+                val = sol.x[:, int(key[1])]
+            ax.plot(ts, np.asarray(val), label=name, lw=1.4)
+            if key == "load":
+                break
+        if key == "x1" and spec["plant"].output_name == "v1" or key == "x0" and spec[
+            "plant"
+        ].output_name == "omega1":
+            ax.axhline(spec["y_ref"], color="k", ls=":", lw=0.8, label="reference")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("t [s]")
+    axes.flat[1].legend()
+    fig.suptitle(spec["title"])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print):
+    """Run the three studies; write `<name>.png`, `metrics.md`, `metrics.json`."""
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    specs = experiments(cfg)
+    results = {}
+    for name, spec in specs.items():
+        sols = run_experiment(spec, cfg.n_save, cfg.solver)
+        plot_experiment(spec, sols, outdir / f"{name}.png")
+        results[name] = {label: _row(sol, spec["band"], w) for label, (sol, w) in sols.items()}
+        for label, (sol, w) in sols.items():
+            echo(f"  {name:16s} {label:14s} {sol.message:28s} {w:6.1f} s")
+    table = markdown_table(results, specs)
+    (outdir / "metrics.md").write_text(table)
+    payload = {"config": dataclasses.asdict(cfg), "results": results}
+    (outdir / "metrics.json").write_text(json.dumps(payload, indent=2, allow_nan=True))
+    return results, table
