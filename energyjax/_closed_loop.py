@@ -208,7 +208,7 @@ def simulate(
     max_steps: int = 100_000,
     interactions: bool = True,
     adjoint: dfx.AbstractAdjoint | None = None,
-    map_tol=1e-6,
+    map_tol=1e-3,
 ) -> Solution:
     r"""Integrate the closed loop plant + load + controller in float64 with diffrax.
 
@@ -225,9 +225,9 @@ def simulate(
     - `solver`: default `diffrax.Kvaerno5()`; `stepsize_controller`: default
       `PIDController(rtol=1e-8, atol=1e-8)`; `dt0`, `max_steps`, `adjoint`: passed on.
     - `interactions`: integrate the interaction variables $z$ as extra states.
-    - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` when
-      `plant.map_margin(x)` falls below this, and with `PORT_COLLAPSE` when
-      `plant.port_margin(x)` does.
+    - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` at the end of the step
+      on which `plant.map_margin(x)` falls below this (RLC: $|i_1| < 1$ mA by
+      default), and with `PORT_COLLAPSE` when `plant.port_margin(x)` does.
 
     Exact-sign SMC has a discontinuous right-hand side. It is integrated in two
     smooth phases: a reaching phase with the sign frozen at $\mathrm{sign}(\sigma(0))$
@@ -271,9 +271,11 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
         default_stepsize_controller() if stepsize_controller is None else stepsize_controller
     )
 
-    events = {"port": lambda t, y, args, **kw: plant.port_margin(y["x"]) - map_tol}
+    # Boolean conditions: the solve stops at the end of the step on which a margin
+    # falls below `map_tol` (a root find on a near-singular condition can fail).
+    events = {"port": lambda t, y, args, **kw: plant.port_margin(y["x"]) < map_tol}
     if controller.uses_energy_map:
-        events["map"] = lambda t, y, args, **kw: plant.map_margin(y["x"]) - map_tol
+        events["map"] = lambda t, y, args, **kw: plant.map_margin(y["x"]) < map_tol
     kw = dict(
         solver=solver,
         controller=stepsize_controller,

@@ -30,7 +30,9 @@ class PaperConfig:
     - `smc_switch`: `exact`, `tanh` or `sat`; `smc_width`: boundary layer [W].
     - `rlc_band` [V], `generator_band` [rad/s]: settling bands.
     - `n_save`: points on the save grid.
-    - `solver`: `kvaerno5` (default; fewest steps) or `tsit5` (cheaper to compile).
+    - `solver`: `auto` (default: Kvaerno5 for the stiff RLC loops, Tsit5 for the
+      non-stiff generator loops; measured in the README), `kvaerno5` or `tsit5`.
+    - `workers`: processes that run the nine simulations (compile time dominates).
     """
 
     rlc_constant_horizon: float = 5.0
@@ -46,7 +48,8 @@ class PaperConfig:
     rlc_band: float = 0.1
     generator_band: float = 0.1
     n_save: int = 2001
-    solver: str = "kvaerno5"
+    solver: str = "auto"
+    workers: int = 2
 
 
 def _switch(cfg):
@@ -122,16 +125,41 @@ def experiments(cfg: PaperConfig = PaperConfig()):
     }
 
 
-def make_solver(name):
+def make_solver(name, plant=None):
     import diffrax as dfx
 
+    if name == "auto":
+        name = "tsit5" if isinstance(plant, ej.SynchronousGenerator) else "kvaerno5"
     solvers = {"kvaerno5": dfx.Kvaerno5, "tsit5": dfx.Tsit5}
     if name not in solvers:
         raise ValueError(f"solver must be one of {sorted(solvers)}, got {name!r}")
     return solvers[name]()
 
 
-def run_experiment(spec, n_save, solver="kvaerno5"):
+def _run_one(job):
+    name, label, cfg = job
+    spec = experiments(cfg)[name]
+    controller, u0 = spec["controllers"][label]
+    start = time.perf_counter()
+    sol = ej.simulate(
+        spec["plant"],
+        spec["load"],
+        controller,
+        spec["x0"],
+        spec["horizon"],
+        y_ref=spec["y_ref"],
+        u0=u0,
+        n_save=cfg.n_save,
+        solver=make_solver(cfg.solver, spec["plant"]),
+    )
+    sol.y.block_until_ready()
+    import jax
+
+    return name, label, jax.tree.map(np.asarray, sol), time.perf_counter() - start
+
+
+def run_experiment(spec, n_save, solver="auto"):
+    """Run every controller of one study in this process: `label -> (Solution, wall)`."""
     out = {}
     for label, (controller, u0) in spec["controllers"].items():
         start = time.perf_counter()
@@ -144,7 +172,7 @@ def run_experiment(spec, n_save, solver="kvaerno5"):
             y_ref=spec["y_ref"],
             u0=u0,
             n_save=n_save,
-            solver=make_solver(solver),
+            solver=make_solver(solver, spec["plant"]),
         )
         sol.y.block_until_ready()
         out[label] = (sol, time.perf_counter() - start)
@@ -258,9 +286,23 @@ def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     specs = experiments(cfg)
+    jobs = [(name, label, cfg) for name, spec in specs.items() for label in spec["controllers"]]
+    # Exact-sign SMC compiles two solves: start the expensive jobs first.
+    jobs.sort(key=lambda j: (j[1] != "SMC", j[1] != "FBLC"))
+    if cfg.workers > 1:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+            done = list(pool.map(_run_one, jobs))
+    else:
+        done = [_run_one(job) for job in jobs]
+    by_name = {name: {} for name in specs}
+    for name, label, sol, wall in done:
+        by_name[name][label] = (sol, wall)
     results = {}
     for name, spec in specs.items():
-        sols = run_experiment(spec, cfg.n_save, cfg.solver)
+        sols = {label: by_name[name][label] for label in spec["controllers"]}
         plot_experiment(spec, sols, outdir / f"{name}.png")
         results[name] = {label: _row(sol, spec["band"], w) for label, (sol, w) in sols.items()}
         for label, (sol, w) in sols.items():

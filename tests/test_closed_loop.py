@@ -1,0 +1,194 @@
+"""Closed-loop physics: FBLC error dynamics, SMC reaching bound, agreement with an
+independent SciPy integration, gradients, and failure reporting."""
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+import energyjax as ej
+import reference_equations as ref
+from experiments.paper import PaperConfig, experiments, make_solver
+
+TIGHT = ej.default_stepsize_controller(1e-10, 1e-10)
+RLC_X0 = jnp.array([12.8, 79.0])
+
+
+def test_fblc_energy_error_is_linear_second_order():
+    K1, K2 = 10.0, 10.0
+    sol = ej.simulate(
+        ej.InverterRLC(), ref_load_tv(), ej.FeedbackLinearization(K1, K2), RLC_X0, 3.0,
+        y_ref=80.0, u0=79.0, n_save=301, stepsize_controller=TIGHT, interactions=False,
+    )
+    assert ej.status_name(sol.status) == "ok"
+    e, de = np.asarray(sol.E - sol.E_ref), np.asarray(sol.p - sol.p_ref)
+    A = np.array([[0.0, 1.0], [-K1, -K2]])
+    expect = np.stack([scipy.linalg.expm(A * t) @ np.array([e[0], de[0]]) for t in np.asarray(sol.ts)])
+    np.testing.assert_allclose(e, expect[:, 0], atol=1e-7 * abs(e[0]))
+    np.testing.assert_allclose(de, expect[:, 1], atol=1e-6 * np.max(np.abs(de)))
+
+
+def ref_load_tv():
+    from experiments.paper import timevarying_load
+
+    return timevarying_load()
+
+
+def test_smc_reaching_time_within_bound():
+    """Exact sign: t_r <= |sigma(0)| / (M0 - Mbar) with Mbar = 0 (no exogenous input);
+    in the ideal loop sigma decreases at exactly M0, so the bound is attained."""
+    M0, M1 = 5.4, 2.9
+    sol = ej.simulate(
+        ej.InverterRLC(), ej.ConstantLoad(1000.0), ej.SlidingMode(M0, M1), RLC_X0, 2.0,
+        y_ref=80.0, u0=79.0, n_save=401, stepsize_controller=TIGHT, interactions=False,
+    )
+    bound = abs(float(sol.sigma[0])) / M0
+    tr = float(sol.reaching_time)
+    assert tr <= bound * (1 + 1e-8)
+    assert tr >= 0.999 * bound
+    after = np.asarray(sol.ts) > tr + 1e-3
+    assert np.max(np.abs(np.asarray(sol.sigma)[after])) < 1e-6 * abs(float(sol.sigma[0]))
+
+
+def test_smc_boundary_layer_enters_layer_within_bound():
+    M0, M1 = 5.4, 2.9
+    width = 1e-3 * 6.74  # much narrower than |sigma(0)| ~ 6.74 W
+    sol = ej.simulate(
+        ej.InverterRLC(), ej.ConstantLoad(1000.0), ej.SlidingMode(M0, M1, ej.TanhSwitch(width)),
+        RLC_X0, 2.0, y_ref=80.0, u0=79.0, n_save=2001, solver=dfx.Tsit5(), interactions=False,
+    )
+    sigma = np.abs(np.asarray(sol.sigma))
+    bound = sigma[0] / M0
+    entered = np.asarray(sol.ts)[np.argmax(sigma <= width)]
+    assert np.any(sigma <= width)
+    assert entered <= bound
+
+
+HAND = {
+    ("rlc_constant", "proportional"): lambda: ref.solve(ref.rlc_prop(ref.load_constant(1000.0)), [12.8, 79.0], TS5),
+    ("rlc_constant", "FBLC"): lambda: ref.solve(ref.rlc_fblc(ref.load_constant(1000.0)), [12.8, 79.0, 79.0], TS5),
+    ("rlc_constant", "SMC"): lambda: ref.solve_smc(
+        lambda s: ref.rlc_smc(ref.load_constant(1000.0), s), ref.rlc_smc(ref.load_constant(1000.0), 0)[1], [12.8, 79.0, 79.0], TS5
+    )[0],
+    ("rlc_timevarying", "Brayton-Moser"): lambda: ref.solve(ref.rlc_bm(ref.load_timevarying), [12.8, 79.0], TS10),
+    ("rlc_timevarying", "FBLC"): lambda: ref.solve(ref.rlc_fblc(ref.load_timevarying), [12.8, 79.0, 79.0], TS10),
+    ("rlc_timevarying", "SMC"): lambda: ref.solve_smc(
+        lambda s: ref.rlc_smc(ref.load_timevarying, s), ref.rlc_smc(ref.load_timevarying, 0)[1], [12.8, 79.0, 79.0], TS10
+    )[0],
+    ("generator_step", "droop"): lambda: ref.solve(ref.gen_droop(ref.load_generator), [373.23, 1000.0, 1.0], TS15),
+    ("generator_step", "FBLC"): lambda: ref.solve(ref.gen_fblc(ref.load_generator), [373.23, 1000.0], TS15),
+    ("generator_step", "SMC"): lambda: ref.solve_smc(
+        lambda s: ref.gen_smc(ref.load_generator, s), ref.gen_smc(ref.load_generator, 0)[1], [373.23, 1000.0], TS15
+    )[0],
+}
+TS5, TS10, TS15 = (np.linspace(0.0, h, 201) for h in (5.0, 10.0, 15.0))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(HAND), ids=lambda c: f"{c[0]}-{c[1]}")
+def test_paper_experiment_matches_scipy(case):
+    name, label = case
+    spec = experiments(PaperConfig())[name]
+    controller, u0 = spec["controllers"][label]
+    ts = {5.0: TS5, 10.0: TS10, 15.0: TS15}[spec["horizon"]]
+    sol = ej.simulate(
+        spec["plant"], spec["load"], controller, spec["x0"], spec["horizon"], y_ref=spec["y_ref"],
+        u0=u0, ts=jnp.asarray(ts), solver=make_solver("auto", spec["plant"]),
+        stepsize_controller=TIGHT, interactions=False,
+    )
+    assert ej.status_name(sol.status) == "ok"
+    ours = np.concatenate([np.asarray(sol.x), np.asarray(sol.c)], axis=1)
+    expect = HAND[case]()
+    scale = np.max(np.abs(expect), axis=0)
+    err = np.max(np.abs(ours - expect), axis=0) / scale
+    assert np.all(err < 1e-6), err
+
+
+def _fd_check(f, theta, rel=1e-4, h=1e-5):
+    theta = jnp.asarray(theta, dtype=float)
+    grad = np.asarray(jax.grad(f)(theta))
+    fd = []
+    for k in range(theta.size):
+        dh = h * max(1.0, abs(float(theta[k])))
+        e = jnp.zeros_like(theta).at[k].set(dh)
+        fd.append((float(f(theta + e)) - float(f(theta - e))) / (2 * dh))
+    fd = np.asarray(fd)
+    assert np.all(np.isfinite(grad))
+    np.testing.assert_allclose(grad, fd, rtol=rel, atol=1e-8 * np.max(np.abs(fd)))
+
+
+@pytest.mark.slow
+def test_gradients_fblc_gains_and_rlc_parameters():
+    def cost(theta):
+        K1, K2, R, Cap = theta
+        sol = ej.simulate(
+            ej.InverterRLC(R=R, C=Cap), ej.ConstantLoad(1000.0), ej.FeedbackLinearization(K1, K2),
+            RLC_X0, 0.5, y_ref=80.0, u0=79.0, n_save=11, solver=dfx.Tsit5(),
+            stepsize_controller=TIGHT, interactions=False,
+        )
+        q = sol.quadratures
+        return q["tracking"][-1] + 1e-3 * q["effort"][-1]
+
+    _fd_check(cost, [10.0, 10.0, 0.1, 6.8e-3])
+
+
+@pytest.mark.slow
+def test_gradients_smoothed_smc_gains_and_generator_parameters():
+    def cost(theta):
+        M0, M1, Jg = theta
+        sol = ej.simulate(
+            ej.SynchronousGenerator(J=Jg), ej.ConstantLoad(1000.0),
+            ej.SlidingMode(M0, M1, ej.TanhSwitch(100.0)), jnp.array([376.0, 2400.0]), 2.0,
+            y_ref=377.0, n_save=11, solver=dfx.Tsit5(), stepsize_controller=TIGHT, interactions=False,
+        )
+        return sol.quadratures["tracking"][-1] + 1e-6 * sol.quadratures["effort"][-1]
+
+    _fd_check(cost, [500.0, 1.0, 10.0])
+
+
+def test_failures_are_reported_with_time_and_do_not_poison_a_batch():
+    """A 3 kW load at the paper's initial state collapses the voltage under FBLC;
+    in a vmapped batch the other samples are unaffected."""
+
+    def run(P):
+        return ej.simulate(
+            ej.InverterRLC(), ej.ConstantLoad(P), ej.FeedbackLinearization(), RLC_X0, 0.5,
+            y_ref=80.0, u0=79.0, n_save=51, solver=dfx.Tsit5(), interactions=False,
+        )
+
+    batch = jax.vmap(run)(jnp.array([1000.0, 3000.0, 900.0]))
+    names = [ej.status_name(s) for s in batch.status]
+    assert names == ["ok", "port_collapse", "ok"]
+    assert 0.0 < float(batch.t_final[1]) < 0.5
+    assert np.all(np.isnan(np.asarray(batch.y[1])[np.asarray(batch.ts[1]) > float(batch.t_final[1])]))
+    single = run(900.0)
+    np.testing.assert_allclose(batch.y[2], single.y, rtol=1e-12)
+
+
+def test_singular_control_map_and_out_of_steps():
+    sol = ej.simulate(
+        ej.InverterRLC(), ej.ConstantLoad(1000.0), ej.FeedbackLinearization(), jnp.array([-2.0, 79.0]),
+        0.5, y_ref=80.0, u0=79.0, n_save=51, solver=dfx.Tsit5(), interactions=False,
+    )
+    assert ej.status_name(sol.status) == "singular_control_map"
+    assert "singular_control_map at t =" in sol.message
+    sol = ej.simulate(
+        ej.InverterRLC(), ej.ConstantLoad(1000.0), ej.FeedbackLinearization(), RLC_X0, 0.5,
+        y_ref=80.0, u0=79.0, n_save=51, solver=dfx.Tsit5(), interactions=False, max_steps=20,
+    )
+    assert ej.status_name(sol.status) == "out_of_steps"
+    assert float(sol.t_final) < 0.5
+
+
+def test_interaction_variables_integrate_port_rates():
+    """z = integral of (P, Qdot, P_t); z^r's energy is -integral of P_load (Tellegen)."""
+    sol = ej.simulate(
+        ej.InverterRLC(), ej.ConstantLoad(1000.0), ej.Proportional(), RLC_X0, 1.0, y_ref=80.0,
+        n_save=101, solver=dfx.Tsit5(),
+    )
+    np.testing.assert_allclose(sol.interactions["port"][:, 0], -1000.0 * np.asarray(sol.ts), rtol=1e-9, atol=1e-9)
+    # Energy balance: E(t) - E(0) = z^r_P + z^u_P - integral of D (D = R i^2 >= 0).
+    balance = sol.interactions["port"][:, 0] + sol.interactions["control"][:, 0] - (sol.E - sol.E[0])
+    assert np.all(np.diff(np.asarray(balance)) >= -1e-9)
