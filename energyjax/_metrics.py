@@ -9,6 +9,7 @@ import jax.numpy as jnp
 
 METRIC_NAMES = (
     "settling_time",
+    "peak_error",
     "overshoot",
     "undershoot",
     "steady_state_error",
@@ -52,6 +53,11 @@ def undershoot(sol, band):
     return jnp.max(jnp.where(keep, jnp.maximum(sol.y_ref - sol.y, 0.0), 0.0))
 
 
+def peak_error(sol):
+    """Largest $|y - y^{ref}|$ over the whole horizon."""
+    return jnp.max(jnp.abs(sol.y - sol.y_ref))
+
+
 def steady_state_error(sol, fraction=0.1):
     """Mean $|y - y^{ref}|$ over the last `fraction` of the horizon."""
     n = sol.ts.shape[0]
@@ -63,6 +69,7 @@ def metrics(sol, band) -> dict:
     r"""Every metric of the table for one solution.
 
     - `settling_time` [s] into $|y - y^{ref}| \le$ `band`;
+    - `peak_error`: largest $|y - y^{ref}|$ over the horizon;
     - `overshoot`, `undershoot` [units of y] after first entry into the band;
     - `steady_state_error`: mean $|y - y^{ref}|$ over the last 10 % of the horizon;
     - `effort`: $\int (u - u_{ss})^2 dt$, $u_{ss}$ = `plant.steady_input(y_ref, P(t))`;
@@ -70,6 +77,7 @@ def metrics(sol, band) -> dict:
     """
     return dict(
         settling_time=settling_time(sol, band),
+        peak_error=peak_error(sol),
         overshoot=overshoot(sol, band),
         undershoot=undershoot(sol, band),
         steady_state_error=steady_state_error(sol),

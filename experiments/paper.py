@@ -116,6 +116,8 @@ def experiments(cfg: PaperConfig = PaperConfig()):
             y_ref=377.0,
             horizon=cfg.generator_horizon,
             band=cfg.generator_band,
+            # P_m settling is measured from the start of the step (10 % of its rise).
+            Pm_settle_from=cfg.gen_step_time - 2.197 / cfg.gen_step_rate,
             controllers={
                 "droop": (ej.DroopGovernor(0.2, cfg.droop_Tg, cfg.droop_a0), None),
                 "FBLC": (ej.FeedbackLinearization(10.0, 10.0), None),
@@ -179,8 +181,21 @@ def run_experiment(spec, n_save, solver="auto"):
     return out
 
 
-def _row(sol, band, wall):
+def state_settling_after(sol, index, t_start, rel=0.01):
+    """Seconds after `t_start` until state `index` stays within `rel` of its final value."""
+    ts, v = np.asarray(sol.ts), np.asarray(sol.x[:, index])
+    final = v[-1]
+    outside = (np.abs(v - final) > rel * abs(final)) & (ts >= t_start)
+    if not outside.any():
+        return 0.0
+    last = np.nonzero(outside)[0][-1]
+    return float(ts[min(last + 1, len(ts) - 1)] - t_start)
+
+
+def _row(sol, band, wall, spec=None):
     m = {k: float(v) for k, v in ej.metrics(sol, band).items()}
+    if spec is not None and "Pm_settle_from" in spec:
+        m["Pm_settling_after_step"] = state_settling_after(sol, 1, spec["Pm_settle_from"])
     m["status"] = ej.status_name(sol.status)
     m["t_final"] = float(sol.t_final)
     m["reaching_time"] = float(sol.reaching_time)
@@ -202,6 +217,7 @@ def _fmt(v):
 
 COLUMNS = (
     ("settling_time", "settling [s]"),
+    ("peak_error", "peak error"),
     ("overshoot", "overshoot"),
     ("undershoot", "undershoot"),
     ("steady_state_error", "steady-state error"),
@@ -226,6 +242,13 @@ def markdown_table(results, specs) -> str:
         lines.append("|---" * (len(COLUMNS) + 1) + "|")
         for label, m in rows.items():
             lines.append(f"| {label} | " + " | ".join(_fmt(m[c[0]]) for c in COLUMNS) + " |")
+        if any("Pm_settling_after_step" in m for m in rows.values()):
+            lines.append("")
+            lines.append(
+                "P_m settling after the step (within 1 % of its final value, from 10 % of the "
+                "step's rise): "
+                + ", ".join(f"{k} {_fmt(m['Pm_settling_after_step'])} s" for k, m in rows.items())
+            )
         lines.append("")
     return "\n".join(lines)
 
@@ -304,7 +327,9 @@ def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print
     for name, spec in specs.items():
         sols = {label: by_name[name][label] for label in spec["controllers"]}
         plot_experiment(spec, sols, outdir / f"{name}.png")
-        results[name] = {label: _row(sol, spec["band"], w) for label, (sol, w) in sols.items()}
+        results[name] = {
+            label: _row(sol, spec["band"], w, spec) for label, (sol, w) in sols.items()
+        }
         for label, (sol, w) in sols.items():
             echo(f"  {name:16s} {label:14s} {sol.message:28s} {w:6.1f} s")
     table = markdown_table(results, specs)
