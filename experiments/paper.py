@@ -160,27 +160,6 @@ def _run_one(job):
     return name, label, jax.tree.map(np.asarray, sol), time.perf_counter() - start
 
 
-def run_experiment(spec, n_save, solver="auto"):
-    """Run every controller of one study in this process: `label -> (Solution, wall)`."""
-    out = {}
-    for label, (controller, u0) in spec["controllers"].items():
-        start = time.perf_counter()
-        sol = ej.simulate(
-            spec["plant"],
-            spec["load"],
-            controller,
-            spec["x0"],
-            spec["horizon"],
-            y_ref=spec["y_ref"],
-            u0=u0,
-            n_save=n_save,
-            solver=make_solver(solver, spec["plant"]),
-        )
-        sol.y.block_until_ready()
-        out[label] = (sol, time.perf_counter() - start)
-    return out
-
-
 def state_settling_after(sol, index, t_start, rel=0.01):
     """Seconds after `t_start` until state `index` stays within `rel` of its final value."""
     ts, v = np.asarray(sol.ts), np.asarray(sol.x[:, index])
