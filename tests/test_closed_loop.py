@@ -192,3 +192,24 @@ def test_interaction_variables_integrate_port_rates():
     # Energy balance: E(t) - E(0) = z^r_P + z^u_P - integral of D (D = R i^2 >= 0).
     balance = sol.interactions["port"][:, 0] + sol.interactions["control"][:, 0] - (sol.E - sol.E[0])
     assert np.all(np.diff(np.asarray(balance)) >= -1e-9)
+
+
+def test_fblc_linearisation_has_designed_energy_modes_and_fast_zero_dynamics():
+    """At the operating point (12.5 A, 80 V, u = 81.25 V) the RLC+FBLC loop's modes are the
+    roots of s^2 + K2 s + K1 plus one fast internal mode (the stiffness the README reports)."""
+    from energyjax._closed_loop import ClosedLoop
+
+    K1, K2 = 10.0, 10.0
+    plant = ej.InverterRLC()
+    loop = ClosedLoop(plant, ej.ConstantLoad(1000.0), ej.FeedbackLinearization(K1, K2), ej.ConstantLoad(0.0), jnp.asarray(80.0))
+
+    def f(w):
+        u, c_dot = loop.controller.input_and_rate(0.0, w[:2], w[2:], loop)
+        return jnp.concatenate([plant.vector_field(w[:2], u, 1000.0, 0.0), c_dot])
+
+    w_eq = jnp.array([12.5, 80.0, 80.0 + 0.1 * 12.5])
+    np.testing.assert_allclose(f(w_eq), 0.0, atol=1e-9)
+    eig = np.sort(np.linalg.eigvals(np.asarray(jax.jacfwd(f)(w_eq))).real)
+    designed = np.sort(np.roots([1.0, K2, K1]).real)
+    np.testing.assert_allclose(eig[1:], designed, rtol=1e-8)
+    assert eig[0] < -5000.0  # about -5691 1/s
