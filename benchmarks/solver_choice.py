@@ -29,8 +29,8 @@ def main():
         for label, (controller, u0) in spec["controllers"].items():
             for solver_name, solver in (("kvaerno5", dfx.Kvaerno5()), ("tsit5", dfx.Tsit5())):
                 times = []
-                for scale in (1.0, 1.0 + 1e-9):
-                    load = spec["load"] + ej.ConstantLoad(0.0 * scale + (scale - 1.0))
+                for offset in (0.0, 1e-9):  # same structure: the second call reuses the compile
+                    load = spec["load"] + ej.ConstantLoad(offset)
                     start = time.perf_counter()
                     sol = ej.simulate(
                         spec["plant"], load, controller, spec["x0"], spec["horizon"],

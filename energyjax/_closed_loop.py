@@ -14,8 +14,7 @@ from ._controllers import AbstractController
 from ._controllers.energy import (
     ControlQuantities,
     ExactSign,
-    FilippovSign,
-    FrozenSign,
+    PhasedSign,
     SlidingMode,
 )
 from ._energy import lift
@@ -287,12 +286,16 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
     exact_smc = isinstance(controller, SlidingMode) and isinstance(controller.switch, ExactSign)
     if not exact_smc:
         sol = _solve(loop, y0, t0, t1, ts, events=events, **kw)
-        return _package(loop, ts, [(sol, t0)], events, t1, reaching=jnp.nan)
+        return _package(loop, ts, [sol], reaching=jnp.nan)
 
     # Exact sign: reaching phase, then Filippov sliding.
     sigma0 = loop.sigma(t0, x0, c0, controller.M1)
-    reach = eqx.tree_at(lambda k: k.switch, controller, FrozenSign(jnp.sign(sigma0)))
-    loop1 = eqx.tree_at(lambda lp: lp.controller, loop, reach)
+
+    def phase(sliding):
+        switch = PhasedSign(jnp.sign(sigma0), jnp.asarray(sliding))
+        return eqx.tree_at(lambda lp: lp.controller.switch, loop, switch)
+
+    loop1, loop2 = phase(False), phase(True)
     events1 = dict(events)
     events1["sigma"] = lambda t, y, args, **kw: loop1.sigma(t, y["x"], y["c"], controller.M1)
     sol1 = _solve(loop1, y0, t0, t1, ts, events=events1, **kw)
@@ -302,21 +305,15 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
     y_end = jax.tree.map(lambda a: a[-1], sol1.ys[1])
     end_ok = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y_end)]))
     y_switch = jax.tree.map(lambda a, b: jnp.where(end_ok, a, b), y_end, y0)
-    slide = eqx.tree_at(lambda k: k.switch, controller, FilippovSign())
-    loop2 = eqx.tree_at(lambda lp: lp.controller, loop, slide)
     ts2 = jnp.clip(ts, t_switch, t1)
     sol2 = _solve(loop2, y_switch, t_switch, t1, ts2, events=events, **kw)
     return _package(
         loop2,
         ts,
-        [(sol1, t0), (sol2, t_switch)],
-        events,
-        t1,
+        [sol1, sol2],
         reaching=jnp.where(reached, t_switch, jnp.nan),
-        phase1_events=events1,
         switch_time=t_switch,
         reached=reached,
-        loop1=loop1,
     )
 
 
@@ -343,18 +340,17 @@ def _status(sol):
     return status, t_end
 
 
-def _package(loop, ts, phases, events, t1, *, reaching, phase1_events=None, switch_time=None,
-             reached=None, loop1=None):
-    if len(phases) == 1:
-        sol = phases[0][0]
-        ys = sol.ys[0]
-        status, t_final = _status(sol)
-        loops_at = None
+def _package(loop, ts, sols, *, reaching, switch_time=None, reached=None):
+    """Join the phases' saved states, observe them, and fill a `Solution`."""
+    if len(sols) == 1:
+        ys = sols[0].ys[0]
+        status, t_final = _status(sols[0])
+        second = jnp.zeros_like(ts, dtype=bool)
     else:
-        (sol1, _), (sol2, _) = phases
-        use2 = ts >= switch_time
+        sol1, sol2 = sols
+        second = ts >= switch_time
         ys = jax.tree.map(
-            lambda a, b: jnp.where(use2.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
+            lambda a, b: jnp.where(second.reshape((-1,) + (1,) * (a.ndim - 1)), b, a),
             sol1.ys[0],
             sol2.ys[0],
         )
@@ -364,22 +360,18 @@ def _package(loop, ts, phases, events, t1, *, reaching, phase1_events=None, swit
         s2, t2_end = _status(sol2)
         status = jnp.where(s1 != Status.OK, s1, s2)
         t_final = jnp.where(s1 != Status.OK, t1_end, t2_end)
-        loops_at = use2
-        sol = None
 
-    def obs(t, y, second):
-        if loops_at is None:
+    def obs(t, y, sliding):
+        if len(sols) == 1:
             return loop.observe(t, y)
-        o2 = loop.observe(t, y)
-        o1 = loop1.observe(t, y)
-        return jax.tree.map(lambda a, b: jnp.where(second, a, b), o2, o1)
+        # One trace for both phases: only the switch's `sliding` leaf differs.
+        return eqx.tree_at(lambda lp: lp.controller.switch.sliding, loop, sliding).observe(t, y)
 
     valid = ts <= t_final + 1e-12 * jnp.maximum(1.0, jnp.abs(t_final))
     # Rows past a failure are replaced by the (finite) first row before observing.
     safe_ys = jax.tree.map(
         lambda a: jnp.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, a[:1]), ys
     )
-    second = loops_at if loops_at is not None else jnp.zeros_like(ts, dtype=bool)
     o = jax.vmap(obs)(ts, safe_ys, second)
 
     def mask(a):
@@ -398,14 +390,10 @@ def _package(loop, ts, phases, events, t1, *, reaching, phase1_events=None, swit
         sigma = (st.p - o["p_ref"]) + controller.M1 * (st.E - o["E_ref"])
     else:
         sigma = jnp.full_like(ts, jnp.nan)
-    if phases and len(phases) == 2:
-        stats = [p[0].stats for p in phases]
-        n_steps = sum(s["num_steps"] for s in stats)
-        n_acc = sum(s["num_accepted_steps"] for s in stats)
-        n_rej = sum(s["num_rejected_steps"] for s in stats)
-    else:
-        s = sol.stats
-        n_steps, n_acc, n_rej = s["num_steps"], s["num_accepted_steps"], s["num_rejected_steps"]
+    n_steps, n_acc, n_rej = (
+        sum(sol.stats[k] for sol in sols)
+        for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")
+    )
     interactions = None
     if "z" in ys:
         interactions = {k: mask(ys["z"][:, i, :]) for i, k in enumerate(_PORTS)}

@@ -51,12 +51,16 @@ def rlc_energy_terms(t, i, v, u, load, V=80.0):
     return di, dv, E - Eref, p - pref, 4 * Et + 2 * QC + Q2 - pdref
 
 
+def rlc_rates(i, di, dv, u, uz):
+    """(di, dv, du) with the paper's map back du/dt = (u di - u_z)/i."""
+    return [di, dv, (u * di - uz) / i]
+
+
 def rlc_fblc(load, K1=10.0, K2=10.0):
     def f(t, y):
         i, v, u = y
         di, dv, e, de, base = rlc_energy_terms(t, i, v, u, load)
-        uz = base + K1 * e + K2 * de
-        return [di, dv, (u * di - uz) / i]
+        return rlc_rates(i, di, dv, u, base + K1 * e + K2 * de)
 
     return f
 
@@ -65,8 +69,7 @@ def rlc_smc(load, s, M0=5.4, M1=2.9):
     def f(t, y):
         i, v, u = y
         di, dv, e, de, base = rlc_energy_terms(t, i, v, u, load)
-        uz = base + M1 * de + M0 * s
-        return [di, dv, (u * di - uz) / i]
+        return rlc_rates(i, di, dv, u, base + M1 * de + M0 * s)
 
     def sigma(t, y):
         _, _, e, de, _ = rlc_energy_terms(t, *y, load)
@@ -107,13 +110,17 @@ def gen_terms(t, w, pm, load, V=377.0):
     return dw, E - 0.5 * J * V**2, p, 4 * Et + Q2
 
 
+def gen_rates(w, pm, dw, uz):
+    """(dw, dPm) with the paper's valve law a = (T_t(2 dw Pm/w - u_z) + Pm)/K_t."""
+    a = (TT * (2 * dw * pm / w - uz) + pm) / KT
+    return [dw, (-pm + KT * a) / TT]
+
+
 def gen_fblc(load, K1=10.0, K2=10.0):
     def f(t, y):
         w, pm = y
         dw, e, de, base = gen_terms(t, w, pm, load)
-        uz = base + K1 * e + K2 * de
-        a = (TT * (2 * dw * pm / w - uz) + pm) / KT
-        return [dw, (-pm + KT * a) / TT]
+        return gen_rates(w, pm, dw, base + K1 * e + K2 * de)
 
     return f
 
@@ -122,9 +129,7 @@ def gen_smc(load, s, M0=10.0, M1=1.0):
     def f(t, y):
         w, pm = y
         dw, e, de, base = gen_terms(t, w, pm, load)
-        uz = base + M1 * de + M0 * s
-        a = (TT * (2 * dw * pm / w - uz) + pm) / KT
-        return [dw, (-pm + KT * a) / TT]
+        return gen_rates(w, pm, dw, base + M1 * de + M0 * s)
 
     def sigma(t, y):
         _, e, de, _ = gen_terms(t, *y, load)

@@ -7,8 +7,7 @@ from .energy import AbstractSwitch as AbstractSwitch
 from .energy import ControlQuantities as ControlQuantities
 from .energy import ExactSign as ExactSign
 from .energy import FeedbackLinearization as FeedbackLinearization
-from .energy import FilippovSign as FilippovSign
-from .energy import FrozenSign as FrozenSign
+from .energy import PhasedSign as PhasedSign
 from .energy import SaturationSwitch as SaturationSwitch
 from .energy import SlidingMode as SlidingMode
 from .energy import TanhSwitch as TanhSwitch

@@ -141,21 +141,17 @@ class SaturationSwitch(AbstractSwitch):
         return jnp.clip(sigma / self.width, -1.0, 1.0)
 
 
-class FrozenSign(AbstractSwitch):
-    """The sign held at a fixed value (the reaching phase of `ExactSign`)."""
+class PhasedSign(AbstractSwitch):
+    r"""Exact sign as `simulate` integrates it: held at `frozen` ($\mathrm{sign}(\sigma(0))$)
+    during the reaching phase and, once `sliding`, the Filippov equivalent value
+    $\mathrm{clip}(-\dot Q^m/M_\circ, -1, 1)$ that makes $\dot\sigma = 0$. Both are array
+    leaves, so the two phases share one structure."""
 
-    value: jnp.ndarray
-
-    def __call__(self, sigma, q, M0):
-        return self.value
-
-
-class FilippovSign(AbstractSwitch):
-    r"""The Filippov equivalent value of the sign on $\sigma = 0$:
-    $\mathrm{clip}(-\dot Q^m/M_\circ, -1, 1)$, which makes $\dot\sigma = 0$."""
+    frozen: jnp.ndarray
+    sliding: jnp.ndarray
 
     def __call__(self, sigma, q, M0):
-        return jnp.clip(-q.Qdot_m / M0, -1.0, 1.0)
+        return jnp.where(self.sliding, jnp.clip(-q.Qdot_m / M0, -1.0, 1.0), self.frozen)
 
 
 class SlidingMode(AbstractEnergyController):
