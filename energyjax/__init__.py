@@ -36,11 +36,15 @@ from ._controllers import Proportional as Proportional
 from ._controllers import SaturationSwitch as SaturationSwitch
 from ._controllers import SlidingMode as SlidingMode
 from ._controllers import TanhSwitch as TanhSwitch
+from ._batch import chunked_vmap as chunked_vmap
 from ._solution import STATUS_NAMES as STATUS_NAMES
 from ._solution import Solution as Solution
 from ._solution import Status as Status
 from ._solution import status_name as status_name
 from ._closed_loop import default_solver as default_solver
+from ._solvers import AbstractRosenbrock as AbstractRosenbrock
+from ._solvers import Rodas4 as Rodas4
+from ._solvers import Rodas5 as Rodas5
 from ._closed_loop import default_stepsize_controller as default_stepsize_controller
 from ._closed_loop import physical_norm as physical_norm
 from ._metrics import METRIC_NAMES as METRIC_NAMES

@@ -23,7 +23,7 @@ def main():
 @click.option("--generator-horizon", default=15.0, show_default=True)
 @click.option("--rlc-band", default=0.1, show_default=True, help="Settling band [V].")
 @click.option("--generator-band", default=0.1, show_default=True, help="Settling band [rad/s].")
-@click.option("--solver", type=click.Choice(["auto", "kvaerno5", "tsit5"]), default="auto",
+@click.option("--solver", type=click.Choice(["auto", "rodas5", "kvaerno5", "tsit5"]), default="auto",
               show_default=True)
 @click.option("--workers", default=2, show_default=True, help="Parallel processes.")
 def paper(out, **options):

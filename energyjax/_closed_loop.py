@@ -21,6 +21,7 @@ from ._energy import lift
 from ._loads import AbstractLoad, ConstantLoad
 from ._plants import AbstractPlant
 from ._solution import Solution, Status
+from ._solvers import Rodas5
 from ._validation import check_finite, check_positive
 
 _PORTS = ("port", "control", "exogenous")
@@ -146,9 +147,16 @@ class ClosedLoop(eqx.Module):
 _QUAD = ("tracking", "effort", "wear", "energy", "power")
 
 
+_PASSIVE = ("q", "z")
+
+
 def default_solver():
-    """Kvaerno5: L-stable ESDIRK, for the stiff closed loops (see the README)."""
-    return dfx.Kvaerno5()
+    """`Rodas5` with the cost quadratures and interaction variables passive.
+
+    L-stable and linearly implicit: no Newton iteration to fail on these stiff,
+    nonlinear loops (see `energyjax._solvers` and BENCHMARKS.md).
+    """
+    return Rodas5(passive=_PASSIVE)
 
 
 def physical_norm(error) -> jnp.ndarray:
@@ -221,7 +229,7 @@ def simulate(
       applied voltage under the energy laws). Default: `plant.steady_input(y(x0), P(t0))`.
     - `exogenous`: the exogenous input $m(t)$ as a load-like signal (default zero).
     - `ts` (or `n_save` evenly spaced points): the save grid.
-    - `solver`: default `diffrax.Kvaerno5()`; `stepsize_controller`: default
+    - `solver`: default `Rodas5(passive=("q", "z"))`; `stepsize_controller`: default
       `PIDController(rtol=1e-8, atol=1e-8)`; `dt0`, `max_steps`, `adjoint`: passed on.
     - `interactions`: integrate the interaction variables $z$ as extra states.
     - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` at the end of the step

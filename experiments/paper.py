@@ -30,7 +30,7 @@ class PaperConfig:
     - `smc_switch`: `exact`, `tanh` or `sat`; `smc_width`: boundary layer [W].
     - `rlc_band` [V], `generator_band` [rad/s]: settling bands.
     - `n_save`: points on the save grid.
-    - `solver`: `auto` (default: Kvaerno5 for the stiff RLC loops, Tsit5 for the
+    - `solver`: `auto` (default: Rodas5 for the stiff RLC loops, Tsit5 for the
       non-stiff generator loops; measured in the README), `kvaerno5` or `tsit5`.
     - `workers`: processes that run the nine simulations (compile time dominates).
     """
@@ -131,8 +131,8 @@ def make_solver(name, plant=None):
     import diffrax as dfx
 
     if name == "auto":
-        name = "tsit5" if isinstance(plant, ej.SynchronousGenerator) else "kvaerno5"
-    solvers = {"kvaerno5": dfx.Kvaerno5, "tsit5": dfx.Tsit5}
+        name = "tsit5" if isinstance(plant, ej.SynchronousGenerator) else "rodas5"
+    solvers = {"rodas5": ej.default_solver, "kvaerno5": dfx.Kvaerno5, "tsit5": dfx.Tsit5}
     if name not in solvers:
         raise ValueError(f"solver must be one of {sorted(solvers)}, got {name!r}")
     return solvers[name]()

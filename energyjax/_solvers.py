@@ -1,0 +1,355 @@
+r"""Rosenbrock (linearly implicit) solvers for small stiff closed loops.
+
+Why not diffrax's ESDIRK methods: the energy-based loops are stiff (the RLC loop
+under FBLC has a mode at $-5.7\cdot10^3$ 1/s) *and* strongly nonlinear in the stiff
+direction (the map back divides by $i_1$). Kvaerno5's chord iteration, which
+freezes the Jacobian over a step, then fails to converge on most steps: over the
+benchmark scenario it rejected 1 643 of 2 903 steps. A Rosenbrock method needs no
+iteration at all: one Jacobian per step and one linear solve per stage, with the
+matrix $I/(h\gamma) - J$ factorised once.
+
+Two things make it cheap under `jax.vmap` on a CPU:
+
+- the linear algebra is unrolled into elementwise operations (Gaussian
+  elimination with partial pivoting, written out for the small stiff block), so
+  a batch of $N$ trajectories costs $N$-wide vector instructions rather than $N$
+  calls into LAPACK;
+- *passive* states, whose rates depend on the others but that no rate depends
+  on (cost quadratures, integrated interaction variables), are kept out of the
+  Jacobian and the factorisation. Their stage increments follow exactly from the
+  block-triangular structure, $k_p = h\gamma\,(\mathrm{rhs}_p + J_{ps} k_s)$.
+
+Coefficients: Hairer & Wanner, *Solving ODEs II* (RODAS), and Di Marzo (1993)
+for Rodas5, in the $(a, C, c, d, \gamma, H)$ form used by OrdinaryDiffEq.jl.
+"""
+
+import dataclasses
+from collections.abc import Callable
+from typing import ClassVar
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RosenbrockTableau:
+    r"""Stage $i$: $(I/(h\gamma) - J)\,k_i = f(t_0 + c_i h, y_0 + \sum_j a_{ij} k_j)
+    + d_i h \partial_t f + \sum_j (C_{ij}/h) k_j$; $y_1 = y_0 + \sum_j b_j k_j$,
+    error $\sum_j \tilde b_j k_j$; dense output from the rows of `H`."""
+
+    a: np.ndarray
+    C: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    gamma: float
+    b: np.ndarray
+    b_error: np.ndarray
+    H: np.ndarray
+    order: int
+
+
+def _stiffly_accurate(a, C, c, d, gamma, H, order):
+    a, C, H = (np.asarray(m, dtype=float) for m in (a, C, H))
+    s = a.shape[0]
+    b = np.append(a[-1, : s - 1], 1.0)
+    b_error = np.zeros(s)
+    b_error[-1] = 1.0
+    Cfull = np.zeros((s, s))
+    Cfull[:, : s - 1] = C
+    return RosenbrockTableau(
+        a=a, C=Cfull, c=np.asarray(c, float), d=np.asarray(d, float), gamma=float(gamma),
+        b=b, b_error=b_error, H=H, order=order,
+    )
+
+
+_RODAS4 = _stiffly_accurate(
+    a=[
+        [0, 0, 0, 0, 0, 0],
+        [1.544, 0, 0, 0, 0, 0],
+        [0.9466785280815826, 0.2557011698983284, 0, 0, 0, 0],
+        [3.314825187068521, 2.896124015972201, 0.9986419139977817, 0, 0, 0],
+        [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.687886036105895, 0, 0],
+        [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.687886036105895, 1, 0],
+    ],
+    C=[
+        [0, 0, 0, 0, 0],
+        [-5.6688, 0, 0, 0, 0],
+        [-2.430093356833875, -0.2063599157091915, 0, 0, 0],
+        [-0.1073529058151375, -9.594562251023355, -20.47028614809616, 0, 0],
+        [7.496443313967647, -10.24680431464352, -33.99990352819905, 11.7089089320616, 0],
+        [8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
+         -6.058818238834054],
+    ],
+    c=[0, 0.386, 0.21, 0.63, 1, 1],
+    d=[0.25, -0.1043, 0.1035, -0.0362, 0, 0],
+    gamma=0.25,
+    H=[
+        [10.12623508344586, -7.487995877610167, -34.80091861555747, -7.992771707568823,
+         1.025137723295662, 0],
+        [-0.6762803392801253, 6.087714651680015, 16.43084320892478, 24.76722511418386,
+         -6.594389125716872, 0],
+    ],
+    order=4,
+)
+
+_RODAS5 = _stiffly_accurate(
+    a=[
+        [0, 0, 0, 0, 0, 0, 0, 0],
+        [2.0, 0, 0, 0, 0, 0, 0, 0],
+        [3.040894194418781, 1.041747909077569, 0, 0, 0, 0, 0, 0],
+        [2.576417536461461, 1.62208306077664, -0.9089668560264532, 0, 0, 0, 0, 0],
+        [2.760842080225597, 1.446624659844071, -0.3036980084553738, 0.2877498600325443,
+         0, 0, 0, 0],
+        [-14.09640773051259, 6.925207756232704, -41.47510893210728, 2.343771018586405,
+         24.13215229196062, 0, 0, 0],
+        [-14.09640773051259, 6.925207756232704, -41.47510893210728, 2.343771018586405,
+         24.13215229196062, 1, 0, 0],
+        [-14.09640773051259, 6.925207756232704, -41.47510893210728, 2.343771018586405,
+         24.13215229196062, 1, 1, 0],
+    ],
+    C=[
+        [0, 0, 0, 0, 0, 0, 0],
+        [-10.31323885133993, 0, 0, 0, 0, 0, 0],
+        [-21.04823117650003, -7.234992135176716, 0, 0, 0, 0, 0],
+        [32.22751541853323, -4.943732386540191, 19.44922031041879, 0, 0, 0, 0],
+        [-20.69865579590063, -8.816374604402768, 1.260436877740897, -0.7495647613787146,
+         0, 0, 0],
+        [-46.22004352711257, -17.49534862857472, -289.6389582892057, 93.60855400400906,
+         318.3822534212147, 0, 0],
+        [34.20013733472935, -14.1553540271769, 57.823356409884, 25.83362985412365,
+         1.408950972071624, -6.551835421242162, 0],
+        [42.57076742291101, -13.80770672017997, 93.98938432427124, 18.77919633714503,
+         -31.5835918722337, -6.685968952921985, -5.810979938412932],
+    ],
+    c=[0, 0.38, 0.3878509998321533, 0.483971893787384, 0.457047700881958, 1, 1, 1],
+    d=[0.19, -0.1823079225333714636, -0.319231832186874912, 0.3449828624725343,
+       -0.377417564392089818, 0, 0, 0],
+    gamma=0.19,
+    H=[
+        [27.354592673333357, -6.925207756232857, 26.40037733258859, 0.5635230501052979,
+         -4.699151156849391, -1.6008677469422725, -1.5306074446748028, -1.3929872940716344],
+        [44.19024239501722, 1.3677947663381929e-13, 202.93261852171622, -35.5669339789154,
+         -181.91095152160645, 3.4116351403665033, 2.5793540257308067, 2.2435122582734066],
+        [-44.0988150021747, -5.755396159656812e-13, -181.26175034586677, 56.99302194811676,
+         183.21182741427398, -7.480257918273637, -5.792426076169686, -5.32503859794143],
+    ],
+    order=5,
+)
+
+
+# -- small dense linear algebra, unrolled -------------------------------------
+_UNROLL_MAX = 8
+
+
+def lu_factor(A):
+    """LU with partial pivoting of a small square matrix, written out entry by
+    entry so that under `vmap` every operation is elementwise over the batch.
+
+    Returns `(lu, swaps)`: the packed factors (nested lists of scalars) and, per
+    column, the compare-and-swap decisions that placed the pivot.
+    """
+    n = A.shape[0]
+    M = [[A[i, j] for j in range(n)] for i in range(n)]
+    swaps = []
+    for k in range(n):
+        col = []
+        for i in range(k + 1, n):
+            s = jnp.abs(M[i][k]) > jnp.abs(M[k][k])
+            M[k], M[i] = (
+                [jnp.where(s, a, b) for a, b in zip(M[i], M[k])],
+                [jnp.where(s, b, a) for a, b in zip(M[i], M[k])],
+            )
+            col.append(s)
+        swaps.append(col)
+        inv = 1.0 / M[k][k]
+        for i in range(k + 1, n):
+            m = M[i][k] * inv
+            M[i][k] = m
+            for j in range(k + 1, n):
+                M[i][j] = M[i][j] - m * M[k][j]
+    return M, swaps
+
+
+def lu_solve(factors, b):
+    """Solve with the factors of `lu_factor`; `b` has shape `(n,)`."""
+    M, swaps = factors
+    n = len(M)
+    x = [b[i] for i in range(n)]
+    # The factors hold rows in their final order: permute first, then substitute.
+    for k in range(n):
+        for s, i in zip(swaps[k], range(k + 1, n)):
+            x[k], x[i] = jnp.where(s, x[i], x[k]), jnp.where(s, x[k], x[i])
+    for k in range(n):
+        for i in range(k + 1, n):
+            x[i] = x[i] - M[i][k] * x[k]
+    for k in reversed(range(n)):
+        acc = x[k]
+        for j in range(k + 1, n):
+            acc = acc - M[k][j] * x[j]
+        x[k] = acc / M[k][k]
+    return jnp.stack(x)
+
+
+def _factor(W):
+    if W.shape[0] <= _UNROLL_MAX:
+        return lu_factor(W)
+    return jax.scipy.linalg.lu_factor(W)
+
+
+def _solve(factors, b):
+    if isinstance(factors, tuple) and isinstance(factors[0], list):
+        return lu_solve(factors, b)
+    return jax.scipy.linalg.lu_solve(factors, b)
+
+
+# -- dense output -----------------------------------------------------------
+class RosenbrockInterpolation(dfx.AbstractLocalInterpolation):
+    r"""The Rodas continuous extension
+    $y(t_0 + \theta h) = (1-\theta) y_0 + \theta\,(y_1 + (1-\theta)(K_1 + \theta(K_2 + \dots)))$."""
+
+    t0: jnp.ndarray
+    t1: jnp.ndarray
+    y0: dict
+    y1: dict
+    k: tuple
+
+    def _at(self, t):
+        theta = (t - self.t0) / (self.t1 - self.t0)
+
+        def leaf(y0, y1, *ks):
+            acc = jnp.zeros_like(y0)
+            for kk in reversed(ks):
+                acc = kk + theta * acc
+            return (1 - theta) * y0 + theta * (y1 + (1 - theta) * acc)
+
+        return jax.tree.map(leaf, self.y0, self.y1, *self.k)
+
+    def evaluate(self, t0, t1=None, left=True):
+        del left
+        if t1 is None:
+            return self._at(t0)
+        return jax.tree.map(lambda a, b: a - b, self._at(t1), self._at(t0))
+
+
+class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
+    """A stiffly accurate Rosenbrock method with an embedded error estimate.
+
+    `passive`: keys of a dict state whose entries no rate depends on (quadratures);
+    keys the state does not have are ignored. They are integrated with the same stages but kept out of the Jacobian. Marking
+    a state passive that some rate does depend on loses the method's order.
+    """
+
+    passive: tuple[str, ...] = eqx.field(static=True, default=())
+    tableau: ClassVar[RosenbrockTableau]
+    term_structure: ClassVar = dfx.AbstractTerm
+    interpolation_cls: ClassVar[Callable[..., RosenbrockInterpolation]] = (
+        RosenbrockInterpolation
+    )
+
+    def order(self, terms):
+        return self.tableau.order
+
+    def error_order(self, terms):
+        return self.tableau.order
+
+    def init(self, terms, t0, t1, y0, args):
+        return None
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
+
+    def _split(self, y):
+        if not self.passive:
+            return y, {}
+        if not isinstance(y, dict):
+            raise TypeError(f"passive states need a dict state, got {type(y).__name__}")
+        stiff = {k: v for k, v in y.items() if k not in self.passive}
+        return stiff, {k: v for k, v in y.items() if k in self.passive}
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        tab = self.tableau
+        h = t1 - t0
+        s0_tree, p0_tree = self._split(y0)
+        s0, unravel_s = ravel_pytree(s0_tree)
+        p0, unravel_p = ravel_pytree(p0_tree)
+        n_s, n_p = s0.shape[0], p0.shape[0]
+
+        def rates(t, s, p):
+            y = unravel_s(s)
+            if self.passive:
+                y = {**y, **unravel_p(p)}
+            f = terms.vf(t, y, args)
+            fs, fp = self._split(f)
+            return ravel_pytree(fs)[0], ravel_pytree(fp)[0]
+
+        # f, df/dt and df/ds at (t0, y0): one forward pass with n_s + 1 tangents.
+        def at_start(v):
+            return jnp.concatenate(rates(v[0], v[1:], p0))
+
+        v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
+        basis = jnp.eye(n_s + 1, dtype=s0.dtype)
+        f0, jac = jax.vmap(lambda dv: jax.jvp(at_start, (v0,), (dv,)), out_axes=(None, 1))(basis)
+        f_t = jac[:, 0]
+        J_ss, J_ps = jac[:n_s, 1:], jac[n_s:, 1:]
+        hg = h * tab.gamma
+        W = jnp.eye(n_s, dtype=s0.dtype) / hg - J_ss
+        factors = _factor(W)
+
+        ks, kp = [], []
+        for i in range(len(tab.c)):
+            if i == 0:
+                fs, fp = f0[:n_s], f0[n_s:]
+            else:
+                si, pi = s0, p0
+                for j in range(i):
+                    if tab.a[i, j] != 0:
+                        si = si + tab.a[i, j] * ks[j]
+                        pi = pi + tab.a[i, j] * kp[j]
+                fs, fp = rates(t0 + tab.c[i] * h, si, pi)
+            rs = fs + (tab.d[i] * h) * f_t[:n_s]
+            rp = fp + (tab.d[i] * h) * f_t[n_s:]
+            for j in range(i):
+                if tab.C[i, j] != 0:
+                    rs = rs + (tab.C[i, j] / h) * ks[j]
+                    rp = rp + (tab.C[i, j] / h) * kp[j]
+            ks.append(_solve(factors, rs))
+            kp.append(hg * (rp + J_ps @ ks[-1]) if n_p else rp)
+
+        def combine(weights, base=None):
+            s = jnp.zeros_like(s0) if base is None else base[0]
+            p = jnp.zeros_like(p0) if base is None else base[1]
+            for w, a, b in zip(weights, ks, kp):
+                if w != 0:
+                    s, p = s + w * a, p + w * b
+            return s, p
+
+        def tree(s, p):
+            y = unravel_s(s)
+            return {**y, **unravel_p(p)} if self.passive else y
+
+        s1, p1 = combine(tab.b, (s0, p0))
+        y1 = tree(s1, p1)
+        err_s, err_p = combine(tab.b_error)
+        ok = jnp.all(jnp.isfinite(err_s)) & jnp.all(jnp.isfinite(s1))
+        # A non-finite step is rejected and shrunk, not propagated as NaN step sizes.
+        err_s = jnp.where(ok, err_s, jnp.inf)
+        y_error = tree(err_s, jnp.where(ok, err_p, jnp.inf))
+        dense = dict(y0=y0, y1=y1, k=tuple(tree(*combine(row)) for row in tab.H))
+        return y1, y_error, dense, None, dfx.RESULTS.successful
+
+
+class Rodas4(AbstractRosenbrock):
+    """Rodas4: 6 stages, order 4(3), L-stable, stiffly accurate (Hairer & Wanner)."""
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS4
+
+
+class Rodas5(AbstractRosenbrock):
+    """Rodas5: 8 stages, order 5(4), L-stable, stiffly accurate (Di Marzo 1993)."""
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS5
