@@ -18,6 +18,11 @@ import resource
 import sys
 import time
 
+# One XLA CPU device per core, before JAX starts (energyjax.chunked_vmap(devices="all")).
+os.environ.setdefault(
+    "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+)
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,6 +35,8 @@ import energyjax as ej  # noqa: E402
 
 TS = np.linspace(0.0, sc.T1, sc.N_SAVE)
 MAX_ERR = 1e-3  # V: a result whose error exceeds this does not count
+TIGHT_RTOL, TIGHT_ATOL = 1e-8, 1e-10
+FIXED_X0 = (12.8, 79.0, 79.0)  # the paper's initial state, used for every profile
 
 
 def peak_rss_mb():
@@ -37,27 +44,30 @@ def peak_rss_mb():
 
 
 # -- energyjax --------------------------------------------------------------
-def ej_one(prof, gains):
+def ej_one(prof, gains, fixed_x0=False, unroll=False):
+    x0 = jnp.array(FIXED_X0[:2]) if fixed_x0 else jnp.stack([prof[0] / 79.0, 79.0])
     sol = ej.simulate(
         ej.InverterRLC(sc.R, sc.L, sc.C),
         sc.load(prof),
         ej.FeedbackLinearization(gains[0], gains[1]),
-        jnp.stack([prof[0] / 79.0, 79.0]),
+        x0,
         sc.T1,
         y_ref=sc.V_REF,
         u0=79.0,
         n_save=sc.N_SAVE,
         interactions=False,
         stepsize_controller=ej.default_stepsize_controller(sc.RTOL, sc.ATOL),
+        solver=ej.Rodas5(passive=("q", "z"), unroll_stages=unroll),
     )
     return dict(
         v=sol.y, status=sol.status, steps=sol.num_steps, cost=sol.quadratures["tracking"][-1]
     )
 
 
-def ej_forward(chunk):
+def ej_forward(chunk, fixed_x0=False, devices="all", unroll=False):
     gains = jnp.array([sc.K1, sc.K2])
-    return jax.jit(ej.chunked_vmap(lambda prof: ej_one(prof, gains), chunk))
+    one = lambda prof: ej_one(prof, gains, fixed_x0, unroll)  # noqa: E731
+    return jax.jit(ej.chunked_vmap(one, chunk, devices=devices))
 
 
 def ej_value_and_grad(chunk):
@@ -114,7 +124,7 @@ def scipy_batch(profs, method, **kw):
 
 
 # -- CasADi -----------------------------------------------------------------
-def casadi_functions(n, threads):
+def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL):
     import casadi as ca
 
     x = ca.SX.sym("x", 3)
@@ -124,7 +134,7 @@ def casadi_functions(n, threads):
     rates, q = sc.closed_loop(t, [x[0], x[1], x[2]], [prof[k] for k in range(6)],
                               [gains[0], gains[1]], ca)
     dae = dict(x=x, p=ca.vertcat(prof, gains), t=t, ode=ca.vertcat(*rates), quad=q)
-    opts = dict(reltol=sc.RTOL, abstol=sc.ATOL, max_num_steps=100_000)
+    opts = dict(reltol=rtol, abstol=atol, max_num_steps=100_000)
     integ = ca.integrator("F", "cvodes", dae, 0.0, list(TS[1:]), opts)
     # Forward pass: voltages on the grid and the final tracking cost.
     X0, P, G = ca.MX.sym("x0", 3), ca.MX.sym("prof", 6), ca.MX.sym("g", 2)
@@ -136,8 +146,8 @@ def casadi_functions(n, threads):
     return fwd.map(n, "thread", threads), vg.map(n, "thread", threads)
 
 
-def casadi_forward(mapped, profs, gains=(sc.K1, sc.K2)):
-    x0 = sc.initial_state(profs).T
+def casadi_forward(mapped, profs, gains=(sc.K1, sc.K2), x0=None):
+    x0 = sc.initial_state(profs).T if x0 is None else x0
     v, cost = mapped(x0, profs.T, np.tile(np.asarray(gains)[:, None], (1, len(profs))))
     v = np.asarray(v).reshape(len(TS) - 1, len(profs), order="F").T
     v = np.concatenate([x0[1][:, None], v], axis=1)
@@ -164,11 +174,16 @@ def main():
     ap.add_argument("--scipy-sizes", default="1,100,1000", help="LSODA sizes")
     ap.add_argument("--radau-sizes", default="1,100")
     ap.add_argument("--casadi-sizes", default="1,100,1000,10000")
+    ap.add_argument("--tight-sizes", default="100,1000",
+                    help="sizes for the peers at rtol 1e-8, atol 1e-10")
+    ap.add_argument("--collapse-size", type=int, default=256,
+                    help="profiles run from the paper's fixed initial state")
     ap.add_argument("--grad-size", type=int, default=1000)
-    ap.add_argument("--chunk", type=int, default=1000)
+    ap.add_argument("--chunk", type=int, default=128, help="samples per device per chunk")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--n-ref", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--plot", default=None, help="write the log-log plot here")
     args = ap.parse_args()
     ints = lambda s: [int(v) for v in s.split(",") if v]  # noqa: E731
     sizes = ints(args.sizes)
@@ -183,6 +198,8 @@ def main():
     rows = report["rows"]
 
     def add(**row):
+        if "max_err_v" in row:
+            row["counts"] = bool(row["max_err_v"] <= MAX_ERR)
         rows.append(row)
         rate = row.get("traj_per_s")
         print(
@@ -197,17 +214,22 @@ def main():
     ref, ref_cost = scipy_batch(profs[: args.n_ref], "Radau", rtol=1e-10, atol=1e-10)
     report["reference_s"] = time.perf_counter() - start
 
-    # energyjax forward
-    for n in sizes:
-        fn = ej_forward(args.chunk)
-        p = jnp.asarray(profs[:n])
-        compiled, stats = compile_stats(fn, p)
-        out, seconds = timed(compiled, p)
-        status = np.bincount(np.asarray(out["status"]), minlength=6).tolist()
-        add(tool="energyjax", task="forward", n=n, seconds=seconds, traj_per_s=n / seconds,
-            max_err_v=max_error(out["v"], ref), steps_mean=float(np.mean(out["steps"])),
-            steps_max=int(np.max(out["steps"])), status_counts=status,
-            peak_rss_mb=peak_rss_mb(), **stats)
+    # energyjax forward: the defaults on every core; on one core (the gradient's
+    # baseline); and with the Rodas5 stages unrolled.
+    configs = [("energyjax", "all", False, sizes),
+               ("energyjax 1 core", None, False, sorted({args.grad_size, max(sizes)})),
+               ("energyjax unrolled", "all", True, [max(sizes)])]
+    for tool, devices, unroll, ns in configs:
+        for n in ns:
+            fn = ej_forward(args.chunk, devices=devices, unroll=unroll)
+            p = jnp.asarray(profs[:n])
+            compiled, stats = compile_stats(fn, p)
+            out, seconds = timed(compiled, p, repeat=2)
+            status = np.bincount(np.asarray(out["status"]), minlength=6).tolist()
+            add(tool=tool, task="forward", n=n, seconds=seconds, traj_per_s=n / seconds,
+                max_err_v=max_error(out["v"], ref), steps_mean=float(np.mean(out["steps"])),
+                steps_max=int(np.max(out["steps"])), status_counts=status,
+                peak_rss_mb=peak_rss_mb(), **stats)
 
     # energyjax value and gradient
     n = args.grad_size
@@ -215,7 +237,7 @@ def main():
     g = jnp.array([sc.K1, sc.K2])
     compiled, stats = compile_stats(ej_value_and_grad(args.chunk), g, p)
     (value, grad), seconds = timed(compiled, g, p)
-    fwd = next(r for r in rows if r["tool"] == "energyjax" and r["n"] == n)
+    fwd = next(r for r in rows if r["tool"] == "energyjax 1 core" and r["n"] == n)
     add(tool="energyjax", task="val+grad", n=n, seconds=seconds, value=float(value),
         grad=np.asarray(grad).tolist(), ratio_to_forward=seconds / fwd["seconds"],
         peak_rss_mb=peak_rss_mb(), **stats)
@@ -265,12 +287,75 @@ def main():
                 add(tool="casadi cvodes", task="val+fd", n=n, seconds=seconds,
                     value=float(np.mean(c0)), grad=fd, note="central differences")
 
+        # Accuracy-matched: the peers at tolerances tight enough to meet 1e-3 V.
+        for n in ints(args.tight_sizes):
+            fwd_map, _ = casadi_functions(n, args.threads, TIGHT_RTOL, TIGHT_ATOL)
+            (v, _), seconds = timed(lambda: casadi_forward(fwd_map, profs[:n]))
+            add(tool="casadi cvodes tight", task="forward", n=n, seconds=seconds,
+                traj_per_s=n / seconds, max_err_v=max_error(v, ref),
+                note=f"rtol {TIGHT_RTOL:g} atol {TIGHT_ATOL:g}")
+    for n in ints(args.tight_sizes):
+        if n > 1000:
+            continue
+        (v, _), seconds = timed(
+            lambda: scipy_batch(profs[:n], "LSODA", rtol=TIGHT_RTOL, atol=TIGHT_ATOL))
+        add(tool="scipy LSODA tight", task="forward", n=n, seconds=seconds,
+            traj_per_s=n / seconds, max_err_v=max_error(v, ref),
+            note=f"rtol {TIGHT_RTOL:g} atol {TIGHT_ATOL:g}")
+
+    # The paper's fixed initial state: part of the family collapses.
+    n = args.collapse_size
+    if n:
+        out = ej_forward(args.chunk, fixed_x0=True)(jnp.asarray(profs[:n]))
+        report["fixed_x0_v_end"] = np.asarray(out["v"][:, -1]).tolist()
+        counts = np.bincount(np.asarray(out["status"]), minlength=6).tolist()
+        report["fixed_x0"] = dict(n=n, energyjax_status_counts=counts,
+                                  status_names=list(ej.STATUS_NAMES))
+        print(f"fixed x0 {FIXED_X0}, N={n}: energyjax status counts {counts}", flush=True)
+        try:
+            fwd_map, _ = casadi_functions(n, args.threads)
+            x0 = np.tile(np.array(FIXED_X0)[:, None], (1, n))
+            casadi_forward(fwd_map, profs[:n], x0=x0)
+            report["fixed_x0"]["casadi"] = "finished"
+        except ImportError:
+            pass
+        except RuntimeError as exc:
+            report["fixed_x0"]["casadi"] = f"aborted: {str(exc).splitlines()[0][:200]}"
+        print(f"fixed x0: casadi {report['fixed_x0'].get('casadi')}", flush=True)
+
     report["ref_cost_mean"] = float(np.mean(ref_cost))
     if args.out:
         os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
         with open(args.out, "w") as f:
             json.dump(report, f, indent=2)
     summarise(report)
+    if args.plot:
+        plot(report, args.plot)
+
+
+def plot(report, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    tools = sorted({r["tool"] for r in report["rows"] if r["task"] == "forward"})
+    for tool in tools:
+        pts = sorted((r["n"], r["seconds"], r.get("counts", True)) for r in report["rows"]
+                     if r["tool"] == tool and r["task"] == "forward" and np.isfinite(r["seconds"]))
+        if not pts:
+            continue
+        n, t, ok = zip(*pts)
+        label = tool + ("" if all(ok) else " (error > 1e-3 V)")
+        ax.loglog(n, t, "o-" if all(ok) else "o--", label=label)
+    ax.set_xlabel("trajectories N")
+    ax.set_ylabel("wall time of the forward solve [s]")
+    ax.set_title("RLC + FBLC, 10 s, rtol 1e-6 / atol 1e-8 unless noted")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 def summarise(report):

@@ -2,7 +2,7 @@
 
     python benchmarks/solver_choice.py [--out BENCHMARKS_solver.json]
 
-For each loop and solver (Kvaerno5, Tsit5; PIDController rtol = atol = 1e-8 with
+For each loop and solver (Rodas5, the default; Kvaerno5; Tsit5; PIDController rtol = atol = 1e-8 with
 error control on the physical states): steps, first-call time (compile + run),
 second-call time (run only, a perturbed load so nothing is cached but the
 compilation) and the final output.
@@ -27,7 +27,9 @@ def main():
     rows = []
     for name, spec in experiments(PaperConfig()).items():
         for label, (controller, u0) in spec["controllers"].items():
-            for solver_name, solver in (("kvaerno5", dfx.Kvaerno5()), ("tsit5", dfx.Tsit5())):
+            for solver_name, solver in (
+                ("rodas5", ej.default_solver()), ("kvaerno5", dfx.Kvaerno5()), ("tsit5", dfx.Tsit5())
+            ):
                 times = []
                 for offset in (0.0, 1e-9):  # same structure: the second call reuses the compile
                     load = spec["load"] + ej.ConstantLoad(offset)

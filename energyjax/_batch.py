@@ -1,10 +1,16 @@
-"""Batched evaluation in chunks: `vmap` inside, a sequential loop over chunks.
+"""Batched evaluation in chunks: `vmap` inside, a sequential loop over chunks,
+and the chunks shared out over every JAX device.
 
 A vmapped adaptive solve runs every sample of a batch to the batch's largest
 step count, and holds every sample's working memory at once. Chunks bound both:
 memory grows with the chunk, not with the batch, and the step-count penalty is
-taken per chunk. Results do not depend on the chunk size: samples never
-interact, and padding repeats a real sample whose results are dropped.
+taken per chunk. Results do not depend on the chunk size or the number of
+devices: samples never interact, and padding repeats a real sample whose results
+are dropped.
+
+XLA runs a vmapped CPU computation on one core. To use more, ask for one CPU
+device per core before JAX starts, ``XLA_FLAGS=--xla_force_host_platform_device_count=2``,
+and pass ``devices="all"``.
 """
 
 import equinox as eqx
@@ -12,14 +18,22 @@ import jax
 import jax.numpy as jnp
 
 
-def chunked_vmap(fn, chunk_size: int = 1024):
+def chunked_vmap(fn, chunk_size: int = 128, *, devices=None):
     """`vmap(fn)` over the leading axis of every array leaf of the arguments,
-    evaluated `chunk_size` samples at a time (`jax.lax.map` over `vmap`).
+    evaluated `chunk_size` samples at a time on each device (`jax.lax.map` over
+    `vmap`). The default 128 was the fastest of 32–256 on the benchmark scenario
+    (BENCHMARKS.md): larger chunks fall out of cache, smaller ones pay the loop
+    overhead.
+
+    `devices`: `None` (default) runs on the default device; `"all"` (every device
+    of `jax.devices()`) or a list splits the chunks over them with `jax.pmap`.
+    Use several devices for forward runs only: reverse-mode differentiation
+    through the multi-device map fails inside equinox's checkpointed while loop
+    (jax 0.10.2, equinox 0.13.8), so a gradient needs `devices=None`.
 
     Non-array leaves are shared by all samples. Quantities common to the batch
-    (gains being tuned, say) go in by closure. One trace and one compilation
-    serve any batch size that is a multiple of `chunk_size`; other sizes are
-    padded up to one.
+    (gains being tuned, say) go in by closure. Batch sizes that are not a
+    multiple of `chunk_size` times the number of devices are padded up to one.
     """
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
@@ -37,19 +51,38 @@ def chunked_vmap(fn, chunk_size: int = 1024):
                 + (" and scalars" if None in sizes else "")
             )
         (n,) = sizes
-        chunk = min(chunk_size, n)
-        n_chunks = -(-n // chunk)
-        pad = n_chunks * chunk - n
+        if devices is None:
+            devs = jax.devices()[:1]
+        elif isinstance(devices, str):
+            if devices != "all":
+                raise ValueError(f"devices must be None, 'all' or a list, got {devices!r}")
+            devs = jax.devices()
+        else:
+            devs = list(devices)
+        n_dev = max(1, min(len(devs), n))
+        chunk = min(chunk_size, -(-n // n_dev))
+        per_dev = -(-n // (chunk * n_dev))
+        total = per_dev * chunk * n_dev
+        pad = total - n
 
         def split(a):
             if pad:
                 a = jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)])
-            return a.reshape((n_chunks, chunk) + a.shape[1:])
+            return a.reshape((n_dev * per_dev, chunk) + a.shape[1:])
 
         def run(chunk_arrays):
             return jax.vmap(lambda arr: fn(*eqx.combine(arr, static)))(chunk_arrays)
 
-        out = jax.lax.map(run, jax.tree.map(split, arrays))
-        return jax.tree.map(lambda a: a.reshape((n_chunks * chunk,) + a.shape[2:])[:n], out)
+        def loop(chunks):
+            return jax.lax.map(run, chunks)
+
+        chunks = jax.tree.map(split, arrays)
+        if n_dev == 1:
+            out = loop(chunks)
+        else:
+            split_dev = lambda a: a.reshape((n_dev, per_dev) + a.shape[1:])  # noqa: E731
+            out = jax.pmap(loop, devices=devs[:n_dev])(jax.tree.map(split_dev, chunks))
+            out = jax.tree.map(lambda a: a.reshape((n_dev * per_dev,) + a.shape[2:]), out)
+        return jax.tree.map(lambda a: a.reshape((total,) + a.shape[2:])[:n], out)
 
     return mapped

@@ -179,7 +179,10 @@ def _solve(loop, y0, t0, t1, ts, *, solver, controller, dt0, max_steps, events, 
     saveat = dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)])
     event = None
     if events:
-        event = dfx.Event(events, root_finder=optx.Newton(rtol=1e-12, atol=1e-12))
+        # Boolean conditions stop at the end of the step; only a real-valued one
+        # (the sliding surface) needs its crossing located by a root find.
+        root_finder = optx.Newton(rtol=1e-12, atol=1e-12) if "sigma" in events else None
+        event = dfx.Event(events, root_finder=root_finder)
     return dfx.diffeqsolve(
         dfx.ODETerm(loop.vector_field),
         solver,

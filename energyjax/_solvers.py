@@ -206,6 +206,12 @@ def _solve(factors, b):
     return jax.scipy.linalg.lu_solve(factors, b)
 
 
+def _wsum(w, K):
+    """`w @ K` as elementwise products and a sum: under `vmap`, vector arithmetic
+    over the batch instead of many tiny matrix products."""
+    return jnp.sum(w[:, None] * K, axis=0)
+
+
 # -- dense output -----------------------------------------------------------
 class RosenbrockInterpolation(dfx.AbstractLocalInterpolation):
     r"""The Rodas continuous extension
@@ -218,7 +224,8 @@ class RosenbrockInterpolation(dfx.AbstractLocalInterpolation):
     k: tuple
 
     def _at(self, t):
-        theta = (t - self.t0) / (self.t1 - self.t0)
+        span = self.t1 - self.t0
+        theta = jnp.where(span == 0, 0.0, (t - self.t0) / jnp.where(span == 0, 1.0, span))
 
         def leaf(y0, y1, *ks):
             acc = jnp.zeros_like(y0)
@@ -241,9 +248,13 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
     `passive`: keys of a dict state whose entries no rate depends on (quadratures);
     keys the state does not have are ignored. They are integrated with the same stages but kept out of the Jacobian. Marking
     a state passive that some rate does depend on loses the method's order.
+
+    `unroll_stages`: trace the vector field once per stage instead of once in a
+    loop over the stages (longer compilation; see BENCHMARKS.md for the run time).
     """
 
     passive: tuple[str, ...] = eqx.field(static=True, default=())
+    unroll_stages: bool = eqx.field(static=True, default=False)
     tableau: ClassVar[RosenbrockTableau]
     term_structure: ClassVar = dfx.AbstractTerm
     interpolation_cls: ClassVar[Callable[..., RosenbrockInterpolation]] = (
@@ -273,7 +284,11 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
         tab = self.tableau
-        h = t1 - t0
+        # Under vmap, samples that have finished take steps of length zero (then
+        # discarded). 1/h must stay finite there, or reverse mode multiplies the
+        # zero cotangent of the discarded step by inf and returns NaN gradients.
+        zero_step = (t1 - t0) == 0
+        h = jnp.where(zero_step, 1.0, t1 - t0)
         s0_tree, p0_tree = self._split(y0)
         s0, unravel_s = ravel_pytree(s0_tree)
         p0, unravel_p = ravel_pytree(p0_tree)
@@ -300,42 +315,47 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
         W = jnp.eye(n_s, dtype=s0.dtype) / hg - J_ss
         factors = _factor(W)
 
-        ks, kp = [], []
-        for i in range(len(tab.c)):
-            if i == 0:
-                fs, fp = f0[:n_s], f0[n_s:]
-            else:
-                si, pi = s0, p0
-                for j in range(i):
-                    if tab.a[i, j] != 0:
-                        si = si + tab.a[i, j] * ks[j]
-                        pi = pi + tab.a[i, j] * kp[j]
-                fs, fp = rates(t0 + tab.c[i] * h, si, pi)
-            rs = fs + (tab.d[i] * h) * f_t[:n_s]
-            rp = fp + (tab.d[i] * h) * f_t[n_s:]
-            for j in range(i):
-                if tab.C[i, j] != 0:
-                    rs = rs + (tab.C[i, j] / h) * ks[j]
-                    rp = rp + (tab.C[i, j] / h) * kp[j]
-            ks.append(_solve(factors, rs))
-            kp.append(hg * (rp + J_ps @ ks[-1]) if n_p else rp)
+        S = len(tab.c)
+        a, C = jnp.asarray(tab.a, s0.dtype), jnp.asarray(tab.C, s0.dtype)
+        c, d = jnp.asarray(tab.c, s0.dtype), jnp.asarray(tab.d, s0.dtype)
+
+        def stage(i, fs, fp, Ks, Kp):
+            rs = fs + (d[i] * h) * f_t[:n_s] + _wsum(C[i], Ks) / h
+            rp = fp + (d[i] * h) * f_t[n_s:] + _wsum(C[i], Kp) / h
+            ks = _solve(factors, rs)
+            kp = hg * (rp + jnp.sum(J_ps * ks, axis=-1))
+            return Ks.at[i].set(ks), Kp.at[i].set(kp)
+
+        def body(i, carry):
+            Ks, Kp = carry
+            fs, fp = rates(t0 + c[i] * h, s0 + _wsum(a[i], Ks), p0 + _wsum(a[i], Kp))
+            return stage(i, fs, fp, Ks, Kp)
+
+        Ks = jnp.zeros((S, n_s), s0.dtype)
+        Kp = jnp.zeros((S, n_p), s0.dtype)
+        Ks, Kp = stage(0, f0[:n_s], f0[n_s:], Ks, Kp)
+        if self.unroll_stages:
+            for i in range(1, S):
+                Ks, Kp = body(i, (Ks, Kp))
+        else:
+            # One trace of the vector field for all stages: compile time drops ~S-fold.
+            Ks, Kp = jax.lax.fori_loop(1, S, body, (Ks, Kp))
 
         def combine(weights, base=None):
-            s = jnp.zeros_like(s0) if base is None else base[0]
-            p = jnp.zeros_like(p0) if base is None else base[1]
-            for w, a, b in zip(weights, ks, kp):
-                if w != 0:
-                    s, p = s + w * a, p + w * b
-            return s, p
+            w = jnp.asarray(weights, s0.dtype)
+            s, p = _wsum(w, Ks), _wsum(w, Kp)
+            return (s, p) if base is None else (base[0] + s, base[1] + p)
 
         def tree(s, p):
             y = unravel_s(s)
             return {**y, **unravel_p(p)} if self.passive else y
 
         s1, p1 = combine(tab.b, (s0, p0))
+        s1, p1 = jnp.where(zero_step, s0, s1), jnp.where(zero_step, p0, p1)
         y1 = tree(s1, p1)
         err_s, err_p = combine(tab.b_error)
-        ok = jnp.all(jnp.isfinite(err_s)) & jnp.all(jnp.isfinite(s1))
+        err_s, err_p = jnp.where(zero_step, 0.0, err_s), jnp.where(zero_step, 0.0, err_p)
+        ok = jnp.all(jnp.isfinite(err_s)) & jnp.all(jnp.isfinite(s1)) & jnp.all(jnp.isfinite(p1))
         # A non-finite step is rejected and shrunk, not propagated as NaN step sizes.
         err_s = jnp.where(ok, err_s, jnp.inf)
         y_error = tree(err_s, jnp.where(ok, err_p, jnp.inf))
