@@ -3,7 +3,8 @@
     python benchmarks/chunk_sweep.py [--n 2000] [--chunks 32,64,128,256]
 
 The issue-3 scenario on every core (`chunked_vmap(devices="all")`); chunk sizes
-are per device. Best of two runs after compilation.
+are per device. Best of two runs after compilation. (The table in BENCHMARKS.md was
+measured when the default error control covered the physical states only.)
 """
 
 import argparse

@@ -37,7 +37,7 @@ def main():
             ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof), ej.FeedbackLinearization(sc.K1, sc.K2),
             jnp.stack([prof[0] / 79.0, 79.0]), sc.T1, y_ref=sc.V_REF, u0=79.0, n_save=sc.N_SAVE,
             interactions=False, solver=solver,
-            stepsize_controller=ej.default_stepsize_controller(sc.RTOL, sc.ATOL),
+            stepsize_controller=ej.default_stepsize_controller(sc.RTOL, sc.ATOL, norm=ej.physical_norm),
         )
         print(f"| {name} | {int(sol.num_accepted_steps)} | {int(sol.num_rejected_steps)} | "
               f"{float(sol.y[-1]):.6f} |", flush=True)

@@ -23,6 +23,7 @@ os.environ.setdefault(
     "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
 )
 
+import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,7 +45,7 @@ def peak_rss_mb():
 
 
 # -- energyjax --------------------------------------------------------------
-def ej_one(prof, gains, fixed_x0=False, unroll=False):
+def ej_one(prof, gains, fixed_x0=False, unroll=False, adjoint=None):
     x0 = jnp.array(FIXED_X0[:2]) if fixed_x0 else jnp.stack([prof[0] / 79.0, 79.0])
     sol = ej.simulate(
         ej.InverterRLC(sc.R, sc.L, sc.C),
@@ -58,6 +59,7 @@ def ej_one(prof, gains, fixed_x0=False, unroll=False):
         interactions=False,
         stepsize_controller=ej.default_stepsize_controller(sc.RTOL, sc.ATOL),
         solver=ej.Rodas5(passive=("q", "z"), unroll_stages=unroll),
+        adjoint=adjoint,
     )
     return dict(
         v=sol.y, status=sol.status, steps=sol.num_steps, cost=sol.quadratures["tracking"][-1]
@@ -76,6 +78,22 @@ def ej_value_and_grad(chunk):
         return jnp.mean(out["cost"])
 
     return jax.jit(jax.value_and_grad(cost))
+
+
+def ej_value_and_jacfwd(chunk, devices="all"):
+    """Forward mode: one tangent per gain, through diffrax's `ForwardMode` adjoint.
+    It runs under `pmap` (reverse mode does not), so it uses every core."""
+
+    def cost(gains, profs):
+        one = lambda prof: ej_one(prof, gains, adjoint=dfx.ForwardMode())  # noqa: E731
+        return jnp.mean(ej.chunked_vmap(one, chunk, devices=devices)(profs)["cost"])
+
+    def value_and_jac(gains, profs):
+        tangents = jnp.eye(gains.shape[0])
+        return jax.vmap(lambda t: jax.jvp(lambda g: cost(g, profs), (gains,), (t,)),
+                        out_axes=(None, 0))(tangents)
+
+    return jax.jit(value_and_jac)
 
 
 def timed(fn, *args, repeat=1):
@@ -240,7 +258,14 @@ def main():
     fwd = next(r for r in rows if r["tool"] == "energyjax 1 core" and r["n"] == n)
     add(tool="energyjax", task="val+grad", n=n, seconds=seconds, value=float(value),
         grad=np.asarray(grad).tolist(), ratio_to_forward=seconds / fwd["seconds"],
-        peak_rss_mb=peak_rss_mb(), **stats)
+        note="reverse mode, one core", peak_rss_mb=peak_rss_mb(), **stats)
+
+    compiled, stats = compile_stats(ej_value_and_jacfwd(args.chunk), g, p)
+    (value, grad), seconds = timed(compiled, g, p)
+    fwd = next(r for r in rows if r["tool"] == "energyjax" and r["n"] == n)
+    add(tool="energyjax", task="val+jvp", n=n, seconds=seconds, value=float(value),
+        grad=np.asarray(grad).tolist(), ratio_to_forward=seconds / fwd["seconds"],
+        note="forward mode, all cores", peak_rss_mb=peak_rss_mb(), **stats)
 
     # SciPy
     for method, ns in (("LSODA", ints(args.scipy_sizes)), ("Radau", ints(args.radau_sizes))):

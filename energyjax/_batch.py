@@ -21,7 +21,7 @@ import jax.numpy as jnp
 def chunked_vmap(fn, chunk_size: int = 128, *, devices=None):
     """`vmap(fn)` over the leading axis of every array leaf of the arguments,
     evaluated `chunk_size` samples at a time on each device (`jax.lax.map` over
-    `vmap`). The default 128 was the fastest of 32–256 on the benchmark scenario
+    `vmap`). 64 and 128 were the fastest of 32–256 on the benchmark scenario
     (BENCHMARKS.md): larger chunks fall out of cache, smaller ones pay the loop
     overhead.
 

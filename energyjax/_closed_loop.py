@@ -162,17 +162,19 @@ def default_solver():
 def physical_norm(error) -> jnp.ndarray:
     """RMS norm over the physical and controller states only.
 
-    The interaction variables and cost quadratures start at zero with rates of
-    order 1e5 (W, W/s); letting them into the error norm made the solver take
-    40x more steps. They are integrated at the accuracy the physical states set,
-    as SUNDIALS does for quadratures by default.
+    Not the default: the cost integrals and interaction variables are then not
+    error-controlled, and where a fast transient is left unresolved their values
+    are wrong (RLC + Brayton-Moser: wear -3.0e9 instead of 8.93e6 with Rodas5,
+    9.77e6 with Kvaerno5). Pass it to `default_stepsize_controller` when only the
+    physical trajectory matters (about 5x fewer steps on that loop).
     """
     return optx.rms_norm({"x": error["x"], "c": error["c"]})
 
 
-def default_stepsize_controller(rtol=1e-8, atol=1e-8):
-    """`PIDController(rtol, atol)` with error control on the physical states."""
-    return dfx.PIDController(rtol=rtol, atol=atol, norm=physical_norm)
+def default_stepsize_controller(rtol=1e-8, atol=1e-8, norm=optx.rms_norm):
+    """`PIDController(rtol, atol)` with error control on every state, the cost
+    integrals and interaction variables included (see `physical_norm`)."""
+    return dfx.PIDController(rtol=rtol, atol=atol, norm=norm)
 
 
 def _solve(loop, y0, t0, t1, ts, *, solver, controller, dt0, max_steps, events, adjoint):
@@ -233,7 +235,7 @@ def simulate(
     - `exogenous`: the exogenous input $m(t)$ as a load-like signal (default zero).
     - `ts` (or `n_save` evenly spaced points): the save grid.
     - `solver`: default `Rodas5(passive=("q", "z"))`; `stepsize_controller`: default
-      `PIDController(rtol=1e-8, atol=1e-8)`; `dt0`, `max_steps`, `adjoint`: passed on.
+      `PIDController(rtol=1e-8, atol=1e-8)` over every state; `dt0`, `max_steps`, `adjoint`: passed on.
     - `interactions`: integrate the interaction variables $z$ as extra states.
     - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` at the end of the step
       on which `plant.map_margin(x)` falls below this (RLC: $|i_1| < 1$ mA by

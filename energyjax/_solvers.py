@@ -3,8 +3,9 @@ r"""Rosenbrock (linearly implicit) solvers for small stiff closed loops.
 Why not diffrax's ESDIRK methods: the energy-based loops are stiff (the RLC loop
 under FBLC has a mode at $-5.7\cdot10^3$ 1/s) *and* strongly nonlinear in the stiff
 direction (the map back divides by $i_1$). Kvaerno5's chord iteration, which
-freezes the Jacobian over a step, then fails to converge on most steps: over the
-benchmark scenario it rejected 1 643 of 2 903 steps. A Rosenbrock method needs no
+freezes the Jacobian over a step, then fails to converge on most steps: on one
+profile of the benchmark scenario it rejected 2 231 of 3 900 steps
+(`benchmarks/implicit_steps.py`). A Rosenbrock method needs no
 iteration at all: one Jacobian per step and one linear solve per stage, with the
 matrix $I/(h\gamma) - J$ factorised once.
 
