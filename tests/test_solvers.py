@@ -136,3 +136,36 @@ def test_chunked_vmap_errors_name_the_problem():
         ej.chunked_vmap(_cheap, 0)
     with pytest.raises(ValueError, match="one leading batch axis"):
         ej.chunked_vmap(_cheap, 2)(jnp.ones((3, 2)), jnp.ones(4))
+
+
+_MULTI_DEVICE = """
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+import energyjax as ej
+assert len(jax.devices()) == 2, jax.devices()
+f = lambda a, b: {"s": jnp.sin(a).sum() * b, "p": a * b}
+a = jnp.linspace(0.0, 1.0, 22).reshape(11, 2); b = jnp.arange(11.0)
+expected = jax.vmap(f)(a, b)
+for chunk in (1, 3, 128):
+    out = jax.jit(ej.chunked_vmap(f, chunk, devices="all"))(a, b)
+    for k in expected:
+        np.testing.assert_array_equal(out[k], expected[k])
+print("ok")
+"""
+
+
+def test_chunks_over_several_devices_equal_one_device():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    run = subprocess.run([sys.executable, "-c", _MULTI_DEVICE], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip().endswith("ok")
+
+
+def test_devices_argument_is_checked():
+    with pytest.raises(ValueError, match="devices must be None, 'all' or a list"):
+        ej.chunked_vmap(_cheap, 2, devices="gpu")(jnp.ones((3, 2)), jnp.ones(3))
