@@ -142,7 +142,7 @@ def scipy_batch(profs, method, **kw):
 
 
 # -- CasADi -----------------------------------------------------------------
-def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL):
+def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL, gradient=False):
     import casadi as ca
 
     x = ca.SX.sym("x", 3)
@@ -158,6 +158,8 @@ def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL):
     X0, P, G = ca.MX.sym("x0", 3), ca.MX.sym("prof", 6), ca.MX.sym("g", 2)
     res = integ(x0=X0, p=ca.vertcat(P, G))
     fwd = ca.Function("fwd", [X0, P, G], [res["xf"][1, :], res["qf"][-1]])
+    if not gradient:
+        return fwd.map(n, "thread", threads), None
     # Value and gradient by CVODES forward sensitivities in the two gain directions.
     cost = res["qf"][-1]
     vg = ca.Function("vg", [X0, P, G], [cost, ca.jacobian(cost, G)])
@@ -253,19 +255,18 @@ def main():
     n = args.grad_size
     p = jnp.asarray(profs[:n])
     g = jnp.array([sc.K1, sc.K2])
-    compiled, stats = compile_stats(ej_value_and_grad(args.chunk), g, p)
-    (value, grad), seconds = timed(compiled, g, p)
-    fwd = next(r for r in rows if r["tool"] == "energyjax 1 core" and r["n"] == n)
-    add(tool="energyjax", task="val+grad", n=n, seconds=seconds, value=float(value),
-        grad=np.asarray(grad).tolist(), ratio_to_forward=seconds / fwd["seconds"],
-        note="reverse mode, one core", peak_rss_mb=peak_rss_mb(), **stats)
-
-    compiled, stats = compile_stats(ej_value_and_jacfwd(args.chunk), g, p)
-    (value, grad), seconds = timed(compiled, g, p)
-    fwd = next(r for r in rows if r["tool"] == "energyjax" and r["n"] == n)
-    add(tool="energyjax", task="val+jvp", n=n, seconds=seconds, value=float(value),
-        grad=np.asarray(grad).tolist(), ratio_to_forward=seconds / fwd["seconds"],
-        note="forward mode, all cores", peak_rss_mb=peak_rss_mb(), **stats)
+    # Reverse mode on one core (it does not run under pmap), forward mode on all;
+    # each against the forward pass on the same devices.
+    for task, make, baseline, note in (
+        ("val+grad", ej_value_and_grad, "energyjax 1 core", "reverse mode, one core"),
+        ("val+jvp", ej_value_and_jacfwd, "energyjax", "forward mode, all cores"),
+    ):
+        compiled, stats = compile_stats(make(args.chunk), g, p)
+        (value, grad), seconds = timed(compiled, g, p)
+        fwd = next(r for r in rows if r["tool"] == baseline and r["n"] == n)
+        add(tool="energyjax", task=task, n=n, seconds=seconds, value=float(value),
+            grad=np.asarray(grad).tolist(), ratio_to_forward=seconds / fwd["seconds"],
+            note=note, peak_rss_mb=peak_rss_mb(), **stats)
 
     # SciPy
     for method, ns in (("LSODA", ints(args.scipy_sizes)), ("Radau", ints(args.radau_sizes))):
@@ -282,7 +283,7 @@ def main():
     else:
         for n in ints(args.casadi_sizes):
             start = time.perf_counter()
-            fwd_map, vg_map = casadi_functions(n, args.threads)
+            fwd_map, vg_map = casadi_functions(n, args.threads, gradient=n == args.grad_size)
             build = time.perf_counter() - start
             try:
                 (v, _), seconds = timed(lambda: casadi_forward(fwd_map, profs[:n]))

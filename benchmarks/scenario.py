@@ -6,15 +6,21 @@ $t_2 \sim U(5, 8)$ s, $A \sim U(0, 100)$ W; initial state $(P_0/79, 79, 79)$;
 $K_1 = K_2 = 10$; horizon 10 s, 201 saved points; rtol 1e-6, atol 1e-8.
 
 `closed_loop` is written by hand (every derivative derived on paper) for the
-peers, once, over an `ops` namespace, so SciPy (numpy) and CasADi (SX) integrate
-the same equations.
+peers: the energy terms come from the tests' reference equations, the load over
+an `ops` namespace, so SciPy (numpy) and CasADi (SX) integrate the same equations.
 """
+
+import os
+import sys
 
 import numpy as np
 
 import energyjax as ej
 
-R, L, C, V_REF = 0.1, 1.12e-3, 6.8e-3, 80.0
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+import reference_equations as ref  # noqa: E402
+
+R, L, C, V_REF = ref.R, ref.L, ref.C, 80.0
 K1, K2 = 10.0, 10.0
 T1, N_SAVE = 10.0, 201
 RTOL, ATOL = 1e-6, 1e-8
@@ -61,20 +67,13 @@ def load_by_hand(t, prof, ops):
 
 
 def closed_loop(t, state, prof, gains, ops):
-    """Rates of (i1, v1, u1) under FBLC, and the tracking-cost integrand."""
+    """Rates of (i1, v1, u1) under FBLC, and the tracking-cost integrand.
+
+    The energy terms and the map back are the tests' hand derivation
+    (`tests/reference_equations.py`); only the load is written here, over `ops`.
+    """
     i, v, u = state
     k1, k2 = gains
-    P, Pd, Pdd = load_by_hand(t, prof, ops)
-    di = (-R * i - v + u) / L
-    dv = (i - P / v) / C
-    E = 0.5 * L * i**2 + 0.5 * C * v**2
-    p = -R * i**2 + u * i - P
-    Et = 0.5 * L * di**2 + 0.5 * C * dv**2
-    vdd = (di - Pd / v + P * dv / v**2) / C
-    QC = C * v * vdd - C * dv**2
-    Q2 = Pd - 2 * P * dv / v
-    E_ref = 0.5 * L * (P / V_REF) ** 2 + 0.5 * C * V_REF**2
-    p_ref = L * P * Pd / V_REF**2
-    pd_ref = L * (Pd**2 + P * Pdd) / V_REF**2
-    uz = 4 * Et + 2 * QC + Q2 - pd_ref + k1 * (E - E_ref) + k2 * (p - p_ref)
-    return (di, dv, (u * di - uz) / i), (v - V_REF) ** 2
+    load = lambda s: load_by_hand(s, prof, ops)  # noqa: E731
+    di, dv, e, de, base = ref.rlc_energy_terms(t, i, v, u, load, V=V_REF)
+    return tuple(ref.rlc_rates(i, di, dv, u, base + k1 * e + k2 * de)), (v - V_REF) ** 2

@@ -166,7 +166,7 @@ def physical_norm(error) -> jnp.ndarray:
     error-controlled, and where a fast transient is left unresolved their values
     are wrong (RLC + Brayton-Moser: wear -3.0e9 instead of 8.93e6 with Rodas5,
     9.77e6 with Kvaerno5). Pass it to `default_stepsize_controller` when only the
-    physical trajectory matters (about 5x fewer steps on that loop).
+    physical trajectory matters (30x fewer steps on that loop: 131 against 4 006).
     """
     return optx.rms_norm({"x": error["x"], "c": error["c"]})
 

@@ -202,7 +202,8 @@ def _factor(W):
 
 
 def _solve(factors, b):
-    if isinstance(factors, tuple) and isinstance(factors[0], list):
+    # The same static size test as `_factor` picks the matching solve.
+    if b.shape[0] <= _UNROLL_MAX:
         return lu_solve(factors, b)
     return jax.scipy.linalg.lu_solve(factors, b)
 
