@@ -16,6 +16,7 @@ from ._energy_model import energy_matrices as energy_matrices
 from ._energy_model import energy_model as energy_model
 from ._loads import AbstractLoad as AbstractLoad
 from ._loads import ConstantLoad as ConstantLoad
+from ._loads import Ramp as Ramp
 from ._loads import SigmoidStep as SigmoidStep
 from ._loads import Sinusoid as Sinusoid
 from ._loads import SumLoad as SumLoad

@@ -43,5 +43,60 @@ def paper(out, **options):
                f"metrics.md, metrics.json in {time.perf_counter() - start:.1f} s")
 
 
+@main.command()
+@click.option("--experiment", type=click.Choice(["rlc-constant", "rlc-timevarying", "generator"]),
+              default="rlc-constant", show_default=True)
+@click.option("--controller", type=click.Choice(["fblc", "smc"]), default="fblc", show_default=True)
+@click.option("--out", default=None, help="Results folder (default results/tune/<experiment>-<controller>).")
+@click.option("--train", "n_train", default=64, show_default=True, help="Training profiles.")
+@click.option("--val", "n_val", default=64, show_default=True, help="Validation profiles.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the profile samplers.")
+@click.option("--steps", default=60, show_default=True, help="Maximum optimiser iterations.")
+@click.option("--optimizer", type=click.Choice(["adam", "lbfgs"]), default="adam", show_default=True)
+@click.option("--lr", "learning_rate", default=0.2, show_default=True,
+              help="Learning rate (Adam: relative change of the gains per step).")
+@click.option("--checkpoint-every", default=5, show_default=True)
+@click.option("--smc-width", default=None, type=float,
+              help="tanh boundary layer for tuning SMC [W] (default: the cost's power scale).")
+@click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
+def tune(out, resume, **options):
+    """Tune FBLC or SMC gains on a batch of load profiles (optax, forward-mode gradients)."""
+    from experiments.tune import TuneConfig, run
+
+    cfg = TuneConfig(**options)
+    out = out or f"results/tune/{cfg.experiment}-{cfg.controller}"
+    click.echo(f"energyjax tune {cfg.experiment} {cfg.controller} -> {out}"
+               f"{' (resuming)' if resume else ''}; compiling the batch cost and its gradient ...")
+    with click.progressbar(length=cfg.steps, label="tuning", show_pos=True,
+                           item_show_func=lambda r: r) as bar:
+        def progress(row):
+            bar.update(0 if row["step"] == 0 else 1,
+                       f"cost {row['train_cost']:.4g} val {row['val_cost']:.4g} "
+                       f"failed {row['train_failed'] + row['val_failed']}"
+                       f"{'' if row['accepted'] else ' (rejected)'}")
+
+        _, table = run(out, cfg, resume=resume, echo=click.echo, progress=progress)
+    click.echo("")
+    click.echo(table)
+    click.echo(f"wrote {out}/{{gains.json,history.csv,convergence.png,before_after.png,comparison.md}}")
+
+
+@main.command("tune-report")
+@click.option("--out", default="docs/tuning", show_default=True)
+@click.option("--train", "n_train", default=64, show_default=True)
+@click.option("--val", "n_val", default=64, show_default=True)
+@click.option("--steps", default=60, show_default=True)
+def tune_report(out, **overrides):
+    """Tune FBLC and SMC on all three experiments; write <out>/report.md (the README's tables)."""
+    import time
+
+    from experiments.tune import run_all
+
+    start = time.perf_counter()
+    report = run_all(out, echo=click.echo, **overrides)
+    click.echo(report)
+    click.echo(f"wrote {out}/report.md in {time.perf_counter() - start:.0f} s")
+
+
 if __name__ == "__main__":
     main()

@@ -28,13 +28,15 @@ _PORTS = ("port", "control", "exogenous")
 
 
 class ClosedLoop(eqx.Module):
-    """Plant, load, exogenous input, controller and output reference `y_ref`."""
+    """Plant, load, exogenous input, controller and output reference `y_ref`;
+    `overshoot_band` is the band of the `overshoot` cost integral."""
 
     plant: AbstractPlant
     load: AbstractLoad
     controller: AbstractController
     exogenous: AbstractLoad
     y_ref: jnp.ndarray
+    overshoot_band: jnp.ndarray = 0.0
 
     def __check_init__(self):
         if not isinstance(self.plant, AbstractPlant):
@@ -132,19 +134,22 @@ class ClosedLoop(eqx.Module):
             out["z"] = jnp.stack([getattr(st, k).as_array() for k in _PORTS])
         E_ref, p_ref, _ = self.reference(t)
         u_ss = self.plant.steady_input(self.y_ref, r)
+        err = self.plant.output(x) - self.y_ref
         out["q"] = jnp.stack(
             [
-                (self.plant.output(x) - self.y_ref) ** 2,
+                err**2,
                 (u - u_ss) ** 2,
                 u_dot**2,
                 (st.E - E_ref) ** 2,
                 (st.p - p_ref) ** 2,
+                t * err**2,
+                jnp.maximum(err - self.overshoot_band, 0.0) ** 2,
             ]
         )
         return out
 
 
-_QUAD = ("tracking", "effort", "wear", "energy", "power")
+_QUAD = ("tracking", "effort", "wear", "energy", "power", "tracking_t", "overshoot")
 
 
 _PASSIVE = ("q", "z")
@@ -221,6 +226,7 @@ def simulate(
     interactions: bool = True,
     adjoint: dfx.AbstractAdjoint | None = None,
     map_tol=1e-3,
+    overshoot_band=0.0,
 ) -> Solution:
     r"""Integrate the closed loop plant + load + controller in float64 with diffrax.
 
@@ -240,6 +246,8 @@ def simulate(
     - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` at the end of the step
       on which `plant.map_margin(x)` falls below this (RLC: $|i_1| < 1$ mA by
       default), and with `PORT_COLLAPSE` when `plant.port_margin(x)` does.
+    - `overshoot_band`: the band of the `overshoot` quadrature,
+      $\int \max(0, y - y^{ref} - \text{band})^2 dt$ (units of y, default 0).
 
     Exact-sign SMC has a discontinuous right-hand side. It is integrated in two
     smooth phases: a reaching phase with the sign frozen at $\mathrm{sign}(\sigma(0))$
@@ -253,9 +261,13 @@ def simulate(
     x0 = plant.check_state(x0)
     check_finite("x0", x0)
     check_finite("t1 (horizon)", t1)
+    check_finite("overshoot_band", overshoot_band)
     if exogenous is None:
         exogenous = ConstantLoad(0.0)
-    loop = ClosedLoop(plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float))
+    loop = ClosedLoop(
+        plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
+        jnp.asarray(overshoot_band, dtype=float),
+    )
     return _simulate(
         loop, x0, t1, u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
         stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,

@@ -103,6 +103,36 @@ class SigmoidStep(AbstractLoad):
         return self.amplitude * jax.nn.sigmoid(self.rate * (t - self.t_step))
 
 
+class Ramp(AbstractLoad):
+    r"""A ramp of `amplitude` $A$ [W] over `duration` $d$ [s] from `t_start` $t_s$,
+    with corners rounded at `rate` $k$ [1/s] so that $\dot P$ and $\ddot P$ stay smooth:
+    $P(t) = \frac{A}{d\,k}\left[\mathrm{sp}(k(t - t_s)) - \mathrm{sp}(k(t - t_s - d))\right]$,
+    $\mathrm{sp}$ the softplus. $P \to A$ after the ramp.
+
+    **Arguments:** `amplitude` (finite), `t_start` (finite), `duration` (> 0), `rate` (> 0).
+    """
+
+    amplitude: jnp.ndarray
+    t_start: jnp.ndarray
+    duration: jnp.ndarray
+    rate: jnp.ndarray
+
+    def __init__(self, amplitude, t_start, duration, rate=20.0):
+        self.amplitude, self.t_start = as_float(amplitude), as_float(t_start)
+        self.duration, self.rate = as_float(duration), as_float(rate)
+
+    def __check_init__(self):
+        check_finite("Ramp.amplitude (W)", self.amplitude)
+        check_finite("Ramp.t_start (s)", self.t_start)
+        check_positive("Ramp.duration (s)", self.duration)
+        check_positive("Ramp.rate (1/s)", self.rate)
+
+    def power(self, t):
+        k, s = self.rate, t - self.t_start
+        sp = jax.nn.softplus
+        return self.amplitude * (sp(k * s) - sp(k * (s - self.duration))) / (self.duration * k)
+
+
 class Sinusoid(AbstractLoad):
     r"""A smooth periodic variation $P(t) = A \sin(2\pi f t + \varphi)$.
 

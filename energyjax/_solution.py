@@ -44,7 +44,9 @@ class Solution(eqx.Module):
       shape `(n, 3)` each, or `None` when not integrated.
     - `quadratures`: dict of running integrals, shape `(n,)` each: `tracking`
       $\int (y - y^{ref})^2$, `effort` $\int (u - u_{ss})^2$, `wear` $\int \dot u^2$,
-      `energy` $\int (E - E^{ref})^2$, `power` $\int (p - p^{ref})^2$.
+      `energy` $\int (E - E^{ref})^2$, `power` $\int (p - p^{ref})^2$, `tracking_t`
+      $\int t\,(y - y^{ref})^2$ (for time-weighted costs) and `overshoot`
+      $\int \max(0, y - y^{ref} - b)^2$ with $b$ = `simulate`'s `overshoot_band`.
 
     Scalars: `y_ref`; `status` (see `Status`); `t_final`, where the solve stopped
     (the failure time when `status != 0`); `reaching_time`, when exact-sign SMC first

@@ -1,2 +1,34 @@
-"""Gain tuning with optax (issue 4). Not built yet: this package is a placeholder
-so that the install layout is final; see the README's status section."""
+"""Gain tuning by gradient descent through the simulation, over batches of load profiles.
+
+- costs: `CostWeights`, `CostScales`, `cost_scales`, `cost_terms`, `trajectory_cost`;
+- batches: `LoadFamily`, `InitialStates`, `Profiles`, `sample_profiles`, `train_validation`;
+- the problem: `TuningProblem`, `make_problem`, `GainMap`, `batch_cost`,
+  `batch_value_and_grad`, `sample_cost`;
+- the loop: `TuneOptions`, `tune`, `TuneResult`.
+"""
+
+import energyjax as _ej  # noqa: F401  (float64)
+
+from ._costs import TERMS as TERMS
+from ._costs import CostScales as CostScales
+from ._costs import CostWeights as CostWeights
+from ._costs import cost_scales as cost_scales
+from ._costs import cost_terms as cost_terms
+from ._costs import trajectory_cost as trajectory_cost
+from ._profiles import InitialStates as InitialStates
+from ._profiles import LoadFamily as LoadFamily
+from ._profiles import Profiles as Profiles
+from ._profiles import sample_profiles as sample_profiles
+from ._profiles import train_validation as train_validation
+from ._problem import GAIN_NAMES as GAIN_NAMES
+from ._problem import BatchCost as BatchCost
+from ._problem import GainMap as GainMap
+from ._problem import TuningProblem as TuningProblem
+from ._problem import batch_cost as batch_cost
+from ._problem import batch_value_and_grad as batch_value_and_grad
+from ._problem import make_problem as make_problem
+from ._problem import sample_cost as sample_cost
+from ._optimise import TuneOptions as TuneOptions
+from ._optimise import TuneResult as TuneResult
+from ._optimise import tune as tune
+from ._optimise import write_json_atomic as write_json_atomic

@@ -141,6 +141,15 @@ class AbstractPlant(eqx.Module):
     def port_margin(self, x: State) -> RealScalar:
         """Distance to the singularity of the port map (e.g. $v_1$)."""
 
+    def equilibrium(self, y: Scalar, load_power: Scalar) -> State:
+        """The state at rest with output `y` under the load power, with the input
+        `steady_input(y, load_power)`. Optional: used to sample initial states
+        consistent with a load (`tuning`); components that do not provide it raise."""
+        raise NotImplementedError(
+            f"{type(self).__name__} does not define equilibrium(y, load_power); "
+            "pass initial states explicitly"
+        )
+
     # -- final, generic -------------------------------------------------------
     def vector_field(self, x: State, u: Scalar, r: Scalar, m: Scalar) -> State:
         """$\\dot x = f(x) + g^r(x) r + g^m(x) m + g^u(x) u$."""

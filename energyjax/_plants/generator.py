@@ -92,6 +92,10 @@ class SynchronousGenerator(AbstractPlant):
     def steady_input(self, y_ref, load_power):
         return (load_power + self.D * y_ref**2) / self.K_t
 
+    def equilibrium(self, y, load_power):
+        y = jnp.asarray(y, dtype=float)
+        return jnp.stack([y, load_power + self.D * y**2])
+
     def energy_to_input(self, x, c, evaluate):
         w, pm = x
         # u_z and the rotor acceleration do not depend on the valve position.

@@ -87,6 +87,10 @@ class InverterRLC(AbstractPlant):
     def steady_input(self, y_ref, load_power):
         return y_ref + self.R * load_power / y_ref
 
+    def equilibrium(self, y, load_power):
+        y = jnp.asarray(y, dtype=float)
+        return jnp.stack([load_power / y, y])
+
     def energy_to_input(self, x, c, evaluate):
         u = c[0]
         u_z, xdot = evaluate(u)

@@ -1,0 +1,400 @@
+"""Tuning runs for the paper's three experiments: presets, evaluation, results folder.
+
+`run(out, experiment, controller, ...)` tunes one energy controller on one
+experiment's load family and writes:
+
+- `gains.json`: paper and tuned gains, stop reason, the validation table's numbers;
+- `history.csv`: one row per iteration (gains, costs, terms, failures, accepted);
+- `convergence.png`, `before_after.png` (validation profiles, paper vs tuned gains
+  vs the experiment's benchmark controller);
+- `comparison.md`: the table for the README;
+- `checkpoint.json`: the loop's state, for `--resume`.
+"""
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import energyjax as ej
+import tuning as tn
+
+EXPERIMENTS = ("rlc-constant", "rlc-timevarying", "generator")
+CONTROLLERS = ("fblc", "smc")
+
+
+def preset(experiment: str) -> dict:
+    """The paper's experiment (section 6) as a tuning problem: plant, reference,
+    band, horizon, paper gains, benchmark controller, and the load family and
+    initial states that the train and validation profiles are drawn from."""
+    if experiment == "rlc-constant":
+        return dict(
+            plant=ej.InverterRLC(), y_ref=80.0, band=0.1, horizon=5.0, nominal_load=1000.0,
+            family=tn.LoadFamily.constant(base=(500.0, 1500.0)),
+            # the paper starts at 79 V with the current of the load and u1(0) = 79 V
+            initial=tn.InitialStates(output=(78.0, 80.0), consistent=False, spread=0.02),
+            paper=dict(fblc=(10.0, 10.0), smc=(5.4, 2.9)),
+            benchmark=("proportional", ej.Proportional(5.0, 0.5)),
+        )
+    if experiment == "rlc-timevarying":
+        return dict(
+            plant=ej.InverterRLC(), y_ref=80.0, band=0.1, horizon=10.0, nominal_load=1000.0,
+            family=tn.LoadFamily.sums(
+                base=(800.0, 1200.0), n_steps=2, step_amplitude=(-500.0, 500.0),
+                step_time=(1.0, 8.0), step_rate=(3.0, 10.0), n_ramps=1,
+                ramp_amplitude=(-300.0, 300.0), ramp_start=(1.0, 7.0), ramp_duration=(0.5, 2.0),
+                n_sines=1, sine_amplitude=(0.0, 150.0), sine_frequency=(0.1, 0.5),
+            ),
+            initial=tn.InitialStates(output=(78.5, 79.5), consistent=False, spread=0.02),
+            paper=dict(fblc=(10.0, 10.0), smc=(5.4, 2.9)),
+            benchmark=("Brayton-Moser", ej.BraytonMoser(8.0, 1.0, 2.0, 3000.0)),
+        )
+    if experiment == "generator":
+        return dict(
+            plant=ej.SynchronousGenerator(), y_ref=377.0, band=0.1, horizon=15.0,
+            nominal_load=1000.0,
+            family=tn.LoadFamily.steps(
+                n=1, base=(800.0, 1200.0), step_amplitude=(500.0, 1500.0),
+                step_time=(3.0, 7.0), step_rate=(2.0, 8.0),
+            ),
+            initial=tn.InitialStates(output=(372.0, 375.0), consistent=True),
+            paper=dict(fblc=(10.0, 10.0), smc=(10.0, 1.0)),
+            benchmark=("droop", ej.DroopGovernor(0.2, 0.2)),
+        )
+    raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {experiment!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """One tuning run. `smc_width`: the tanh boundary layer SMC is tuned with [W]
+    (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
+    `bounds`: `(lower, upper)` of both gains (default 1e-2 .. 1e4)."""
+
+    experiment: str = "rlc-constant"
+    controller: str = "fblc"
+    n_train: int = 64
+    n_val: int = 64
+    seed: int = 0
+    steps: int = 60
+    optimizer: str = "adam"
+    learning_rate: float = 0.2
+    checkpoint_every: int = 5
+    smc_width: float | None = None
+    bounds: tuple = (1e-2, 1e4)
+    n_save: int = 401
+    rtol: float = 1e-8
+    atol: float = 1e-8
+
+    def __post_init__(self):
+        if self.experiment not in EXPERIMENTS:
+            raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {self.experiment!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        for name in ("n_train", "n_val", "steps", "n_save"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 2:
+                raise ValueError(f"{name} must be an int >= 2, got {getattr(self, name)!r}")
+
+
+def build(cfg: TuneConfig):
+    """`(spec, problem, train, validation)` for a run."""
+    spec = preset(cfg.experiment)
+    plant = spec["plant"]
+    scales = tn.cost_scales(plant, spec["y_ref"], spec["nominal_load"], spec["band"])
+    paper = spec["paper"][cfg.controller]
+    if cfg.controller == "fblc":
+        controller = ej.FeedbackLinearization(*paper)
+    else:
+        width = float(scales.p) if cfg.smc_width is None else cfg.smc_width
+        controller = ej.SlidingMode(*paper, ej.TanhSwitch(width))
+    lo, hi = cfg.bounds
+    problem = tn.make_problem(
+        plant, controller, horizon=spec["horizon"], y_ref=spec["y_ref"], band=spec["band"],
+        nominal_load=spec["nominal_load"], scales=scales,
+        bounds=(jnp.full(2, lo), jnp.full(2, hi)), rtol=cfg.rtol, atol=cfg.atol,
+        devices="all" if len(jax.devices()) > 1 else None,
+    )
+    train, val = tn.train_validation(plant, spec["family"], spec["initial"], cfg.n_train,
+                                     cfg.n_val, seed=cfg.seed)
+    return spec, problem, train, val
+
+
+# -- evaluation on the validation profiles ---------------------------------------
+
+
+@eqx.filter_jit
+def _evaluate(problem, controller, profiles, ts):
+    def one(profile):
+        sol = problem.simulate(controller, profile, ts=ts)
+        m = ej.metrics(sol, problem.band)
+        cost, terms = tn.trajectory_cost(sol, problem.weights, problem.scales)
+        return dict(metrics=m, cost=cost, terms=terms, status=sol.status, y=sol.y,
+                    u=sol.u, reaching=sol.reaching_time)
+
+    return ej.chunked_vmap(one, problem.chunk_size, devices=problem.devices)(profiles)
+
+
+def evaluate(problem, controller, profiles, n_save=401) -> dict:
+    """Metrics, cost and status of `controller` on every profile (numpy)."""
+    ts = jnp.linspace(0.0, problem.horizon, n_save)
+    out = jax.tree.map(np.asarray, _evaluate(problem, controller, profiles, ts))
+    out["ts"] = np.asarray(ts)
+    return out
+
+
+def summarise(ev: dict) -> dict:
+    """Batch summary: means over the samples that ended `ok` (settling time: the
+    median, as some samples may not settle), failures by status, mean cost."""
+    ok = ev["status"] == ej.Status.OK
+    row = {}
+    for k, v in ev["metrics"].items():
+        v = np.asarray(v, float)[ok]
+        if not len(v):
+            row[k] = float("nan")
+        elif k == "settling_time":
+            row[k] = float(np.median(v))
+        else:
+            row[k] = float(np.mean(v))
+    row["not_settled"] = int(np.sum(~np.isfinite(np.asarray(ev["metrics"]["settling_time"])[ok])))
+    reach = np.asarray(ev["reaching"])[ok]
+    row["reaching_time"] = float(np.nanmean(reach)) if np.any(np.isfinite(reach)) else float("nan")
+    row["not_reached"] = int(np.sum(~np.isfinite(reach)))
+    cost = np.asarray(ev["cost"])[ok & np.isfinite(ev["cost"])]
+    row["cost"] = float(np.mean(cost)) if len(cost) else float("nan")
+    row["failed"] = int(np.sum(~ok))
+    row["failures"] = {
+        ej.STATUS_NAMES[s]: int(np.sum(ev["status"] == s))
+        for s in np.unique(ev["status"]) if s != ej.Status.OK
+    }
+    return row
+
+
+COLUMNS = (
+    ("settling_time", "settling [s] (median)"),
+    ("peak_error", "peak error"),
+    ("overshoot", "overshoot"),
+    ("undershoot", "undershoot"),
+    ("steady_state_error", "steady-state error"),
+    ("effort", "effort ∫(u−u_ss)²dt"),
+    ("wear", "wear ∫u̇²dt"),
+    ("num_steps", "steps"),
+    ("reaching_time", "SMC reaching [s]"),
+    ("cost", "cost"),
+    ("failed", "failed"),
+)
+
+
+def _fmt(v):
+    if isinstance(v, str):
+        return v
+    if isinstance(v, int):
+        return str(v)
+    if v is None or math.isnan(v):
+        return "–"
+    if math.isinf(v):
+        return "not settled"
+    if abs(v) >= 1e4 or (0 < abs(v) < 1e-3):
+        return f"{v:.3e}"
+    return f"{v:.4g}"
+
+
+def comparison_table(title, rows: dict, n_val) -> str:
+    lines = [f"**{title}** ({n_val} validation profiles; means over the samples that did "
+             "not fail, settling time the median)\n",
+             "| controller | gains | " + " | ".join(c[1] for c in COLUMNS) + " |",
+             "|---" * (len(COLUMNS) + 2) + "|"]
+    for label, (gains, r) in rows.items():
+        cells = []
+        for key, _ in COLUMNS:
+            cell = _fmt(r[key])
+            if key == "settling_time" and r.get("not_settled"):
+                cell += f" ({r['not_settled']} not settled)"
+            if key == "reaching_time" and not math.isnan(r[key]) and r.get("not_reached"):
+                cell += f" ({r['not_reached']} not reached)"
+            if key == "failed" and r["failures"]:
+                cell += " (" + ", ".join(f"{k} {v}" for k, v in r["failures"].items()) + ")"
+            cells.append(cell)
+        lines.append(f"| {label} | {gains} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# -- files ----------------------------------------------------------------------
+
+
+def write_history(path, history):
+    keys = list(history[0])
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        for row in history:
+            w.writerow(row)
+
+
+def plot_convergence(history, names, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    acc = [h for h in history if h["accepted"]]
+    rej = [h for h in history if not h["accepted"]]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    ax = axes[0]
+    ax.semilogy([h["step"] for h in acc], [h["train_cost"] for h in acc], "o-", ms=3, label="train")
+    ax.semilogy([h["step"] for h in acc], [h["val_cost"] for h in acc], "s-", ms=3, label="validation")
+    if rej:
+        ax.semilogy([h["step"] for h in rej], [h["val_cost"] for h in rej], "rx", label="rejected (val)")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("batch cost")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    for n in names:
+        ax.semilogy([h["step"] for h in acc], [h[n] for h in acc], label=n)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("gain")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    ax = axes[2]
+    ax.plot([h["step"] for h in history], [h["train_failed"] + h["val_failed"] for h in history], ".-")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("failed samples (train + val)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_before_after(spec, evs: dict, path, n_show=6):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_show = min(n_show, len(next(iter(evs.values()))["status"]))
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    styles = ["-", "-", "--", ":"]
+    for i, ax in enumerate(axes.flat[:n_show]):
+        for (label, ev), ls in zip(evs.items(), styles):
+            ax.plot(ev["ts"], ev["y"][i], ls, lw=1.3, label=label)
+        ax.axhline(spec["y_ref"], color="k", lw=0.6, ls=":")
+        ax.set_title(f"validation profile {i}", fontsize=9)
+        ax.grid(alpha=0.3)
+        lo = spec["y_ref"] - 20 * spec["band"]
+        hi = spec["y_ref"] + 10 * spec["band"]
+        ax.set_ylim(lo, hi)
+    for ax in axes[1]:
+        ax.set_xlabel("t [s]")
+    axes[0, 0].set_ylabel(spec["plant"].output_name)
+    axes[1, 0].set_ylabel(spec["plant"].output_name)
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# -- one run -----------------------------------------------------------------------
+
+
+def _gain_str(names, gains):
+    return ", ".join(f"{n}={g:.4g}" for n, g in zip(names, gains))
+
+
+def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progress=None,
+        callback=None):
+    """Tune, evaluate on the validation profiles, write the results folder.
+    `progress(row)` is called after every iteration (the CLI's progress bar)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    spec, problem, train, val = build(cfg)
+    options = tn.TuneOptions(
+        optimizer=cfg.optimizer, learning_rate=cfg.learning_rate, max_steps=cfg.steps,
+        checkpoint_every=cfg.checkpoint_every,
+    )
+
+    def cb(row):
+        if progress is not None:
+            progress(row)
+        if callback is not None:
+            callback(row)
+
+    result = tn.tune(problem, train, val, options=options, checkpoint=out / "checkpoint.json",
+                     resume=resume, fingerprint=dataclasses.asdict(cfg), callback=cb)
+    t_tune = time.perf_counter() - start
+    names = problem.gain_names
+    paper_c = problem.controller_with(jnp.asarray(result.initial_gains))
+    tuned_c = problem.controller_with(jnp.asarray(result.gains))
+    label = cfg.controller.upper()
+    evs, rows = {}, {}
+    if cfg.controller == "smc":
+        w = float(problem.controller.switch.width)
+        exact = lambda c: eqx.tree_at(lambda s: s.switch, c, ej.ExactSign())  # noqa: E731
+        runs = [
+            (f"SMC paper gains, exact sign", exact(paper_c), result.initial_gains),
+            (f"SMC paper gains, tanh w={w:.3g}", paper_c, result.initial_gains),
+            (f"SMC tuned, tanh w={w:.3g} (as tuned)", tuned_c, result.gains),
+            (f"SMC tuned, exact sign", exact(tuned_c), result.gains),
+        ]
+    else:
+        runs = [(f"{label} paper gains", paper_c, result.initial_gains),
+                (f"{label} tuned", tuned_c, result.gains)]
+    bench_name, bench = spec["benchmark"]
+    runs.append((f"{bench_name} (benchmark)", bench, None))
+    for name, controller, gains in runs:
+        ev = evaluate(problem, controller, val, cfg.n_save)
+        evs[name] = ev
+        rows[name] = (_gain_str(names, gains) if gains is not None else "paper's", summarise(ev))
+    title = f"{cfg.experiment}, {label}"
+    table = comparison_table(title, rows, len(val))
+    plot_names = [k for k in evs if "tanh" not in k] if cfg.controller == "smc" else list(evs)
+    plot_before_after(spec, {k: evs[k] for k in plot_names}, out / "before_after.png")
+    plot_convergence(result.history, names, out / "convergence.png")
+    write_history(out / "history.csv", result.history)
+    payload = dict(
+        config=dataclasses.asdict(cfg),
+        names=list(names),
+        paper_gains=dict(zip(names, map(float, result.initial_gains))),
+        tuned_gains=dict(zip(names, map(float, result.gains))),
+        stop_reason=result.stop_reason,
+        iterations=result.steps,
+        accepted=sum(h["accepted"] for h in result.history) - 1,
+        resumed_from=result.resumed_from,
+        weights=problem.weights.as_dict(),
+        scales=problem.scales.as_dict(),
+        validation={k: v[1] for k, v in rows.items()},
+        tune_wall_s=t_tune,
+        total_wall_s=time.perf_counter() - start,
+    )
+    (out / "gains.json").write_text(json.dumps(payload, indent=2, allow_nan=True))
+    (out / "comparison.md").write_text(table)
+    echo(f"  {title}: {_gain_str(names, result.initial_gains)} -> "
+         f"{_gain_str(names, result.gains)} ({result.stop_reason}; "
+         f"tuning {t_tune:.0f} s, total {payload['total_wall_s']:.0f} s)")
+    return payload, table
+
+
+def run_all(out="docs/tuning", *, echo=print, **overrides):
+    """Every experiment × energy controller with the default `TuneConfig` (plus
+    `overrides`); writes `<out>/<experiment>-<controller>/` and `<out>/report.md`."""
+    out = Path(out)
+    tables, summary = [], {}
+    for experiment in EXPERIMENTS:
+        for controller in CONTROLLERS:
+            cfg = TuneConfig(experiment=experiment, controller=controller, **overrides)
+            payload, table = run(out / f"{experiment}-{controller}", cfg, echo=echo)
+            tables.append(table)
+            summary[f"{experiment}-{controller}"] = {
+                k: payload[k] for k in ("paper_gains", "tuned_gains", "stop_reason", "iterations",
+                                        "accepted", "tune_wall_s", "total_wall_s")
+            }
+    report = "\n".join(tables)
+    (out / "report.md").write_text(report)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return report

@@ -1,0 +1,267 @@
+"""The tuning package: gradients of the batch cost, masking of failed samples,
+the loop's acceptance rule, checkpoints and resume."""
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import energyjax as ej
+import tuning as tn
+
+PLANT = ej.InverterRLC()
+FAMILY = tn.LoadFamily.constant(base=(700.0, 1300.0))
+INITIAL = tn.InitialStates(output=(78.5, 79.5), consistent=False, spread=0.01)
+
+
+def _problem(controller, **kw):
+    kw.setdefault("rtol", 1e-10)
+    kw.setdefault("atol", 1e-10)
+    return tn.make_problem(PLANT, controller, horizon=1.5, y_ref=80.0, band=0.1,
+                           nominal_load=1000.0, **kw)
+
+
+def _profiles(n=3, seed=0):
+    return tn.sample_profiles(PLANT, FAMILY, INITIAL, n, seed)
+
+
+def _central_difference(problem, theta, profiles, h=1e-3):
+    grad = []
+    for j in range(theta.shape[0]):
+        e = jnp.zeros_like(theta).at[j].set(h)
+        up = tn.batch_cost(problem, theta + e, profiles).cost
+        down = tn.batch_cost(problem, theta - e, profiles).cost
+        grad.append((up - down) / (2 * h))
+    return jnp.stack(grad)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "controller",
+    [ej.FeedbackLinearization(10.0, 10.0), ej.SlidingMode(5.4, 2.9, ej.TanhSwitch(1.0))],
+    ids=["fblc", "smc-tanh"],
+)
+def test_batch_gradient_matches_central_differences(controller):
+    problem = _problem(controller)
+    theta = problem.gain_map.to_theta(problem.gains())
+    profiles = _profiles()
+    vg = tn.batch_value_and_grad(problem, theta, profiles)
+    assert int(vg.n_failed) == 0
+    fd = _central_difference(problem, theta, profiles)
+    np.testing.assert_allclose(vg.grad, fd, rtol=1e-4)
+    # the forward-mode value is the value-only batch cost
+    np.testing.assert_allclose(vg.cost, tn.batch_cost(problem, theta, profiles).cost, rtol=1e-10)
+    assert np.all(np.abs(np.asarray(vg.grad)) > 1e-3 * float(vg.cost))  # not a trivial zero
+
+
+def test_vmapped_batch_cost_is_the_mean_of_per_profile_costs():
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    theta = problem.gain_map.to_theta(jnp.array([30.0, 15.0]))
+    profiles = _profiles()
+    batch = tn.batch_cost(problem, theta, profiles)
+    one_by_one = [float(tn.sample_cost(problem, theta, profiles[i])[0]) for i in range(3)]
+    np.testing.assert_allclose(batch.costs, one_by_one, rtol=1e-10)
+    np.testing.assert_allclose(batch.cost, np.mean(one_by_one), rtol=1e-10)
+    assert len(set(one_by_one)) == 3  # the profiles differ
+
+
+def _with_unstable_profile(profiles, i=1):
+    """Profile `i` gets a 3 kW load at the paper's (12.8 A, 79 V): the voltage collapses."""
+    p = eqx.tree_at(lambda p: p.load.terms[0].power0, profiles,
+                    profiles.load.terms[0].power0.at[i].set(3000.0))
+    p = eqx.tree_at(lambda p: p.x0, p, p.x0.at[i].set(jnp.array([12.8, 79.0])))
+    return eqx.tree_at(lambda p: p.u0, p, p.u0.at[i].set(79.0))
+
+
+@pytest.mark.slow
+def test_an_unstable_profile_is_masked_counted_and_reported():
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    theta = problem.gain_map.to_theta(problem.gains())
+    good = _profiles()
+    bad = _with_unstable_profile(good)
+    vg = tn.batch_value_and_grad(problem, theta, bad)
+    assert int(vg.n_failed) == 1
+    assert bool(vg.failed[1]) and not bool(vg.failed[0]) and not bool(vg.failed[2])
+    assert ej.status_name(vg.status[1]) in ("port_collapse", "singular_control_map", "nonfinite")
+    assert np.isfinite(float(vg.cost)) and np.all(np.isfinite(np.asarray(vg.grad)))
+    # the batch is the mean of the two good samples, unpoisoned
+    keep = jnp.array([0, 2])
+    ref = tn.batch_value_and_grad(problem, theta, good[keep])
+    np.testing.assert_allclose(vg.cost, ref.cost, rtol=1e-10)
+    np.testing.assert_allclose(vg.grad, ref.grad, rtol=1e-10)
+
+
+def test_all_failed_batch_has_infinite_cost_and_zero_gradient():
+    costs = jnp.array([jnp.nan, 1.0])
+    jac = jnp.array([[jnp.nan, 0.0], [1.0, 1.0]])
+    from tuning._problem import _reduce
+
+    out = _reduce(costs, jac, {"tracking": costs}, jnp.array([ej.Status.OK, ej.Status.PORT_COLLAPSE]))
+    assert int(out.n_failed) == 2 and np.isinf(float(out.cost))
+    np.testing.assert_array_equal(out.grad, [0.0, 0.0])
+    assert [int(s) for s in out.status] == [ej.Status.NONFINITE, ej.Status.PORT_COLLAPSE]
+
+
+class _Interrupt(Exception):
+    pass
+
+
+@pytest.mark.slow
+def test_tuning_lowers_validation_cost_and_resume_reproduces_it(tmp_path):
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0), rtol=1e-8, atol=1e-8,
+                       bounds=(jnp.full(2, 1e-2), jnp.full(2, 1e4)))
+    train, val = tn.train_validation(PLANT, FAMILY, INITIAL, 3, 3, seed=1)
+    opts = tn.TuneOptions(learning_rate=0.3, max_steps=6, checkpoint_every=2)
+    full = tn.tune(problem, train, val, options=opts, checkpoint=tmp_path / "a.json",
+                   fingerprint={"seed": 1})
+    first, last = full.history[0], [h for h in full.history if h["accepted"]][-1]
+    assert last["val_cost"] < 0.8 * first["val_cost"]
+    assert all(h["val_cost"] <= first["val_cost"] for h in full.history if h["accepted"])
+
+    def stop_at_3(row):
+        if row["step"] == 3:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        tn.tune(problem, train, val, options=opts, checkpoint=tmp_path / "b.json",
+                fingerprint={"seed": 1}, callback=stop_at_3)
+    saved = json.loads((tmp_path / "b.json").read_text())
+    assert saved["step"] == 2  # the last checkpoint before the kill
+    resumed = tn.tune(problem, train, val, options=opts, checkpoint=tmp_path / "b.json",
+                      resume=True, fingerprint={"seed": 1})
+    assert resumed.resumed_from == 2
+    np.testing.assert_array_equal(resumed.gains, full.gains)
+    assert resumed.history == full.history
+    with pytest.raises(ValueError, match="different run"):
+        tn.tune(problem, train, val, options=opts, checkpoint=tmp_path / "b.json",
+                resume=True, fingerprint={"seed": 2})
+
+
+def test_a_step_that_raises_validation_cost_is_rejected(monkeypatch):
+    """With a fake batch cost whose validation cost rises after the first step,
+    the loop rejects, halves the step and stops after `max_backtracks`."""
+    import tuning._optimise as opt
+
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    calls = []
+
+    def fake_evaluate(problem, theta, train, validation):
+        calls.append(np.asarray(theta))
+        first = len(calls) == 1
+        return dict(train_cost=1.0 if first else 0.5, grad=[1.0, 1.0], train_failed=0,
+                    val_cost=1.0 if first else 2.0, val_failed=0, train_terms={}, val_terms={})
+
+    monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
+    res = tn.tune(problem, _profiles(2), _profiles(2, seed=5),
+                  options=tn.TuneOptions(max_steps=10, max_backtracks=3))
+    assert res.stop_reason.startswith("3 rejected")
+    assert [h["accepted"] for h in res.history] == [True, False, False, False]
+    np.testing.assert_allclose(res.gains, [10.0, 10.0])
+    steps = [np.linalg.norm(c - calls[0]) for c in calls[1:]]
+    np.testing.assert_allclose(steps[1] / steps[0], 0.5)
+    np.testing.assert_allclose(steps[2] / steps[0], 0.25)
+
+
+def test_failures_rising_rejects_the_step(monkeypatch):
+    import tuning._optimise as opt
+
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    n = []
+
+    def fake_evaluate(problem, theta, train, validation):
+        n.append(1)
+        first = len(n) == 1
+        return dict(train_cost=1.0 if first else 0.1, grad=[1.0, 1.0], train_failed=0 if first else 1,
+                    val_cost=1.0 if first else 0.1, val_failed=0, train_terms={}, val_terms={})
+
+    monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
+    res = tn.tune(problem, _profiles(2), _profiles(2), options=tn.TuneOptions(max_backtracks=2))
+    assert not any(h["accepted"] for h in res.history[1:])
+
+
+def test_gain_map_round_trip_and_errors():
+    m = tn.GainMap(("K1", "K2"))
+    g = jnp.array([10.0, 0.5])
+    np.testing.assert_allclose(m.to_gains(m.to_theta(g)), g, rtol=1e-14)
+    b = tn.GainMap(("K1", "K2"), jnp.array([1e-2, 1e-2]), jnp.array([1e4, 1e4]))
+    np.testing.assert_allclose(b.to_gains(b.to_theta(g)), g, rtol=1e-12)
+    assert float(b.to_gains(jnp.array([1e3, -1e3]))[0]) <= 1e4 * (1 + 1e-12)
+    assert float(b.to_gains(jnp.array([1e3, -1e3]))[1]) >= 1e-2 * (1 - 1e-12)
+    # slope 1 mid-range: a step in theta is a relative change of the gain
+    mid = jnp.sqrt(jnp.array([1e-2 * 1e4] * 2))
+    d = jax.jacfwd(lambda t: jnp.log(b.to_gains(t)))(b.to_theta(mid))
+    np.testing.assert_allclose(jnp.diag(d), [1.0, 1.0], rtol=1e-12)
+    with pytest.raises(ValueError, match="positive"):
+        m.to_theta(jnp.array([1.0, -1.0]))
+    with pytest.raises(ValueError, match="inside the bounds"):
+        b.to_theta(jnp.array([1e5, 1.0]))
+    with pytest.raises(ValueError, match="lower < upper"):
+        tn.GainMap(("K1", "K2"), jnp.array([1.0, 1.0]), jnp.array([0.5, 2.0]))
+    with pytest.raises(TypeError, match="controller must be one of"):
+        tn.make_problem(PLANT, ej.Proportional(), horizon=1.0, y_ref=80.0, band=0.1,
+                        nominal_load=1e3)
+
+
+def test_samplers_are_seeded_and_share_one_structure():
+    fam = tn.LoadFamily.sums()
+    a = tn.sample_profiles(PLANT, fam, INITIAL, 5, seed=3)
+    b = tn.sample_profiles(PLANT, fam, INITIAL, 5, seed=3)
+    c = tn.sample_profiles(PLANT, fam, INITIAL, 5, seed=4)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.x0, c.x0)
+    assert all(leaf.shape[0] == 5 for leaf in jax.tree.leaves(a))
+    assert len(a.load.terms) == 1 + 2 + 1 + 1
+    # consistent initial states are equilibria of the plant under P(0)
+    cons = tn.sample_profiles(PLANT, fam, tn.InitialStates(output=(79.0, 80.0)), 4, seed=0)
+    P0 = jax.vmap(type(cons.load).power)(cons.load, jnp.zeros(4))
+    rates = jax.vmap(PLANT.vector_field)(cons.x0, cons.u0, P0, jnp.zeros(4))
+    np.testing.assert_allclose(rates, 0.0, atol=1e-9)
+    train, val = tn.train_validation(PLANT, fam, INITIAL, 4, 4, seed=0)
+    assert not np.array_equal(train.x0, val.x0)
+
+
+def test_bad_inputs_name_the_quantity():
+    with pytest.raises(ValueError, match="n_steps"):
+        tn.LoadFamily(n_steps=-1)
+    with pytest.raises(ValueError, match="step_rate"):
+        tn.LoadFamily(step_rate=(0.0, 1.0))
+    with pytest.raises(ValueError, match="base"):
+        tn.LoadFamily(base=(2.0, 1.0))
+    with pytest.raises(ValueError, match="spread"):
+        tn.InitialStates(output=(79.0, 80.0), spread=1.5)
+    with pytest.raises(ValueError, match="wear"):
+        tn.CostWeights(wear=-1.0)
+    with pytest.raises(ValueError, match="optimizer"):
+        tn.TuneOptions(optimizer="sgd")
+    with pytest.raises(ValueError, match="band"):
+        tn.cost_scales(PLANT, 80.0, 1e3, 0.0)
+
+
+def test_cost_terms_are_normalised_by_their_scales():
+    """A hand-made solution: constant errors give terms equal to (error/scale)^2."""
+    scales = tn.cost_scales(PLANT, 80.0, 1000.0, 0.1)
+    T, e_y, e_u = 2.0, 0.3, 1.2
+    ts = jnp.array([0.0, T])
+    q = dict(tracking=jnp.array([0.0, T * e_y**2]), tracking_t=jnp.array([0.0, T**2 / 2 * e_y**2]),
+             effort=jnp.array([0.0, T * e_u**2]), wear=jnp.array([0.0, 0.0]),
+             energy=jnp.array([0.0, 0.0]), power=jnp.array([0.0, 0.0]),
+             overshoot=jnp.array([0.0, 0.0]))
+
+    class Sol:
+        pass
+
+    sol = Sol()
+    sol.ts, sol.quadratures = ts, q
+    terms = tn.cost_terms(sol, scales)
+    np.testing.assert_allclose(terms["tracking"], (e_y / 0.1) ** 2)
+    np.testing.assert_allclose(terms["tracking_late"], (e_y / 0.1) ** 2)
+    np.testing.assert_allclose(terms["effort"], (e_u / float(scales.u)) ** 2)
+    np.testing.assert_allclose(float(scales.E), PLANT.C * 80.0 * 0.1 - PLANT.L * 1e6 / 80**3 * 0.1,
+                               rtol=1e-12)
+    total, _ = tn.trajectory_cost(sol, tn.CostWeights(), scales)
+    w = tn.CostWeights()
+    np.testing.assert_allclose(total, w.tracking * 9.0 + w.effort * terms["effort"])

@@ -1,0 +1,259 @@
+r"""A tuning problem: plant, controller, horizon, cost; batch costs and gradients.
+
+Gradients are forward-mode (`diffrax.ForwardMode`, one tangent per gain): for the
+two gains of FBLC or SMC that is cheaper than reverse mode (BENCHMARKS.md) and
+it runs on every device. A sample is *failed* when its solve did not end `ok`
+or its cost or gradient is not finite; failed samples are left out of the batch
+mean (masked, so their NaN never reaches the sum), counted and reported.
+"""
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import energyjax as ej
+
+from ._costs import CostScales, CostWeights, trajectory_cost
+
+
+class GainMap(eqx.Module):
+    r"""Unconstrained parameters $\theta$ ↔ positive gains.
+
+    Without bounds $g = e^{\theta}$. With bounds $0 < l < g < h$ and
+    $\Delta = \log h - \log l$, $\log g = \log l + \Delta\,\mathrm{sigmoid}(4\theta/\Delta)$,
+    whose slope $d\log g/d\theta$ is 1 mid-range. Either way a step in $\theta$ is
+    a relative change of the gain, so one learning rate suits gains of any size.
+    """
+
+    names: tuple[str, ...] = eqx.field(static=True)
+    lower: jnp.ndarray | None = None
+    upper: jnp.ndarray | None = None
+
+    def __check_init__(self):
+        if (self.lower is None) != (self.upper is None):
+            raise ValueError("GainMap: give both lower and upper bounds, or neither")
+        if self.lower is not None:
+            lo, hi = np.asarray(self.lower, float), np.asarray(self.upper, float)
+            if lo.shape != (len(self.names),) or hi.shape != lo.shape:
+                raise ValueError(
+                    f"GainMap bounds must have shape ({len(self.names)},) for gains "
+                    f"{self.names}, got {lo.shape} and {hi.shape}"
+                )
+            if not (np.all(lo > 0) and np.all(hi > lo) and np.all(np.isfinite(hi))):
+                raise ValueError(
+                    f"GainMap bounds must satisfy 0 < lower < upper < inf, got {lo} and {hi}"
+                )
+
+    def to_gains(self, theta):
+        if self.lower is None:
+            return jnp.exp(theta)
+        lo, hi = jnp.log(self.lower), jnp.log(self.upper)
+        return jnp.exp(lo + (hi - lo) * jax.nn.sigmoid(4 * theta / (hi - lo)))
+
+    def to_theta(self, gains):
+        gains = jnp.asarray(gains, float)
+        if gains.shape != (len(self.names),) or not bool(jnp.all(gains > 0)):
+            raise ValueError(
+                f"gains {self.names} must be {len(self.names)} positive numbers, got {gains}"
+            )
+        if self.lower is None:
+            return jnp.log(gains)
+        lo, hi = jnp.log(self.lower), jnp.log(self.upper)
+        if not bool(jnp.all((gains > self.lower) & (gains < self.upper))):
+            raise ValueError(
+                f"gains {self.names} = {gains} must lie strictly inside the bounds "
+                f"{np.asarray(self.lower)} .. {np.asarray(self.upper)}"
+            )
+        s = (jnp.log(gains) - lo) / (hi - lo)
+        return (hi - lo) / 4 * (jnp.log(s) - jnp.log1p(-s))
+
+
+GAIN_NAMES = {ej.FeedbackLinearization: ("K1", "K2"), ej.SlidingMode: ("M0", "M1")}
+
+
+class TuningProblem(eqx.Module):
+    """What is tuned, on what, against which cost.
+
+    **Arguments:**
+
+    - `plant`, `controller`: the controller's gains (`GAIN_NAMES`: K1, K2 for FBLC,
+      M0, M1 for SMC) are what is tuned; its other fields (the SMC switch) stay.
+    - `horizon` [s], `y_ref`, `band` (the cost's output scale, units of y).
+    - `weights` (`CostWeights`), `scales` (`CostScales`; default from `cost_scales`
+      at `y_ref` and `nominal_load`).
+    - `gain_map`: `GainMap` (default: exp, no bounds).
+    - `rtol`, `atol`, `max_steps`, `solver` (default `simulate`'s): the solve.
+    - `chunk_size`, `devices`: passed to `ej.chunked_vmap`.
+    """
+
+    plant: ej.AbstractPlant
+    controller: ej.AbstractController
+    horizon: float
+    y_ref: float
+    band: float
+    weights: CostWeights
+    scales: CostScales
+    gain_map: GainMap
+    rtol: float = 1e-8
+    atol: float = 1e-8
+    max_steps: int = eqx.field(static=True, default=20_000)
+    solver: dfx.AbstractSolver | None = None
+    chunk_size: int = eqx.field(static=True, default=64)
+    devices: str | None = eqx.field(static=True, default=None)
+
+    @property
+    def gain_names(self):
+        return self.gain_map.names
+
+    def gains(self, controller=None):
+        c = self.controller if controller is None else controller
+        return jnp.stack([jnp.asarray(getattr(c, n), float) for n in self.gain_names])
+
+    def controller_with(self, gains):
+        """The controller with its gains replaced by `gains` (in `gain_names` order)."""
+        return eqx.tree_at(
+            lambda c: tuple(getattr(c, n) for n in self.gain_names),
+            self.controller,
+            tuple(gains[i] for i in range(len(self.gain_names))),
+        )
+
+    def simulate(self, controller, profile, *, ts, adjoint=None):
+        """One closed loop for one profile (`Profiles[i]`)."""
+        return ej.simulate(
+            self.plant,
+            profile.load,
+            controller,
+            profile.x0,
+            self.horizon,
+            y_ref=self.y_ref,
+            u0=profile.u0,
+            ts=ts,
+            solver=self.solver,
+            stepsize_controller=ej.default_stepsize_controller(self.rtol, self.atol),
+            max_steps=self.max_steps,
+            interactions=False,
+            adjoint=adjoint,
+            overshoot_band=self.weights.overshoot_band * self.scales.y,
+        )
+
+    def sample_cost(self, theta, profile):
+        """`(cost, terms, status)` of one profile at parameters `theta`."""
+        controller = self.controller_with(self.gain_map.to_gains(theta))
+        ts = jnp.array([0.0, self.horizon])
+        sol = self.simulate(controller, profile, ts=ts, adjoint=dfx.ForwardMode())
+        cost, terms = trajectory_cost(sol, self.weights, self.scales)
+        return cost, terms, sol.status
+
+
+def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weights=None,
+                 scales=None, bounds=None, **kw) -> TuningProblem:
+    """A `TuningProblem` with scales from `cost_scales(plant, y_ref, nominal_load, band)`.
+    `bounds`: `None` or `(lower, upper)` arrays of the gains."""
+    from ._costs import cost_scales
+
+    names = GAIN_NAMES.get(type(controller))
+    if names is None:
+        raise TypeError(
+            f"controller must be one of {[c.__name__ for c in GAIN_NAMES]}, "
+            f"got {type(controller).__name__}"
+        )
+    for name, value in (("horizon", horizon), ("band", band)):
+        if not float(value) > 0:
+            raise ValueError(f"make_problem: {name} must be > 0, got {value!r}")
+    gain_map = GainMap(names) if bounds is None else GainMap(
+        names, jnp.asarray(bounds[0], float), jnp.asarray(bounds[1], float)
+    )
+    return TuningProblem(
+        plant=plant,
+        controller=controller,
+        horizon=float(horizon),
+        y_ref=float(y_ref),
+        band=float(band),
+        weights=CostWeights() if weights is None else weights,
+        scales=cost_scales(plant, y_ref, nominal_load, band) if scales is None else scales,
+        gain_map=gain_map,
+        **kw,
+    )
+
+
+class BatchCost(eqx.Module):
+    """The batch cost at one point.
+
+    `cost`: mean over the samples that did not fail (`inf` if all failed); `grad`:
+    its gradient in θ (`None` for a value-only evaluation); `terms`: the mean of each
+    unweighted term over the same samples; `n_failed`; per sample: `costs`,
+    `status` (`energyjax.Status` codes; `NONFINITE` also when the solve was ok but
+    the cost or its gradient was not finite) and `failed`.
+    """
+
+    cost: jnp.ndarray
+    grad: jnp.ndarray | None
+    terms: dict
+    n_failed: jnp.ndarray
+    costs: jnp.ndarray
+    status: jnp.ndarray
+    failed: jnp.ndarray
+
+
+def _reduce(costs, jac, terms, status):
+    finite = jnp.isfinite(costs)
+    if jac is not None:
+        finite = finite & jnp.all(jnp.isfinite(jac), axis=-1)
+    status = jnp.where((status == ej.Status.OK) & ~finite, ej.Status.NONFINITE, status)
+    ok = status == ej.Status.OK
+    n_ok = jnp.sum(ok)
+    denom = jnp.maximum(n_ok, 1)
+    cost = jnp.where(n_ok > 0, jnp.sum(jnp.where(ok, costs, 0.0)) / denom, jnp.inf)
+    grad = None
+    if jac is not None:
+        grad = jnp.sum(jnp.where(ok[:, None], jac, 0.0), axis=0) / denom
+    mean_terms = {k: jnp.sum(jnp.where(ok, v, 0.0)) / denom for k, v in terms.items()}
+    return BatchCost(
+        cost=cost, grad=grad, terms=mean_terms, n_failed=jnp.sum(~ok), costs=costs,
+        status=status, failed=~ok,
+    )
+
+
+@eqx.filter_jit
+def batch_cost(problem: TuningProblem, theta, profiles) -> BatchCost:
+    """The batch cost at `theta` (value only), vmapped in chunks over `profiles`."""
+
+    def one(profile):
+        return problem.sample_cost(theta, profile)
+
+    costs, terms, status = ej.chunked_vmap(one, problem.chunk_size, devices=problem.devices)(
+        profiles
+    )
+    return _reduce(costs, None, terms, status)
+
+
+@eqx.filter_jit
+def batch_value_and_grad(problem: TuningProblem, theta, profiles) -> BatchCost:
+    """The batch cost and its gradient in `theta`, by forward mode per sample:
+    each sample's cost and Jacobian row come from one solve with `len(theta)`
+    tangents; failed samples are masked out of both."""
+    basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+
+    def one(profile):
+        def f(th):
+            c, terms, status = problem.sample_cost(th, profile)
+            return c, (terms, status)
+
+        def along(v):
+            return jax.jvp(f, (theta,), (v,), has_aux=True)
+
+        c, dc, (terms, status) = jax.vmap(along)(basis)
+        return c[0], dc, jax.tree.map(lambda a: a[0], terms), status[0]
+
+    costs, jac, terms, status = ej.chunked_vmap(
+        one, problem.chunk_size, devices=problem.devices
+    )(profiles)
+    return _reduce(costs, jac, terms, status)
+
+
+@eqx.filter_jit
+def sample_cost(problem: TuningProblem, theta, profile):
+    """`(cost, terms, status)` of one profile, unbatched (`Profiles[i]`)."""
+    return problem.sample_cost(theta, profile)
