@@ -187,8 +187,16 @@ def _solve(loop, y0, t0, t1, ts, *, solver, controller, dt0, max_steps, events, 
     event = None
     if events:
         # Boolean conditions stop at the end of the step; only a real-valued one
-        # (the sliding surface) needs its crossing located by a root find.
-        root_finder = optx.Newton(rtol=1e-12, atol=1e-12) if "sigma" in events else None
+        # (the sliding surface) needs its crossing located by a root find. Newton
+        # stops on the step in time alone (1e-10 s): its default test also asks
+        # |sigma| < atol, which round-off in sigma (W, built from energies of order
+        # 1e6 J on the generator) can miss; in a batch of 64 generator profiles at
+        # M0 = 1.7e4 W/s, 58 (tolerance 1e-12) and 11 (1e-10) ended `solver_failed`.
+        root_finder = (
+            optx.Newton(rtol=1e-10, atol=1e-10, cauchy_termination=False)
+            if "sigma" in events
+            else None
+        )
         event = dfx.Event(events, root_finder=root_finder)
     return dfx.diffeqsolve(
         dfx.ODETerm(loop.vector_field),

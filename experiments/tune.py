@@ -67,6 +67,8 @@ def preset(experiment: str) -> dict:
             initial=tn.InitialStates(output=(372.0, 375.0), consistent=True),
             paper=dict(fblc=(10.0, 10.0), smc=(10.0, 1.0)),
             benchmark=("droop", ej.DroopGovernor(0.2, 0.2)),
+            # |sigma(0)| is ~1e4 W here: M0 must be free to reach that scale
+            bounds=(1e-2, 1e6),
         )
     raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {experiment!r}")
 
@@ -75,7 +77,8 @@ def preset(experiment: str) -> dict:
 class TuneConfig:
     """One tuning run. `smc_width`: the tanh boundary layer SMC is tuned with [W]
     (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
-    `bounds`: `(lower, upper)` of both gains (default 1e-2 .. 1e4)."""
+    `bounds`: `(lower, upper)` of both gains (default: the preset's, 1e-2 .. 1e4,
+    on the generator 1e-2 .. 1e6)."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -87,7 +90,7 @@ class TuneConfig:
     learning_rate: float = 0.2
     checkpoint_every: int = 5
     smc_width: float | None = None
-    bounds: tuple = (1e-2, 1e4)
+    bounds: tuple | None = None
     n_save: int = 401
     rtol: float = 1e-8
     atol: float = 1e-8
@@ -113,7 +116,7 @@ def build(cfg: TuneConfig):
     else:
         width = float(scales.p) if cfg.smc_width is None else cfg.smc_width
         controller = ej.SlidingMode(*paper, ej.TanhSwitch(width))
-    lo, hi = cfg.bounds
+    lo, hi = spec.get("bounds", (1e-2, 1e4)) if cfg.bounds is None else cfg.bounds
     problem = tn.make_problem(
         plant, controller, horizon=spec["horizon"], y_ref=spec["y_ref"], band=spec["band"],
         nominal_load=spec["nominal_load"], scales=scales,
@@ -337,10 +340,10 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         w = float(problem.controller.switch.width)
         exact = lambda c: eqx.tree_at(lambda s: s.switch, c, ej.ExactSign())  # noqa: E731
         runs = [
-            (f"SMC paper gains, exact sign", exact(paper_c), result.initial_gains),
+            ("SMC paper gains, exact sign", exact(paper_c), result.initial_gains),
             (f"SMC paper gains, tanh w={w:.3g}", paper_c, result.initial_gains),
             (f"SMC tuned, tanh w={w:.3g} (as tuned)", tuned_c, result.gains),
-            (f"SMC tuned, exact sign", exact(tuned_c), result.gains),
+            ("SMC tuned, exact sign", exact(tuned_c), result.gains),
         ]
     else:
         runs = [(f"{label} paper gains", paper_c, result.initial_gains),
@@ -384,17 +387,25 @@ def run_all(out="docs/tuning", *, echo=print, **overrides):
     """Every experiment × energy controller with the default `TuneConfig` (plus
     `overrides`); writes `<out>/<experiment>-<controller>/` and `<out>/report.md`."""
     out = Path(out)
-    tables, summary = [], {}
     for experiment in EXPERIMENTS:
         for controller in CONTROLLERS:
             cfg = TuneConfig(experiment=experiment, controller=controller, **overrides)
-            payload, table = run(out / f"{experiment}-{controller}", cfg, echo=echo)
-            tables.append(table)
-            summary[f"{experiment}-{controller}"] = {
-                k: payload[k] for k in ("paper_gains", "tuned_gains", "stop_reason", "iterations",
-                                        "accepted", "tune_wall_s", "total_wall_s")
-            }
-    report = "\n".join(tables)
+            run(out / f"{experiment}-{controller}", cfg, echo=echo)
+    return write_report(out)
+
+
+def write_report(out="docs/tuning"):
+    """Join the six runs' `comparison.md` into `<out>/report.md` and their gains and
+    timings into `<out>/summary.json` (also after rerunning one of them)."""
+    out = Path(out)
+    runs = [f"{e}-{c}" for e in EXPERIMENTS for c in CONTROLLERS]
+    report = "\n".join((out / r / "comparison.md").read_text() for r in runs)
+    summary = {}
+    for r in runs:
+        payload = json.loads((out / r / "gains.json").read_text())
+        summary[r] = {k: payload[k] for k in ("paper_gains", "tuned_gains", "stop_reason",
+                                              "iterations", "accepted", "tune_wall_s",
+                                              "total_wall_s")}
     (out / "report.md").write_text(report)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return report

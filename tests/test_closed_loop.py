@@ -52,6 +52,30 @@ def test_smc_reaching_time_within_bound():
     assert np.max(np.abs(np.asarray(sol.sigma)[after])) < 1e-6 * abs(float(sol.sigma[0]))
 
 
+@pytest.mark.slow
+def test_exact_smc_with_a_steep_sliding_surface_reaches_it():
+    """Generator at the tuned M0 = 1.7e4 W/s: sigma crosses zero steeply. Newton's
+    default test |sigma| < atol failed on round-off there, under jit, for these
+    validation profiles of `energyjax tune --experiment generator` (ended
+    `solver_failed`); now every one reaches the surface at |sigma(0)|/M0."""
+    from experiments.tune import TuneConfig, build
+
+    spec, problem, _, val = build(TuneConfig(experiment="generator", controller="smc",
+                                             n_train=2, n_val=64))
+    profiles = val[jnp.array([1, 8, 10, 22])]
+    M0, M1 = 1.698e4, 1.387
+    ts = jnp.linspace(0.0, 15.0, 151)
+
+    def one(profile):
+        sol = problem.simulate(ej.SlidingMode(M0, M1), profile, ts=ts)
+        return sol.status, sol.reaching_time, sol.sigma[0], sol.y[-1]
+
+    status, reaching, sigma0, y_end = jax.jit(ej.chunked_vmap(one, 4))(profiles)
+    assert [ej.status_name(s) for s in status] == ["ok"] * 4
+    np.testing.assert_allclose(reaching, np.abs(sigma0) / M0, rtol=1e-6)
+    assert np.all(np.abs(np.asarray(y_end) - 377.0) < 1e-3)
+
+
 def test_smc_boundary_layer_enters_layer_within_bound():
     M0, M1 = 5.4, 2.9
     width = 1e-3 * 6.74  # much narrower than |sigma(0)| ~ 6.74 W

@@ -265,3 +265,17 @@ def test_cost_terms_are_normalised_by_their_scales():
     total, _ = tn.trajectory_cost(sol, tn.CostWeights(), scales)
     w = tn.CostWeights()
     np.testing.assert_allclose(total, w.tracking * 9.0 + w.effort * terms["effort"])
+
+
+@pytest.mark.slow
+def test_lbfgs_option_takes_decreasing_steps():
+    # same problem and sizes as the resume test: the compiled batch functions are reused
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0), rtol=1e-8, atol=1e-8,
+                       bounds=(jnp.full(2, 1e-2), jnp.full(2, 1e4)))
+    train, val = tn.train_validation(PLANT, FAMILY, INITIAL, 3, 3, seed=1)
+    res = tn.tune(problem, train, val,
+                  options=tn.TuneOptions(optimizer="lbfgs", learning_rate=1.0, max_steps=5))
+    accepted = [h["train_cost"] for h in res.history if h["accepted"]]
+    assert len(accepted) >= 3
+    assert all(b < a for a, b in zip(accepted, accepted[1:]))
+    assert accepted[-1] < 0.8 * accepted[0]

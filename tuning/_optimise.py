@@ -148,6 +148,7 @@ def write_json_atomic(path, payload):
             json.dump(payload, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
