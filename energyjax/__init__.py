@@ -38,6 +38,13 @@ from ._controllers import SaturationSwitch as SaturationSwitch
 from ._controllers import SlidingMode as SlidingMode
 from ._controllers import TanhSwitch as TanhSwitch
 from ._batch import chunked_vmap as chunked_vmap
+from ._montecarlo import LEFT_REGION as LEFT_REGION
+from ._montecarlo import MC_STATUS_NAMES as MC_STATUS_NAMES
+from ._montecarlo import chunk_function as chunk_function
+from ._montecarlo import converged as converged
+from ._montecarlo import fblc_condition as fblc_condition
+from ._montecarlo import run_chunks as run_chunks
+from ._montecarlo import smc_reaching_bound as smc_reaching_bound
 from ._solution import STATUS_NAMES as STATUS_NAMES
 from ._solution import Solution as Solution
 from ._solution import Status as Status

@@ -98,5 +98,43 @@ def tune_report(out, **overrides):
     click.echo(f"wrote {out}/report.md in {time.perf_counter() - start:.0f} s")
 
 
+@main.command()
+@click.option("--experiment", type=click.Choice(["rlc-constant", "rlc-timevarying", "generator"]),
+              default="rlc-timevarying", show_default=True)
+@click.option("--controller", type=click.Choice(["fblc", "smc", "benchmark"]), default="fblc",
+              show_default=True)
+@click.option("--samples", default=1000, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--chunk-size", default=128, show_default=True)
+@click.option("--gains", nargs=2, type=float, default=None,
+              help="Two gains (K1 K2 or M0 M1); default the paper's.")
+@click.option("--devices", type=click.Choice(["one", "all"]), default="one", show_default=True,
+              help="'all': shard chunks over every JAX device (on a CPU, export "
+                   "XLA_FLAGS=--xla_force_host_platform_device_count=N first).")
+@click.option("--out", default=None, help="Results folder (default results/montecarlo/<experiment>-<controller>).")
+def montecarlo(out, devices, gains, **options):
+    """Monte Carlo over load, parameter, exogenous and initial-state disturbances."""
+    from experiments.montecarlo import MonteCarloConfig, run
+
+    cfg = MonteCarloConfig(devices=None if devices == "one" else "all",
+                           gains=tuple(gains) if gains else None, **options)
+    out = out or f"results/montecarlo/{cfg.experiment}-{cfg.controller}"
+    click.echo(f"energyjax montecarlo {cfg.experiment} {cfg.controller}: {cfg.samples} samples "
+               f"-> {out} (the first chunk compiles)")
+    with click.progressbar(length=cfg.samples, label="samples", show_pos=True) as bar:
+        state = {"done": 0}
+
+        def progress(done, total):
+            bar.update(done - state["done"])
+            state["done"] = done
+
+        summary, _, _ = run(out, cfg, echo=click.echo, progress=progress)
+    import json
+
+    click.echo(json.dumps({k: summary[k] for k in summary if k not in ("config", "quantiles")},
+                          indent=2))
+    click.echo(f"wrote {out}/{{samples.csv,summary.json,fan.png,histograms.png,failures.png}}")
+
+
 if __name__ == "__main__":
     main()

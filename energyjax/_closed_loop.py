@@ -444,6 +444,7 @@ def _package(loop, ts, sols, *, reaching, switch_time=None, reached=None):
         E_ref=o["E_ref"],
         p_ref=o["p_ref"],
         sigma=mask(sigma),
+        Qdot_m=mask(st.exogenous.Qdot),
         interactions=interactions,
         quadratures={k: mask(ys["q"][:, i]) for i, k in enumerate(_QUAD)},
         y_ref=loop.y_ref,

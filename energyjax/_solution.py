@@ -40,6 +40,7 @@ class Solution(eqx.Module):
     - `load_power`: $P_{load}(t)$.
     - `E`, `p`, `Et`: energy state; `E_ref`, `p_ref`: its references.
     - `sigma`: the SMC sliding variable (`nan` for other controllers).
+    - `Qdot_m`: the exogenous reactive-power rate $\dot Q^m$ (what the theorems bound).
     - `interactions`: dict `port`/`control`/`exogenous` of $z = \int (P, \dot Q, P_t)$,
       shape `(n, 3)` each, or `None` when not integrated.
     - `quadratures`: dict of running integrals, shape `(n,)` each: `tracking`
@@ -67,6 +68,7 @@ class Solution(eqx.Module):
     E_ref: jnp.ndarray
     p_ref: jnp.ndarray
     sigma: jnp.ndarray
+    Qdot_m: jnp.ndarray
     interactions: dict | None
     quadratures: dict
     y_ref: jnp.ndarray

@@ -1,0 +1,318 @@
+"""Monte Carlo over disturbances for the paper's experiments (issue 5).
+
+`run(out, MonteCarloConfig(...))` draws `samples` disturbance scenarios (load
+profile, plant parameters, exogenous input m(t), initial state), simulates each
+under the chosen controller with `energyjax.run_chunks`, and writes
+
+- `samples.csv`: one row per sample: every sampled input, every metric, status,
+  theorem checks (pandas: `pd.read_csv`);
+- `summary.json`: quantiles, specification and failure fractions, theorem checks;
+- `fan.png` (quantiles of the output over time), `histograms.png`,
+  `failures.png` (failures / specification misses against the two inputs most
+  correlated with them).
+"""
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import energyjax as ej
+import tuning as tn
+from experiments.tune import EXPERIMENTS, preset
+
+CONTROLLERS = ("fblc", "smc", "benchmark")
+Range = tuple[float, float]
+
+#: plant parameters drawn around their nominal values
+PARAMETERS = {ej.InverterRLC: ("R", "L", "C"), ej.SynchronousGenerator: ("J", "D", "T_t", "K_t")}
+
+
+@dataclasses.dataclass(frozen=True)
+class Disturbances:
+    """What is drawn per sample, each uniformly.
+
+    - `family`, `initial`: the load profile and initial state (`tuning`).
+    - `parameter_spread`: each plant parameter is nominal × (1 + U(−s, s)).
+    - The exogenous input $m(t) = A \\sin(2\\pi f t + \\varphi) + B\\,\\sigma(5(t - t_B))$
+      (units of the plant's m: A on the RLC, W on the generator), with
+      `exo_amplitude` A, `exo_frequency` f, `exo_step` B, `exo_step_time` t_B. It also
+      stands for the error in the communicated port interaction, which the paper
+      absorbs into $\\dot Q^m$.
+    """
+
+    family: tn.LoadFamily
+    initial: tn.InitialStates
+    parameter_spread: float = 0.1
+    exo_amplitude: Range = (0.0, 0.0)
+    exo_frequency: Range = (0.1, 1.0)
+    exo_step: Range = (0.0, 0.0)
+    exo_step_time: Range = (1.0, 4.0)
+
+
+def default_disturbances(experiment):
+    spec = preset(experiment)
+    if experiment == "generator":
+        return Disturbances(spec["family"], spec["initial"], 0.1, (0.0, 20.0), (0.1, 1.0),
+                            (-50.0, 50.0), (2.0, 10.0))
+    T = spec["horizon"]
+    return Disturbances(spec["family"], spec["initial"], 0.1, (0.0, 0.1), (0.1, 1.0),
+                        (-0.1, 0.1), (1.0, T - 1.0))
+
+
+def sample(experiment, disturbances: Disturbances, n, seed):
+    """`(inputs, params)`: the per-sample PyTree (plant, load, exogenous, x0, u0,
+    leading axis n) and the sampled numbers by name."""
+    spec = preset(experiment)
+    nominal = spec["plant"]
+    names = PARAMETERS[type(nominal)]
+    rng = np.random.default_rng([seed, 1])
+    s = disturbances.parameter_spread
+    values = {k: float(getattr(nominal, k)) * (1 + rng.uniform(-s, s, n)) for k in names}
+    plant = type(nominal)(**{k: jnp.asarray(v) for k, v in values.items()})
+    # the load, and an initial state consistent with each sample's own plant
+    prof = tn.sample_profiles(nominal, disturbances.family, disturbances.initial, n, seed)
+    params = {k: np.asarray(v) for k, v in prof.params.items()}
+    y0 = jnp.asarray(params["y0"])
+    P_start = jax.vmap(type(prof.load).power)(prof.load, jnp.zeros(n))
+    x0 = jax.vmap(lambda p, y, P: p.equilibrium(y, P))(plant, y0, P_start)
+    u0 = jax.vmap(lambda p, y, P: p.steady_input(y, P))(plant, y0, P_start)
+    if not disturbances.initial.consistent:  # the sampler's perturbation, same draw
+        x0 = x0 * (prof.x0 / jax.vmap(nominal.equilibrium)(y0, P_start))
+        u0 = u0 * (prof.u0 / jax.vmap(nominal.steady_input)(y0, P_start))
+    d = disturbances
+    draw = lambda r: r[0] + (r[1] - r[0]) * rng.random(n)  # noqa: E731
+    A, f, B, tB = (draw(r) for r in (d.exo_amplitude, d.exo_frequency, d.exo_step, d.exo_step_time))
+    phase = draw((0.0, 2 * np.pi))
+    exogenous = ej.Sinusoid(A, f, phase) + ej.SigmoidStep(B, tB, np.full(n, 5.0))
+    params.update({f"param_{k}": v for k, v in values.items()})
+    params.update(exo_amplitude=A, exo_frequency=f, exo_phase=phase, exo_step=B, exo_step_time=tB)
+    for j, name in enumerate(nominal.state_names):
+        params[f"x0_{name}"] = np.asarray(x0[:, j])
+    params["u0"] = np.asarray(u0)
+    inputs = dict(plant=plant, load=prof.load, exogenous=exogenous, x0=x0, u0=u0)
+    return inputs, params
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloConfig:
+    """One Monte Carlo run. `gains`: `None` for the paper's, else two numbers;
+    `region`: the operating region, |y − y_ref| ≤ region·y_ref (else `left_region`);
+    `spec_settling` [s]: the specification is settling into the band within this
+    time and a steady-state error within the band."""
+
+    experiment: str = "rlc-timevarying"
+    controller: str = "fblc"
+    samples: int = 1000
+    seed: int = 0
+    chunk_size: int = 128
+    gains: tuple | None = None
+    n_save: int = 201
+    region: float = 0.2
+    spec_settling: float = 3.0
+    rtol: float = 1e-6
+    atol: float = 1e-8
+    max_steps: int = 20_000
+    devices: str | None = None
+
+    def __post_init__(self):
+        if self.experiment not in EXPERIMENTS:
+            raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {self.experiment!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if not isinstance(self.samples, int) or self.samples < 1:
+            raise ValueError(f"samples must be a positive int, got {self.samples!r}")
+
+
+def controller_for(cfg, spec):
+    if cfg.controller == "benchmark":
+        return spec["benchmark"][1]
+    gains = spec["paper"][cfg.controller] if cfg.gains is None else tuple(cfg.gains)
+    if cfg.controller == "fblc":
+        return ej.FeedbackLinearization(*gains)
+    return ej.SlidingMode(*gains)
+
+
+def sample_function(cfg, spec, controller):
+    """One sample → metrics, status, theorem checks and the output on the grid."""
+    T, y_ref, band = spec["horizon"], spec["y_ref"], spec["band"]
+    ts = jnp.linspace(0.0, T, cfg.n_save)
+    scales = tn.cost_scales(spec["plant"], y_ref, spec["nominal_load"], band)
+
+    def one(s):
+        sol = ej.simulate(
+            s["plant"], s["load"], controller, s["x0"], T, y_ref=y_ref, u0=s["u0"],
+            exogenous=s["exogenous"], ts=ts, interactions=False, max_steps=cfg.max_steps,
+            stepsize_controller=ej.default_stepsize_controller(cfg.rtol, cfg.atol),
+        )
+        m = ej.metrics(sol, band)
+        left = (sol.status == ej.Status.OK) & (
+            jnp.max(jnp.abs(sol.y - y_ref)) > cfg.region * abs(y_ref))
+        status = jnp.where(left, ej.LEFT_REGION, sol.status)
+        out = dict(status=status, t_final=sol.t_final, y=sol.y, **m)
+        out["max_abs_Qdot_m"] = jnp.nanmax(jnp.abs(sol.Qdot_m))
+        if isinstance(controller, ej.FeedbackLinearization):
+            out["fblc_condition_fraction"] = ej.fblc_condition(sol.Qdot_m, sol.p - sol.p_ref,
+                                                               controller.K2)
+            out["error_converged"] = ej.converged(sol.E - sol.E_ref, scales.E)
+        if isinstance(controller, ej.SlidingMode):
+            bound, applies = ej.smc_reaching_bound(sol.sigma[0], controller.M0, sol.Qdot_m)
+            out.update(reaching_time=sol.reaching_time, reaching_bound=bound,
+                       bound_applies=applies,
+                       within_bound=applies & (sol.reaching_time <= bound * (1 + 1e-6)))
+        return out
+
+    return one, ts
+
+
+def summarise(cfg, spec, out):
+    status = out["status"]
+    ok = status == ej.Status.OK
+    n = len(status)
+    q = (5, 25, 50, 75, 95)
+    quantiles = {}
+    for k in ej.METRIC_NAMES:
+        v = np.asarray(out[k], float)[ok]
+        v = v[np.isfinite(v)]
+        quantiles[k] = {f"p{p}": float(np.percentile(v, p)) for p in q} if len(v) else None
+    meets = ok & (out["settling_time"] <= cfg.spec_settling) & (
+        out["steady_state_error"] <= spec["band"])
+    summary = dict(
+        config=dataclasses.asdict(cfg),
+        samples=n,
+        fraction_ok=float(np.mean(ok)),
+        fraction_meeting_spec=float(np.mean(meets)),
+        specification=f"settling into ±{spec['band']} within {cfg.spec_settling} s and "
+                      f"steady-state error ≤ {spec['band']}",
+        failures={name: float(np.mean(status == code))
+                  for code, name in enumerate(ej.MC_STATUS_NAMES) if code and np.any(status == code)},
+        quantiles=quantiles,
+    )
+    if "fblc_condition_fraction" in out:
+        frac = out["fblc_condition_fraction"][ok]
+        summary["fblc"] = dict(
+            condition_fraction_mean=float(np.mean(frac)) if len(frac) else None,
+            condition_always_held=float(np.mean(frac == 1.0)) if len(frac) else None,
+            error_converged=float(np.mean(out["error_converged"][ok])) if len(frac) else None,
+        )
+    if "reaching_time" in out:
+        applies = out["bound_applies"] & ok
+        summary["smc"] = dict(
+            bound_applies=float(np.mean(applies)),
+            reached=float(np.mean(np.isfinite(out["reaching_time"]) & ok)),
+            within_bound_where_it_applies=(float(np.mean(out["within_bound"][applies]))
+                                           if np.any(applies) else None),
+        )
+    return summary, meets
+
+
+def write_csv(path, params, out, meets):
+    cols = {k: np.asarray(v) for k, v in params.items()}
+    for k, v in out.items():
+        if k != "y":
+            cols[k] = np.asarray(v)
+    cols["status"] = np.array([ej.MC_STATUS_NAMES[int(s)] for s in out["status"]])
+    cols["meets_spec"] = meets
+    keys = list(cols)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["sample"] + keys)
+        for i in range(len(cols["status"])):
+            w.writerow([i] + [cols[k][i].item() if hasattr(cols[k][i], "item") else cols[k][i]
+                              for k in keys])
+
+
+def influential(params, bad):
+    """The two sampled inputs most rank-correlated with `bad` (failure or spec miss)."""
+    scores = {}
+    b = bad.astype(float)
+    if b.std() == 0:
+        return list(params)[:2]
+    for k, v in params.items():
+        v = np.asarray(v, float)
+        if v.std() == 0:
+            continue
+        r = np.argsort(np.argsort(v)).astype(float)
+        scores[k] = abs(np.corrcoef(r, b)[0, 1])
+    return sorted(scores, key=scores.get, reverse=True)[:2]
+
+
+def plot(out_dir, cfg, spec, ts, out, params, meets):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = out["status"] == ej.Status.OK
+    y = out["y"][ok]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    if len(y):
+        p = np.nanpercentile(y, [5, 25, 50, 75, 95], axis=0)
+        ax.fill_between(ts, p[0], p[4], alpha=0.25, label="5–95 %")
+        ax.fill_between(ts, p[1], p[3], alpha=0.45, label="25–75 %")
+        ax.plot(ts, p[2], lw=1.5, label="median")
+    ax.axhline(spec["y_ref"], color="k", ls=":", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(spec["plant"].output_name)
+    ax.set_title(f"{cfg.experiment}, {cfg.controller}: {int(ok.sum())} of {len(ok)} samples ok")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_dir / "fan.png", dpi=100)
+    plt.close(fig)
+
+    keys = [k for k in ("settling_time", "peak_error", "overshoot", "steady_state_error",
+                        "effort", "wear") if k in out]
+    fig, axes = plt.subplots(2, 3, figsize=(12, 6))
+    for ax, k in zip(axes.flat, keys):
+        v = np.asarray(out[k], float)[ok]
+        v = v[np.isfinite(v)]
+        if len(v):
+            ax.hist(v, bins=40)
+        ax.set_title(k, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out_dir / "histograms.png", dpi=100)
+    plt.close(fig)
+
+    bad = ~meets
+    a, b = influential(params, bad)
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for mask, label, style in ((meets, "meets spec", "."), (ok & ~meets, "misses spec", "x"),
+                               (~ok, "failed", "o")):
+        if np.any(mask):
+            ax.plot(np.asarray(params[a])[mask], np.asarray(params[b])[mask], style, ms=4,
+                    label=f"{label} ({int(mask.sum())})")
+    ax.set_xlabel(a)
+    ax.set_ylabel(b)
+    ax.legend()
+    ax.set_title("failures and specification misses")
+    fig.tight_layout()
+    fig.savefig(out_dir / "failures.png", dpi=100)
+    plt.close(fig)
+
+
+def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, echo=print, progress=None):
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    spec = preset(cfg.experiment)
+    controller = controller_for(cfg, spec)
+    inputs, params = sample(cfg.experiment, default_disturbances(cfg.experiment), cfg.samples,
+                            cfg.seed)
+    one, ts = sample_function(cfg, spec, controller)
+    start = time.perf_counter()
+    out = ej.run_chunks(one, inputs, cfg.chunk_size, devices=cfg.devices, progress=progress)
+    wall = time.perf_counter() - start
+    summary, meets = summarise(cfg, spec, out)
+    summary["wall_s"] = wall
+    summary["samples_per_s"] = cfg.samples / wall
+    write_csv(out_dir / "samples.csv", params, out, meets)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
+    plot(out_dir, cfg, spec, np.asarray(ts), out, params, meets)
+    echo(f"  {cfg.samples} samples in {wall:.1f} s: {summary['fraction_ok']:.1%} ok, "
+         f"{summary['fraction_meeting_spec']:.1%} meet the specification")
+    return summary, out, params
