@@ -111,6 +111,10 @@ def tune_report(out, **overrides):
 @click.option("--devices", type=click.Choice(["one", "all"]), default="one", show_default=True,
               help="'all': shard chunks over every JAX device (on a CPU, export "
                    "XLA_FLAGS=--xla_force_host_platform_device_count=N first).")
+@click.option("--smc-switch", type=click.Choice(["tanh", "exact"]), default="tanh", show_default=True,
+              help="SMC sign: tanh layer (width --smc-width, default the cost's power scale) "
+                   "or exact (fails on most samples with an exogenous input, see README).")
+@click.option("--smc-width", default=None, type=float)
 @click.option("--out", default=None, help="Results folder (default results/montecarlo/<experiment>-<controller>).")
 def montecarlo(out, devices, gains, **options):
     """Monte Carlo over load, parameter, exogenous and initial-state disturbances."""

@@ -104,7 +104,10 @@ class MonteCarloConfig:
     """One Monte Carlo run. `gains`: `None` for the paper's, else two numbers;
     `region`: the operating region, |y − y_ref| ≤ region·y_ref (else `left_region`);
     `spec_settling` [s]: the specification is settling into the band within this
-    time and a steady-state error within the band."""
+    time and a steady-state error within the band. `smc_switch`: `"tanh"` (default,
+    width `smc_width`, default the cost's power scale s_p as in tuning) or `"exact"`:
+    the two-phase exact-sign solve fails on most samples with an exogenous input
+    (README, "Monte Carlo")."""
 
     experiment: str = "rlc-timevarying"
     controller: str = "fblc"
@@ -119,12 +122,16 @@ class MonteCarloConfig:
     atol: float = 1e-8
     max_steps: int = 20_000
     devices: str | None = None
+    smc_switch: str = "tanh"
+    smc_width: float | None = None
 
     def __post_init__(self):
         if self.experiment not in EXPERIMENTS:
             raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {self.experiment!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if self.smc_switch not in ("tanh", "exact"):
+            raise ValueError(f"smc_switch must be 'tanh' or 'exact', got {self.smc_switch!r}")
         if not isinstance(self.samples, int) or self.samples < 1:
             raise ValueError(f"samples must be a positive int, got {self.samples!r}")
 
@@ -135,7 +142,13 @@ def controller_for(cfg, spec):
     gains = spec["paper"][cfg.controller] if cfg.gains is None else tuple(cfg.gains)
     if cfg.controller == "fblc":
         return ej.FeedbackLinearization(*gains)
-    return ej.SlidingMode(*gains)
+    if cfg.smc_switch == "exact":
+        return ej.SlidingMode(*gains)
+    width = cfg.smc_width
+    if width is None:
+        width = float(tn.cost_scales(spec["plant"], spec["y_ref"], spec["nominal_load"],
+                                     spec["band"]).p)
+    return ej.SlidingMode(*gains, ej.TanhSwitch(width))
 
 
 def sample_function(cfg, spec, controller):
@@ -162,9 +175,16 @@ def sample_function(cfg, spec, controller):
             out["error_converged"] = ej.converged(sol.E - sol.E_ref, scales.E)
         if isinstance(controller, ej.SlidingMode):
             bound, applies = ej.smc_reaching_bound(sol.sigma[0], controller.M0, sol.Qdot_m)
-            out.update(reaching_time=sol.reaching_time, reaching_bound=bound,
+            reaching, slack = sol.reaching_time, 0.0
+            if isinstance(controller.switch, ej.TanhSwitch):
+                # boundary layer: the first saved instant inside |sigma| <= width, so
+                # the comparison allows one interval of the save grid
+                inside = jnp.abs(sol.sigma) <= controller.switch.width
+                reaching = jnp.where(jnp.any(inside), ts[jnp.argmax(inside)], jnp.nan)
+                slack = ts[1] - ts[0]
+            out.update(reaching_time=reaching, reaching_bound=bound,
                        bound_applies=applies,
-                       within_bound=applies & (sol.reaching_time <= bound * (1 + 1e-6)))
+                       within_bound=applies & (reaching <= bound * (1 + 1e-6) + slack))
         return out
 
     return one, ts
