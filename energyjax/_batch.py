@@ -18,6 +18,34 @@ import jax
 import jax.numpy as jnp
 
 
+def batch_size(arrays, who: str) -> int:
+    """The leading axis that every array leaf of `arrays` shares (`who` names the
+    caller in the error)."""
+    leaves = jax.tree.leaves(arrays)
+    if not leaves:
+        raise ValueError(f"{who} needs at least one array argument to map over")
+    sizes = {leaf.shape[0] if leaf.ndim else None for leaf in leaves}
+    if len(sizes) != 1 or None in sizes:
+        raise ValueError(
+            f"every array argument must share one leading batch axis, got leading sizes "
+            f"{sorted(s for s in sizes if s is not None)}"
+            + (" and scalars" if None in sizes else "")
+        )
+    (n,) = sizes
+    return n
+
+
+def resolve_devices(devices) -> list:
+    """`None` → the default device; `"all"` → `jax.devices()`; a list → itself."""
+    if devices is None:
+        return jax.devices()[:1]
+    if isinstance(devices, str):
+        if devices != "all":
+            raise ValueError(f"devices must be None, 'all' or a list, got {devices!r}")
+        return jax.devices()
+    return list(devices)
+
+
 def chunked_vmap(fn, chunk_size: int = 128, *, devices=None):
     """`vmap(fn)` over the leading axis of every array leaf of the arguments,
     evaluated `chunk_size` samples at a time on each device (`jax.lax.map` over
@@ -40,25 +68,8 @@ def chunked_vmap(fn, chunk_size: int = 128, *, devices=None):
 
     def mapped(*args):
         arrays, static = eqx.partition(args, eqx.is_array)
-        leaves = jax.tree.leaves(arrays)
-        if not leaves:
-            raise ValueError("chunked_vmap needs at least one array argument to map over")
-        sizes = {leaf.shape[0] if leaf.ndim else None for leaf in leaves}
-        if len(sizes) != 1 or None in sizes:
-            raise ValueError(
-                f"every array argument must share one leading batch axis, got leading sizes "
-                f"{sorted(s for s in sizes if s is not None)}"
-                + (" and scalars" if None in sizes else "")
-            )
-        (n,) = sizes
-        if devices is None:
-            devs = jax.devices()[:1]
-        elif isinstance(devices, str):
-            if devices != "all":
-                raise ValueError(f"devices must be None, 'all' or a list, got {devices!r}")
-            devs = jax.devices()
-        else:
-            devs = list(devices)
+        n = batch_size(arrays, "chunked_vmap")
+        devs = resolve_devices(devices)
         n_dev = max(1, min(len(devs), n))
         chunk = min(chunk_size, -(-n // n_dev))
         per_dev = -(-n // (chunk * n_dev))

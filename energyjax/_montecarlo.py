@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batch import batch_size, resolve_devices
 from ._solution import STATUS_NAMES
 
 #: `Status` codes plus one that only Monte Carlo assigns
@@ -31,20 +32,10 @@ MC_STATUS_NAMES = STATUS_NAMES + ("left_region",)
 LEFT_REGION = len(STATUS_NAMES)
 
 
-def _devices(devices):
-    if devices is None:
-        return jax.devices()[:1]
-    if isinstance(devices, str):
-        if devices != "all":
-            raise ValueError(f"devices must be None, 'all' or a list, got {devices!r}")
-        return jax.devices()
-    return list(devices)
-
-
 def chunk_function(fn, devices=None):
     """`jit(vmap(fn))` over one chunk, sharded over `devices` with `jax.shard_map`
     when there are several (the chunk's leading axis is split over them)."""
-    devs = _devices(devices)
+    devs = resolve_devices(devices)
     batched = jax.vmap(fn)
     if len(devs) == 1:
         return jax.jit(batched), None
@@ -67,19 +58,13 @@ def run_chunks(fn, inputs, chunk_size=256, *, devices=None, progress=None):
     """
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
-    devs = _devices(devices)
+    devs = resolve_devices(devices)
     if chunk_size % len(devs):
         raise ValueError(
             f"chunk_size ({chunk_size}) must be a multiple of the number of devices ({len(devs)})"
         )
     arrays, static = eqx.partition(inputs, eqx.is_array)
-    leaves = jax.tree.leaves(arrays)
-    if not leaves:
-        raise ValueError("run_chunks needs at least one array input to map over")
-    sizes = {leaf.shape[0] if leaf.ndim else None for leaf in leaves}
-    if len(sizes) != 1 or None in sizes:
-        raise ValueError(f"every array input must share one leading batch axis, got {sizes}")
-    (n,) = sizes
+    n = batch_size(arrays, "run_chunks")
     host = jax.tree.map(np.asarray, arrays)
     compiled, sharding = chunk_function(lambda a: fn(eqx.combine(a, static)), devs)
     outs = []

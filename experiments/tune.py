@@ -25,6 +25,7 @@ import numpy as np
 
 import energyjax as ej
 import tuning as tn
+from experiments import paper
 
 EXPERIMENTS = ("rlc-constant", "rlc-timevarying", "generator")
 CONTROLLERS = ("fblc", "smc")
@@ -178,33 +179,13 @@ def summarise(ev: dict) -> dict:
     return row
 
 
+# the paper-experiments table's columns, with the batch's summaries
 COLUMNS = (
-    ("settling_time", "settling [s] (median)"),
-    ("peak_error", "peak error"),
-    ("overshoot", "overshoot"),
-    ("undershoot", "undershoot"),
-    ("steady_state_error", "steady-state error"),
-    ("effort", "effort ∫(u−u_ss)²dt"),
-    ("wear", "wear ∫u̇²dt"),
-    ("num_steps", "steps"),
-    ("reaching_time", "SMC reaching [s]"),
-    ("cost", "cost"),
-    ("failed", "failed"),
+    (("settling_time", "settling [s] (median)"),)
+    + paper.COLUMNS[1:-1]
+    + (("cost", "cost"), ("failed", "failed"))
 )
-
-
-def _fmt(v):
-    if isinstance(v, str):
-        return v
-    if isinstance(v, int):
-        return str(v)
-    if v is None or math.isnan(v):
-        return "–"
-    if math.isinf(v):
-        return "not settled"
-    if abs(v) >= 1e4 or (0 < abs(v) < 1e-3):
-        return f"{v:.3e}"
-    return f"{v:.4g}"
+_fmt = paper._fmt
 
 
 def comparison_table(title, rows: dict, n_val) -> str:

@@ -15,7 +15,7 @@ import numpy as np
 
 import energyjax as ej
 
-from ._costs import CostScales, CostWeights, trajectory_cost
+from ._costs import CostScales, CostWeights, cost_scales, trajectory_cost
 
 
 class GainMap(eqx.Module):
@@ -151,8 +151,6 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
                  scales=None, bounds=None, **kw) -> TuningProblem:
     """A `TuningProblem` with scales from `cost_scales(plant, y_ref, nominal_load, band)`.
     `bounds`: `None` or `(lower, upper)` arrays of the gains."""
-    from ._costs import cost_scales
-
     names = GAIN_NAMES.get(type(controller))
     if names is None:
         raise TypeError(
