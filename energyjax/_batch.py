@@ -36,9 +36,10 @@ def batch_size(arrays, who: str) -> int:
 
 
 def resolve_devices(devices) -> list:
-    """`None` → the default device; `"all"` → `jax.devices()`; a list → itself."""
+    """`None` → this process's first device; `"all"` → `jax.devices()` (every
+    process's, after `jax.distributed.initialize`); a list → itself."""
     if devices is None:
-        return jax.devices()[:1]
+        return jax.local_devices()[:1]
     if isinstance(devices, str):
         if devices != "all":
             raise ValueError(f"devices must be None, 'all' or a list, got {devices!r}")

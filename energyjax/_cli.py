@@ -111,9 +111,11 @@ def tune_report(out, **overrides):
 @click.option("--devices", type=click.Choice(["one", "all"]), default="one", show_default=True,
               help="'all': shard chunks over every JAX device (on a CPU, export "
                    "XLA_FLAGS=--xla_force_host_platform_device_count=N first).")
-@click.option("--smc-switch", type=click.Choice(["tanh", "exact"]), default="tanh", show_default=True,
-              help="SMC sign: tanh layer (width --smc-width, default the cost's power scale) "
-                   "or exact (fails on most samples with an exogenous input, see README).")
+@click.option("--smc-switch", type=click.Choice(["exact", "tanh"]), default="exact", show_default=True,
+              help="SMC sign: exact (the paper's, two-phase Filippov solve) or the tanh layer "
+                   "SMC is tuned with (width --smc-width, default the cost's power scale).")
+@click.option("--family", type=click.Choice(["preset", "band-limited"]), default="preset",
+              show_default=True, help="Load family: the experiment's preset or a random multisine.")
 @click.option("--smc-width", default=None, type=float)
 @click.option("--out", default=None, help="Results folder (default results/montecarlo/<experiment>-<controller>).")
 def montecarlo(out, devices, gains, **options):
@@ -138,6 +140,20 @@ def montecarlo(out, devices, gains, **options):
     click.echo(json.dumps({k: summary[k] for k in summary if k not in ("config", "quantiles")},
                           indent=2))
     click.echo(f"wrote {out}/{{samples.csv,summary.json,fan.png,histograms.png,failures.png}}")
+
+
+@main.command("montecarlo-report")
+@click.option("--out", default="docs/montecarlo", show_default=True)
+@click.option("--samples", default=1000, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--tuning", "tuning_root", default="docs/tuning", show_default=True,
+              help="Folder of `energyjax tune-report` (the tuned gains).")
+def montecarlo_report(out, samples, seed, tuning_root):
+    """Paper against tuned gains, every experiment and controller; writes <out>/report.md."""
+    from experiments.montecarlo import run_report
+
+    click.echo(run_report(out, samples=samples, seed=seed, tuning_root=tuning_root,
+                          echo=click.echo))
 
 
 if __name__ == "__main__":

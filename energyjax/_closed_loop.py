@@ -182,6 +182,29 @@ def default_stepsize_controller(rtol=1e-8, atol=1e-8, norm=optx.rms_norm):
     return dfx.PIDController(rtol=rtol, atol=atol, norm=norm)
 
 
+class _EventNewton(optx.Newton):
+    """`optx.Newton` for the sliding-surface event, with optimistix#221 worked around.
+
+    In optimistix 0.1.0, `Newton(cauchy_termination=False)` reports
+    `nonlinear_divergence` at every iterate from the second on that has not yet
+    passed its convergence test, and the loop stops there: a Newton iteration that
+    needs three steps "diverges". The event then ends the solve `solver_failed`
+    (94-99 % of Monte Carlo samples of exact-sign SMC with an exogenous input,
+    where the last step before sigma = 0 is long). Here, as in the upstream fix
+    (optimistix#230, unreleased), divergence is reported only where the rate test
+    says the iterates grow.
+    """
+
+    def terminate(self, fn, y, args, options, state, tags):
+        terminate, result = super().terminate(fn, y, args, options, state, tags)
+        rate = state.diffsize / state.diffsize_prev
+        resolution = 10 ** (2 - jnp.finfo(state.diffsize.dtype).precision)
+        diverged = (state.step >= 2) & (state.diffsize >= resolution) & (
+            ~jnp.isfinite(rate) | (rate > 2))
+        spurious = (result == optx.RESULTS.nonlinear_divergence) & ~diverged
+        return terminate, optx.RESULTS.where(spurious, optx.RESULTS.successful, result)
+
+
 def _solve(loop, y0, t0, t1, ts, *, solver, controller, dt0, max_steps, events, adjoint):
     saveat = dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)])
     event = None
@@ -193,7 +216,7 @@ def _solve(loop, y0, t0, t1, ts, *, solver, controller, dt0, max_steps, events, 
         # 1e6 J on the generator) can miss; in a batch of 64 generator profiles at
         # M0 = 1.7e4 W/s, 58 (tolerance 1e-12) and 11 (1e-10) ended `solver_failed`.
         root_finder = (
-            optx.Newton(rtol=1e-10, atol=1e-10, cauchy_termination=False)
+            _EventNewton(rtol=1e-10, atol=1e-10, cauchy_termination=False)
             if "sigma" in events
             else None
         )

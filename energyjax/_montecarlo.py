@@ -8,6 +8,13 @@ several devices each chunk is split over them with `jax.shard_map` on a 1-D mesh
 (axis `"samples"`): JAX's own sharding, no per-device code. Samples never
 interact, so results do not depend on the chunk size or the number of devices.
 
+Across hosts: after `jax.distributed.initialize(...)` on every process,
+`devices="all"` is the global device list. Every process runs the same host loop
+over the same inputs, puts its own shards of each chunk on its own devices
+(`jax.make_array_from_callback`), and gathers the results from every process
+(`multihost_utils.process_allgather`), so each process returns the whole batch.
+Tested with two CPU processes of two devices each (`tests/test_montecarlo.py`).
+
 The theorem checks are pure functions of saved trajectories:
 
 - FBLC (eq. FBLC): with $\dot Q^m = 0$ the error obeys $\ddot e = -K_1 e - K_2 \dot e$;
@@ -79,12 +86,26 @@ def run_chunks(fn, inputs, chunk_size=256, *, devices=None, progress=None):
 
         chunk = jax.tree.map(take, host)
         if sharding is not None:
-            chunk = jax.device_put(chunk, sharding)
-        out = jax.tree.map(lambda a: np.asarray(a)[: stop - start], compiled(chunk))
+            chunk = jax.tree.map(lambda a: _put(a, sharding), chunk)
+        out = jax.tree.map(lambda a: _host(a)[: stop - start], compiled(chunk))
         outs.append(out)
         if progress is not None:
             progress(stop, n)
     return jax.tree.map(lambda *parts: np.concatenate(parts), *outs)
+
+
+def _put(a, sharding):
+    """A host array as a global array: each process supplies its own devices' shards."""
+    return jax.make_array_from_callback(a.shape, sharding, lambda index: a[index])
+
+
+def _host(a):
+    """A global array as one NumPy array on every process."""
+    if a.is_fully_addressable:
+        return np.asarray(a)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(a, tiled=True))
 
 
 def fblc_condition(Qdot_m, p_error, K2, valid=None):

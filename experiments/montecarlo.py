@@ -55,8 +55,25 @@ class Disturbances:
     exo_step_time: Range = (1.0, 4.0)
 
 
-def default_disturbances(experiment):
-    spec = preset(experiment)
+FAMILIES = ("preset", "band-limited")
+
+
+def band_limited_family(experiment):
+    """The preset's base load plus a six-tone random multisine
+    (`LoadFamily.band_limited`): up to 50 W per tone below 0.5 Hz on the RLC,
+    up to 100 W below 0.2 Hz on the slower generator."""
+    base = preset(experiment)["family"].base
+    if experiment == "generator":
+        return tn.LoadFamily.band_limited(n=6, f_max=0.2, amplitude=(0.0, 100.0), base=base)
+    return tn.LoadFamily.band_limited(n=6, f_max=0.5, amplitude=(0.0, 50.0), base=base)
+
+
+def default_disturbances(experiment, family="preset"):
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {FAMILIES}, got {family!r}")
+    spec = dict(preset(experiment))
+    if family == "band-limited":
+        spec["family"] = band_limited_family(experiment)
     if experiment == "generator":
         return Disturbances(spec["family"], spec["initial"], 0.1, (0.0, 20.0), (0.1, 1.0),
                             (-50.0, 50.0), (2.0, 10.0))
@@ -104,10 +121,10 @@ class MonteCarloConfig:
     """One Monte Carlo run. `gains`: `None` for the paper's, else two numbers;
     `region`: the operating region, |y − y_ref| ≤ region·y_ref (else `left_region`);
     `spec_settling` [s]: the specification is settling into the band within this
-    time and a steady-state error within the band. `smc_switch`: `"tanh"` (default,
-    width `smc_width`, default the cost's power scale s_p as in tuning) or `"exact"`:
-    the two-phase exact-sign solve fails on most samples with an exogenous input
-    (README, "Monte Carlo")."""
+    time and a steady-state error within the band. `smc_switch`: `"exact"` (default,
+    the paper's law, two-phase Filippov solve) or `"tanh"` (the boundary layer SMC is
+    tuned with; width `smc_width`, default the cost's power scale s_p). `family`:
+    the preset's load family or `"band-limited"` (`band_limited_family`)."""
 
     experiment: str = "rlc-timevarying"
     controller: str = "fblc"
@@ -122,8 +139,9 @@ class MonteCarloConfig:
     atol: float = 1e-8
     max_steps: int = 20_000
     devices: str | None = None
-    smc_switch: str = "tanh"
+    smc_switch: str = "exact"
     smc_width: float | None = None
+    family: str = "preset"
 
     def __post_init__(self):
         if self.experiment not in EXPERIMENTS:
@@ -132,6 +150,8 @@ class MonteCarloConfig:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
         if self.smc_switch not in ("tanh", "exact"):
             raise ValueError(f"smc_switch must be 'tanh' or 'exact', got {self.smc_switch!r}")
+        if self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
         if not isinstance(self.samples, int) or self.samples < 1:
             raise ValueError(f"samples must be a positive int, got {self.samples!r}")
 
@@ -182,8 +202,11 @@ def sample_function(cfg, spec, controller):
                 inside = jnp.abs(sol.sigma) <= controller.switch.width
                 reaching = jnp.where(jnp.any(inside), ts[jnp.argmax(inside)], jnp.nan)
                 slack = ts[1] - ts[0]
+            # not reached within the horizon and the bound lies beyond it: the run
+            # cannot say whether the bound held (neither a hit nor a miss)
+            beyond = applies & ~jnp.isfinite(reaching) & (bound > T)
             out.update(reaching_time=reaching, reaching_bound=bound,
-                       bound_applies=applies,
+                       bound_applies=applies, bound_beyond_horizon=beyond,
                        within_bound=applies & (reaching <= bound * (1 + 1e-6) + slack))
         return out
 
@@ -222,11 +245,13 @@ def summarise(cfg, spec, out):
         )
     if "reaching_time" in out:
         applies = out["bound_applies"] & ok
+        testable = applies & ~out["bound_beyond_horizon"]
         summary["smc"] = dict(
             bound_applies=float(np.mean(applies)),
+            bound_beyond_horizon=float(np.mean(out["bound_beyond_horizon"] & ok)),
             reached=float(np.mean(np.isfinite(out["reaching_time"]) & ok)),
-            within_bound_where_it_applies=(float(np.mean(out["within_bound"][applies]))
-                                           if np.any(applies) else None),
+            within_bound_where_testable=(float(np.mean(out["within_bound"][testable]))
+                                         if np.any(testable) else None),
         )
     return summary, meets
 
@@ -321,8 +346,8 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, echo=print, progress
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = preset(cfg.experiment)
     controller = controller_for(cfg, spec)
-    inputs, params = sample(cfg.experiment, default_disturbances(cfg.experiment), cfg.samples,
-                            cfg.seed)
+    inputs, params = sample(cfg.experiment, default_disturbances(cfg.experiment, cfg.family),
+                            cfg.samples, cfg.seed)
     one, ts = sample_function(cfg, spec, controller)
     start = time.perf_counter()
     out = ej.run_chunks(one, inputs, cfg.chunk_size, devices=cfg.devices, progress=progress)
@@ -336,3 +361,119 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, echo=print, progress
     echo(f"  {cfg.samples} samples in {wall:.1f} s: {summary['fraction_ok']:.1%} ok, "
          f"{summary['fraction_meeting_spec']:.1%} meet the specification")
     return summary, out, params
+
+
+# -- the study: paper against tuned gains on every experiment ----------------------
+
+
+def tuned_gains(experiment, controller, root="docs/tuning"):
+    """The gains `energyjax tune-report` found (`<root>/<experiment>-<controller>/gains.json`)."""
+    path = Path(root) / f"{experiment}-{controller}" / "gains.json"
+    if not path.exists():
+        raise FileNotFoundError(f"tuned gains for {experiment}/{controller}: {path} is missing "
+                                "(run `energyjax tune-report`)")
+    return tuple(json.loads(path.read_text())["tuned_gains"].values())
+
+
+def studies(tuning_root="docs/tuning"):
+    """`{name: (label, MonteCarloConfig kwargs)}`: per experiment, FBLC and exact-sign
+    SMC at the paper's and the tuned gains, tuned SMC with the tanh layer it was
+    tuned with, and the conventional benchmark; and the time-varying RLC again
+    under the band-limited load family."""
+    out = {}
+    for experiment in EXPERIMENTS:
+        fblc, smc = (tuned_gains(experiment, c, tuning_root) for c in ("fblc", "smc"))
+        name = preset(experiment)["benchmark"][0]
+        out.update({
+            f"{experiment}-fblc": ("FBLC, paper gains", dict(experiment=experiment)),
+            f"{experiment}-fblc-tuned": ("FBLC, tuned", dict(experiment=experiment, gains=fblc)),
+            f"{experiment}-smc": ("SMC exact sign, paper gains",
+                                  dict(experiment=experiment, controller="smc")),
+            f"{experiment}-smc-tuned": ("SMC exact sign, tuned",
+                                        dict(experiment=experiment, controller="smc", gains=smc)),
+            f"{experiment}-smc-tuned-tanh": ("SMC tanh layer, tuned",
+                                             dict(experiment=experiment, controller="smc",
+                                                  gains=smc, smc_switch="tanh")),
+            f"{experiment}-benchmark": (f"{name} (benchmark)",
+                                        dict(experiment=experiment, controller="benchmark")),
+        })
+    fblc, smc = (tuned_gains("rlc-timevarying", c, tuning_root) for c in ("fblc", "smc"))
+    bl = dict(experiment="rlc-timevarying", family="band-limited")
+    out.update({
+        "rlc-band-limited-fblc": ("FBLC, paper gains", bl),
+        "rlc-band-limited-fblc-tuned": ("FBLC, tuned", dict(bl, gains=fblc)),
+        "rlc-band-limited-smc-tuned": ("SMC exact sign, tuned",
+                                       dict(bl, controller="smc", gains=smc)),
+        "rlc-band-limited-benchmark": ("Brayton-Moser (benchmark)", dict(bl, controller="benchmark")),
+    })
+    return out
+
+
+GROUPS = {
+    "rlc-constant": "RLC, constant load 500–1 500 W, 5 s",
+    "rlc-timevarying": "RLC, time-varying load (steps, ramp, sinusoid), 10 s",
+    "generator": "Generator, load step 500–1 500 W, 15 s",
+    "rlc-band-limited": "RLC, band-limited load (six-tone multisine ≤ 0.5 Hz), 10 s",
+}
+
+TABLE_HEAD = ("| controller | gains | ok | meets spec | failures | settling p50 [s] | "
+              "steady-state error p50 / p95 | peak error p50 / p95 | wear p50 | "
+              "FBLC: condition held (mean) | FBLC: converged | SMC: reached | "
+              "SMC: within bound (testable) | SMC: bound beyond horizon | wall [s] |")
+
+
+def _q(summary, key, p):
+    q = summary["quantiles"].get(key)
+    return "–" if q is None else f"{q[f'p{p}']:.3g}"
+
+
+def table_row(label, summary):
+    pct = lambda v: "–" if v is None else f"{100 * v:.1f}%"  # noqa: E731
+    cfg = summary["config"]
+    gains = "–" if cfg["controller"] == "benchmark" else (
+        "paper" if cfg["gains"] is None else "(" + ", ".join(f"{g:.4g}" for g in cfg["gains"]) + ")")
+    fails = ", ".join(f"{k} {pct(v)}" for k, v in summary["failures"].items()) or "–"
+    fb, sm = summary.get("fblc", {}), summary.get("smc", {})
+    cells = [label, gains, pct(summary["fraction_ok"]), pct(summary["fraction_meeting_spec"]),
+             fails, _q(summary, "settling_time", 50),
+             f"{_q(summary, 'steady_state_error', 50)} / {_q(summary, 'steady_state_error', 95)}",
+             f"{_q(summary, 'peak_error', 50)} / {_q(summary, 'peak_error', 95)}",
+             _q(summary, "wear", 50),
+             pct(fb.get("condition_fraction_mean")) if fb else "–",
+             pct(fb.get("error_converged")) if fb else "–",
+             pct(sm.get("reached")) if sm else "–",
+             pct(sm.get("within_bound_where_testable")) if sm else "–",
+             pct(sm.get("bound_beyond_horizon")) if sm else "–",
+             f"{summary['wall_s']:.1f}"]
+    return "| " + " | ".join(cells) + " |"
+
+
+def write_report(out="docs/montecarlo", tuning_root="docs/tuning"):
+    """`<out>/report.md` from the studies' `summary.json` files (rerunnable alone)."""
+    out = Path(out)
+    lines = []
+    runs = studies(tuning_root)
+    for group, title in GROUPS.items():
+        names = [n for n in runs if n.startswith(group + "-")]
+        first = json.loads((out / names[0] / "summary.json").read_text())
+        lines += [f"**{title}**: {first['samples']} samples, seed {first['config']['seed']}, "
+                  f"the same samples in every row; specification: {first['specification']}. "
+                  "Quantiles over the samples that ended `ok`.\n", TABLE_HEAD,
+                  "|---" * TABLE_HEAD.count(" | ") + "|---|"]
+        for n in names:
+            lines.append(table_row(runs[n][0], json.loads((out / n / "summary.json").read_text())))
+        lines.append("")
+    text = "\n".join(lines)
+    (out / "report.md").write_text(text)
+    return text
+
+
+def run_report(out="docs/montecarlo", *, samples=1000, seed=0, tuning_root="docs/tuning",
+               echo=print, progress=None):
+    """Run every study (`studies`) and write `<out>/report.md`."""
+    out = Path(out)
+    for name, (label, kw) in studies(tuning_root).items():
+        echo(f"{name}: {label}")
+        run(out / name, MonteCarloConfig(samples=samples, seed=seed, **kw), echo=echo,
+            progress=progress)
+    return write_report(out, tuning_root)

@@ -52,6 +52,38 @@ def test_smc_reaching_time_within_bound():
     assert np.max(np.abs(np.asarray(sol.sigma)[after])) < 1e-6 * abs(float(sol.sigma[0]))
 
 
+def test_exact_smc_with_an_exogenous_input_reaches_the_surface():
+    """At rtol 1e-6 the last step before sigma = 0 is long and the event's Newton
+    iteration needs more than two iterates. optimistix 0.1.0 reported that as
+    divergence (optimistix#221), and this solve ended `solver_failed`."""
+    M0, M1 = 55.0, 37.0
+    sol = ej.simulate(
+        ej.InverterRLC(), ej.ConstantLoad(1000.0), ej.SlidingMode(M0, M1), RLC_X0, 2.0,
+        y_ref=80.0, u0=79.0, n_save=401, exogenous=ej.Sinusoid(0.05, 0.5, 0.0),
+        interactions=False, stepsize_controller=ej.default_stepsize_controller(1e-6, 1e-8),
+    )
+    assert ej.status_name(sol.status) == "ok"
+    bound, applies = ej.smc_reaching_bound(sol.sigma[0], M0, sol.Qdot_m)
+    tr = float(sol.reaching_time)
+    assert bool(applies) and 0.0 < tr <= float(bound)
+    after = np.asarray(sol.ts) > tr + 1e-3
+    assert np.max(np.abs(np.asarray(sol.sigma)[after])) < 1e-4 * abs(float(sol.sigma[0]))
+
+
+def test_event_newton_converges_in_more_than_two_iterates():
+    from energyjax._closed_loop import _EventNewton
+    import optimistix as optx
+
+    def f(t, _):  # from the far end of the step, Newton needs four iterates
+        return {"sigma": 67.6 * (t - 0.3857) + 30.0 * (t - 0.3857) ** 2, "other": 0.0 * t}
+
+    sol = optx.root_find(f, _EventNewton(rtol=1e-10, atol=1e-10, cauchy_termination=False),
+                         jnp.asarray(0.3979), options=dict(lower=0.3556, upper=0.3979), throw=False)
+    assert sol.result == optx.RESULTS.successful
+    assert int(sol.stats["num_steps"]) > 2
+    np.testing.assert_allclose(sol.value, 0.3857, rtol=0, atol=1e-12)
+
+
 @pytest.mark.slow
 def test_exact_smc_with_a_steep_sliding_surface_reaches_it():
     """Generator at the tuned M0 = 1.7e4 W/s: sigma crosses zero steeply. Newton's

@@ -138,3 +138,52 @@ def test_sharded_over_four_cpu_devices_equals_unsharded():
     res = subprocess.run([sys.executable, "-c", _SHARDED], env=env, cwd=root,
                          capture_output=True, text=True, timeout=600)
     assert "SHARDED_OK" in res.stdout, res.stdout + res.stderr
+
+
+_DISTRIBUTED = r"""
+import sys
+import jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2,
+                           process_id=int(sys.argv[2]))
+import numpy as np
+import energyjax as ej
+from experiments import montecarlo as mc
+assert jax.process_count() == 2 and len(jax.devices()) == 4 and len(jax.local_devices()) == 2
+cfg = mc.MonteCarloConfig(experiment="rlc-constant", controller="fblc", samples=10, n_save=51)
+spec = mc.preset("rlc-constant")
+inputs, _ = mc.sample(cfg.experiment, mc.default_disturbances(cfg.experiment), 10, 3)
+one, _ = mc.sample_function(cfg, spec, mc.controller_for(cfg, spec))
+a = ej.run_chunks(one, inputs, 10)                  # this process alone, one device
+b = ej.run_chunks(one, inputs, 4, devices="all")    # 4 devices over 2 processes, padded
+for k in ("status", "num_steps", "error_converged"):
+    np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+for k in a:
+    np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-12, err_msg=k)
+print("DISTRIBUTED_OK", jax.process_index())
+"""
+
+
+@pytest.mark.slow
+def test_two_processes_with_jax_distributed_equal_one():
+    """`jax.distributed` on CPU: two processes of two devices each (gloo collectives)
+    return the whole batch on both, equal to a single-device run."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    procs = [subprocess.Popen([sys.executable, "-c", _DISTRIBUTED, f"127.0.0.1:{port}", str(i)],
+                              env=env, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    outs = []
+    try:
+        for p in procs:
+            outs.append(p.communicate(timeout=600))
+    finally:
+        for p in procs:
+            p.kill()
+    for i, (out, err) in enumerate(outs):
+        assert f"DISTRIBUTED_OK {i}" in out, out + err[-3000:]

@@ -224,6 +224,27 @@ def test_samplers_are_seeded_and_share_one_structure():
     assert not np.array_equal(train.x0, val.x0)
 
 
+def test_band_limited_loads_have_bounded_first_and_second_derivatives():
+    f_max = 0.5
+    prof = tn.sample_profiles(PLANT, tn.LoadFamily.band_limited(n=6, f_max=f_max), INITIAL, 16, seed=1)
+    ts = jnp.linspace(0.0, 20.0, 2001)
+    amps = sum(prof.params[f"sine{k}_amplitude"] for k in range(6))
+    freqs = jnp.stack([prof.params[f"sine{k}_frequency"] for k in range(6)])
+    assert float(freqs.min()) >= f_max / 10 and float(freqs.max()) <= f_max
+
+    def rates(load):
+        d1 = jax.vmap(jax.grad(load.power))(ts)
+        d2 = jax.vmap(jax.grad(jax.grad(load.power)))(ts)
+        return jnp.max(jnp.abs(d1)), jnp.max(jnp.abs(d2))
+
+    d1, d2 = jax.vmap(rates)(prof.load)
+    w = 2 * np.pi * f_max
+    assert np.all(d1 <= w * amps * (1 + 1e-12)) and np.all(d2 <= w**2 * amps * (1 + 1e-12))
+    assert np.all(d1 > 0.1 * w / 10 * amps)  # not trivially flat
+    with pytest.raises(ValueError, match="f_max"):
+        tn.LoadFamily.band_limited(f_max=0.0)
+
+
 def test_bad_inputs_name_the_quantity():
     with pytest.raises(ValueError, match="n_steps"):
         tn.LoadFamily(n_steps=-1)

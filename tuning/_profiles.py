@@ -34,7 +34,7 @@ class LoadFamily:
     - `n_ramps` ramps of `ramp_amplitude` [W] from `ramp_start` [s] over `ramp_duration` [s].
     - `n_sines` sinusoids of `sine_amplitude` [W] at `sine_frequency` [Hz], random phase.
 
-    Named families: `constant`, `steps`, `ramps`, `sinusoids`, `sums`.
+    Named families: `constant`, `steps`, `ramps`, `sinusoids`, `sums`, `band_limited`.
     """
 
     base: Range = (800.0, 1200.0)
@@ -82,6 +82,17 @@ class LoadFamily:
     @classmethod
     def sums(cls, n_steps=2, n_ramps=1, n_sines=1, **kw):
         return cls(n_steps=n_steps, n_ramps=n_ramps, n_sines=n_sines, **kw)
+
+    @classmethod
+    def band_limited(cls, n=6, f_max=0.5, amplitude=(0.0, 50.0), **kw):
+        r"""A random multisine: `n` sinusoids with frequencies in
+        $[f_{max}/10, f_{max}]$ [Hz], amplitudes in `amplitude` [W] and random phases.
+        Band-limited, so $|\dot P| \le 2\pi f_{max} \sum_k A_k$ and
+        $|\ddot P| \le (2\pi f_{max})^2 \sum_k A_k$ (tested): smooth enough for
+        the energy laws, which use $\dot P$ and $\ddot P$."""
+        if not f_max > 0:
+            raise ValueError(f"LoadFamily.band_limited: f_max must be > 0 [Hz], got {f_max!r}")
+        return cls(n_sines=n, sine_amplitude=amplitude, sine_frequency=(f_max / 10, f_max), **kw)
 
 
 @dataclasses.dataclass(frozen=True)
