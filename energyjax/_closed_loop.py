@@ -74,6 +74,20 @@ class ClosedLoop(eqx.Module):
         (E, p), (_, p_dot) = jax.jvp(first, (t,), (jnp.ones_like(t),))
         return E, p, p_dot
 
+    def tangent_reference(self, t):
+        r"""$E_t^{ref} = \tfrac12 \dot x^{ref\top} H(x^{ref}) \dot x^{ref}$ of the
+        equilibrium trajectory $x^{ref}(t)$ = `plant.equilibrium(y_ref, P(t))`, whose
+        stored energy is $E^{ref}$; $\dot x^{ref}$ by AD in time. `nan` for a plant
+        that does not define `equilibrium`."""
+        t = jnp.asarray(t, dtype=float)
+        try:
+            x_ref, x_ref_dot = jax.jvp(
+                lambda s: self.plant.equilibrium(self.y_ref, self.load.power(s)), (t,),
+                (jnp.ones_like(t),))
+        except NotImplementedError:
+            return jnp.full_like(t, jnp.nan)
+        return 0.5 * x_ref_dot @ self.plant.inertia(x_ref) @ x_ref_dot
+
     def control_quantities(self, t, x, u) -> ControlQuantities:
         """Lift for the controller: local energy state and the load's message."""
         r, r_dot, m, m_dot = self.signals(t)
@@ -114,7 +128,8 @@ class ClosedLoop(eqx.Module):
         st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
         E_ref, p_ref, _ = self.reference(t)
         return dict(
-            u=u, u_dot=u_dot, r=r, y=self.plant.output(x), st=st, E_ref=E_ref, p_ref=p_ref
+            u=u, u_dot=u_dot, r=r, y=self.plant.output(x), st=st, E_ref=E_ref, p_ref=p_ref,
+            Et_ref=self.tangent_reference(t),
         )
 
     def sigma(self, t, x, c, M1):
@@ -466,6 +481,7 @@ def _package(loop, ts, sols, *, reaching, switch_time=None, reached=None):
         Et=mask(st.Et),
         E_ref=o["E_ref"],
         p_ref=o["p_ref"],
+        Et_ref=o["Et_ref"],
         sigma=mask(sigma),
         Qdot_m=mask(st.exogenous.Qdot),
         interactions=interactions,

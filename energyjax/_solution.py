@@ -38,7 +38,10 @@ class Solution(eqx.Module):
     - `x`: physical state, shape `(n, n_x)`; `c`: controller state `(n, n_c)`.
     - `u`, `u_dot`: physical control input and its rate; `y`: regulated output.
     - `load_power`: $P_{load}(t)$.
-    - `E`, `p`, `Et`: energy state; `E_ref`, `p_ref`: its references.
+    - `E`, `p`, `Et`: energy state; `E_ref`, `p_ref`, `Et_ref`: their references,
+      those of the equilibrium trajectory $x^{ref}(t)$ at $y^{ref}$ under $P(t)$
+      (`Et_ref` $= \tfrac12 \dot x^{ref\top} H \dot x^{ref}$: zero under a constant
+      load, `nan` for a plant without `equilibrium`).
     - `sigma`: the SMC sliding variable (`nan` for other controllers).
     - `Qdot_m`: the exogenous reactive-power rate $\dot Q^m$ (what the theorems bound).
     - `interactions`: dict `port`/`control`/`exogenous` of $z = \int (P, \dot Q, P_t)$,
@@ -67,6 +70,7 @@ class Solution(eqx.Module):
     Et: jnp.ndarray
     E_ref: jnp.ndarray
     p_ref: jnp.ndarray
+    Et_ref: jnp.ndarray
     sigma: jnp.ndarray
     Qdot_m: jnp.ndarray
     interactions: dict | None

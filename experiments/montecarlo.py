@@ -24,6 +24,7 @@ import numpy as np
 
 import energyjax as ej
 import tuning as tn
+from experiments.paper import subplots
 from experiments.tune import EXPERIMENTS, preset
 
 CONTROLLERS = ("fblc", "smc", "benchmark")
@@ -288,14 +289,10 @@ def influential(params, bad):
 
 
 def plot(out_dir, cfg, spec, ts, out, params, meets):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     ok = out["status"] == ej.Status.OK
     y = out["y"][ok]
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = subplots(figsize=(8, 4))
     if len(y):
         p = np.nanpercentile(y, [5, 25, 50, 75, 95], axis=0)
         ax.fill_between(ts, p[0], p[4], alpha=0.25, label="5–95 %")
@@ -309,11 +306,10 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out_dir / "fan.png", dpi=100)
-    plt.close(fig)
 
     keys = [k for k in ("settling_time", "peak_error", "overshoot", "steady_state_error",
                         "effort", "wear") if k in out]
-    fig, axes = plt.subplots(2, 3, figsize=(12, 6))
+    fig, axes = subplots(2, 3, figsize=(12, 6))
     for ax, k in zip(axes.flat, keys):
         v = np.asarray(out[k], float)[ok]
         v = v[np.isfinite(v)]
@@ -322,11 +318,10 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
         ax.set_title(k, fontsize=9)
     fig.tight_layout()
     fig.savefig(out_dir / "histograms.png", dpi=100)
-    plt.close(fig)
 
     bad = ~meets
     a, b = influential(params, bad)
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, ax = subplots(figsize=(6, 5))
     for mask, label, style in ((meets, "meets spec", "."), (ok & ~meets, "misses spec", "x"),
                                (~ok, "failed", "o")):
         if np.any(mask):
@@ -338,7 +333,6 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
     ax.set_title("failures and specification misses")
     fig.tight_layout()
     fig.savefig(out_dir / "failures.png", dpi=100)
-    plt.close(fig)
 
 
 def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, echo=print, progress=None):
@@ -418,7 +412,7 @@ GROUPS = {
 
 TABLE_HEAD = ("| controller | gains | ok | meets spec | failures | settling p50 [s] | "
               "steady-state error p50 / p95 | peak error p50 / p95 | wear p50 | "
-              "FBLC: condition held (mean) | FBLC: converged | SMC: reached | "
+              "FBLC: condition held (mean) | FBLC: converged | SMC: reached | SMC: bound applies | "
               "SMC: within bound (testable) | SMC: bound beyond horizon | wall [s] |")
 
 
@@ -442,6 +436,7 @@ def table_row(label, summary):
              pct(fb.get("condition_fraction_mean")) if fb else "–",
              pct(fb.get("error_converged")) if fb else "–",
              pct(sm.get("reached")) if sm else "–",
+             pct(sm.get("bound_applies")) if sm else "–",
              pct(sm.get("within_bound_where_testable")) if sm else "–",
              pct(sm.get("bound_beyond_horizon")) if sm else "–",
              f"{summary['wall_s']:.1f}"]

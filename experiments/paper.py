@@ -248,14 +248,19 @@ _PANELS = {
 }
 
 
-def plot_experiment(spec, sols, path):
-    import matplotlib
+def subplots(*args, figsize, **kw):
+    """`(fig, axes)` from matplotlib's object API: no pyplot state, so plotting
+    headless needs no backend switch and a notebook's inline backend is left alone."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kw)
+
+
+def plot_experiment(spec, sols, path):
 
     panels = _PANELS[type(spec["plant"]).__name__]
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    fig, axes = subplots(2, 2, figsize=(11, 7), sharex=True)
     for ax, (key, label) in zip(axes.flat, panels):
         for name, (sol, _) in sols.items():
             ts = np.asarray(sol.ts)
@@ -280,7 +285,6 @@ def plot_experiment(spec, sols, path):
     fig.suptitle(spec["title"])
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print):

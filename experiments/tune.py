@@ -221,14 +221,10 @@ def write_history(path, history):
 
 
 def plot_convergence(history, names, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     acc = [h for h in history if h["accepted"]]
     rej = [h for h in history if not h["accepted"]]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = paper.subplots(1, 3, figsize=(13, 3.6))
     ax = axes[0]
     ax.semilogy([h["step"] for h in acc], [h["train_cost"] for h in acc], "o-", ms=3, label="train")
     ax.semilogy([h["step"] for h in acc], [h["val_cost"] for h in acc], "s-", ms=3, label="validation")
@@ -252,17 +248,12 @@ def plot_convergence(history, names, path):
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def plot_before_after(spec, evs: dict, path, n_show=6):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     n_show = min(n_show, len(next(iter(evs.values()))["status"]))
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    fig, axes = paper.subplots(2, 3, figsize=(13, 6.5), sharex=True)
     styles = ["-", "-", "--", ":"]
     for i, ax in enumerate(axes.flat[:n_show]):
         for (label, ev), ls in zip(evs.items(), styles):
@@ -280,7 +271,6 @@ def plot_before_after(spec, evs: dict, path, n_show=6):
     axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 # -- one run -----------------------------------------------------------------------

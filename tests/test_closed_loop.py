@@ -269,3 +269,15 @@ def test_fblc_linearisation_has_designed_energy_modes_and_fast_zero_dynamics():
     designed = np.sort(np.roots([1.0, K2, K1]).real)
     np.testing.assert_allclose(eig[1:], designed, rtol=1e-8)
     assert eig[0] < -5000.0  # about -5691 1/s
+
+
+def test_tangent_energy_reference_of_a_ramp():
+    """RLC: x_ref = (P/y_ref, y_ref), so E_t^ref = L (dP/dt / y_ref)^2 / 2; zero where
+    the load is constant."""
+    plant, load = ej.InverterRLC(), ej.ConstantLoad(1000.0) + ej.Ramp(300.0, 1.0, 1.0)
+    sol = ej.simulate(plant, load, ej.FeedbackLinearization(10.0, 10.0), RLC_X0, 3.0,
+                      y_ref=80.0, u0=79.0, n_save=61, interactions=False)
+    rate = jax.vmap(lambda t: load.derivatives(t)[1])(sol.ts)
+    np.testing.assert_allclose(sol.Et_ref, 0.5 * plant.L * (rate / 80.0) ** 2, rtol=1e-12,
+                               atol=1e-15)
+    assert float(sol.Et_ref[0]) < 1e-15 and float(jnp.max(sol.Et_ref)) > 1e-3  # smooth corners
