@@ -117,6 +117,8 @@ def tune_report(out, **overrides):
 @click.option("--family", type=click.Choice(["preset", "band-limited"]), default="preset",
               show_default=True, help="Load family: the experiment's preset or a random multisine.")
 @click.option("--smc-width", default=None, type=float)
+@click.option("--mismatch", is_flag=True,
+              help="Design the controller on the nominal plant (the sampled parameters unknown to it).")
 @click.option("--out", default=None, help="Results folder (default results/montecarlo/<experiment>-<controller>).")
 def montecarlo(out, devices, gains, **options):
     """Monte Carlo over load, parameter, exogenous and initial-state disturbances."""

@@ -29,7 +29,8 @@ _PORTS = ("port", "control", "exogenous")
 
 class ClosedLoop(eqx.Module):
     """Plant, load, exogenous input, controller and output reference `y_ref`;
-    `overshoot_band` is the band of the `overshoot` cost integral."""
+    `overshoot_band` is the band of the `overshoot` cost integral; `model`, the plant
+    the controller is designed on (`None`: the plant itself, a perfect model)."""
 
     plant: AbstractPlant
     load: AbstractLoad
@@ -37,6 +38,7 @@ class ClosedLoop(eqx.Module):
     exogenous: AbstractLoad
     y_ref: jnp.ndarray
     overshoot_band: jnp.ndarray = 0.0
+    model: AbstractPlant | None = None
 
     def __check_init__(self):
         if not isinstance(self.plant, AbstractPlant):
@@ -54,6 +56,27 @@ class ClosedLoop(eqx.Module):
                 f"got plant {type(self.plant).__name__}"
             )
         check_positive("y_ref (output reference)", self.y_ref)
+        if self.model is not None and type(self.model) is not type(self.plant):
+            raise TypeError(
+                f"model must be a {type(self.plant).__name__} like the plant, "
+                f"got {type(self.model).__name__}"
+            )
+        if (self.model is not None and isinstance(self.controller, SlidingMode)
+                and isinstance(self.controller.switch, ExactSign)):
+            raise NotImplementedError(
+                "exact-sign SMC with a model that differs from the plant: its sliding "
+                "phase uses the equivalent sign of a perfect model; use a boundary layer "
+                "(TanhSwitch or SaturationSwitch)"
+            )
+
+    @property
+    def controller_view(self):
+        """The loop as the controller sees it: the plant replaced by `model`. Every
+        controller call goes through this; the plant's dynamics and everything
+        `Solution` reports use the true plant."""
+        if self.model is None:
+            return self
+        return eqx.tree_at(lambda lp: lp.plant, self, self.model)
 
     # -- what each layer sees -------------------------------------------------
     def signals(self, t):
@@ -113,7 +136,7 @@ class ClosedLoop(eqx.Module):
         """$\\dot u$ along the closed loop, by `jax.jvp` of the controller."""
 
         def u_of(t, x, c):
-            return self.controller.input_and_rate(t, x, c, self)[0]
+            return self.controller.input_and_rate(t, x, c, self.controller_view)[0]
 
         t = jnp.asarray(t, dtype=float)
         return jax.jvp(u_of, (t, x, c), (jnp.ones_like(t), x_dot, c_dot))[1]
@@ -122,7 +145,7 @@ class ClosedLoop(eqx.Module):
         """Everything `Solution` reports at one instant."""
         x, c = y["x"], y["c"]
         r, r_dot, m, m_dot = self.signals(t)
-        u, c_dot = self.controller.input_and_rate(t, x, c, self)
+        u, c_dot = self.controller.input_and_rate(t, x, c, self.controller_view)
         x_dot = self.plant.vector_field(x, u, r, m)
         u_dot = self.input_rate(t, x, c, x_dot, c_dot)
         st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
@@ -133,14 +156,15 @@ class ClosedLoop(eqx.Module):
         )
 
     def sigma(self, t, x, c, M1):
-        u, _ = self.controller.input_and_rate(t, x, c, self)
-        q = self.control_quantities(t, x, u)
+        view = self.controller_view
+        u, _ = self.controller.input_and_rate(t, x, c, view)
+        q = view.control_quantities(t, x, u)
         return q.error_rate + M1 * q.error
 
     def vector_field(self, t, y, args):
         x, c = y["x"], y["c"]
         r, r_dot, m, m_dot = self.signals(t)
-        u, c_dot = self.controller.input_and_rate(t, x, c, self)
+        u, c_dot = self.controller.input_and_rate(t, x, c, self.controller_view)
         x_dot = self.plant.vector_field(x, u, r, m)
         out = {"x": x_dot, "c": c_dot}
         u_dot = self.input_rate(t, x, c, x_dot, c_dot)
@@ -273,6 +297,7 @@ def simulate(
     adjoint: dfx.AbstractAdjoint | None = None,
     map_tol=1e-3,
     overshoot_band=0.0,
+    model: AbstractPlant | None = None,
 ) -> Solution:
     r"""Integrate the closed loop plant + load + controller in float64 with diffrax.
 
@@ -294,6 +319,9 @@ def simulate(
       default), and with `PORT_COLLAPSE` when `plant.port_margin(x)` does.
     - `overshoot_band`: the band of the `overshoot` quadrature,
       $\int \max(0, y - y^{ref} - \text{band})^2 dt$ (units of y, default 0).
+    - `model`: the plant the controller is designed on, of the plant's type, for
+      plant-model mismatch (e.g. nominal parameters against a perturbed plant).
+      Default `None`: the controller knows the plant. Not with exact-sign SMC.
 
     Exact-sign SMC has a discontinuous right-hand side. It is integrated in two
     smooth phases: a reaching phase with the sign frozen at $\mathrm{sign}(\sigma(0))$
@@ -312,7 +340,7 @@ def simulate(
         exogenous = ConstantLoad(0.0)
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
-        jnp.asarray(overshoot_band, dtype=float),
+        jnp.asarray(overshoot_band, dtype=float), model,
     )
     return _simulate(
         loop, x0, t1, u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
@@ -332,7 +360,7 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
     ts = jnp.asarray(ts, dtype=float)
     if u0 is None:
         u0 = plant.steady_input(plant.output(x0), load.power(t0))
-    c0 = controller.init_state(loop, x0, u0)
+    c0 = controller.init_state(loop.controller_view, x0, u0)
     y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(_QUAD))}
     if interactions:
         y0["z"] = jnp.zeros((3, 3))

@@ -125,7 +125,10 @@ class MonteCarloConfig:
     time and a steady-state error within the band. `smc_switch`: `"exact"` (default,
     the paper's law, two-phase Filippov solve) or `"tanh"` (the boundary layer SMC is
     tuned with; width `smc_width`, default the cost's power scale s_p). `family`:
-    the preset's load family or `"band-limited"` (`band_limited_family`)."""
+    the preset's load family or `"band-limited"` (`band_limited_family`).
+    `mismatch`: the controller is designed on the nominal plant while each sample's
+    plant has its drawn parameters (default `False`: the controller knows them); not
+    with exact-sign SMC, whose sliding phase assumes a perfect model."""
 
     experiment: str = "rlc-timevarying"
     controller: str = "fblc"
@@ -143,6 +146,7 @@ class MonteCarloConfig:
     smc_switch: str = "exact"
     smc_width: float | None = None
     family: str = "preset"
+    mismatch: bool = False
 
     def __post_init__(self):
         if self.experiment not in EXPERIMENTS:
@@ -151,6 +155,9 @@ class MonteCarloConfig:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
         if self.smc_switch not in ("tanh", "exact"):
             raise ValueError(f"smc_switch must be 'tanh' or 'exact', got {self.smc_switch!r}")
+        if self.mismatch and self.controller == "smc" and self.smc_switch == "exact":
+            raise ValueError("mismatch needs smc_switch='tanh': exact-sign SMC's sliding "
+                             "phase assumes a perfect model")
         if self.family not in FAMILIES:
             raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
         if not isinstance(self.samples, int) or self.samples < 1:
@@ -177,12 +184,14 @@ def sample_function(cfg, spec, controller):
     T, y_ref, band = spec["horizon"], spec["y_ref"], spec["band"]
     ts = jnp.linspace(0.0, T, cfg.n_save)
     scales = tn.cost_scales(spec["plant"], y_ref, spec["nominal_load"], band)
+    model = spec["plant"] if cfg.mismatch else None
 
     def one(s):
         sol = ej.simulate(
             s["plant"], s["load"], controller, s["x0"], T, y_ref=y_ref, u0=s["u0"],
             exogenous=s["exogenous"], ts=ts, interactions=False, max_steps=cfg.max_steps,
             stepsize_controller=ej.default_stepsize_controller(cfg.rtol, cfg.atol),
+            model=model,
         )
         m = ej.metrics(sol, band)
         left = (sol.status == ej.Status.OK) & (
@@ -391,6 +400,18 @@ def studies(tuning_root="docs/tuning"):
             f"{experiment}-benchmark": (f"{name} (benchmark)",
                                         dict(experiment=experiment, controller="benchmark")),
         })
+    for experiment, group in (("rlc-timevarying", "rlc-mismatch"),
+                              ("generator", "generator-mismatch")):
+        fblc, smc = (tuned_gains(experiment, c, tuning_root) for c in ("fblc", "smc"))
+        name = preset(experiment)["benchmark"][0]
+        mm = dict(experiment=experiment, mismatch=True)
+        out.update({
+            f"{group}-fblc": ("FBLC, paper gains", mm),
+            f"{group}-fblc-tuned": ("FBLC, tuned", dict(mm, gains=fblc)),
+            f"{group}-smc-tuned-tanh": ("SMC tanh layer, tuned",
+                                        dict(mm, controller="smc", gains=smc, smc_switch="tanh")),
+            f"{group}-benchmark": (f"{name} (benchmark)", dict(mm, controller="benchmark")),
+        })
     fblc, smc = (tuned_gains("rlc-timevarying", c, tuning_root) for c in ("fblc", "smc"))
     bl = dict(experiment="rlc-timevarying", family="band-limited")
     out.update({
@@ -408,6 +429,9 @@ GROUPS = {
     "rlc-timevarying": "RLC, time-varying load (steps, ramp, sinusoid), 10 s",
     "generator": "Generator, load step 500–1 500 W, 15 s",
     "rlc-band-limited": "RLC, band-limited load (six-tone multisine ≤ 0.5 Hz), 10 s",
+    "rlc-mismatch": "RLC, time-varying load, the ±10 % parameters unknown to the controller "
+                    "(designed on the nominal plant), 10 s",
+    "generator-mismatch": "Generator, the ±10 % parameters unknown to the controller, 15 s",
 }
 
 TABLE_HEAD = ("| controller | gains | ok | meets spec | failures | settling p50 [s] | "
@@ -443,13 +467,18 @@ def table_row(label, summary):
     return "| " + " | ".join(cells) + " |"
 
 
+def _group(name):
+    """The longest `GROUPS` key that prefixes a study's name."""
+    return max((g for g in GROUPS if name.startswith(g + "-")), key=len)
+
+
 def write_report(out="docs/montecarlo", tuning_root="docs/tuning"):
     """`<out>/report.md` from the studies' `summary.json` files (rerunnable alone)."""
     out = Path(out)
     lines = []
     runs = studies(tuning_root)
     for group, title in GROUPS.items():
-        names = [n for n in runs if n.startswith(group + "-")]
+        names = [n for n in runs if _group(n) == group]
         first = json.loads((out / names[0] / "summary.json").read_text())
         lines += [f"**{title}**: {first['samples']} samples, seed {first['config']['seed']}, "
                   f"the same samples in every row; specification: {first['specification']}. "

@@ -281,3 +281,33 @@ def test_tangent_energy_reference_of_a_ramp():
     np.testing.assert_allclose(sol.Et_ref, 0.5 * plant.L * (rate / 80.0) ** 2, rtol=1e-12,
                                atol=1e-15)
     assert float(sol.Et_ref[0]) < 1e-15 and float(jnp.max(sol.Et_ref)) > 1e-3  # smooth corners
+
+
+def test_model_mismatch():
+    """`model=`: the controller designed on another plant. A model equal to the plant
+    changes nothing; a 30 % error in L1 breaks FBLC's exact linear error dynamics (the
+    loop still settles); the errors name the problem."""
+    plant, load = ej.InverterRLC(), ej.ConstantLoad(1000.0)
+    K1, K2 = 10.0, 10.0
+    kw = dict(y_ref=80.0, u0=79.0, n_save=201, stepsize_controller=TIGHT, interactions=False)
+    run = jax.jit(lambda p, m: ej.simulate(p, load, ej.FeedbackLinearization(K1, K2), RLC_X0,
+                                           3.0, model=m, **kw))
+    perfect = ej.simulate(plant, load, ej.FeedbackLinearization(K1, K2), RLC_X0, 3.0, **kw)
+    same = run(plant, ej.InverterRLC())
+    np.testing.assert_allclose(same.y, perfect.y, rtol=1e-12, atol=0)
+    off = run(ej.InverterRLC(L=1.3 * 1.12e-3), plant)  # the controller assumes 1.12 mH
+    assert ej.status_name(off.status) == "ok" and abs(float(off.y[-1]) - 80.0) < 0.05
+
+    def linear_error(sol):
+        e, de = np.asarray(sol.E - sol.E_ref), np.asarray(sol.p - sol.p_ref)
+        A = np.array([[0.0, 1.0], [-K1, -K2]])
+        pred = np.stack([scipy.linalg.expm(A * t) @ np.array([e[0], de[0]]) for t in np.asarray(sol.ts)])
+        return np.max(np.abs(e - pred[:, 0])) / abs(e[0])
+
+    assert linear_error(same) < 1e-6
+    assert linear_error(off) > 1e-3
+    with pytest.raises(NotImplementedError, match="boundary layer"):
+        ej.simulate(plant, load, ej.SlidingMode(5.4, 2.9), RLC_X0, 1.0, model=plant, **kw)
+    with pytest.raises(TypeError, match="model must be a InverterRLC"):
+        ej.simulate(plant, load, ej.FeedbackLinearization(K1, K2), RLC_X0, 1.0,
+                    model=ej.SynchronousGenerator(), **kw)

@@ -187,3 +187,10 @@ def test_two_processes_with_jax_distributed_equal_one():
             p.kill()
     for i, (out, err) in enumerate(outs):
         assert f"DISTRIBUTED_OK {i}" in out, out + err[-3000:]
+
+
+def test_mismatch_config_is_checked():
+    with pytest.raises(ValueError, match="mismatch needs smc_switch='tanh'"):
+        mc.MonteCarloConfig(controller="smc", mismatch=True)
+    cfg = mc.MonteCarloConfig(controller="smc", mismatch=True, smc_switch="tanh")
+    assert cfg.mismatch
