@@ -155,6 +155,12 @@ class ClosedLoop(eqx.Module):
             Et_ref=self.tangent_reference(t),
         )
 
+    def exogenous_rate(self, t, x, c):
+        r"""$\dot Q^m$ as the controller's quantities compute it (what `PhasedSign` uses)."""
+        view = self.controller_view
+        u, _ = self.controller.input_and_rate(t, x, c, view)
+        return view.control_quantities(t, x, u).Qdot_m
+
     def sigma(self, t, x, c, M1):
         view = self.controller_view
         u, _ = self.controller.input_and_rate(t, x, c, view)
@@ -328,7 +334,9 @@ def simulate(
     that ends at the event $\sigma = 0$ (located by Newton's method), then the
     Filippov sliding motion, in which the sign takes its equivalent value
     $\mathrm{clip}(-\dot Q^m/M_\circ, -1, 1)$ that keeps $\dot\sigma = 0$. No
-    chattering is simulated; the reaching time is returned.
+    chattering is simulated; the reaching time is returned. Where $|\dot Q^m|$ exceeds
+    $M_\circ$ while sliding, the surface cannot be held and the solve stops with
+    `SLIDING_LOST`.
 
     **Returns:** a `Solution`; failures are reported in `status`, never raised.
     """
@@ -405,7 +413,13 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
     end_ok = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y_end)]))
     y_switch = jax.tree.map(lambda a, b: jnp.where(end_ok, a, b), y_end, y0)
     ts2 = jnp.clip(ts, t_switch, t1)
-    sol2 = _solve(loop2, y_switch, t_switch, t1, ts2, events=events, **kw)
+    # The equivalent sign clip(-Qdot_m/M0, -1, 1) keeps sigma = 0 only while
+    # |Qdot_m| <= M0; beyond, sigma leaves the surface and the model is no longer the
+    # Filippov solution: stop there, at the end of the step, with `SLIDING_LOST`.
+    events2 = dict(events)
+    events2["sliding"] = lambda t, y, args, **kw: reached & (
+        jnp.abs(loop2.exogenous_rate(t, y["x"], y["c"])) > controller.M0)
+    sol2 = _solve(loop2, y_switch, t_switch, t1, ts2, events=events2, **kw)
     return _package(
         loop2,
         ts,
@@ -435,6 +449,7 @@ def _status(sol):
     )
     status = jnp.where(_event(sol, "port"), Status.PORT_COLLAPSE, status)
     status = jnp.where(_event(sol, "map"), Status.SINGULAR_CONTROL_MAP, status)
+    status = jnp.where(_event(sol, "sliding"), Status.SLIDING_LOST, status)
     status = jnp.where(finite, status, Status.NONFINITE)
     return status, t_end
 

@@ -10,6 +10,7 @@ STATUS_NAMES = (
     "singular_control_map",
     "port_collapse",
     "solver_failed",
+    "sliding_lost",
 )
 
 
@@ -22,6 +23,9 @@ class Status:
     SINGULAR_CONTROL_MAP = 3  #: the map back from u_z crossed its singularity (RLC: i1 = 0)
     PORT_COLLAPSE = 4  #: the port variable reached zero (RLC: v1 = 0; generator: omega1 = 0)
     SOLVER_FAILED = 5  #: any other solver failure (e.g. step size underflow)
+    #: exact-sign SMC: |Qdot_m| exceeded M0 while sliding, where the two-phase model
+    #: stops being the Filippov solution; the solve stops there
+    SLIDING_LOST = 6
 
 
 def status_name(code) -> str:

@@ -311,3 +311,29 @@ def test_model_mismatch():
     with pytest.raises(TypeError, match="model must be a InverterRLC"):
         ej.simulate(plant, load, ej.FeedbackLinearization(K1, K2), RLC_X0, 1.0,
                     model=ej.SynchronousGenerator(), **kw)
+
+
+def test_exact_smc_reports_sliding_lost_where_the_input_exceeds_M0():
+    """M0 = 5.4 W/s against an exogenous input with max |Qdot_m| of about 12 W/s: the
+    surface is reached but cannot be held; the solve stops with `sliding_lost`, no
+    earlier than the reaching time, and reports nothing past it. (At M0 = 55 the same
+    input is held: `test_exact_smc_with_an_exogenous_input_reaches_the_surface`.)"""
+    sol = ej.simulate(
+        ej.InverterRLC(), ej.ConstantLoad(1000.0), ej.SlidingMode(5.4, 2.9), RLC_X0, 5.0,
+        y_ref=80.0, u0=79.0, n_save=501, exogenous=ej.Sinusoid(0.05, 0.5, 0.0),
+        interactions=False, stepsize_controller=ej.default_stepsize_controller(1e-8, 1e-8),
+    )
+    assert ej.status_name(sol.status) == "sliding_lost"
+    tr, tf = float(sol.reaching_time), float(sol.t_final)
+    assert 0.0 < tr <= tf < 5.0
+    after = np.asarray(sol.ts) > tf + 1e-9
+    assert after.any() and np.all(np.isnan(np.asarray(sol.y)[after]))
+    bound, applies = ej.smc_reaching_bound(sol.sigma[0], 5.4, sol.Qdot_m)
+    assert not bool(applies)
+    # not reached within a shorter horizon: no sliding phase, so nothing to lose
+    short = ej.simulate(
+        ej.InverterRLC(), ej.ConstantLoad(1000.0), ej.SlidingMode(5.4, 2.9), RLC_X0, 0.5,
+        y_ref=80.0, u0=79.0, n_save=501, exogenous=ej.Sinusoid(0.05, 0.5, 0.0),
+        interactions=False, stepsize_controller=ej.default_stepsize_controller(1e-8, 1e-8),
+    )
+    assert ej.status_name(short.status) == "ok" and np.isnan(float(short.reaching_time))
