@@ -109,6 +109,11 @@ def sample(experiment, disturbances: Disturbances, n, seed):
     phase = draw((0.0, 2 * np.pi))
     exogenous = ej.Sinusoid(A, f, phase) + ej.SigmoidStep(B, tB, np.full(n, 5.0))
     params.update({f"param_{k}": v for k, v in values.items()})
+    # the lowest load power over the horizon (on a 5 ms grid): where it reaches zero the
+    # RLC's reference current P/v1 does too, and the energy laws' map back divides by i1
+    grid = jnp.linspace(0.0, spec["horizon"], int(round(spec["horizon"] / 5e-3)) + 1)
+    params["load_min"] = np.asarray(jnp.min(jax.vmap(lambda ld: jax.vmap(ld.power)(grid))(
+        prof.load), axis=1))
     params.update(exo_amplitude=A, exo_frequency=f, exo_phase=phase, exo_step=B, exo_step_time=tB)
     for j, name in enumerate(nominal.state_names):
         params[f"x0_{name}"] = np.asarray(x0[:, j])
