@@ -155,16 +155,18 @@ class ClosedLoop(eqx.Module):
             Et_ref=self.tangent_reference(t),
         )
 
+    def controller_quantities(self, t, x, c) -> ControlQuantities:
+        """What the controller computes at `(t, x, c)` (with its model, if any)."""
+        view = self.controller_view
+        u, _ = self.controller.input_and_rate(t, x, c, view)
+        return view.control_quantities(t, x, u)
+
     def exogenous_rate(self, t, x, c):
         r"""$\dot Q^m$ as the controller's quantities compute it (what `PhasedSign` uses)."""
-        view = self.controller_view
-        u, _ = self.controller.input_and_rate(t, x, c, view)
-        return view.control_quantities(t, x, u).Qdot_m
+        return self.controller_quantities(t, x, c).Qdot_m
 
     def sigma(self, t, x, c, M1):
-        view = self.controller_view
-        u, _ = self.controller.input_and_rate(t, x, c, view)
-        q = view.control_quantities(t, x, u)
+        q = self.controller_quantities(t, x, c)
         return q.error_rate + M1 * q.error
 
     def vector_field(self, t, y, args):

@@ -59,8 +59,9 @@ def run_chunks(fn, inputs, chunk_size=256, *, devices=None, progress=None):
     """`fn` (one sample → PyTree of arrays) over the leading axis of `inputs`,
     `chunk_size` samples at a time. Returns the stacked outputs as NumPy arrays.
 
-    `devices`: `None` (default device), `"all"` or a list: each chunk is sharded
-    over them (`chunk_size` must then be a multiple of their number).
+    `devices`: `None` (this process's first device), `"all"` (every process's, after
+    `jax.distributed.initialize`) or a list: each chunk is sharded over them
+    (`chunk_size` must then be a multiple of their number).
     `progress(done, total)` is called after every chunk.
     """
     if not isinstance(chunk_size, int) or chunk_size < 1:

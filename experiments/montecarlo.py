@@ -228,6 +228,13 @@ def sample_function(cfg, spec, controller):
     return one, ts
 
 
+def meets_spec(cfg, spec, out):
+    """Per sample: ended `ok`, settled into the band within `cfg.spec_settling` and a
+    steady-state error within the band."""
+    return (out["status"] == ej.Status.OK) & (out["settling_time"] <= cfg.spec_settling) & (
+        out["steady_state_error"] <= spec["band"])
+
+
 def summarise(cfg, spec, out):
     status = out["status"]
     ok = status == ej.Status.OK
@@ -238,8 +245,7 @@ def summarise(cfg, spec, out):
         v = np.asarray(out[k], float)[ok]
         v = v[np.isfinite(v)]
         quantiles[k] = {f"p{p}": float(np.percentile(v, p)) for p in q} if len(v) else None
-    meets = ok & (out["settling_time"] <= cfg.spec_settling) & (
-        out["steady_state_error"] <= spec["band"])
+    meets = meets_spec(cfg, spec, out)
     summary = dict(
         config=dataclasses.asdict(cfg),
         samples=n,
@@ -302,25 +308,46 @@ def influential(params, bad):
     return sorted(scores, key=scores.get, reverse=True)[:2]
 
 
-def plot(out_dir, cfg, spec, ts, out, params, meets):
-
+def fan_chart(ax, ts, out, y_ref):
+    """Quantiles (5–95 %, 25–75 %, median) of the saved output over the `ok` samples."""
     ok = out["status"] == ej.Status.OK
     y = out["y"][ok]
-    fig, ax = subplots(figsize=(8, 4))
     if len(y):
         p = np.nanpercentile(y, [5, 25, 50, 75, 95], axis=0)
         ax.fill_between(ts, p[0], p[4], alpha=0.25, label="5–95 %")
         ax.fill_between(ts, p[1], p[3], alpha=0.45, label="25–75 %")
         ax.plot(ts, p[2], lw=1.5, label="median")
-    ax.axhline(spec["y_ref"], color="k", ls=":", lw=0.8)
+    ax.axhline(y_ref, color="k", ls=":", lw=0.8)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel(spec["plant"].output_name)
-    ax.set_title(f"{cfg.experiment}, {cfg.controller}: {int(ok.sum())} of {len(ok)} samples ok")
-    ax.legend()
     ax.grid(alpha=0.3)
+    return int(ok.sum())
+
+
+def failure_map(ax, out, params, meets):
+    """Every sample against the two inputs most rank-correlated with missing the
+    specification or failing (`influential`): meets / misses / failed."""
+    ok = out["status"] == ej.Status.OK
+    a, b = influential(params, ~meets)
+    for mask, label, style in ((meets, "meets spec", "."), (ok & ~meets, "misses spec", "x"),
+                               (~ok, "failed", "o")):
+        if np.any(mask):
+            ax.plot(np.asarray(params[a])[mask], np.asarray(params[b])[mask], style, ms=4,
+                    label=f"{label} ({int(mask.sum())})")
+    ax.set_xlabel(a)
+    ax.set_ylabel(b)
+    ax.legend(fontsize=8)
+
+
+def plot(out_dir, cfg, spec, ts, out, params, meets):
+    fig, ax = subplots(figsize=(8, 4))
+    n_ok = fan_chart(ax, ts, out, spec["y_ref"])
+    ax.set_ylabel(spec["plant"].output_name)
+    ax.set_title(f"{cfg.experiment}, {cfg.controller}: {n_ok} of {len(meets)} samples ok")
+    ax.legend()
     fig.tight_layout()
     fig.savefig(out_dir / "fan.png", dpi=100)
 
+    ok = out["status"] == ej.Status.OK
     keys = [k for k in ("settling_time", "peak_error", "overshoot", "steady_state_error",
                         "effort", "wear") if k in out]
     fig, axes = subplots(2, 3, figsize=(12, 6))
@@ -333,17 +360,8 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
     fig.tight_layout()
     fig.savefig(out_dir / "histograms.png", dpi=100)
 
-    bad = ~meets
-    a, b = influential(params, bad)
     fig, ax = subplots(figsize=(6, 5))
-    for mask, label, style in ((meets, "meets spec", "."), (ok & ~meets, "misses spec", "x"),
-                               (~ok, "failed", "o")):
-        if np.any(mask):
-            ax.plot(np.asarray(params[a])[mask], np.asarray(params[b])[mask], style, ms=4,
-                    label=f"{label} ({int(mask.sum())})")
-    ax.set_xlabel(a)
-    ax.set_ylabel(b)
-    ax.legend()
+    failure_map(ax, out, params, meets)
     ax.set_title("failures and specification misses")
     fig.tight_layout()
     fig.savefig(out_dir / "failures.png", dpi=100)
