@@ -8,6 +8,7 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 from ._controllers import AbstractController
@@ -18,11 +19,12 @@ from ._controllers.energy import (
     SlidingMode,
 )
 from ._energy import lift
+from ._fail_fast import fail_fast
 from ._loads import AbstractLoad, ConstantLoad
 from ._plants import AbstractPlant
 from ._solution import Solution, Status
 from ._solvers import Rodas5
-from ._validation import check_finite, check_positive
+from ._validation import _concrete, check_finite, check_positive, check_scalar
 
 _PORTS = ("port", "control", "exogenous")
 
@@ -340,14 +342,30 @@ def simulate(
     $M_\circ$ while sliding, the surface cannot be held and the solve stops with
     `SLIDING_LOST`.
 
+    **Errors and statuses.** Concrete arguments are checked before anything is traced:
+    a wrong type, shape or value raises `TypeError`/`ValueError` naming the argument
+    ($t_0 < t_1$, `dt0` $> 0$, `ts` finite, strictly increasing, inside $[t_0, t_1]$,
+    at least two points, `n_save` $\ge 2$, `map_tol` $> 0$, scalar `y_ref`, `u0`
+    and plant/controller parameters). What can only be seen during the solve is a
+    status: a non-finite state, stage or rate (a NaN load power or gain passed as a
+    traced value) ends the solve `NONFINITE` within a few steps of where it appears,
+    a step that cannot advance (a traced `dt0 = 0`) ends it `SOLVER_FAILED`: the
+    step-size controller is wrapped so that such a sample never runs to `max_steps`
+    (see `energyjax._fail_fast`).
+
     **Returns:** a `Solution`; failures are reported in `status`, never raised.
     """
     x0 = plant.check_state(x0)
     check_finite("x0", x0)
-    check_finite("t1 (horizon)", t1)
-    check_finite("overshoot_band", overshoot_band)
     if exogenous is None:
         exogenous = ConstantLoad(0.0)
+    elif not isinstance(exogenous, AbstractLoad):
+        raise TypeError(
+            f"exogenous must be an AbstractLoad (e.g. ej.ConstantLoad(0.0), ej.Sinusoid(...)), "
+            f"got {type(exogenous).__name__}")
+    _check_arguments(plant, controller, model, t0=t0, t1=t1, ts=ts, n_save=n_save, dt0=dt0,
+                     max_steps=max_steps, map_tol=map_tol, y_ref=y_ref, u0=u0,
+                     overshoot_band=overshoot_band)
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
         jnp.asarray(overshoot_band, dtype=float), model,
@@ -357,6 +375,58 @@ def simulate(
         stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
         interactions=interactions, adjoint=adjoint, map_tol=map_tol,
     )
+
+
+def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_steps, map_tol,
+                     y_ref, u0, overshoot_band):
+    """Front-door checks of `simulate`'s concrete arguments (tracers pass)."""
+    for name, value in (("t0", t0), ("t1 (horizon)", t1), ("dt0", dt0), ("map_tol", map_tol),
+                        ("y_ref", y_ref), ("u0", u0), ("overshoot_band", overshoot_band)):
+        if value is not None:
+            check_scalar(name, value)
+    for name, value in (("t0", t0), ("t1 (horizon)", t1), ("u0", u0),
+                        ("overshoot_band", overshoot_band)):
+        if value is not None:
+            check_finite(name, value)
+    check_positive("dt0 (initial step) [s]", dt0)
+    check_positive("map_tol (singular-map margin)", map_tol)
+    a0, a1 = _concrete(t0), _concrete(t1)
+    if a0 is not None and a1 is not None and not a0 < a1:
+        raise ValueError(f"simulate: t0 must be < t1, got t0 = {float(a0)} and t1 = {float(a1)}")
+    if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
+        raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+    if ts is None:
+        if not isinstance(n_save, int) or isinstance(n_save, bool) or n_save < 2:
+            raise ValueError(f"n_save must be an int >= 2 (the grid includes t0 and t1), "
+                             f"got {n_save!r}")
+    else:
+        grid = _concrete(ts)
+        if grid is not None:
+            if grid.ndim != 1 or grid.shape[0] < 2:
+                raise ValueError(f"ts must be a 1-D grid of at least two times, got shape "
+                                 f"{grid.shape}")
+            if not np.all(np.isfinite(grid)):
+                raise ValueError(f"ts must be finite; non-finite at indices "
+                                 f"{np.flatnonzero(~np.isfinite(grid)).tolist()}")
+            if not np.all(np.diff(grid) > 0):
+                i = int(np.flatnonzero(~(np.diff(grid) > 0))[0])
+                raise ValueError(f"ts must be strictly increasing; ts[{i}] = {grid[i]} is not "
+                                 f"< ts[{i + 1}] = {grid[i + 1]}")
+            lo = float(a0) if a0 is not None else None
+            hi = float(a1) if a1 is not None else None
+            if (lo is not None and grid[0] < lo) or (hi is not None and grid[-1] > hi):
+                raise ValueError(f"ts must lie inside [t0, t1] = [{lo}, {hi}], got "
+                                 f"[{grid[0]}, {grid[-1]}]")
+    # Parameters are scalars in one simulation (a batch of plants is vmapped, and
+    # under vmap each leaf is a scalar tracer here).
+    for who, module in (("plant", plant), ("controller", controller), ("model", model)):
+        leaves = jax.tree_util.tree_leaves_with_path(eqx.filter(module, eqx.is_array))
+        for path, leaf in leaves:
+            if not isinstance(leaf, jax.core.Tracer) and jnp.ndim(leaf) != 0:
+                field = type(module).__name__ + jax.tree_util.keystr(path)
+                raise TypeError(
+                    f"{who} parameter {field} must be a scalar in one simulation, got shape "
+                    f"{jnp.shape(leaf)} (for a batch, vmap simulate over the leading axis)")
 
 
 @eqx.filter_jit
@@ -375,7 +445,7 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
     if interactions:
         y0["z"] = jnp.zeros((3, 3))
     solver = default_solver() if solver is None else solver
-    stepsize_controller = (
+    stepsize_controller = fail_fast(
         default_stepsize_controller() if stepsize_controller is None else stepsize_controller
     )
 
@@ -395,7 +465,7 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
     exact_smc = isinstance(controller, SlidingMode) and isinstance(controller.switch, ExactSign)
     if not exact_smc:
         sol = _solve(loop, y0, t0, t1, ts, events=events, **kw)
-        return _package(loop, ts, [sol], reaching=jnp.nan)
+        return _package(loop, ts, [sol], y0, t0, reaching=jnp.nan)
 
     # Exact sign: reaching phase, then Filippov sliding.
     sigma0 = loop.sigma(t0, x0, c0, controller.M1)
@@ -426,6 +496,8 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
         loop2,
         ts,
         [sol1, sol2],
+        y0,
+        t0,
         reaching=jnp.where(reached, t_switch, jnp.nan),
         switch_time=t_switch,
         reached=reached,
@@ -449,6 +521,7 @@ def _status(sol):
             sol.result == dfx.RESULTS.max_steps_reached, Status.OUT_OF_STEPS, Status.SOLVER_FAILED
         ),
     )
+    status = jnp.where(sol.result == dfx.RESULTS.nonfinite, Status.NONFINITE, status)
     status = jnp.where(_event(sol, "port"), Status.PORT_COLLAPSE, status)
     status = jnp.where(_event(sol, "map"), Status.SINGULAR_CONTROL_MAP, status)
     status = jnp.where(_event(sol, "sliding"), Status.SLIDING_LOST, status)
@@ -456,7 +529,7 @@ def _status(sol):
     return status, t_end
 
 
-def _package(loop, ts, sols, *, reaching, switch_time=None, reached=None):
+def _package(loop, ts, sols, y0, t0, *, reaching, switch_time=None, reached=None):
     """Join the phases' saved states, observe them, and fill a `Solution`."""
     if len(sols) == 1:
         ys = sols[0].ys[0]
@@ -476,6 +549,12 @@ def _package(loop, ts, sols, *, reaching, switch_time=None, reached=None):
         s2, t2_end = _status(sol2)
         status = jnp.where(s1 != Status.OK, s1, s2)
         t_final = jnp.where(s1 != Status.OK, t1_end, t2_end)
+
+    # A save time at t0 holds the initial state, also when the solve failed before its
+    # first accepted step (diffrax leaves unreached save times at inf).
+    at_t0 = ts == t0
+    ys = jax.tree.map(
+        lambda a, b: jnp.where(at_t0.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), ys, y0)
 
     def obs(t, y, sliding):
         if len(sols) == 1:

@@ -7,6 +7,8 @@ Written in `jax.numpy` so that they vmap over a batch of solutions.
 
 import jax.numpy as jnp
 
+from ._validation import check_positive
+
 METRIC_NAMES = (
     "settling_time",
     "peak_error",
@@ -21,7 +23,8 @@ METRIC_NAMES = (
 
 def settling_time(sol, band):
     """Time after which $|y - y^{ref}|$ stays within `band` (`inf` if it does not
-    end inside, 0 if it never leaves)."""
+    end inside, 0 if it never leaves). `band` > 0, in units of y."""
+    check_positive("band (settling band, units of y)", band)
     err = jnp.abs(sol.y - sol.y_ref)
     outside = ~(err <= band)  # nan counts as outside
     idx = jnp.arange(sol.ts.shape[0])
@@ -74,7 +77,10 @@ def metrics(sol, band) -> dict:
     - `steady_state_error`: mean $|y - y^{ref}|$ over the last 10 % of the horizon;
     - `effort`: $\int (u - u_{ss})^2 dt$, $u_{ss}$ = `plant.steady_input(y_ref, P(t))`;
     - `wear`: $\int \dot u^2 dt$; `num_steps`: the solver's steps.
+
+    `band` must be > 0 (a `ValueError` otherwise, where it is concrete).
     """
+    check_positive("band (settling band, units of y)", band)
     return dict(
         settling_time=settling_time(sol, band),
         peak_error=peak_error(sol),

@@ -2,6 +2,7 @@
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 STATUS_NAMES = (
     "ok",
@@ -11,6 +12,7 @@ STATUS_NAMES = (
     "port_collapse",
     "solver_failed",
     "sliding_lost",
+    "left_region",
 )
 
 
@@ -26,11 +28,27 @@ class Status:
     #: exact-sign SMC: |Qdot_m| exceeded M0 while sliding, where the two-phase model
     #: stops being the Filippov solution; the solve stops there
     SLIDING_LOST = 6
+    #: Monte Carlo: the run ended `ok` but the output left the operating region
+    #: (assigned by the study, not by `simulate`)
+    LEFT_REGION = 7
 
 
 def status_name(code) -> str:
-    """The name of a status code, e.g. `status_name(sol.status)`."""
-    return STATUS_NAMES[int(code)]
+    """The name of a status code, e.g. `status_name(sol.status)`.
+
+    Raises `ValueError` for an integer that is not a status code, and `TypeError` for a
+    non-integer or an array with more than one element.
+    """
+    arr = np.asarray(code)
+    if arr.size != 1 or not (np.issubdtype(arr.dtype, np.integer) or
+                             (np.issubdtype(arr.dtype, np.floating) and float(arr) == int(arr))):
+        raise TypeError(f"status_name expects one integer status code, got {code!r}")
+    value = int(arr.reshape(()))
+    if not 0 <= value < len(STATUS_NAMES):
+        raise ValueError(
+            f"status code must be an integer in 0..{len(STATUS_NAMES) - 1} "
+            f"({', '.join(STATUS_NAMES)}), got {value}")
+    return STATUS_NAMES[value]
 
 
 class Solution(eqx.Module):

@@ -42,3 +42,18 @@ def check_finite(name: str, value) -> None:
 
 def as_float(value):
     return jnp.asarray(value, dtype=float)
+
+
+def check_scalar(name: str, value) -> None:
+    """Raise `TypeError` if a concrete `value` is not a scalar (a list or an array of
+    several numbers where one is meant). Tracers and batched leaves (under `vmap`) pass."""
+    if isinstance(value, jax.core.Tracer):
+        return
+    if isinstance(value, (list, tuple, dict, str)):
+        raise TypeError(f"{name} must be a real scalar, got {type(value).__name__} {value!r}")
+    try:
+        shape = np.shape(value)
+    except Exception:  # noqa: BLE001  (not array-like at all)
+        raise TypeError(f"{name} must be a real scalar, got {type(value).__name__}") from None
+    if shape != ():
+        raise TypeError(f"{name} must be a real scalar, got an array of shape {shape}")

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
+from energyjax._validation import check_finite, check_scalar
 
 from ._costs import CostScales, CostWeights, cost_scales, trajectory_cost
 
@@ -157,9 +158,13 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
             f"controller must be one of {[c.__name__ for c in GAIN_NAMES]}, "
             f"got {type(controller).__name__}"
         )
-    for name, value in (("horizon", horizon), ("band", band)):
-        if not float(value) > 0:
-            raise ValueError(f"make_problem: {name} must be > 0, got {value!r}")
+    for name, value in (("horizon", horizon), ("y_ref", y_ref), ("band", band),
+                        ("nominal_load", nominal_load)):
+        check_scalar(f"make_problem: {name}", value)
+        if name == "nominal_load":
+            check_finite("make_problem: nominal_load (load power, W)", value)
+        elif not (np.isfinite(float(value)) and float(value) > 0):
+            raise ValueError(f"make_problem: {name} must be finite and > 0, got {value!r}")
     gain_map = GainMap(names) if bounds is None else GainMap(
         names, jnp.asarray(bounds[0], float), jnp.asarray(bounds[1], float)
     )
