@@ -23,6 +23,13 @@ from ._loads import SumLoad as SumLoad
 from ._plants import AbstractPlant as AbstractPlant
 from ._plants import InverterRLC as InverterRLC
 from ._plants import SynchronousGenerator as SynchronousGenerator
+from ._check import IdentityCheck as IdentityCheck
+from ._check import PlantCheck as PlantCheck
+from ._check import check_plant as check_plant
+from ._validation import check_finite as check_finite
+from ._validation import check_nonnegative as check_nonnegative
+from ._validation import check_positive as check_positive
+from ._validation import check_scalar as check_scalar
 from ._closed_loop import ClosedLoop as ClosedLoop
 from ._closed_loop import simulate as simulate
 from ._controllers import AbstractController as AbstractController
@@ -38,8 +45,6 @@ from ._controllers import SaturationSwitch as SaturationSwitch
 from ._controllers import SlidingMode as SlidingMode
 from ._controllers import TanhSwitch as TanhSwitch
 from ._batch import chunked_vmap as chunked_vmap
-from ._montecarlo import LEFT_REGION as LEFT_REGION
-from ._montecarlo import MC_STATUS_NAMES as MC_STATUS_NAMES
 from ._montecarlo import chunk_function as chunk_function
 from ._montecarlo import converged as converged
 from ._montecarlo import fblc_condition as fblc_condition

@@ -92,7 +92,19 @@ class AbstractPlant(eqx.Module):
 
     @abc.abstractmethod
     def capacitor_ports(self, x: State, xdot: State) -> EffortFlow:
-        """$(e^C, f^C)$ of every capacitor, as arrays (shape `(0,)` if none)."""
+        r"""$(e^C, f^C)$ of every internal port whose reactive power enters eq. (esp2),
+        as two 1-d arrays of one shape.
+
+        Their reactive-power rate $\dot Q_C = \sum_j e^C_j \dot f^C_j - f^C_j \dot e^C_j$
+        closes (esp2), $\dot p = 4E_t + 2\dot Q_C - \dot Q^r - \dot Q^u - \dot Q^m$
+        (these ports are internal: their power $e^C f^C$ is no term of (esp1)).
+        List each capacitor ($e = v$, $f = C\dot v$) and each internal
+        coupling between storage states, such as the back-EMF (a gyrator) of a DC
+        motor with $L\dot i = \dots - k\omega$, $J\dot\omega = k i - \dots$: the port
+        $e = k\omega$, $f = i$. Return shape `(0,)` only where there is none (a single
+        R–L branch, a rotor alone); a missing port leaves E, p and $E_t$ right but the
+        model off, which `check_plant` reports as an `esp2` residual.
+        """
 
     @abc.abstractmethod
     def port_variable(self, x: State) -> RealScalar:
@@ -117,16 +129,31 @@ class AbstractPlant(eqx.Module):
         c: State,
         evaluate: Callable[[RealScalar], tuple[RealScalar, State]],
     ) -> tuple[RealScalar, State]:
-        """Map the energy-space control back to the physical input.
+        r"""Map the energy-space control $u_z = \dot Q^u$ back to the physical input.
+
+        The energy-space controllers choose $u_z$, the reactive-power rate of the
+        control port, $\dot Q^u = e^u \dot f^u - f^u \dot e^u$ in eq. (esp2); this
+        returns the physical input at which the control port delivers it.
 
         **Arguments:**
 
         - `x`: the plant state.
-        - `c`: the map's own state, shape `(n_map_states,)`.
-        - `evaluate`: `u -> (u_z, xdot)`, the energy-space control and the
-          state rate for a candidate physical input `u`.
+        - `c`: the map's own state, shape `(n_map_states,)` (the RLC's: the applied
+          voltage, which the map integrates).
+        - `evaluate`: `u -> (u_z, xdot)`: for a candidate physical input `u`, the
+          energy-space control $u_z$ the controller demands (it may depend on `u`
+          through $E_t$ and $\dot Q_C$) and the state rate
+          $\dot x = f(x) + g^r(x) r + g^m(x) m + g^u(x) u$.
 
-        **Returns:** `(u, c_dot)`.
+        **Returns:** `(u, c_dot)`: the physical input now and the rate of the map's
+        state, shape `(n_map_states,)`, such that the control port's $\dot Q^u$ at
+        $(x, u, \dot u)$ equals $u_z$, $\dot u$ being the rate of `u` along the loop.
+        A map that integrates $u$ (`c = (u,)`, $e^u = u$) returns
+        $\dot u = (u \dot f^u - u_z)/f^u$; an algebraic map (`n_map_states = 0`)
+        solves $\dot Q^u(x, u) = u_z$ for $u$.
+
+        `check_plant` checks this (its `map_back` row) and the energy model the
+        controllers rely on (eqs. esp1–esp3).
         """
 
     @abc.abstractmethod
