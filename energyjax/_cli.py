@@ -1,101 +1,342 @@
-"""The `energyjax` command."""
+"""The `energyjax` command.
+
+Exit codes:
+
+- 0: done.
+- 1: an unexpected error (a bug, or the machine ran out of something): Python's traceback.
+- 2: a usage error: a bad option or combination of options, an output folder that is
+  a file, a missing folder, `--resume` without a checkpoint or with one that does not
+  fit the run. One line `Error: ...` on stderr naming the option; `energyjax --debug`
+  shows the traceback instead.
+- 3 (`EXIT_FAILED`): with `--strict`, the run finished and wrote its results, but some
+  of its samples or experiments did not end `ok`; one line on stderr says which.
+
+Results (tables, the JSON summary) go to stdout; banners, progress bars and the list of
+files written go to stderr. A run that fails removes the output folders it created if
+they are still empty.
+"""
+
+import contextlib
+import functools
+import json
+import math
+import os
+import re
+import sys
+from pathlib import Path
 
 import click
 
+EXIT_USAGE = 2
+EXIT_FAILED = 3
 
-@click.group()
-def main():
-    """energyjax: energy-space control of power-system components."""
+_info = functools.partial(click.echo, err=True)
+
+_STRICT_HELP = (f"Exit with code {EXIT_FAILED} (one line saying what) if a sample or "
+                "experiment did not end ok.")
+
+
+class RunFailed(click.ClickException):
+    """The run finished, but with samples or experiments that did not end ok (`--strict`)."""
+
+    exit_code = EXIT_FAILED
+
+
+# -- errors as one line ---------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _one_line():
+    """Usage errors as one line `Error: ...`: without their context click prints no
+    usage block above it."""
+    try:
+        yield
+    except click.UsageError as e:
+        if type(e).__name__ != "NoArgsIsHelpError":  # `energyjax` alone: the help
+            e.ctx = None
+        raise
+
+
+class _Command(click.Command):
+    def make_context(self, *args, **kwargs):
+        with _one_line():
+            return super().make_context(*args, **kwargs)
+
+
+class _Group(click.Group):
+    command_class = _Command
+
+    def make_context(self, *args, **kwargs):
+        with _one_line():
+            return super().make_context(*args, **kwargs)
+
+    def invoke(self, ctx):
+        with _one_line():
+            return super().invoke(ctx)
+
+
+def _debug() -> bool:
+    ctx = click.get_current_context(silent=True)
+    return bool(ctx is not None and ctx.find_root().params.get("debug"))
+
+
+def _param_named_in(command, message):
+    """The option whose name appears first in `message` (the configs' errors name their
+    fields, which are the options' names)."""
+    found = []
+    for p in command.params:
+        if p.name:
+            m = re.search(rf"(?<!\w){re.escape(p.name)}(?!\w)", message, re.IGNORECASE)
+            if m:
+                found.append((m.start(), -len(p.name), p))
+    return min(found, key=lambda f: f[:2])[2] if found else None
+
+
+@contextlib.contextmanager
+def _user_errors(*types, hint=None):
+    """Exceptions of `types` raised inside are the user's errors: exit 2 with their
+    message on one line, naming the option (`hint`, else the one the message names);
+    with `--debug` they propagate with their traceback."""
+    try:
+        yield
+    except types as e:
+        if _debug():
+            raise
+        message = " ".join(str(e).split()) or type(e).__name__
+        param = None if hint else _param_named_in(click.get_current_context().command, message)
+        if hint or param:
+            raise click.BadParameter(message, param=param, param_hint=hint) from e
+        raise click.UsageError(message) from e
+
+
+@contextlib.contextmanager
+def _output_folder(out):
+    """The folders a run creates for `out` are removed again if it fails while they are
+    still empty (the deepest first)."""
+    path = Path(out).absolute()
+    new = []
+    while not path.exists():
+        new.append(path)
+        path = path.parent
+    try:
+        yield
+    except BaseException:
+        for folder in new:
+            if not folder.exists():
+                continue
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
+
+
+def _check(strict, failed: dict, what: str):
+    """`--strict`: exit 3 with one line if anything `failed`; else a warning line."""
+    if not failed:
+        return
+    items = ", ".join(f"{k} {v}" for k, v in failed.items())
+    if strict:
+        raise RunFailed(f"{what} did not end ok: {items}")
+    _info(f"warning: {what} did not end ok: {items} (--strict makes this exit {EXIT_FAILED})")
+
+
+def _progressbar(**kw):
+    return click.progressbar(file=sys.stderr, show_pos=True, **kw)
+
+
+# -- option types ---------------------------------------------------------------------
+
+
+class _Float(click.FloatRange):
+    """A finite float, optionally in a range (click's `FloatRange` lets `nan` and `inf`
+    through)."""
+
+    name = "float"
+
+    def _describe_range(self):
+        return "finite" if self.min is None and self.max is None else super()._describe_range()
+
+    def convert(self, value, param, ctx):
+        v = click.FLOAT.convert(value, param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        return super().convert(v, param, ctx)
+
+
+FINITE = _Float()
+POSITIVE = _Float(min=0.0, min_open=True)
+NONNEGATIVE = _Float(min=0.0)
+COUNT = click.IntRange(min=1)
+SEED = click.IntRange(min=0)
+
+
+class _OutDir(click.Path):
+    """A folder to write into: not a file, and its nearest existing parent a writable
+    folder."""
+
+    def __init__(self):
+        super().__init__(file_okay=False, dir_okay=True)
+
+    def convert(self, value, param, ctx):
+        value = super().convert(value, param, ctx)
+        path = Path(value).absolute()
+        for parent in (path, *path.parents):
+            if parent.exists():
+                if not parent.is_dir():
+                    self.fail(f"{str(parent)!r} is a file, not a folder.", param, ctx)
+                if not os.access(parent, os.W_OK | os.X_OK):
+                    self.fail(f"{str(parent)!r} is not writable.", param, ctx)
+                break
+        return value
+
+
+def _default_out(ctx, default):
+    """`--out`'s computed default, checked as if it had been given."""
+    param = next(p for p in ctx.command.params if p.name == "out")
+    return _OutDir().convert(default, param, ctx)
+
+
+# -- the commands ---------------------------------------------------------------------
+
+
+@click.group(cls=_Group)
+@click.option("--debug", is_flag=True,
+              help="Show the traceback of a usage error instead of one line.")
+@click.version_option(package_name="energyjax", prog_name="energyjax")
+def main(debug):
+    """energyjax: energy-space control of power-system components.
+
+    Exit codes: 0 done, 1 unexpected error (a bug), 2 usage error, 3 with --strict:
+    samples or experiments that did not end ok.
+    """
 
 
 @main.command()
-@click.option("--out", default="results/paper", show_default=True, help="Output folder.")
+@click.option("--out", default="results/paper", show_default=True, type=_OutDir(),
+              help="Output folder.")
 @click.option("--smc-switch", type=click.Choice(["exact", "tanh", "sat"]), default="exact",
               show_default=True, help="Realisation of sign(sigma) in the SMC law.")
-@click.option("--smc-width", default=0.01, show_default=True, help="Boundary-layer width [W].")
-@click.option("--droop-tg", default=0.2, show_default=True, help="Governor time constant T_g [s].")
-@click.option("--droop-a0", default=None, type=float, help="Initial valve [cm] (default: Pm(0)/K_t).")
-@click.option("--gen-step", default=1000.0, show_default=True, help="Generator load step [W].")
-@click.option("--gen-step-time", default=5.0, show_default=True, help="Step time [s].")
-@click.option("--gen-step-rate", default=5.0, show_default=True, help="Sigmoid rate [1/s].")
-@click.option("--rlc-constant-horizon", default=5.0, show_default=True)
-@click.option("--rlc-timevarying-horizon", default=10.0, show_default=True)
-@click.option("--generator-horizon", default=15.0, show_default=True)
-@click.option("--rlc-band", default=0.1, show_default=True, help="Settling band [V].")
-@click.option("--generator-band", default=0.1, show_default=True, help="Settling band [rad/s].")
+@click.option("--smc-width", default=0.01, type=POSITIVE, show_default=True,
+              help="Boundary-layer width [W].")
+@click.option("--droop-tg", default=0.2, type=POSITIVE, show_default=True,
+              help="Governor time constant T_g [s].")
+@click.option("--droop-a0", default=None, type=FINITE,
+              help="Initial valve [cm] (default: Pm(0)/K_t).")
+@click.option("--gen-step", default=1000.0, type=FINITE, show_default=True,
+              help="Generator load step [W].")
+@click.option("--gen-step-time", default=5.0, type=NONNEGATIVE, show_default=True,
+              help="Step time [s].")
+@click.option("--gen-step-rate", default=5.0, type=POSITIVE, show_default=True,
+              help="Sigmoid rate [1/s].")
+@click.option("--rlc-constant-horizon", default=5.0, type=POSITIVE, show_default=True)
+@click.option("--rlc-timevarying-horizon", default=10.0, type=POSITIVE, show_default=True)
+@click.option("--generator-horizon", default=15.0, type=POSITIVE, show_default=True)
+@click.option("--rlc-band", default=0.1, type=POSITIVE, show_default=True,
+              help="Settling band [V].")
+@click.option("--generator-band", default=0.1, type=POSITIVE, show_default=True,
+              help="Settling band [rad/s].")
 @click.option("--solver", type=click.Choice(["auto", "rodas5", "kvaerno5", "tsit5"]), default="auto",
               show_default=True)
-@click.option("--workers", default=2, show_default=True, help="Parallel processes.")
-def paper(out, **options):
+@click.option("--workers", default=2, type=COUNT, show_default=True, help="Parallel processes.")
+@click.option("--strict", is_flag=True, help=_STRICT_HELP)
+def paper(out, strict, **options):
     """Run the paper's three experiments (section 6): figures and metrics table."""
     import time
 
-    from experiments.paper import PaperConfig, run_all
+    from experiments.paper import PaperConfig, failures, run_all
 
     start = time.perf_counter()
     options["droop_Tg"] = options.pop("droop_tg")
-    cfg = PaperConfig(**options)
-    click.echo(f"energyjax paper -> {out}")
-    _, table = run_all(out, cfg, echo=click.echo)
-    click.echo("")
+    with _user_errors(ValueError, TypeError):
+        cfg = PaperConfig(**options)
+    _info(f"energyjax paper -> {out}")
+    with _output_folder(out):
+        results, table = run_all(out, cfg, echo=_info)
     click.echo(table)
-    click.echo(f"wrote {out}/{{rlc_constant,rlc_timevarying,generator_step}}.png, "
-               f"metrics.md, metrics.json in {time.perf_counter() - start:.1f} s")
+    _info(f"wrote {out}/{{rlc_constant,rlc_timevarying,generator_step}}.png, "
+          f"metrics.md, metrics.json in {time.perf_counter() - start:.1f} s")
+    failed = failures(results)
+    _check(strict, failed, f"{len(failed)} of {sum(map(len, results.values()))} experiments")
 
 
 @main.command()
 @click.option("--experiment", type=click.Choice(["rlc-constant", "rlc-timevarying", "generator"]),
               default="rlc-constant", show_default=True)
 @click.option("--controller", type=click.Choice(["fblc", "smc"]), default="fblc", show_default=True)
-@click.option("--out", default=None, help="Results folder (default results/tune/<experiment>-<controller>).")
-@click.option("--train", "n_train", default=64, show_default=True, help="Training profiles.")
-@click.option("--val", "n_val", default=64, show_default=True, help="Validation profiles.")
-@click.option("--seed", default=0, show_default=True, help="Seed of the profile samplers.")
-@click.option("--steps", default=60, show_default=True, help="Maximum optimiser iterations.")
+@click.option("--out", default=None, type=_OutDir(),
+              help="Results folder (default results/tune/<experiment>-<controller>).")
+@click.option("--train", "n_train", default=64, type=click.IntRange(min=2), show_default=True,
+              help="Training profiles.")
+@click.option("--val", "n_val", default=64, type=click.IntRange(min=2), show_default=True,
+              help="Validation profiles.")
+@click.option("--seed", default=0, type=SEED, show_default=True,
+              help="Seed of the profile samplers.")
+@click.option("--steps", default=60, type=COUNT, show_default=True,
+              help="Maximum optimiser iterations.")
 @click.option("--optimizer", type=click.Choice(["adam", "lbfgs"]), default="adam", show_default=True)
-@click.option("--lr", "learning_rate", default=0.2, show_default=True,
+@click.option("--lr", "learning_rate", default=0.2, type=POSITIVE, show_default=True,
               help="Learning rate (Adam: relative change of the gains per step).")
-@click.option("--checkpoint-every", default=5, show_default=True)
-@click.option("--smc-width", default=None, type=float,
+@click.option("--checkpoint-every", default=5, type=COUNT, show_default=True)
+@click.option("--smc-width", default=None, type=POSITIVE,
               help="tanh boundary layer for tuning SMC [W] (default: the cost's power scale).")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
-def tune(out, resume, **options):
+@click.option("--strict", is_flag=True, help=_STRICT_HELP)
+def tune(out, resume, strict, **options):
     """Tune FBLC or SMC gains on a batch of load profiles (optax, forward-mode gradients)."""
-    from experiments.tune import TuneConfig, run
+    import tuning as tn
+    from experiments.tune import TuneConfig, failures, run
 
-    cfg = TuneConfig(**options)
-    out = out or f"results/tune/{cfg.experiment}-{cfg.controller}"
-    click.echo(f"energyjax tune {cfg.experiment} {cfg.controller} -> {out}"
-               f"{' (resuming)' if resume else ''}; compiling the batch cost and its gradient ...")
-    with click.progressbar(length=cfg.steps, label="tuning", show_pos=True,
-                           item_show_func=lambda r: r) as bar:
+    with _user_errors(ValueError, TypeError):
+        cfg = TuneConfig(**options)
+    ctx = click.get_current_context()
+    out = out or _default_out(ctx, f"results/tune/{cfg.experiment}-{cfg.controller}")
+    _info(f"energyjax tune {cfg.experiment} {cfg.controller} -> {out}"
+          f"{' (resuming)' if resume else ''}; compiling the batch cost and its gradient ...")
+    with (_output_folder(out), _user_errors(tn.CheckpointError, hint="'--resume'"),
+          _user_errors(FileNotFoundError),
+          _progressbar(length=cfg.steps, label="tuning", item_show_func=lambda r: r) as bar):
         def progress(row):
             bar.update(0 if row["step"] == 0 else 1,
                        f"cost {row['train_cost']:.4g} val {row['val_cost']:.4g} "
                        f"failed {row['train_failed'] + row['val_failed']}"
                        f"{'' if row['accepted'] else ' (rejected)'}")
 
-        _, table = run(out, cfg, resume=resume, echo=click.echo, progress=progress)
-    click.echo("")
+        payload, table = run(out, cfg, resume=resume, echo=_info, progress=progress)
     click.echo(table)
-    click.echo(f"wrote {out}/{{gains.json,history.csv,convergence.png,before_after.png,comparison.md}}")
+    _info(f"wrote {out}/{{gains.json,history.csv,convergence.png,before_after.png,"
+          "comparison.md,checkpoint.json}")
+    _check(strict, failures(payload), "samples")
 
 
 @main.command("tune-report")
-@click.option("--out", default="docs/tuning", show_default=True)
-@click.option("--train", "n_train", default=64, show_default=True)
-@click.option("--val", "n_val", default=64, show_default=True)
-@click.option("--steps", default=60, show_default=True)
-def tune_report(out, **overrides):
+@click.option("--out", default="docs/tuning", show_default=True, type=_OutDir())
+@click.option("--train", "n_train", default=64, type=click.IntRange(min=2), show_default=True)
+@click.option("--val", "n_val", default=64, type=click.IntRange(min=2), show_default=True)
+@click.option("--steps", default=60, type=COUNT, show_default=True)
+@click.option("--strict", is_flag=True, help=_STRICT_HELP)
+def tune_report(out, strict, **overrides):
     """Tune FBLC and SMC on all three experiments; write <out>/report.md (the README's tables)."""
     import time
 
-    from experiments.tune import run_all
+    from experiments.tune import CONTROLLERS, EXPERIMENTS, TuneConfig, failures, run_all
 
+    with _user_errors(ValueError, TypeError):
+        TuneConfig(**overrides)
     start = time.perf_counter()
-    report = run_all(out, echo=click.echo, **overrides)
+    with _output_folder(out):
+        report = run_all(out, echo=_info, **overrides)
     click.echo(report)
-    click.echo(f"wrote {out}/report.md in {time.perf_counter() - start:.0f} s")
+    _info(f"wrote {out}/report.md in {time.perf_counter() - start:.0f} s")
+    failed = {}
+    for name in (f"{e}-{c}" for e in EXPERIMENTS for c in CONTROLLERS):
+        payload = json.loads((Path(out) / name / "gains.json").read_text())
+        failed.update({f"{name} {k}": n for k, n in failures(payload).items()})
+    _check(strict, failed, "samples")
+
+
+def _montecarlo_failures(summary) -> dict:
+    return {name: f"{fraction:.1%}" for name, fraction in summary["failures"].items()}
 
 
 @main.command()
@@ -103,10 +344,10 @@ def tune_report(out, **overrides):
               default="rlc-timevarying", show_default=True)
 @click.option("--controller", type=click.Choice(["fblc", "smc", "benchmark"]), default="fblc",
               show_default=True)
-@click.option("--samples", default=1000, show_default=True)
-@click.option("--seed", default=0, show_default=True)
-@click.option("--chunk-size", default=128, show_default=True)
-@click.option("--gains", nargs=2, type=float, default=None,
+@click.option("--samples", default=1000, type=COUNT, show_default=True)
+@click.option("--seed", default=0, type=SEED, show_default=True)
+@click.option("--chunk-size", default=128, type=COUNT, show_default=True)
+@click.option("--gains", nargs=2, type=FINITE, default=None,
               help="Two gains (K1 K2 or M0 M1); default the paper's.")
 @click.option("--devices", type=click.Choice(["one", "all"]), default="one", show_default=True,
               help="'all': shard chunks over every JAX device (on a CPU, export "
@@ -116,46 +357,64 @@ def tune_report(out, **overrides):
                    "SMC is tuned with (width --smc-width, default the cost's power scale).")
 @click.option("--family", type=click.Choice(["preset", "band-limited"]), default="preset",
               show_default=True, help="Load family: the experiment's preset or a random multisine.")
-@click.option("--smc-width", default=None, type=float)
+@click.option("--smc-width", default=None, type=POSITIVE)
 @click.option("--mismatch", is_flag=True,
               help="Design the controller on the nominal plant (the sampled parameters unknown to it).")
-@click.option("--out", default=None, help="Results folder (default results/montecarlo/<experiment>-<controller>).")
-def montecarlo(out, devices, gains, **options):
+@click.option("--out", default=None, type=_OutDir(),
+              help="Results folder (default results/montecarlo/<experiment>-<controller>).")
+@click.option("--resume", is_flag=True,
+              help="Continue from the chunks already in the results folder (same options).")
+@click.option("--strict", is_flag=True, help=_STRICT_HELP)
+def montecarlo(out, devices, gains, resume, strict, **options):
     """Monte Carlo over load, parameter, exogenous and initial-state disturbances."""
+    from energyjax._io import dumps
     from experiments.montecarlo import MonteCarloConfig, run
 
-    cfg = MonteCarloConfig(devices=None if devices == "one" else "all",
-                           gains=tuple(gains) if gains else None, **options)
-    out = out or f"results/montecarlo/{cfg.experiment}-{cfg.controller}"
-    click.echo(f"energyjax montecarlo {cfg.experiment} {cfg.controller}: {cfg.samples} samples "
-               f"-> {out} (the first chunk compiles)")
-    with click.progressbar(length=cfg.samples, label="samples", show_pos=True) as bar:
+    with _user_errors(ValueError, TypeError):
+        cfg = MonteCarloConfig(devices=None if devices == "one" else "all",
+                               gains=tuple(gains) if gains else None, **options)
+    ctx = click.get_current_context()
+    out = out or _default_out(ctx, f"results/montecarlo/{cfg.experiment}-{cfg.controller}")
+    _info(f"energyjax montecarlo {cfg.experiment} {cfg.controller}: {cfg.samples} samples "
+          f"-> {out}{' (resuming)' if resume else ''} (the first chunk compiles)")
+    with (_output_folder(out), _user_errors(ValueError, FileNotFoundError),
+          _progressbar(length=cfg.samples, label="samples") as bar):
         state = {"done": 0}
 
         def progress(done, total):
             bar.update(done - state["done"])
             state["done"] = done
 
-        summary, _, _ = run(out, cfg, echo=click.echo, progress=progress)
-    import json
-
-    click.echo(json.dumps({k: summary[k] for k in summary if k not in ("config", "quantiles")},
-                          indent=2))
-    click.echo(f"wrote {out}/{{samples.csv,summary.json,fan.png,histograms.png,failures.png}}")
+        summary, _, _ = run(out, cfg, resume=resume, echo=_info, progress=progress)
+    click.echo(dumps({k: summary[k] for k in summary if k not in ("config", "quantiles")},
+                     indent=2))
+    _info(f"wrote {out}/{{samples.csv,summary.json,fan.png,histograms.png,failures.png}}")
+    n_bad = round((1 - summary["fraction_ok"]) * summary["samples"])
+    _check(strict, _montecarlo_failures(summary) if n_bad else {},
+           f"{n_bad} of {summary['samples']} samples")
 
 
 @main.command("montecarlo-report")
-@click.option("--out", default="docs/montecarlo", show_default=True)
-@click.option("--samples", default=1000, show_default=True)
-@click.option("--seed", default=0, show_default=True)
+@click.option("--out", default="docs/montecarlo", show_default=True, type=_OutDir())
+@click.option("--samples", default=1000, type=COUNT, show_default=True)
+@click.option("--seed", default=0, type=SEED, show_default=True)
 @click.option("--tuning", "tuning_root", default="docs/tuning", show_default=True,
+              type=click.Path(exists=True, file_okay=False),
               help="Folder of `energyjax tune-report` (the tuned gains).")
-def montecarlo_report(out, samples, seed, tuning_root):
+@click.option("--strict", is_flag=True, help=_STRICT_HELP)
+def montecarlo_report(out, samples, seed, tuning_root, strict):
     """Paper against tuned gains, every experiment and controller; writes <out>/report.md."""
-    from experiments.montecarlo import run_report
+    from experiments.montecarlo import run_report, studies
 
-    click.echo(run_report(out, samples=samples, seed=seed, tuning_root=tuning_root,
-                          echo=click.echo))
+    with _output_folder(out), _user_errors(FileNotFoundError, hint="'--tuning'"):
+        report = run_report(out, samples=samples, seed=seed, tuning_root=tuning_root,
+                            echo=_info)
+    click.echo(report)
+    failed = {}
+    for name in studies(tuning_root):
+        summary = json.loads((Path(out) / name / "summary.json").read_text())
+        failed.update({f"{name} {k}": v for k, v in _montecarlo_failures(summary).items()})
+    _check(strict, failed, "samples")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,6 @@ and a flag of `energyjax paper`.
 """
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
@@ -14,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
+from energyjax._io import write_json, write_text
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +50,60 @@ class PaperConfig:
     n_save: int = 2001
     solver: str = "auto"
     workers: int = 2
+
+    def __post_init__(self):
+        positive = ("rlc_constant_horizon", "rlc_timevarying_horizon", "generator_horizon",
+                    "gen_step_rate", "droop_Tg", "smc_width", "rlc_band", "generator_band")
+        for name in positive + ("gen_step", "gen_step_time", "droop_a0"):
+            v = getattr(self, name)
+            if v is None and name == "droop_a0":
+                continue
+            if not _finite_number(v) or (name in positive and not v > 0):
+                need = "a finite number > 0" if name in positive else "a finite number"
+                raise ValueError(f"PaperConfig.{name} must be {need}, got {v!r}")
+        if not self.gen_step_time >= 0:
+            raise ValueError(f"PaperConfig.gen_step_time must be >= 0, got {self.gen_step_time!r}")
+        if self.smc_switch not in ("exact", "tanh", "sat"):
+            raise ValueError(f"PaperConfig.smc_switch must be exact, tanh or sat, got "
+                             f"{self.smc_switch!r}")
+        if self.solver not in ("auto", "rodas5", "kvaerno5", "tsit5"):
+            raise ValueError(f"PaperConfig.solver must be auto, rodas5, kvaerno5 or tsit5, "
+                             f"got {self.solver!r}")
+        for name, lo in (("n_save", 2), ("workers", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"PaperConfig.{name} must be an int >= {lo}, got {v!r}")
+
+
+def _finite_number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+#: what a `null` in the JSON results stands for; `nonfinite` says which it was
+NULL_NOTE = (
+    "null is a number JSON cannot hold; each row's `nonfinite` names them: 'inf' "
+    "(settling_time: did not settle into the band within the horizon) or 'nan' (not "
+    "defined: reaching_time of a controller without a sliding surface or of one that "
+    "never reached it, metrics of a run that did not end ok)"
+)
+
+
+def nonfinite(row: dict) -> dict:
+    """`row` (one result's numbers) with `nonfinite`: `{key: "nan" | "inf" | "-inf"}`
+    for each non-finite float, which strict JSON writes as `null`."""
+    bad = {
+        k: "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+        for k, v in row.items()
+        if isinstance(v, float) and not math.isfinite(v)
+    }
+    return dict(row, nonfinite=bad)
+
+
+def failures(results) -> dict:
+    """`{"<study>/<controller>": status}` for every run of `run_all`'s results that did
+    not end `ok` (read from `metrics.json`'s `results` too)."""
+    return {f"{name}/{label}": m["status"] for name, rows in results.items()
+            for label, m in rows.items() if m["status"] != "ok"}
 
 
 def _switch(cfg):
@@ -290,7 +344,6 @@ def plot_experiment(spec, sols, path):
 def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print):
     """Run the three studies; write `<name>.png`, `metrics.md`, `metrics.json`."""
     outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
     specs = experiments(cfg)
     jobs = [(name, label, cfg) for name, spec in specs.items() for label in spec["controllers"]]
     # Exact-sign SMC compiles two solves: start the expensive jobs first.
@@ -306,6 +359,8 @@ def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print
     by_name = {name: {} for name in specs}
     for name, label, sol, wall in done:
         by_name[name][label] = (sol, wall)
+    # the folder is made once the runs are done: a run that fails leaves none behind
+    outdir.mkdir(parents=True, exist_ok=True)
     results = {}
     for name, spec in specs.items():
         sols = {label: by_name[name][label] for label in spec["controllers"]}
@@ -316,7 +371,18 @@ def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print
         for label, (sol, w) in sols.items():
             echo(f"  {name:16s} {label:14s} {sol.message:28s} {w:6.1f} s")
     table = markdown_table(results, specs)
-    (outdir / "metrics.md").write_text(table)
-    payload = {"config": dataclasses.asdict(cfg), "results": results}
-    (outdir / "metrics.json").write_text(json.dumps(payload, indent=2, allow_nan=True))
+    write_text(outdir / "metrics.md", table)
+    write_json(outdir / "metrics.json", metrics_payload(dataclasses.asdict(cfg), results))
     return results, table
+
+
+def metrics_payload(config: dict, results: dict) -> dict:
+    """`metrics.json`: the config, `NULL_NOTE` and the results, each row with its
+    `nonfinite` (strict JSON writes NaN and infinities as `null`)."""
+    return {
+        "config": config,
+        "note": NULL_NOTE,
+        "results": {name: {label: nonfinite({k: v for k, v in m.items() if k != "nonfinite"})
+                           for label, m in rows.items()}
+                    for name, rows in results.items()},
+    }

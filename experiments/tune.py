@@ -3,7 +3,9 @@
 `run(out, experiment, controller, ...)` tunes one energy controller on one
 experiment's load family and writes:
 
-- `gains.json`: paper and tuned gains, stop reason, the validation table's numbers;
+- `gains.json`: paper and tuned gains, stop reason, the validation table's numbers,
+  the samples that failed (`failed`; strict JSON: NaN and infinities as `null`, each
+  row's `nonfinite` says which);
 - `history.csv`: one row per iteration (gains, costs, terms, failures, accepted);
 - `convergence.png`, `before_after.png` (validation profiles, paper vs tuned gains
   vs the experiment's benchmark controller);
@@ -25,6 +27,7 @@ import numpy as np
 
 import energyjax as ej
 import tuning as tn
+from energyjax._io import write_json, write_text
 from experiments import paper
 
 EXPERIMENTS = ("rlc-constant", "rlc-timevarying", "generator")
@@ -101,9 +104,27 @@ class TuneConfig:
             raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {self.experiment!r}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
-        for name in ("n_train", "n_val", "steps", "n_save"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 2:
-                raise ValueError(f"{name} must be an int >= 2, got {getattr(self, name)!r}")
+        for name, lo in (("n_train", 2), ("n_val", 2), ("steps", 1), ("n_save", 2), ("seed", 0)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+        for name in ("smc_width", "rtol", "atol"):
+            v = getattr(self, name)
+            if (v is not None or name != "smc_width") and not (
+                    isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.bounds is not None:
+            lo, hi = self.bounds
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+                raise ValueError(f"bounds must be finite with 0 < lower < upper, got {self.bounds!r}")
+        self.options()  # optimizer, learning_rate, checkpoint_every (TuneOptions checks them)
+
+    def options(self) -> tn.TuneOptions:
+        """The tuning loop's options."""
+        return tn.TuneOptions(
+            optimizer=self.optimizer, learning_rate=self.learning_rate, max_steps=self.steps,
+            checkpoint_every=self.checkpoint_every,
+        )
 
 
 def build(cfg: TuneConfig):
@@ -283,15 +304,17 @@ def _gain_str(names, gains):
 def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progress=None,
         callback=None):
     """Tune, evaluate on the validation profiles, write the results folder.
-    `progress(row)` is called after every iteration (the CLI's progress bar)."""
+    `progress(row)` is called after every iteration (the CLI's progress bar).
+
+    `resume`: continue from `<out>/checkpoint.json` (`FileNotFoundError` if there is
+    none; `tuning.CheckpointError` if it does not fit this run)."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = out / "checkpoint.json"
+    if resume and not checkpoint.is_file():
+        raise FileNotFoundError(f"no checkpoint to resume from: {checkpoint} does not exist")
     start = time.perf_counter()
     spec, problem, train, val = build(cfg)
-    options = tn.TuneOptions(
-        optimizer=cfg.optimizer, learning_rate=cfg.learning_rate, max_steps=cfg.steps,
-        checkpoint_every=cfg.checkpoint_every,
-    )
+    options = cfg.options()
 
     def cb(row):
         if progress is not None:
@@ -299,9 +322,10 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         if callback is not None:
             callback(row)
 
-    result = tn.tune(problem, train, val, options=options, checkpoint=out / "checkpoint.json",
+    result = tn.tune(problem, train, val, options=options, checkpoint=checkpoint,
                      resume=resume, fingerprint=dataclasses.asdict(cfg), callback=cb)
     t_tune = time.perf_counter() - start
+    out.mkdir(parents=True, exist_ok=True)
     names = problem.gain_names
     paper_c = problem.controller_with(jnp.asarray(result.initial_gains))
     tuned_c = problem.controller_with(jnp.asarray(result.gains))
@@ -331,6 +355,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     plot_before_after(spec, {k: evs[k] for k in plot_names}, out / "before_after.png")
     plot_convergence(result.history, names, out / "convergence.png")
     write_history(out / "history.csv", result.history)
+    final = [h for h in result.history if h["accepted"]][-1]
     payload = dict(
         config=dataclasses.asdict(cfg),
         names=list(names),
@@ -342,16 +367,28 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         resumed_from=result.resumed_from,
         weights=problem.weights.as_dict(),
         scales=problem.scales.as_dict(),
-        validation={k: v[1] for k, v in rows.items()},
+        # samples that did not end ok at the tuned gains (the training and validation
+        # sets), and in each row of the validation table
+        failed=dict(train=final["train_failed"], validation=final["val_failed"],
+                    **{k: v[1]["failed"] for k, v in rows.items()}),
+        note=paper.NULL_NOTE,
+        validation={k: paper.nonfinite(v[1]) for k, v in rows.items()},
         tune_wall_s=t_tune,
         total_wall_s=time.perf_counter() - start,
     )
-    (out / "gains.json").write_text(json.dumps(payload, indent=2, allow_nan=True))
-    (out / "comparison.md").write_text(table)
+    write_json(out / "gains.json", payload)
+    write_text(out / "comparison.md", table)
     echo(f"  {title}: {_gain_str(names, result.initial_gains)} -> "
          f"{_gain_str(names, result.gains)} ({result.stop_reason}; "
          f"tuning {t_tune:.0f} s, total {payload['total_wall_s']:.0f} s)")
     return payload, table
+
+
+def failures(payload) -> dict:
+    """`{what: count}` of the samples that did not end ok in a run's `gains.json`
+    payload: the training and validation sets at the tuned gains, every row of the
+    validation table (empty: none failed)."""
+    return {k: n for k, n in payload["failed"].items() if n}
 
 
 def run_all(out="docs/tuning", *, echo=print, **overrides):
@@ -377,6 +414,6 @@ def write_report(out="docs/tuning"):
         summary[r] = {k: payload[k] for k in ("paper_gains", "tuned_gains", "stop_reason",
                                               "iterations", "accepted", "tune_wall_s",
                                               "total_wall_s")}
-    (out / "report.md").write_text(report)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_text(out / "report.md", report)
+    write_json(out / "summary.json", summary)
     return report

@@ -140,6 +140,52 @@ def test_tuning_lowers_validation_cost_and_resume_reproduces_it(tmp_path):
                 resume=True, fingerprint={"seed": 2})
 
 
+def test_a_checkpoint_is_strict_json_and_resumes_every_float_exactly(tmp_path, monkeypatch):
+    """A stand-in evaluation whose cost terms hold NaN and inf (and rows with terms it
+    lacks): the checkpoint is strict JSON, and an interrupted, resumed run equals an
+    uninterrupted one bit for bit, NaN for NaN."""
+    import tuning._optimise as opt
+    from energyjax._io import encode_floats
+
+    def fake_evaluate(problem, theta, train, validation):
+        t = np.asarray(theta)
+        c = float(np.sum((t - 3.0) ** 2)) / 3.0
+        return dict(train_cost=c, grad=[float(g) for g in 2 * (t - 3.0) / 3.0], train_failed=0,
+                    val_cost=c * 1.1, val_failed=0, train_terms={"tracking": c / 7.0},
+                    val_terms={"tracking": float("nan"), "effort": float("inf")})
+
+    monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    prof = _profiles(2)
+    opts = tn.TuneOptions(max_steps=5, checkpoint_every=2)
+    full = tn.tune(problem, prof, prof, options=opts, checkpoint=tmp_path / "a.json")
+
+    def stop_at_3(row):
+        if row["step"] == 3:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        tn.tune(problem, prof, prof, options=opts, checkpoint=tmp_path / "b.json",
+                callback=stop_at_3)
+
+    def refuse(token):
+        raise ValueError(token)
+
+    saved = json.loads((tmp_path / "b.json").read_text(), parse_constant=refuse)
+    assert saved["step"] == 2 and saved["ev"]["val_terms"]["effort"] == {"float": "inf"}
+    resumed = tn.tune(problem, prof, prof, options=opts, checkpoint=tmp_path / "b.json",
+                      resume=True)
+    assert resumed.resumed_from == 2 and resumed.steps == full.steps == 5
+    np.testing.assert_array_equal(resumed.gains, full.gains)
+    assert encode_floats(resumed.history) == encode_floats(full.history)
+    assert np.isnan(full.history[-1]["val_tracking"])  # the NaNs were there to lose
+    # a checkpoint that does not fit is refused with a CheckpointError (a ValueError)
+    saved["theta"] = saved["theta"][:1]
+    (tmp_path / "b.json").write_text(json.dumps(saved))
+    with pytest.raises(tn.CheckpointError, match=r"b\.json: theta has 1 values, expected 2"):
+        tn.tune(problem, prof, prof, options=opts, checkpoint=tmp_path / "b.json", resume=True)
+
+
 def test_a_step_that_raises_validation_cost_is_rejected(monkeypatch):
     """With a fake batch cost whose validation cost rises after the first step,
     the loop rejects, halves the step and stops after `max_backtracks`."""

@@ -4,7 +4,7 @@
 - batches: `LoadFamily`, `InitialStates`, `Profiles`, `sample_profiles`, `train_validation`;
 - the problem: `TuningProblem`, `make_problem`, `GainMap`, `batch_cost`,
   `batch_value_and_grad`, `sample_cost`;
-- the loop: `TuneOptions`, `tune`, `TuneResult`.
+- the loop: `TuneOptions`, `tune`, `TuneResult`, `CheckpointError`, `write_json_atomic`.
 """
 
 import energyjax as _ej  # noqa: F401  (float64)
@@ -28,6 +28,7 @@ from ._problem import batch_cost as batch_cost
 from ._problem import batch_value_and_grad as batch_value_and_grad
 from ._problem import make_problem as make_problem
 from ._problem import sample_cost as sample_cost
+from ._optimise import CheckpointError as CheckpointError
 from ._optimise import TuneOptions as TuneOptions
 from ._optimise import TuneResult as TuneResult
 from ._optimise import tune as tune

@@ -18,8 +18,7 @@ of the gains); a relative improvement of the train cost below `ftol` over the la
 
 import dataclasses
 import json
-import os
-import tempfile
+import math
 from pathlib import Path
 
 import jax
@@ -27,10 +26,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from energyjax._io import decode_floats, encode_floats, write_text
+
 from ._costs import TERMS
 from ._problem import batch_cost, batch_value_and_grad
 
-_CHECKPOINT_VERSION = 1
+_CHECKPOINT_VERSION = 2  # 2: strict JSON (tagged non-finite floats), the state's tree
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,15 +59,17 @@ class TuneOptions:
         if self.optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"TuneOptions.optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
         for name in ("learning_rate",):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"TuneOptions.{name} must be > 0, got {getattr(self, name)!r}")
+            v = getattr(self, name)
+            if not (_is_number(v) and math.isfinite(v) and v > 0):
+                raise ValueError(f"TuneOptions.{name} must be a finite number > 0, got {v!r}")
         for name in ("max_steps", "patience", "max_backtracks", "checkpoint_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"TuneOptions.{name} must be an int >= 1, got {v!r}")
         for name in ("gtol", "ftol", "val_tol"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"TuneOptions.{name} must be >= 0, got {getattr(self, name)!r}")
+            v = getattr(self, name)
+            if not (_is_number(v) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"TuneOptions.{name} must be a finite number >= 0, got {v!r}")
 
     def optax_transform(self):
         if self.optimizer == "adam":
@@ -122,38 +125,30 @@ def _row(step, problem, theta, ev, *, accepted, scale):
 # -- checkpoints ---------------------------------------------------------------
 
 
+class CheckpointError(ValueError):
+    """A tuning checkpoint that cannot be resumed from: unreadable, not a JSON
+    object, of another version or run, or with a field that is missing, of the wrong
+    type or shape, not finite, or inconsistent with the rest. The message names the
+    file and the field."""
+
+
 def _leaves_to_json(tree):
-    return [
-        dict(dtype=str(np.asarray(x).dtype), shape=list(np.shape(x)), data=np.asarray(x).ravel().tolist())
-        for x in jax.tree.leaves(tree)
-    ]
-
-
-def _leaves_from_json(template, items):
-    treedef = jax.tree.structure(template)
-    if treedef.num_leaves != len(items):
-        raise ValueError("checkpoint: optimiser state does not match this optimiser")
-    leaves = [jnp.asarray(np.asarray(it["data"], dtype=it["dtype"]).reshape(it["shape"])) for it in items]
-    return jax.tree.unflatten(treedef, leaves)
+    return dict(
+        treedef=str(jax.tree.structure(tree)),
+        leaves=[
+            dict(dtype=str(np.asarray(x).dtype), shape=list(np.shape(x)),
+                 data=np.asarray(x).ravel().tolist())
+            for x in jax.tree.leaves(tree)
+        ],
+    )
 
 
 def write_json_atomic(path, payload):
-    """Write JSON to `path` atomically: a temporary file in the same folder,
-    flushed and `os.replace`d over the old one (a kill leaves one or the other)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write `payload` to `path` as strict JSON, atomically (a temporary file in the
+    same folder, flushed and `os.replace`d over the old one: a kill leaves one or the
+    other). Non-finite floats are tagged (`energyjax._io.encode_floats`), so that
+    `decode_floats(json.loads(...))` gives back every float exactly."""
+    write_text(path, json.dumps(encode_floats(payload), allow_nan=False))
 
 
 def _save(path, state, fingerprint):
@@ -163,18 +158,206 @@ def _save(path, state, fingerprint):
     write_json_atomic(path, payload)
 
 
-def _load(path, fingerprint, opt_template):
-    payload = json.loads(Path(path).read_text())
-    if payload.get("version") != _CHECKPOINT_VERSION:
-        raise ValueError(f"checkpoint {path}: unknown version {payload.get('version')!r}")
-    if payload["fingerprint"] != fingerprint:
-        raise ValueError(
+def _is_int(v):
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _same(a, b):
+    return a == b or (_is_number(a) and _is_number(b) and math.isnan(a) and math.isnan(b))
+
+
+class _Checker:
+    """Validation of one checkpoint's fields; every failure names the file and field."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def fail(self, message):
+        raise CheckpointError(f"checkpoint {self.path}: {message}")
+
+    def int(self, v, name, lo=0):
+        if not _is_int(v) or v < lo:
+            self.fail(f"{name} must be an int >= {lo}, got {_short(v)}")
+        return v
+
+    def number(self, v, name, *, finite=False, positive=False):
+        if not _is_number(v):
+            self.fail(f"{name} must be a number, got {_short(v)}")
+        v = float(v)
+        if finite and not math.isfinite(v):
+            self.fail(f"{name} must be finite, got {v}")
+        if positive and not v > 0:
+            self.fail(f"{name} must be > 0, got {v}")
+        return v
+
+    def numbers(self, v, name, n, *, finite=False, integer=False):
+        if not isinstance(v, list):
+            self.fail(f"{name} must be a list of {n} numbers, got {_short(v)}")
+        if len(v) != n:
+            self.fail(f"{name} has {len(v)} values, expected {n}")
+        for i, x in enumerate(v):
+            if integer and not _is_int(x):
+                self.fail(f"{name}[{i}] must be an int, got {_short(x)}")
+            self.number(x, f"{name}[{i}]", finite=finite)
+        return v
+
+    def dict(self, v, name):
+        if not isinstance(v, dict):
+            self.fail(f"{name} must be a JSON object, got {_short(v)}")
+        return v
+
+
+def _short(v):
+    text = json.dumps(v, default=repr) if not isinstance(v, float) else repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+_KEYS = ("fingerprint", "theta", "opt_state", "step", "scale", "rejections", "ev", "history",
+         "stop_reason")
+_EV_KEYS = ("train_cost", "grad", "train_failed", "val_cost", "val_failed", "train_terms",
+            "val_terms")
+
+
+def _row_keys(names):
+    return (["step", "accepted", "scale", *names, "train_cost", "val_cost", "train_failed",
+             "val_failed", "grad_norm"]
+            + [f"train_{k}" for k in TERMS] + [f"val_{k}" for k in TERMS])
+
+
+def _load(path, fingerprint, theta0, opt_template, problem):
+    """The loop's state from the checkpoint at `path`, validated in full against this
+    run (`fingerprint`), its starting point `theta0`, a freshly initialised optimiser
+    state `opt_template` and `problem`; raises `CheckpointError` naming the field."""
+    c = _Checker(path)
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        c.fail(f"cannot be read ({e})")
+    if not text.strip():
+        c.fail("is empty")
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as e:
+        c.fail(f"is not valid JSON ({e})")
+    if not isinstance(raw, dict):
+        c.fail(f"is not a JSON object (got {type(raw).__name__})")
+    if raw.get("version") != _CHECKPOINT_VERSION:
+        c.fail(f"version is {_short(raw.get('version'))}, this energyjax reads version "
+               f"{_CHECKPOINT_VERSION} (remove it and start again)")
+    if "fingerprint" not in raw:
+        c.fail("field 'fingerprint' is missing")
+    if raw["fingerprint"] != fingerprint:
+        raise CheckpointError(
             f"checkpoint {path} was written by a different run (problem, data, options or "
             "seed differ); remove it or resume with the same arguments"
         )
-    payload["opt_state"] = _leaves_from_json(opt_template, payload["opt_state"])
-    payload["theta"] = jnp.asarray(payload["theta"], dtype=float)
-    return payload
+    for key in _KEYS:
+        if key not in raw:
+            c.fail(f"field {key!r} is missing")
+    st = {k: decode_floats(raw[k]) for k in _KEYS if k != "fingerprint"}
+    n = int(np.size(theta0))
+
+    theta = c.numbers(st["theta"], "theta", n, finite=True)
+    st["theta"] = jnp.asarray(theta, dtype=float).reshape(np.shape(theta0))
+    st["opt_state"] = _opt_state(c, st["opt_state"], opt_template)
+    step = c.int(st["step"], "step")
+    scale = c.number(st["scale"], "scale", finite=True, positive=True)
+    c.int(st["rejections"], "rejections")
+    if st["stop_reason"] is not None and not isinstance(st["stop_reason"], str):
+        c.fail(f"stop_reason must be a string or null, got {_short(st['stop_reason'])}")
+
+    ev = c.dict(st["ev"], "ev")
+    if set(ev) != set(_EV_KEYS):
+        c.fail(f"ev must have the keys {list(_EV_KEYS)}, got {list(ev)}")
+    for k in ("train_cost", "val_cost"):
+        c.number(ev[k], f"ev.{k}")
+    for k in ("train_failed", "val_failed"):
+        c.int(ev[k], f"ev.{k}")
+    c.numbers(ev["grad"], "ev.grad", n, finite=True)
+    for k in ("train_terms", "val_terms"):
+        for term, v in c.dict(ev[k], f"ev.{k}").items():
+            c.number(v, f"ev.{k}.{term}")
+
+    history = st["history"]
+    if not isinstance(history, list):
+        c.fail(f"history must be a list of rows, got {_short(history)}")
+    if len(history) != step + 1:
+        c.fail(f"history has {len(history)} rows, expected {step + 1} (one per step and "
+               "the starting point)")
+    keys = _row_keys(problem.gain_names)
+    for i, row in enumerate(history):
+        name = f"history[{i}]"
+        c.dict(row, name)
+        if list(row) != keys:
+            c.fail(f"{name} must have the keys {keys}, got {list(row)}")
+        if row["step"] != i or not _is_int(row["step"]):
+            c.fail(f"{name}.step must be {i}, got {_short(row['step'])}")
+        if not isinstance(row["accepted"], bool):
+            c.fail(f"{name}.accepted must be true or false, got {_short(row['accepted'])}")
+        for k in ("train_failed", "val_failed"):
+            c.int(row[k], f"{name}.{k}")
+        for k in keys[2:]:
+            if k not in ("train_failed", "val_failed"):
+                c.number(row[k], f"{name}.{k}")
+    if not history[0]["accepted"]:
+        c.fail("history[0] (the starting point) must be accepted")
+
+    # the state is that of the last accepted row, and the rows after it are rejections
+    last = max(i for i, row in enumerate(history) if row["accepted"])
+    row = history[last]
+    gains = np.asarray(problem.gain_map.to_gains(st["theta"]))
+    if not np.allclose(gains, [row[k] for k in problem.gain_names], rtol=1e-12, atol=0):
+        c.fail(f"theta does not give the gains of the last accepted step (history[{last}])")
+    for k in ("train_cost", "val_cost", "train_failed", "val_failed"):
+        if not _same(ev[k], row[k]):
+            c.fail(f"ev.{k} ({ev[k]}) differs from history[{last}].{k} ({row[k]})")
+    if not _same(float(np.linalg.norm(ev["grad"])), row["grad_norm"]):
+        c.fail(f"ev.grad does not have history[{last}].grad_norm")
+    if st["rejections"] != len(history) - 1 - last:
+        c.fail(f"rejections is {st['rejections']}, but history ends with "
+               f"{len(history) - 1 - last} rejected steps")
+    expected = history[-1]["scale"] if last == len(history) - 1 else history[-1]["scale"] / 2
+    if scale != expected:
+        c.fail(f"scale is {scale}, history gives {expected}")
+    return st
+
+
+def _opt_state(c, saved, template):
+    """The optimiser state from its JSON form, checked against a fresh one (`template`):
+    tree structure, every leaf's dtype and shape, integer or finite data."""
+    c.dict(saved, "opt_state")
+    for key in ("treedef", "leaves"):
+        if key not in saved:
+            c.fail(f"field 'opt_state.{key}' is missing")
+    treedef = jax.tree.structure(template)
+    if saved["treedef"] != str(treedef):
+        c.fail("opt_state has another tree structure than this optimiser's state")
+    items, leaves = saved["leaves"], jax.tree.leaves(template)
+    if not isinstance(items, list) or len(items) != len(leaves):
+        c.fail(f"opt_state.leaves must be a list of {len(leaves)} leaves, got {_short(items)}")
+    out = []
+    for i, (it, leaf) in enumerate(zip(items, leaves)):
+        name = f"opt_state.leaves[{i}]"
+        c.dict(it, name)
+        leaf = np.asarray(leaf)
+        if set(it) != {"dtype", "shape", "data"}:
+            c.fail(f"{name} must have the keys dtype, shape and data, got {list(it)}")
+        if it["dtype"] != str(leaf.dtype):
+            c.fail(f"{name}.dtype is {_short(it['dtype'])}, expected {str(leaf.dtype)!r}")
+        if it["shape"] != list(leaf.shape):
+            c.fail(f"{name}.shape is {_short(it['shape'])}, expected {list(leaf.shape)}")
+        integer = np.issubdtype(leaf.dtype, np.integer)
+        data = c.numbers(it["data"], f"{name}.data", leaf.size, finite=True, integer=integer)
+        try:
+            arr = np.asarray(data, dtype=leaf.dtype)
+        except OverflowError:
+            c.fail(f"{name}.data does not fit {leaf.dtype}")
+        out.append(jnp.asarray(arr.reshape(leaf.shape)))
+    return jax.tree.unflatten(treedef, out)
 
 
 # -- the loop -----------------------------------------------------------------
@@ -190,8 +373,11 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
     - `checkpoint`: path of a JSON checkpoint, written atomically every
       `options.checkpoint_every` iterations and at the end.
     - `resume`: continue from `checkpoint` if it exists. Every number the loop
-      carries is in the checkpoint (floats round-trip exactly through JSON), so
-      the resumed run takes the same steps as an uninterrupted one.
+      carries is in the checkpoint (floats round-trip exactly through its strict
+      JSON), so the resumed run takes the same steps as an uninterrupted one. The
+      checkpoint is validated in full first (fields, types, shapes, finiteness, the
+      optimiser state against a fresh one, the state against its history): one
+      that does not fit raises `CheckpointError`, naming the field.
     - `fingerprint`: any JSON-able description of the run (data seed, sizes,
       experiment); a checkpoint with another fingerprint is refused.
     - `callback(row)`: called after every iteration with its history row.
@@ -205,10 +391,10 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         gains0=np.asarray(gains0).tolist(), names=list(problem.gain_names),
         n_train=len(train), n_val=len(validation),
     )
-    fp = json.loads(json.dumps(fp))
+    fp = json.loads(json.dumps(encode_floats(fp), allow_nan=False))
     resumed_from = None
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        st = _load(checkpoint, fp, opt_state)
+        st = _load(checkpoint, fp, theta, opt_state, problem)
         theta, opt_state = st["theta"], st["opt_state"]
         step, scale, rejections, ev = st["step"], st["scale"], st["rejections"], st["ev"]
         history, stop_reason = st["history"], st["stop_reason"]

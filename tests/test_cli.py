@@ -1,0 +1,329 @@
+"""The `energyjax` command: usage errors as one line with exit code 2 (the traceback
+with `--debug`), no empty folders left behind, `--strict`'s exit code, strict JSON,
+results on stdout and progress on stderr, and resumed checkpoints validated in full.
+
+The tuning runs here replace the two simulation-backed evaluations (the batch cost
+and gradient of the loop, the validation table's runs) by deterministic stand-ins:
+what is tested is the command and its files, not the physics (tests/test_tuning.py).
+"""
+
+import json
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import energyjax as ej
+import experiments.tune as et
+import tuning as tn
+import tuning._optimise as opt
+from energyjax._cli import EXIT_FAILED, main
+
+TUNE = ("tune", "--train", "2", "--val", "2", "--steps", "2", "--checkpoint-every", "1")
+
+
+def invoke(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def strict_json(text):
+    def refuse(token):
+        raise ValueError(f"not strict JSON: {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def assert_usage_error(result, *needles):
+    """Exit 2, nothing on stdout, one `Error:` line on stderr (the last) naming `needles`."""
+    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
+    assert "Traceback" not in result.output
+    assert result.stdout == ""
+    lines = result.stderr.strip().splitlines()
+    errors = [line for line in lines if line.startswith("Error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0], result.stderr
+    for needle in needles:
+        assert needle in errors[0], (needle, errors[0])
+    return lines
+
+
+# -- usage errors ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "args, option",
+    [
+        (("tune", "--steps", "0"), "'--steps'"),
+        (("montecarlo", "--samples", "0"), "'--samples'"),
+        (("tune", "--out", "{file}"), "'--out'"),
+        (("paper", "--out", "{file}/sub"), "'--out'"),
+        (("montecarlo-report", "--tuning", "{missing}"), "'--tuning'"),
+        (("tune", "--lr", "nan"), "'--lr'"),
+        (("tune", "--lr", "-inf"), "'--lr'"),
+        (("paper", "--rlc-band", "0"), "'--rlc-band'"),
+        (("montecarlo", "--gains", "1", "inf"), "'--gains'"),
+    ],
+    ids=["steps-0", "samples-0", "out-is-a-file", "out-under-a-file", "tuning-missing",
+         "lr-nan", "lr-inf", "band-0", "gains-inf"],
+)
+def test_a_bad_option_is_one_line_and_exit_2(tmp_path, args, option):
+    (tmp_path / "file").write_text("")
+    args = [a.format(file=tmp_path / "file", missing=tmp_path / "missing") for a in args]
+    lines = assert_usage_error(invoke(*args), option)
+    assert len(lines) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_a_config_error_names_the_option_and_leaves_no_folder(tmp_path):
+    # MonteCarloConfig refuses exact-sign SMC with a plant-model mismatch
+    out = tmp_path / "mc" / "run"
+    r = invoke("montecarlo", "--controller", "smc", "--mismatch", "--samples", 2, "--out", out)
+    assert_usage_error(r, "'--mismatch'", "smc_switch")
+    assert not (tmp_path / "mc").exists()
+
+
+def test_resume_without_a_checkpoint_names_it_and_leaves_no_folder(tmp_path):
+    out = tmp_path / "new" / "run"
+    assert_usage_error(invoke(*TUNE, "--resume", "--out", out), "'--resume'",
+                       str(out / "checkpoint.json"))
+    assert not (tmp_path / "new").exists()
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    """A real process: `--debug` lets the error through, Python prints the traceback."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "energyjax._cli", "--debug", *TUNE, "--resume", "--out", out]
+    p = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stderr
+    assert "Traceback (most recent call last)" in p.stderr
+    assert "FileNotFoundError: no checkpoint to resume from" in p.stderr
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("error, code", [(tn.CheckpointError("bad"), 2),
+                                         (RuntimeError("bug"), 1)], ids=["usage", "bug"])
+def test_a_failed_run_removes_the_empty_folders_it_made(tmp_path, monkeypatch, error, code):
+    def failing_run(out, cfg, **kw):
+        pathlib.Path(out).mkdir(parents=True, exist_ok=True)
+        raise error
+
+    monkeypatch.setattr(et, "run", failing_run)
+    made = tmp_path / "a" / "b"
+    assert invoke(*TUNE, "--out", made).exit_code == code
+    assert list(tmp_path.iterdir()) == []
+    kept = tmp_path / "empty"  # a folder that was there before stays
+    kept.mkdir()
+    assert invoke(*TUNE, "--out", kept).exit_code == code
+    assert kept.is_dir()
+
+
+def test_version():
+    r = invoke("--version")
+    assert r.exit_code == 0 and r.stdout.startswith("energyjax, version ")
+
+
+# -- a tuning run with stand-in evaluations -------------------------------------------
+
+
+def _fake_batch(problem, theta, train, validation):
+    """The loop's evaluation: a quadratic cost falling along +theta; moving more than
+    0.3 from the start makes a validation sample fail (Adam's steps are 0.2: step 1
+    is accepted, step 2 rejected). One cost term is NaN (the checkpoint must tag it)."""
+    d = np.asarray(theta) - np.asarray(problem.gain_map.to_theta(problem.gains()))
+    c = float(np.sum((d - 10.0) ** 2))
+    return dict(train_cost=c, grad=[float(g) for g in 2 * (d - 10.0)], train_failed=0,
+                val_cost=c, val_failed=int(np.max(d) > 0.3),
+                train_terms={k: c for k in tn.TERMS}, val_terms={"tracking": float("nan")})
+
+
+def _fake_evaluate(problem, controller, profiles, n_save=401):
+    """The validation table's runs: sample 0 fails, the other does not settle."""
+    n = len(profiles)
+    status = np.full(n, int(ej.Status.OK))
+    status[0] = int(ej.Status.PORT_COLLAPSE)
+    metrics = {k: np.ones(n) for k in ej.METRIC_NAMES}
+    metrics["settling_time"] = np.full(n, np.inf)
+    return dict(metrics=metrics, cost=np.ones(n), terms={k: np.ones(n) for k in tn.TERMS},
+                status=status, y=np.full((n, n_save), 80.0), u=np.zeros((n, n_save)),
+                reaching=np.full(n, np.nan), ts=np.linspace(0.0, problem.horizon, n_save))
+
+
+def _patch(mp):
+    mp.setattr(opt, "_evaluate", _fake_batch)
+    mp.setattr(et, "evaluate", _fake_evaluate)
+
+
+@pytest.fixture
+def fakes(monkeypatch):
+    _patch(monkeypatch)
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    """One tiny `energyjax tune` run (steps 1 accepted, 2 rejected), its folder and result."""
+    out = tmp_path_factory.mktemp("tune") / "run"
+    with pytest.MonkeyPatch.context() as mp:
+        _patch(mp)
+        result = invoke(*TUNE, "--out", out)
+    return out, result
+
+
+def test_tune_writes_strict_json_results_to_stdout_progress_to_stderr(tuned):
+    out, r = tuned
+    assert r.exit_code == 0, (r.output, r.exception)
+    assert "| controller |" in r.stdout and "FBLC tuned" in r.stdout
+    for info in ("energyjax tune", "tuning", "wrote", "warning: samples did not end ok"):
+        assert info in r.stderr and info not in r.stdout
+    gains = strict_json((out / "gains.json").read_text())
+    row = gains["validation"]["FBLC tuned"]
+    assert row["settling_time"] is None and row["reaching_time"] is None
+    assert row["nonfinite"] == {"settling_time": "inf", "reaching_time": "nan"}
+    assert row["failed"] == 1 and gains["failed"]["train"] == 0
+    assert "null" in gains["note"]
+    ck = (out / "checkpoint.json").read_text()
+    saved = strict_json(ck)
+    assert saved["step"] == 2 and saved["rejections"] == 1
+    assert saved["ev"]["val_terms"] == {"tracking": {"float": "nan"}}
+    assert [h["accepted"] for h in saved["history"]] == [True, True, False]
+
+
+def _resume(tuned, tmp_path, *extra, edit=None):
+    out = tmp_path / "run"
+    shutil.copytree(tuned[0], out)
+    if edit is not None:
+        path = out / "checkpoint.json"
+        path.write_text(edit(path.read_text()))
+    return invoke(*TUNE, "--resume", "--out", out, *extra)
+
+
+def test_strict_exits_with_its_code_and_one_line(tuned, fakes, tmp_path):
+    r = _resume(tuned, tmp_path)
+    assert r.exit_code == 0, (r.output, r.exception)  # the valid checkpoint is accepted
+    r = _resume(tuned, tmp_path / "strict", "--strict")
+    assert r.exit_code == EXIT_FAILED, (r.output, r.exception)
+    assert "| controller |" in r.stdout  # the results are still written and shown
+    lines = r.stderr.strip().splitlines()
+    assert lines[-1].startswith("Error: samples did not end ok: ")
+    assert "FBLC tuned 1" in lines[-1] and "Traceback" not in r.output
+
+
+def _json_edit(change):
+    def edit(text):
+        d = json.loads(text)
+        change(d)
+        return json.dumps(d)
+
+    return edit
+
+
+def _set(*path, value):
+    def change(d):
+        for k in path[:-1]:
+            d = d[k]
+        d[path[-1]] = value
+
+    return _json_edit(change)
+
+
+def _delete(*path):
+    def change(d):
+        for k in path[:-1]:
+            d = d[k]
+        del d[path[-1]]
+
+    return _json_edit(change)
+
+
+def _leaf(i, **kw):
+    return _json_edit(lambda d: d["opt_state"]["leaves"][i].update(kw))
+
+
+CORRUPTIONS = {
+    "empty": (lambda t: "", "is empty"),
+    "truncated": (lambda t: t[: len(t) // 2], "is not valid JSON"),
+    "list": (lambda t: "[]", "is not a JSON object (got list)"),
+    "number": (lambda t: "3", "is not a JSON object (got int)"),
+    "version": (_set("version", value=1), "version is 1"),
+    "fingerprint": (_set("fingerprint", "user", "seed", value=7), "different run"),
+    "missing-key": (_delete("rejections"), "field 'rejections' is missing"),
+    "step-type": (_set("step", value="2"), "step must be an int"),
+    "step-negative": (_set("step", value=-1), "step must be an int >= 0"),
+    "scale-zero": (_set("scale", value=0.0), "scale must be > 0"),
+    "scale-nan": (_set("scale", value={"float": "nan"}), "scale must be finite"),
+    "rejections-type": (_set("rejections", value=True), "rejections must be an int"),
+    "history-type": (_set("history", value={}), "history must be a list"),
+    "history-truncated": (_json_edit(lambda d: d["history"].pop()), "history has 2 rows"),
+    "history-row": (_set("history", 1, value=[]), "history[1] must be a JSON object"),
+    "ev-missing-key": (_delete("ev", "grad"), "ev must have the keys"),
+    "ev-type": (_set("ev", "train_failed", value=0.5), "ev.train_failed must be an int"),
+    "stop-reason-type": (_set("stop_reason", value=3), "stop_reason must be a string"),
+    "theta-truncated": (_json_edit(lambda d: d["theta"].pop()), "theta has 1 values, expected 2"),
+    "theta-nan": (_set("theta", 0, value={"float": "nan"}), "theta[0] must be finite"),
+    "theta-nan-token": (_json_edit(lambda d: d["theta"].__setitem__(0, float("nan"))),
+                        "theta[0] must be finite"),  # a bare NaN token
+    "theta-moved": (_json_edit(lambda d: d["theta"].__setitem__(0, d["theta"][0] + 1e-3)),
+                    "theta does not give the gains"),
+    "rejections-inconsistent": (_set("rejections", value=0), "rejections is 0"),
+    "opt-leaf-shape": (_leaf(1, shape=[3], data=[0.0, 0.0, 0.0]), "leaves[1].shape is [3]"),
+    "opt-leaf-dtype": (_leaf(1, dtype="float32"), "leaves[1].dtype"),
+    "opt-leaf-nan": (_leaf(2, data=[{"float": "nan"}, 0.0]), "leaves[2].data[0] must be finite"),
+    "opt-leaf-count": (_json_edit(lambda d: d["opt_state"]["leaves"].pop()), "list of 3 leaves"),
+    "opt-structure": (_set("opt_state", "treedef", value="PyTreeDef((*, *))"),
+                      "another tree structure"),
+}
+
+
+@pytest.mark.parametrize("name", list(CORRUPTIONS))
+def test_a_corrupt_checkpoint_is_refused_in_one_line(tuned, fakes, tmp_path, name):
+    edit, message = CORRUPTIONS[name]
+    r = _resume(tuned, tmp_path, edit=edit)
+    assert_usage_error(r, "'--resume'", "checkpoint.json", message)
+
+
+def test_paper_strict_exits_3_and_its_metrics_are_strict_json(tmp_path, monkeypatch):
+    import experiments.paper as ep
+    from energyjax._io import dumps
+
+    results = {"rlc_constant": {
+        "FBLC": {"settling_time": float("inf"), "reaching_time": float("nan"), "status": "ok"},
+        "SMC": {"settling_time": 1.5, "reaching_time": 0.5, "status": "max_steps_reached"},
+    }}
+    monkeypatch.setattr(ep, "run_all", lambda out, cfg, echo: (results, "the table"))
+    out = tmp_path / "paper"
+    r = invoke("paper", "--out", out)
+    assert r.exit_code == 0 and r.stdout.strip() == "the table"
+    assert "warning: 1 of 2 experiments did not end ok" in r.stderr
+    r = invoke("paper", "--out", out, "--strict")
+    assert r.exit_code == EXIT_FAILED and r.stdout.strip() == "the table"
+    assert r.stderr.strip().splitlines()[-1] == (
+        "Error: 1 of 2 experiments did not end ok: rlc_constant/SMC max_steps_reached")
+    m = strict_json(dumps(ep.metrics_payload({}, results)))["results"]["rlc_constant"]
+    assert m["FBLC"]["settling_time"] is None and m["FBLC"]["reaching_time"] is None
+    assert m["FBLC"]["nonfinite"] == {"settling_time": "inf", "reaching_time": "nan"}
+    assert m["SMC"]["nonfinite"] == {} and m["SMC"]["settling_time"] == 1.5
+
+
+# matplotlib warns about an empty legend when no sample ended ok (experiments/montecarlo.py)
+@pytest.mark.filterwarnings("ignore:No artists with labels found")
+def test_montecarlo_strict_resume_and_streams(tmp_path):
+    """A real two-sample run whose gains (0.01, 0.01) let the voltage leave the region:
+    the summary on stdout is strict JSON, `--strict` exits 3; rerunning the folder
+    needs `--resume`, which continues from its chunks."""
+    out = tmp_path / "mc"
+    args = ("montecarlo", "--experiment", "rlc-constant", "--samples", 2, "--chunk-size", 2,
+            "--gains", 0.01, 0.01, "--out", out)
+    r = invoke(*args, "--strict")
+    assert r.exit_code == EXIT_FAILED, (r.output, r.exception)
+    summary = strict_json(r.stdout)
+    assert summary["samples"] == 2 and summary["fraction_ok"] == 0.0
+    assert "energyjax montecarlo" in r.stderr and "wrote" in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("Error: 2 of 2 samples did not end ok: ")
+    strict_json((out / "summary.json").read_text())
+    assert_usage_error(invoke(*args), "'--resume'", "already holds")
+    r = invoke(*args, "--resume")
+    assert r.exit_code == 0, (r.output, r.exception)
+    assert strict_json(r.stdout)["fraction_ok"] == 0.0
+    assert "warning: 2 of 2 samples did not end ok" in r.stderr
