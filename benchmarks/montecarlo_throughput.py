@@ -15,6 +15,8 @@ import platform
 import subprocess
 import sys
 
+from energyjax._io import dumps as strict_dumps  # NaN/inf as null
+
 CHILD = r"""
 import json, resource, sys, time
 sys.path.insert(0, {root!r})
@@ -56,7 +58,7 @@ def main():
     payload = dict(machine=dict(platform=platform.platform(), cpus=os.cpu_count()),
                    command=" ".join(sys.argv), rows=rows)
     with open(args.out, "w") as f:
-        json.dump(payload, f, indent=2)
+        f.write(strict_dumps(payload, indent=2))
     print("| N | wall [s] | samples/s | samples/s after the first (compiling) chunk | "
           "first chunk [s] | ok | peak RSS [MiB] |")
     print("|---|---|---|---|---|---|---|")

@@ -33,6 +33,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 import scenario as sc  # noqa: E402
 
 import energyjax as ej  # noqa: E402
+from energyjax._io import dumps as strict_dumps  # noqa: E402  (NaN/inf as null)
 
 TS = np.linspace(0.0, sc.T1, sc.N_SAVE)
 MAX_ERR = 1e-3  # V: a result whose error exceeds this does not count
@@ -353,7 +354,7 @@ def main():
     if args.out:
         os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
         with open(args.out, "w") as f:
-            json.dump(report, f, indent=2)
+            f.write(strict_dumps(report, indent=2))
     summarise(report)
     if args.plot:
         plot(report, args.plot)

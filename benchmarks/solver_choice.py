@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 import energyjax as ej
+from energyjax._io import dumps as strict_dumps  # NaN/inf as null
 from experiments.paper import PaperConfig, experiments
 
 
@@ -54,7 +55,7 @@ def main():
                 )
     if args.out:
         with open(args.out, "w") as f:
-            json.dump(rows, f, indent=2)
+            f.write(strict_dumps(rows, indent=2))
 
 
 if __name__ == "__main__":

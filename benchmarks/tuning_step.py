@@ -31,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import energyjax as ej  # noqa: E402
+from energyjax._io import dumps as strict_dumps  # noqa: E402  (NaN/inf as null)
 import tuning as tn  # noqa: E402
 from experiments.tune import EXPERIMENTS, TuneConfig, build  # noqa: E402
 
@@ -108,7 +109,7 @@ def main():
     )
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump(payload, f, indent=2)
+        f.write(strict_dumps(payload, indent=2))
     print(table(payload))
 
 

@@ -45,6 +45,7 @@ from ._controllers import SaturationSwitch as SaturationSwitch
 from ._controllers import SlidingMode as SlidingMode
 from ._controllers import TanhSwitch as TanhSwitch
 from ._batch import chunked_vmap as chunked_vmap
+from ._montecarlo import ChunkStore as ChunkStore
 from ._montecarlo import chunk_function as chunk_function
 from ._montecarlo import converged as converged
 from ._montecarlo import fblc_condition as fblc_condition

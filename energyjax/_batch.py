@@ -4,9 +4,15 @@ and the chunks shared out over every JAX device.
 A vmapped adaptive solve runs every sample of a batch to the batch's largest
 step count, and holds every sample's working memory at once. Chunks bound both:
 memory grows with the chunk, not with the batch, and the step-count penalty is
-taken per chunk. Results do not depend on the chunk size or the number of
-devices: samples never interact, and padding repeats a real sample whose results
-are dropped.
+taken per chunk. Samples never interact, and padding repeats a real sample whose
+results are dropped, but results depend at round-off on the chunk size and the
+number of devices: XLA compiles each batch width separately. A batch of one
+sample is compiled as unbatched code, which is furthest from the others (up to
+0.6 % and other step counts with the benchmark controller, 4e-10 relative with
+FBLC); `energyjax.run_chunks` pads such chunks to two, `chunked_vmap` does not.
+Chunk sizes from 2 to 32 gave the same bits and 128 differed by at most 4e-6 of an
+output's largest value, with the same statuses and step counts
+(`benchmarks/chunk_roundoff.py`, via `run_chunks`; see `energyjax._montecarlo`).
 
 XLA runs a vmapped CPU computation on one core. To use more, ask for one CPU
 device per core before JAX starts, ``XLA_FLAGS=--xla_force_host_platform_device_count=2``,
@@ -63,6 +69,9 @@ def chunked_vmap(fn, chunk_size: int = 128, *, devices=None):
     Non-array leaves are shared by all samples. Quantities common to the batch
     (gains being tuned, say) go in by closure. Batch sizes that are not a
     multiple of `chunk_size` times the number of devices are padded up to one.
+    Results agree across chunk sizes and device counts to round-off, not bit for bit
+    (the module's docstring has the measured sizes); a chunk of one sample
+    (`chunk_size=1`, or a batch of one per device) differs the most.
     """
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")

@@ -401,14 +401,17 @@ def montecarlo(out, devices, gains, resume, strict, **options):
 @click.option("--tuning", "tuning_root", default="docs/tuning", show_default=True,
               type=click.Path(exists=True, file_okay=False),
               help="Folder of `energyjax tune-report` (the tuned gains).")
+@click.option("--resume", is_flag=True,
+              help="Continue the studies whose folders hold chunks of an interrupted run.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
-def montecarlo_report(out, samples, seed, tuning_root, strict):
+def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
     """Paper against tuned gains, every experiment and controller; writes <out>/report.md."""
     from experiments.montecarlo import run_report, studies
 
-    with _output_folder(out), _user_errors(FileNotFoundError, hint="'--tuning'"):
+    with _output_folder(out), _user_errors(FileNotFoundError, hint="'--tuning'"), \
+            _user_errors(ValueError):
         report = run_report(out, samples=samples, seed=seed, tuning_root=tuning_root,
-                            echo=_info)
+                            resume=resume, echo=_info)
     click.echo(report)
     failed = {}
     for name in studies(tuning_root):

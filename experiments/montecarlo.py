@@ -4,16 +4,34 @@
 profile, plant parameters, exogenous input m(t), initial state), simulates each
 under the chosen controller with `energyjax.run_chunks`, and writes
 
-- `samples.csv`: one row per sample: every sampled input, every metric, status,
-  theorem checks (pandas: `pd.read_csv`);
-- `summary.json`: quantiles, specification and failure fractions, theorem checks;
+- `chunks/`: each chunk's results as it finishes (the layout of
+  `energyjax.run_chunks(store=...)`: `manifest.json`, `00000.npz`, ..., and
+  `outputs/<name>.npy`, the whole batch per output, e.g. `outputs/y.npy`, the
+  output on the save grid), so that a killed run continues with
+  `run(out, cfg, resume=True)` (CLI: `--resume`);
+- `samples.csv`: one row per sample: every sampled input, every metric, status
+  (`energyjax.status_name`), theorem checks (pandas: `pd.read_csv`);
+- `summary.json` (strict JSON, `null` for a missing value): quantiles,
+  specification and failure fractions, theorem checks, and the wall time of this
+  invocation (`wall_s`; `samples_per_s` counts the samples it computed, not those
+  loaded from `chunks/`);
 - `fan.png` (quantiles of the output over time), `histograms.png`,
   `failures.png` (failures / specification misses against the two inputs most
   correlated with them).
+
+A resumed run ends with the same `samples.csv`, `summary.json` (but for its two
+timing fields) and output arrays, bit for bit, as an uninterrupted one (a resume
+needs the same configuration, chunk size included). Another `chunk_size` or device
+count moves the results at round-off, with the same statuses and step counts:
+chunk sizes 1 to 32 gave the same bits, and 128 (the default) differed from them
+by at most 1e-11 of an output's largest value with FBLC, 3e-7 with SMC and 4e-6
+with the benchmark controller (`benchmarks/chunk_roundoff.py`; see
+`energyjax.run_chunks`).
 """
 
 import csv
 import dataclasses
+import io
 import json
 import time
 from pathlib import Path
@@ -24,6 +42,7 @@ import numpy as np
 
 import energyjax as ej
 import tuning as tn
+from energyjax._io import write_json, write_text
 from experiments.paper import subplots
 from experiments.tune import EXPERIMENTS, preset
 
@@ -201,7 +220,7 @@ def sample_function(cfg, spec, controller):
         m = ej.metrics(sol, band)
         left = (sol.status == ej.Status.OK) & (
             jnp.max(jnp.abs(sol.y - y_ref)) > cfg.region * abs(y_ref))
-        status = jnp.where(left, ej.LEFT_REGION, sol.status)
+        status = jnp.where(left, ej.Status.LEFT_REGION, sol.status)
         out = dict(status=status, t_final=sol.t_final, y=sol.y, **m)
         out["max_abs_Qdot_m"] = jnp.nanmax(jnp.abs(sol.Qdot_m))
         if isinstance(controller, ej.FeedbackLinearization):
@@ -253,8 +272,8 @@ def summarise(cfg, spec, out):
         fraction_meeting_spec=float(np.mean(meets)),
         specification=f"settling into ±{spec['band']} within {cfg.spec_settling} s and "
                       f"steady-state error ≤ {spec['band']}",
-        failures={name: float(np.mean(status == code))
-                  for code, name in enumerate(ej.MC_STATUS_NAMES) if code and np.any(status == code)},
+        failures={ej.status_name(code): float(np.mean(status == code))
+                  for code in np.unique(status) if code != ej.Status.OK},
         quantiles=quantiles,
     )
     if "fblc_condition_fraction" in out:
@@ -278,19 +297,21 @@ def summarise(cfg, spec, out):
 
 
 def write_csv(path, params, out, meets):
+    """`samples.csv`, written atomically (one row per sample, the status by name)."""
     cols = {k: np.asarray(v) for k, v in params.items()}
     for k, v in out.items():
         if k != "y":
             cols[k] = np.asarray(v)
-    cols["status"] = np.array([ej.MC_STATUS_NAMES[int(s)] for s in out["status"]])
+    cols["status"] = np.array([ej.status_name(s) for s in out["status"]])
     cols["meets_spec"] = meets
     keys = list(cols)
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["sample"] + keys)
-        for i in range(len(cols["status"])):
-            w.writerow([i] + [cols[k][i].item() if hasattr(cols[k][i], "item") else cols[k][i]
-                              for k in keys])
+    text = io.StringIO(newline="")
+    w = csv.writer(text)
+    w.writerow(["sample"] + keys)
+    for i in range(len(cols["status"])):
+        w.writerow([i] + [cols[k][i].item() if hasattr(cols[k][i], "item") else cols[k][i]
+                          for k in keys])
+    write_text(path, text.getvalue())
 
 
 def influential(params, bad):
@@ -309,11 +330,15 @@ def influential(params, bad):
 
 
 def fan_chart(ax, ts, out, y_ref):
-    """Quantiles (5–95 %, 25–75 %, median) of the saved output over the `ok` samples."""
-    ok = out["status"] == ej.Status.OK
-    y = out["y"][ok]
-    if len(y):
-        p = np.nanpercentile(y, [5, 25, 50, 75, 95], axis=0)
+    """Quantiles (5–95 %, 25–75 %, median) of the saved output over the `ok` samples.
+    `out["y"]` may be memory-mapped: it is read a block of save instants at a time."""
+    ok = np.asarray(out["status"]) == ej.Status.OK
+    y = out["y"]
+    if ok.any():
+        step = max(1, 2**22 // max(1, int(ok.sum())))  # at most 32 MiB of float64 at once
+        p = np.concatenate([np.nanpercentile(np.asarray(y[:, j:j + step])[ok],
+                                             [5, 25, 50, 75, 95], axis=0)
+                            for j in range(0, y.shape[1], step)], axis=1)
         ax.fill_between(ts, p[0], p[4], alpha=0.25, label="5–95 %")
         ax.fill_between(ts, p[1], p[3], alpha=0.45, label="25–75 %")
         ax.plot(ts, p[2], lw=1.5, label="median")
@@ -343,7 +368,8 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
     n_ok = fan_chart(ax, ts, out, spec["y_ref"])
     ax.set_ylabel(spec["plant"].output_name)
     ax.set_title(f"{cfg.experiment}, {cfg.controller}: {n_ok} of {len(meets)} samples ok")
-    ax.legend()
+    if n_ok:  # no quantiles to label otherwise
+        ax.legend()
     fig.tight_layout()
     fig.savefig(out_dir / "fan.png", dpi=100)
 
@@ -367,22 +393,62 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
     fig.savefig(out_dir / "failures.png", dpi=100)
 
 
-def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, echo=print, progress=None):
-    out_dir = Path(out)
-    out_dir.mkdir(parents=True, exist_ok=True)
+def _stored_samples(store, cfg):
+    """Samples in the chunk files already in `store` (for the throughput only: a
+    file found unusable is recomputed all the same)."""
+    n, size = cfg.samples, cfg.chunk_size
+    ks = {int(p.stem) for p in Path(store).glob("[0-9]*.npz") if p.stem.isdigit()}
+    return sum(min(size, n - k * size) for k in ks if k * size < n)
+
+
+def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=print,
+        progress=None):
+    """Run `cfg` into the folder `out` (see the module's docstring for what it writes).
+
+    Each chunk's results go to `<out>/chunks/` as the chunk finishes. Without
+    `resume`, a folder that already holds a run's chunks is refused (`ValueError`),
+    so that a forgotten `--resume` cannot overwrite hours of results: delete it to
+    start over. `resume=True` loads the complete chunks, recomputes missing or
+    unusable (truncated, corrupt) ones and writes every output again;
+    `FileNotFoundError` if `out` holds nothing to resume, `ValueError` naming what
+    differs if its chunks are another run's (other config, samples or inputs).
+    Nothing is created in `out` before the configuration is checked and the inputs
+    are sampled. One process only (the chunk store does not run under
+    `jax.distributed`; use `energyjax.run_chunks` without a store there).
+
+    **Returns:** `(summary, out, params)`: the summary dict, the outputs by name
+    (`out["y"]` memory-mapped from `<out>/chunks/outputs/y.npy`), the sampled inputs.
+    """
     spec = preset(cfg.experiment)
     controller = controller_for(cfg, spec)
     inputs, params = sample(cfg.experiment, default_disturbances(cfg.experiment, cfg.family),
                             cfg.samples, cfg.seed)
     one, ts = sample_function(cfg, spec, controller)
+    out_dir = Path(out)
+    store = out_dir / "chunks"
+    held = (store / "manifest.json").exists()
+    if resume and not held:
+        raise FileNotFoundError(f"nothing to resume in {out_dir}: "
+                                f"{store / 'manifest.json'} is missing (run without "
+                                "resume to start)")
+    if held and not resume:
+        raise ValueError(f"{out_dir} already holds a Monte Carlo run ({store}): resume it "
+                         "(resume=True, CLI --resume), or delete the folder to start over")
+    stored = _stored_samples(store, cfg) if held else 0
+    if stored:
+        echo(f"  resuming: {stored} of {cfg.samples} samples in {store}")
     start = time.perf_counter()
-    out = ej.run_chunks(one, inputs, cfg.chunk_size, devices=cfg.devices, progress=progress)
+    result = ej.run_chunks(one, inputs, cfg.chunk_size, devices=cfg.devices,
+                           progress=progress, store=store,
+                           fingerprint=dataclasses.asdict(cfg))
     wall = time.perf_counter() - start
+    # per-sample numbers into memory; the trajectories stay memory-mapped
+    out = {k: (v if k == "y" else np.array(v)) for k, v in result.items()}
     summary, meets = summarise(cfg, spec, out)
     summary["wall_s"] = wall
-    summary["samples_per_s"] = cfg.samples / wall
+    summary["samples_per_s"] = (cfg.samples - stored) / wall
     write_csv(out_dir / "samples.csv", params, out, meets)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
+    write_json(out_dir / "summary.json", summary)
     plot(out_dir, cfg, spec, np.asarray(ts), out, params, meets)
     echo(f"  {cfg.samples} samples in {wall:.1f} s: {summary['fraction_ok']:.1%} ok, "
          f"{summary['fraction_meeting_spec']:.1%} meet the specification")
@@ -511,16 +577,20 @@ def write_report(out="docs/montecarlo", tuning_root="docs/tuning"):
             lines.append(table_row(runs[n][0], json.loads((out / n / "summary.json").read_text())))
         lines.append("")
     text = "\n".join(lines)
-    (out / "report.md").write_text(text)
+    write_text(out / "report.md", text)
     return text
 
 
 def run_report(out="docs/montecarlo", *, samples=1000, seed=0, tuning_root="docs/tuning",
-               echo=print, progress=None):
-    """Run every study (`studies`) and write `<out>/report.md`."""
+               resume=False, echo=print, progress=None):
+    """Run every study (`studies`) and write `<out>/report.md`. `resume=True`
+    continues the studies that `<out>/<study>/chunks/` holds and starts the others;
+    without it, a study folder that holds chunks is refused (`run`)."""
     out = Path(out)
     for name, (label, kw) in studies(tuning_root).items():
         echo(f"{name}: {label}")
-        run(out / name, MonteCarloConfig(samples=samples, seed=seed, **kw), echo=echo,
-            progress=progress)
+        folder = out / name
+        run(folder, MonteCarloConfig(samples=samples, seed=seed, **kw), echo=echo,
+            progress=progress,
+            resume=resume and (folder / "chunks" / "manifest.json").exists())
     return write_report(out, tuning_root)

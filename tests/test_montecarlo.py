@@ -1,6 +1,10 @@
-"""Monte Carlo engine: seeds, chunk sizes, injected failures, sharding, theorem checks."""
+"""Monte Carlo engine: seeds, chunk sizes, injected failures, sharding, theorem checks,
+chunk stores that survive a kill."""
 
+import dataclasses
+import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -41,8 +45,13 @@ def test_same_seed_same_results_and_chunk_size_does_not_matter():
     other, params3 = _inputs(seed=4)
     assert not np.array_equal(params["P0"], params3["P0"])
     whole = _run(inputs, 6)
-    padded = _run(again, 4)  # two chunks, the second padded
-    _equal(whole, padded)
+    # chunks of one sample (each padded to two) against one chunk of six: XLA compiles
+    # each batch width on its own, so the values agree to round-off (the same bits on
+    # the machine of benchmarks/chunk_roundoff.py), the statuses and step counts exactly
+    single = _run(again, 1)
+    _equal(whole, single, ("status", "num_steps"))
+    for k in whole:
+        np.testing.assert_allclose(single[k], whole[k], rtol=1e-9, atol=1e-12, err_msg=k)
     assert np.all(whole["status"] == ej.Status.OK)
     assert len(set(np.asarray(whole["peak_error"]).tolist())) == 6
 
@@ -56,16 +65,22 @@ def test_an_injected_pathological_sample_is_reported_and_leaves_the_others_alone
     bad = eqx.tree_at(lambda d: d["u0"], bad, bad["u0"].at[2].set(79.0))
     out_bad = _run(bad, 6)
     out_good = _run(inputs, 6)
-    assert ej.MC_STATUS_NAMES[int(out_bad["status"][2])] in (
+    assert ej.status_name(out_bad["status"][2]) in (
         "port_collapse", "singular_control_map", "nonfinite", "left_region")
     keep = np.array([0, 1, 3, 4, 5])
     for k in ("status", "peak_error", "effort", "wear", "fblc_condition_fraction", "y"):
         np.testing.assert_array_equal(out_bad[k][keep], out_good[k][keep], err_msg=k)
 
 
-def test_left_region_is_its_own_status():
-    assert ej.MC_STATUS_NAMES[ej.LEFT_REGION] == "left_region"
-    assert ej.LEFT_REGION == len(ej.STATUS_NAMES)
+def test_one_status_enumeration_with_bounds_checked_names():
+    assert ej.status_name(ej.Status.LEFT_REGION) == "left_region"
+    assert len(ej.STATUS_NAMES) == ej.Status.LEFT_REGION + 1
+    for code in (-1, len(ej.STATUS_NAMES)):
+        with pytest.raises(ValueError, match="status code"):
+            ej.status_name(code)
+    with pytest.raises(TypeError, match="one integer"):
+        ej.status_name(np.array([0, 1]))
+    assert ej.status_name(np.int32(2)) == "nonfinite"
 
 
 @pytest.mark.slow
@@ -122,7 +137,8 @@ inputs, _ = mc.sample(cfg.experiment, mc.default_disturbances(cfg.experiment), 8
 one, _ = mc.sample_function(cfg, spec, mc.controller_for(cfg, spec))
 a = ej.run_chunks(one, inputs, 8)
 b = ej.run_chunks(one, inputs, 4, devices="all")
-# the sharded program is compiled separately: equal to round-off, same steps and statuses
+# the sharded program is compiled separately: equal to round-off (measured 7e-11
+# relative, benchmarks/chunk_roundoff.py), the same steps and statuses
 for k in ("status", "num_steps", "error_converged"):
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 for k in a:
@@ -194,3 +210,163 @@ def test_mismatch_config_is_checked():
         mc.MonteCarloConfig(controller="smc", mismatch=True)
     cfg = mc.MonteCarloConfig(controller="smc", mismatch=True, smc_switch="tanh")
     assert cfg.mismatch
+
+
+# -- chunk stores: results on disk as each chunk finishes --------------------------
+
+# a cheap per-sample function with its own loop length per sample; the killed
+# subprocess runs the same source
+_DECAY = """
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def decay(s):
+    def body(c):
+        i, y = c
+        return i + 1, y * jnp.exp(-0.1 * s["rate"])
+
+    steps, y = jax.lax.while_loop(lambda c: c[1] > 1e-3, body, (0, s["y0"]))
+    return dict(steps=steps, y=y, path=s["y0"] * jnp.tanh(jnp.arange(4.0) * s["rate"]))
+
+
+INPUTS = dict(rate=np.linspace(0.5, 2.0, 7), y0=np.linspace(1.0, 3.0, 7))
+"""
+_NS = {}
+exec(_DECAY, _NS)
+decay, DECAY_INPUTS = _NS["decay"], _NS["INPUTS"]
+
+_KILLED = _DECAY + """
+import os, sys
+import energyjax as ej
+
+
+def progress(done, total):
+    if done == 4:  # chunks 0 and 1 are on disk
+        os.kill(os.getpid(), 9)
+
+
+ej.run_chunks(decay, INPUTS, 2, store=sys.argv[1], fingerprint={"run": "decay"},
+              progress=progress)
+print("NOT KILLED")
+"""
+
+
+def _inodes(store):
+    return {p.name: p.stat().st_ino for p in store.glob("*.npz")}
+
+
+def test_a_store_killed_by_sigkill_resumes_bit_identically(tmp_path):
+    store = tmp_path / "chunks"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run([sys.executable, "-c", _KILLED, str(store)], cwd=root,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == -signal.SIGKILL, res.stdout + res.stderr
+    assert sorted(_inodes(store)) == ["00000.npz", "00001.npz"]
+    assert not list((store / "outputs").glob("*.npy"))  # only the unfinished temporaries
+    (store / ".00002.npz.killed.tmp").write_bytes(b"half a chunk")  # a kill mid-write
+    before = _inodes(store)
+    calls = []
+    out = ej.run_chunks(decay, DECAY_INPUTS, 2, store=store, fingerprint={"run": "decay"},
+                        progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(2, 7), (4, 7), (6, 7), (7, 7)]
+    after = _inodes(store)
+    assert {k: after[k] for k in before} == before  # loaded, not rewritten
+    assert sorted(after) == [f"{k:05d}.npz" for k in range(4)]
+    assert not list(store.rglob("*.tmp"))
+    whole = ej.run_chunks(decay, DECAY_INPUTS, 7)  # uninterrupted, in memory, one chunk
+    assert set(out) == set(whole)
+    for k in whole:
+        assert isinstance(out[k], np.memmap)  # the batch is read back from the store
+        np.testing.assert_array_equal(out[k], whole[k], err_msg=k)
+    assert len(set(np.asarray(whole["steps"]).tolist())) > 3  # the loop lengths differ
+
+
+def test_a_store_recomputes_unusable_chunks_and_refuses_another_run(tmp_path):
+    store = tmp_path / "chunks"
+    fp = {"run": "decay", "seed": 0}
+    first = ej.run_chunks(decay, DECAY_INPUTS, 2, store=store, fingerprint=fp)
+    first = {k: np.array(v) for k, v in first.items()}
+    ej.run_chunks(decay, DECAY_INPUTS, 2, store=tmp_path / "other", fingerprint={"run": 2})
+    data = (store / "00001.npz").read_bytes()
+    (store / "00001.npz").write_bytes(data[: len(data) // 2])  # truncated
+    # samples 0 and 1 in the file of samples 4 and 5: the same shapes, other rows
+    (store / "00002.npz").write_bytes((store / "00000.npz").read_bytes())
+    data = bytearray((store / "00003.npz").read_bytes())
+    at = bytes(data).find(np.asarray(first["path"][6:7]).tobytes())
+    assert at > 0
+    data[at + 3] ^= 0x10  # one flipped bit: the zip's CRC-32 no longer matches
+    (store / "00003.npz").write_bytes(bytes(data))
+    # the same chunk of a run with another fingerprint
+    (store / "00000.npz").write_bytes((tmp_path / "other" / "00000.npz").read_bytes())
+    before = _inodes(store)
+    again = ej.run_chunks(decay, DECAY_INPUTS, 2, store=store, fingerprint=fp)
+    after = _inodes(store)
+    assert all(after[f"0000{k}.npz"] != before[f"0000{k}.npz"] for k in range(4))
+    for k in first:
+        np.testing.assert_array_equal(again[k], first[k], err_msg=k)
+    before = _inodes(store)
+    ej.run_chunks(decay, DECAY_INPUTS, 2, store=store, fingerprint=fp)
+    assert _inodes(store) == before  # whole chunks are loaded, not recomputed
+
+    def refused(match, inputs=DECAY_INPUTS, chunk=2, fn=decay, fingerprint=fp):
+        with pytest.raises(ValueError, match=match):
+            ej.run_chunks(fn, inputs, chunk, store=store, fingerprint=fingerprint)
+
+    refused(r"another run \(chunk_size: 2 there, 3 here\)", chunk=3)
+    refused(r"fingerprint.seed: 0 there, 1 here", fingerprint=dict(fp, seed=1))
+    other = dict(DECAY_INPUTS, rate=DECAY_INPUTS["rate"] * 1.01)
+    refused(r"inputs: digest \w+ there, digest \w+ here", inputs=other)
+    refused(r"n: 7 there, 6 here", inputs={k: v[:6] for k, v in DECAY_INPUTS.items()})
+    refused(r"outputs: \[path: float64\[4\], steps: int64\[\], y: float64\[\]\] there, "
+            r"\[path: float64\[4\], steps: int64\[\], y: float32\[\]\] here",
+            fn=lambda s: dict(decay(s), y=decay(s)["y"].astype(jnp.float32)))
+    assert _inodes(store) == after  # a refused run touches nothing
+
+
+@pytest.mark.slow
+def test_montecarlo_run_refuses_other_runs_and_resumes_bit_identically(tmp_path):
+    quiet = lambda *a: None  # noqa: E731
+    folder = tmp_path / "mc"
+    # region 1.5 % of y_ref (1.2 V): three samples leave it (peak errors 0.9 to 1.5 V),
+    # and are counted under that name
+    cfg = mc.MonteCarloConfig(experiment="rlc-constant", controller="fblc", samples=5,
+                              chunk_size=2, n_save=11, region=0.015)
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        mc.run(folder, cfg, resume=True, echo=quiet)
+    assert not folder.exists()
+    s1, o1, p1 = mc.run(folder, cfg, echo=quiet)
+    o1 = {k: np.array(v) for k, v in o1.items()}
+    csv1 = (folder / "samples.csv").read_bytes()
+    text = (folder / "summary.json").read_text()
+    summary1 = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    with pytest.raises(ValueError, match="already holds a Monte Carlo run"):
+        mc.run(folder, cfg, echo=quiet)
+    with pytest.raises(ValueError, match="fingerprint.seed: 0 there, 1 here"):
+        mc.run(folder, dataclasses.replace(cfg, seed=1), resume=True, echo=quiet)
+    # what a kill during chunk 2 leaves: chunks 0, 1 and a half-written temporary
+    # (here: chunk 1 truncated too), no stacked outputs, no results
+    chunks = folder / "chunks"
+    (chunks / "00002.npz").unlink()
+    data = (chunks / "00001.npz").read_bytes()
+    (chunks / "00001.npz").write_bytes(data[:100])
+    for name in ("samples.csv", "summary.json"):
+        (folder / name).unlink()
+    for path in (chunks / "outputs").glob("*.npy"):
+        path.unlink()
+    s2, o2, p2 = mc.run(folder, cfg, resume=True, echo=quiet)
+    assert (folder / "samples.csv").read_bytes() == csv1
+    summary2 = json.loads((folder / "summary.json").read_text())
+    timing = ("wall_s", "samples_per_s")
+    assert {k: v for k, v in summary2.items() if k not in timing} == {
+        k: v for k, v in summary1.items() if k not in timing}
+    assert set(o2) == set(o1) and "y" in o1
+    for k in o1:
+        np.testing.assert_array_equal(o2[k], o1[k], err_msg=k)
+    status = o1["status"]
+    assert np.any(status == ej.Status.LEFT_REGION) and np.any(status == ej.Status.OK)
+    assert set(summary1["failures"]) == {"left_region"}
+    rows = (folder / "samples.csv").read_text().splitlines()
+    col = rows[0].split(",").index("status")
+    assert sorted({r.split(",")[col] for r in rows[1:]}) == ["left_region", "ok"]
