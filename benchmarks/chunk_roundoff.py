@@ -34,7 +34,7 @@ def main():
     import numpy as np
 
     import energyjax as ej
-    from experiments import montecarlo as mc
+    from energyjax.experiments import montecarlo as mc
 
     n = args.samples
     cfg = mc.MonteCarloConfig(experiment=args.experiment, controller=args.controller,

@@ -20,7 +20,7 @@ from energyjax._io import dumps as strict_dumps  # NaN/inf as null
 CHILD = r"""
 import json, resource, sys, time
 sys.path.insert(0, {root!r})
-from experiments import montecarlo as mc
+from energyjax.experiments import montecarlo as mc
 import energyjax as ej
 n = {n}
 cfg = mc.MonteCarloConfig(experiment="rlc-timevarying", controller="fblc", samples=n, chunk_size=128)

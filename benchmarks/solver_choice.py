@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 import energyjax as ej
 from energyjax._io import dumps as strict_dumps  # NaN/inf as null
-from experiments.paper import PaperConfig, experiments
+from energyjax.experiments.paper import PaperConfig, experiments
 
 
 def main():

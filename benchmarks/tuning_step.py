@@ -32,8 +32,8 @@ import numpy as np  # noqa: E402
 
 import energyjax as ej  # noqa: E402
 from energyjax._io import dumps as strict_dumps  # noqa: E402  (NaN/inf as null)
-import tuning as tn  # noqa: E402
-from experiments.tune import EXPERIMENTS, TuneConfig, build  # noqa: E402
+from energyjax import tuning as tn  # noqa: E402
+from energyjax.experiments.tune import EXPERIMENTS, TuneConfig, build  # noqa: E402
 
 
 @eqx.filter_jit

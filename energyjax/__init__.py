@@ -1,6 +1,13 @@
 """energyjax: energy-space modelling and control of power-system components in JAX."""
 
+import importlib.metadata
+
 import jax
+
+try:
+    __version__ = importlib.metadata.version("energyjax")
+except importlib.metadata.PackageNotFoundError:  # a source tree that was not installed
+    __version__ = "0+unknown"
 
 # energyjax is a float64 library: the closed loops are stiff and the energy
 # identities are checked to round-off. Importing it turns on JAX's 64-bit mode.

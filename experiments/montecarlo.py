@@ -41,10 +41,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-import tuning as tn
+from energyjax import tuning as tn
 from energyjax._io import write_json, write_text
-from experiments.paper import subplots
-from experiments.tune import EXPERIMENTS, preset
+from .paper import subplots
+from .tune import EXPERIMENTS, preset
 
 CONTROLLERS = ("fblc", "smc", "benchmark")
 Range = tuple[float, float]

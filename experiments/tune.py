@@ -26,9 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-import tuning as tn
+from energyjax import tuning as tn
 from energyjax._io import write_json, write_text
-from experiments import paper
+from . import paper
 
 EXPERIMENTS = ("rlc-constant", "rlc-timevarying", "generator")
 CONTROLLERS = ("fblc", "smc")

@@ -18,10 +18,10 @@ import pytest
 from click.testing import CliRunner
 
 import energyjax as ej
-import experiments.tune as et
-import tuning as tn
-import tuning._optimise as opt
-from energyjax._cli import EXIT_FAILED, main
+import energyjax.experiments.tune as et
+from energyjax import tuning as tn
+import energyjax.tuning._optimise as opt
+from energyjax.experiments.cli import EXIT_FAILED, main
 
 TUNE = ("tune", "--train", "2", "--val", "2", "--steps", "2", "--checkpoint-every", "1")
 
@@ -95,7 +95,7 @@ def test_resume_without_a_checkpoint_names_it_and_leaves_no_folder(tmp_path):
 def test_debug_shows_the_traceback(tmp_path):
     """A real process: `--debug` lets the error through, Python prints the traceback."""
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "energyjax._cli", "--debug", *TUNE, "--resume", "--out", out]
+    cmd = [sys.executable, "-m", "energyjax.experiments.cli", "--debug", *TUNE, "--resume", "--out", out]
     p = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=120)
     assert p.returncode == 1, p.stderr
     assert "Traceback (most recent call last)" in p.stderr
@@ -284,7 +284,7 @@ def test_a_corrupt_checkpoint_is_refused_in_one_line(tuned, fakes, tmp_path, nam
 
 
 def test_paper_strict_exits_3_and_its_metrics_are_strict_json(tmp_path, monkeypatch):
-    import experiments.paper as ep
+    import energyjax.experiments.paper as ep
     from energyjax._io import dumps
 
     results = {"rlc_constant": {

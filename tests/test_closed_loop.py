@@ -10,7 +10,7 @@ import scipy.linalg
 
 import energyjax as ej
 import reference_equations as ref
-from experiments.paper import PaperConfig, experiments, make_solver
+from energyjax.experiments.paper import PaperConfig, experiments, make_solver
 
 TIGHT = ej.default_stepsize_controller(1e-10, 1e-10)
 RLC_X0 = jnp.array([12.8, 79.0])
@@ -31,7 +31,7 @@ def test_fblc_energy_error_is_linear_second_order():
 
 
 def ref_load_tv():
-    from experiments.paper import timevarying_load
+    from energyjax.experiments.paper import timevarying_load
 
     return timevarying_load()
 
@@ -90,7 +90,7 @@ def test_exact_smc_with_a_steep_sliding_surface_reaches_it():
     default test |sigma| < atol failed on round-off there, under jit, for these
     validation profiles of `energyjax tune --experiment generator` (ended
     `solver_failed`); now every one reaches the surface at |sigma(0)|/M0."""
-    from experiments.tune import TuneConfig, build
+    from energyjax.experiments.tune import TuneConfig, build
 
     spec, problem, _, val = build(TuneConfig(experiment="generator", controller="smc",
                                              n_train=2, n_val=64))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import energyjax as ej
-import tuning as tn
+from energyjax import tuning as tn
 
 PLANT = ej.InverterRLC()
 X0 = jnp.array([12.8, 79.0])

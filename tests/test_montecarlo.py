@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import energyjax as ej
-from experiments import montecarlo as mc
+from energyjax.experiments import montecarlo as mc
 
 CFG = mc.MonteCarloConfig(experiment="rlc-constant", controller="fblc", samples=6, n_save=51)
 SPEC = mc.preset("rlc-constant")
@@ -129,7 +129,7 @@ def test_run_chunks_errors_name_the_problem():
 _SHARDED = r"""
 import numpy as np, jax
 import energyjax as ej
-from experiments import montecarlo as mc
+from energyjax.experiments import montecarlo as mc
 assert len(jax.devices()) == 4, jax.devices()
 cfg = mc.MonteCarloConfig(experiment="rlc-constant", controller="fblc", samples=8, n_save=51)
 spec = mc.preset("rlc-constant")
@@ -164,7 +164,7 @@ jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2,
                            process_id=int(sys.argv[2]))
 import numpy as np
 import energyjax as ej
-from experiments import montecarlo as mc
+from energyjax.experiments import montecarlo as mc
 assert jax.process_count() == 2 and len(jax.devices()) == 4 and len(jax.local_devices()) == 2
 cfg = mc.MonteCarloConfig(experiment="rlc-constant", controller="fblc", samples=10, n_save=51)
 spec = mc.preset("rlc-constant")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import energyjax as ej
-import tuning as tn
+from energyjax import tuning as tn
 
 PLANT = ej.InverterRLC()
 FAMILY = tn.LoadFamily.constant(base=(700.0, 1300.0))
@@ -97,7 +97,7 @@ def test_an_unstable_profile_is_masked_counted_and_reported():
 def test_all_failed_batch_has_infinite_cost_and_zero_gradient():
     costs = jnp.array([jnp.nan, 1.0])
     jac = jnp.array([[jnp.nan, 0.0], [1.0, 1.0]])
-    from tuning._problem import _reduce
+    from energyjax.tuning._problem import _reduce
 
     out = _reduce(costs, jac, {"tracking": costs}, jnp.array([ej.Status.OK, ej.Status.PORT_COLLAPSE]))
     assert int(out.n_failed) == 2 and np.isinf(float(out.cost))
@@ -144,7 +144,7 @@ def test_a_checkpoint_is_strict_json_and_resumes_every_float_exactly(tmp_path, m
     """A stand-in evaluation whose cost terms hold NaN and inf (and rows with terms it
     lacks): the checkpoint is strict JSON, and an interrupted, resumed run equals an
     uninterrupted one bit for bit, NaN for NaN."""
-    import tuning._optimise as opt
+    import energyjax.tuning._optimise as opt
     from energyjax._io import encode_floats
 
     def fake_evaluate(problem, theta, train, validation):
@@ -189,7 +189,7 @@ def test_a_checkpoint_is_strict_json_and_resumes_every_float_exactly(tmp_path, m
 def test_a_step_that_raises_validation_cost_is_rejected(monkeypatch):
     """With a fake batch cost whose validation cost rises after the first step,
     the loop rejects, halves the step and stops after `max_backtracks`."""
-    import tuning._optimise as opt
+    import energyjax.tuning._optimise as opt
 
     problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
     calls = []
@@ -212,7 +212,7 @@ def test_a_step_that_raises_validation_cost_is_rejected(monkeypatch):
 
 
 def test_failures_rising_rejects_the_step(monkeypatch):
-    import tuning._optimise as opt
+    import energyjax.tuning._optimise as opt
 
     problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
     n = []

@@ -244,7 +244,7 @@ def paper(out, strict, **options):
     """Run the paper's three experiments (section 6): figures and metrics table."""
     import time
 
-    from experiments.paper import PaperConfig, failures, run_all
+    from .paper import PaperConfig, failures, run_all
 
     start = time.perf_counter()
     options["droop_Tg"] = options.pop("droop_tg")
@@ -284,8 +284,8 @@ def paper(out, strict, **options):
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):
     """Tune FBLC or SMC gains on a batch of load profiles (optax, forward-mode gradients)."""
-    import tuning as tn
-    from experiments.tune import TuneConfig, failures, run
+    from energyjax import tuning as tn
+    from .tune import TuneConfig, failures, run
 
     with _user_errors(ValueError, TypeError):
         cfg = TuneConfig(**options)
@@ -319,7 +319,7 @@ def tune_report(out, strict, **overrides):
     """Tune FBLC and SMC on all three experiments; write <out>/report.md (the README's tables)."""
     import time
 
-    from experiments.tune import CONTROLLERS, EXPERIMENTS, TuneConfig, failures, run_all
+    from .tune import CONTROLLERS, EXPERIMENTS, TuneConfig, failures, run_all
 
     with _user_errors(ValueError, TypeError):
         TuneConfig(**overrides)
@@ -368,7 +368,7 @@ def _montecarlo_failures(summary) -> dict:
 def montecarlo(out, devices, gains, resume, strict, **options):
     """Monte Carlo over load, parameter, exogenous and initial-state disturbances."""
     from energyjax._io import dumps
-    from experiments.montecarlo import MonteCarloConfig, run
+    from .montecarlo import MonteCarloConfig, run
 
     with _user_errors(ValueError, TypeError):
         cfg = MonteCarloConfig(devices=None if devices == "one" else "all",
@@ -406,7 +406,7 @@ def montecarlo(out, devices, gains, resume, strict, **options):
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
     """Paper against tuned gains, every experiment and controller; writes <out>/report.md."""
-    from experiments.montecarlo import run_report, studies
+    from .montecarlo import run_report, studies
 
     with _output_folder(out), _user_errors(FileNotFoundError, hint="'--tuning'"), \
             _user_errors(ValueError):

@@ -1,0 +1,66 @@
+"""The layering: energyjax (the library) <- energyjax.tuning <- energyjax.experiments
+(studies, presets, CLI) <- benchmarks. No import runs back up, and only `energyjax`
+is installed at the top level of site-packages."""
+
+import ast
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+# folder -> (the package it installs as, the packages it must not import)
+LAYERS = {
+    "energyjax": ("energyjax", ("energyjax.tuning", "energyjax.experiments", "tuning",
+                                "experiments", "benchmarks")),
+    "tuning": ("energyjax.tuning", ("energyjax.experiments", "experiments", "tuning",
+                                    "benchmarks")),
+    "experiments": ("energyjax.experiments", ("experiments", "tuning", "benchmarks")),
+}
+
+
+def _imports(path: Path, package: str):
+    """Absolute names of the modules `path` imports (relative imports resolved)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    parts = package.split(".")
+    if path.name != "__init__.py":
+        parts = parts + [path.stem]
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = parts[: len(parts) - node.level]
+                yield ".".join(base + ([node.module] if node.module else []))
+            else:
+                yield node.module
+
+
+def _modules(folder):
+    for path in sorted((ROOT / folder).rglob("*.py")):
+        sub = path.parent.relative_to(ROOT / folder).parts
+        yield path, ".".join((LAYERS[folder][0],) + sub)
+
+
+@pytest.mark.parametrize("folder", list(LAYERS))
+def test_no_import_runs_back_up(folder):
+    _, forbidden = LAYERS[folder]
+    bad = []
+    for path, package in _modules(folder):
+        for name in _imports(path, package):
+            if any(name == f or name.startswith(f + ".") for f in forbidden):
+                bad.append(f"{path.relative_to(ROOT)} imports {name}")
+    assert not bad, "\n".join(bad)
+
+
+def test_only_energyjax_is_installed_at_the_top_level():
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    packages = config["tool"]["setuptools"]["packages"]
+    assert all(p == "energyjax" or p.startswith("energyjax.") for p in packages), packages
+    mapped = config["tool"]["setuptools"]["package-dir"]
+    assert mapped == {"energyjax.tuning": "tuning", "energyjax.experiments": "experiments"}
+    assert config["project"]["scripts"]["energyjax"] == "energyjax.experiments.cli:main"
+    # every package folder is listed (a new subpackage must be added to pyproject)
+    found = {".".join(("energyjax",) + p.parent.relative_to(ROOT / "energyjax").parts)
+             for p in (ROOT / "energyjax").rglob("__init__.py")}
+    assert found <= set(packages), found - set(packages)
