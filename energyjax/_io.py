@@ -94,3 +94,44 @@ def write_text(path, text: str, *, atomic=True):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def provenance() -> dict:
+    """What produced a result: the versions of energyjax and the libraries it runs on,
+    Python, the platform and JAX's devices, the time, and the git commit of the source
+    tree (with `dirty` true if it had uncommitted changes; `None` outside a checkout).
+    Every results folder the `energyjax` command writes records it."""
+    import datetime
+    import importlib.metadata
+    import platform
+    import subprocess
+    import sys
+
+    import jax
+
+    versions = {}
+    for dist in ("energyjax", "jax", "jaxlib", "diffrax", "equinox", "optimistix", "optax",
+                 "numpy"):
+        try:
+            versions[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            versions[dist] = None
+    source = Path(__file__).resolve().parent.parent
+    commit = dirty = None
+    try:
+        run = dict(cwd=source, capture_output=True, text=True, timeout=10, check=True)
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], **run).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                    **run).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return dict(
+        versions=versions,
+        python=sys.version.split()[0],
+        platform=platform.platform(),
+        devices=[str(d) for d in jax.devices()],
+        x64=bool(jax.config.jax_enable_x64),
+        git_commit=commit,
+        git_dirty=dirty,
+        created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    )

@@ -64,3 +64,20 @@ def test_only_energyjax_is_installed_at_the_top_level():
     found = {".".join(("energyjax",) + p.parent.relative_to(ROOT / "energyjax").parts)
              for p in (ROOT / "energyjax").rglob("__init__.py")}
     assert found <= set(packages), found - set(packages)
+
+
+def test_results_record_versions_and_the_commit():
+    import subprocess
+
+    import energyjax as ej
+    from energyjax._io import dumps, provenance
+
+    p = provenance()
+    assert p["versions"]["energyjax"] == ej.__version__
+    assert all(p["versions"][k] for k in ("jax", "diffrax", "equinox", "optimistix"))
+    assert p["x64"] is True
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
+                          text=True)
+    if head.returncode == 0:  # a checkout (CI clones one)
+        assert p["git_commit"] == head.stdout.strip() and isinstance(p["git_dirty"], bool)
+    dumps(p)  # strict JSON
