@@ -1,8 +1,15 @@
-"""energyjax: energy-space modelling and control of power-system components in JAX."""
+"""energyjax: energy-space modelling and control of power-system components in JAX.
 
+The public names below are re-exported from the private modules that define them and
+loaded on first use (PEP 562), so that `import energyjax` and the `energyjax` command's
+`--help` do not import JAX. Static tools see them through the `TYPE_CHECKING` imports.
+"""
+
+import importlib
 import importlib.metadata
-
-import jax
+import os
+import sys
+from typing import TYPE_CHECKING
 
 try:
     __version__ = importlib.metadata.version("energyjax")
@@ -10,64 +17,127 @@ except importlib.metadata.PackageNotFoundError:  # a source tree that was not in
     __version__ = "0+unknown"
 
 # energyjax is a float64 library: the closed loops are stiff and the energy
-# identities are checked to round-off. Importing it turns on JAX's 64-bit mode.
-jax.config.update("jax_enable_x64", True)
+# identities are checked to round-off. Importing it turns on JAX's 64-bit mode, now if
+# JAX is already imported, else when it is (JAX reads JAX_ENABLE_X64 at import).
+if "jax" in sys.modules:
+    sys.modules["jax"].config.update("jax_enable_x64", True)
+else:
+    os.environ["JAX_ENABLE_X64"] = "1"
 
-from ._energy import EnergyState as EnergyState
-from ._energy import PortPower as PortPower
-from ._energy import energy_rates as energy_rates
-from ._energy import lift as lift
-from ._energy import port_power as port_power
-from ._energy import stored_energy as stored_energy
-from ._energy_model import energy_matrices as energy_matrices
-from ._energy_model import energy_model as energy_model
-from ._loads import AbstractLoad as AbstractLoad
-from ._loads import ConstantLoad as ConstantLoad
-from ._loads import Ramp as Ramp
-from ._loads import SigmoidStep as SigmoidStep
-from ._loads import Sinusoid as Sinusoid
-from ._loads import SumLoad as SumLoad
-from ._plants import AbstractPlant as AbstractPlant
-from ._plants import InverterRLC as InverterRLC
-from ._plants import SynchronousGenerator as SynchronousGenerator
-from ._check import IdentityCheck as IdentityCheck
-from ._check import PlantCheck as PlantCheck
-from ._check import check_plant as check_plant
-from ._validation import check_finite as check_finite
-from ._validation import check_nonnegative as check_nonnegative
-from ._validation import check_positive as check_positive
-from ._validation import check_scalar as check_scalar
-from ._closed_loop import ClosedLoop as ClosedLoop
-from ._closed_loop import simulate as simulate
-from ._controllers import AbstractController as AbstractController
-from ._controllers import AbstractEnergyController as AbstractEnergyController
-from ._controllers import AbstractSwitch as AbstractSwitch
-from ._controllers import BraytonMoser as BraytonMoser
-from ._controllers import ControlQuantities as ControlQuantities
-from ._controllers import DroopGovernor as DroopGovernor
-from ._controllers import ExactSign as ExactSign
-from ._controllers import FeedbackLinearization as FeedbackLinearization
-from ._controllers import Proportional as Proportional
-from ._controllers import SaturationSwitch as SaturationSwitch
-from ._controllers import SlidingMode as SlidingMode
-from ._controllers import TanhSwitch as TanhSwitch
-from ._batch import chunked_vmap as chunked_vmap
-from ._montecarlo import ChunkStore as ChunkStore
-from ._montecarlo import chunk_function as chunk_function
-from ._montecarlo import converged as converged
-from ._montecarlo import fblc_condition as fblc_condition
-from ._montecarlo import run_chunks as run_chunks
-from ._montecarlo import smc_reaching_bound as smc_reaching_bound
-from ._solution import STATUS_NAMES as STATUS_NAMES
-from ._solution import Solution as Solution
-from ._solution import Status as Status
-from ._solution import status_name as status_name
-from ._closed_loop import default_solver as default_solver
-from ._solvers import AbstractRosenbrock as AbstractRosenbrock
-from ._solvers import Rodas4 as Rodas4
-from ._solvers import Rodas5 as Rodas5
-from ._closed_loop import default_stepsize_controller as default_stepsize_controller
-from ._closed_loop import physical_norm as physical_norm
-from ._metrics import METRIC_NAMES as METRIC_NAMES
-from ._metrics import metrics as metrics
-from ._metrics import settling_time as settling_time
+#: public name -> the private module that defines it
+_EXPORTS = {
+    name: module
+    for module, names in {
+        "_energy": (
+            "EnergyState", "PortPower", "energy_rates", "lift", "port_power",
+            "stored_energy",
+        ),
+        "_energy_model": ("energy_matrices", "energy_model"),
+        "_loads": (
+            "AbstractLoad", "ConstantLoad", "Ramp", "SigmoidStep", "Sinusoid", "SumLoad",
+        ),
+        "_plants": ("AbstractPlant", "InverterRLC", "SynchronousGenerator"),
+        "_check": ("IdentityCheck", "PlantCheck", "check_plant"),
+        "_validation": (
+            "check_finite", "check_nonnegative", "check_positive", "check_scalar",
+        ),
+        "_closed_loop": (
+            "ClosedLoop", "simulate", "default_solver", "default_stepsize_controller",
+            "physical_norm",
+        ),
+        "_controllers": (
+            "AbstractController", "AbstractEnergyController", "AbstractSwitch",
+            "BraytonMoser", "ControlQuantities", "DroopGovernor", "ExactSign",
+            "FeedbackLinearization", "Proportional", "SaturationSwitch", "SlidingMode",
+            "TanhSwitch",
+        ),
+        "_batch": ("chunked_vmap",),
+        "_montecarlo": (
+            "ChunkStore", "chunk_function", "converged", "fblc_condition", "run_chunks",
+            "smc_reaching_bound",
+        ),
+        "_solution": ("STATUS_NAMES", "Solution", "Status", "status_name"),
+        "_solvers": ("AbstractRosenbrock", "Rodas4", "Rodas5"),
+        "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
+        "_linearize": ("LinearModel", "linearize"),
+    }.items()
+    for name in names
+}
+
+
+def __getattr__(name):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'energyjax' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))
+
+
+__all__ = sorted(_EXPORTS)
+
+if TYPE_CHECKING:
+    from ._energy import EnergyState as EnergyState
+    from ._energy import PortPower as PortPower
+    from ._energy import energy_rates as energy_rates
+    from ._energy import lift as lift
+    from ._energy import port_power as port_power
+    from ._energy import stored_energy as stored_energy
+    from ._energy_model import energy_matrices as energy_matrices
+    from ._energy_model import energy_model as energy_model
+    from ._loads import AbstractLoad as AbstractLoad
+    from ._loads import ConstantLoad as ConstantLoad
+    from ._loads import Ramp as Ramp
+    from ._loads import SigmoidStep as SigmoidStep
+    from ._loads import Sinusoid as Sinusoid
+    from ._loads import SumLoad as SumLoad
+    from ._plants import AbstractPlant as AbstractPlant
+    from ._plants import InverterRLC as InverterRLC
+    from ._plants import SynchronousGenerator as SynchronousGenerator
+    from ._check import IdentityCheck as IdentityCheck
+    from ._check import PlantCheck as PlantCheck
+    from ._check import check_plant as check_plant
+    from ._validation import check_finite as check_finite
+    from ._validation import check_nonnegative as check_nonnegative
+    from ._validation import check_positive as check_positive
+    from ._validation import check_scalar as check_scalar
+    from ._closed_loop import ClosedLoop as ClosedLoop
+    from ._closed_loop import simulate as simulate
+    from ._controllers import AbstractController as AbstractController
+    from ._controllers import AbstractEnergyController as AbstractEnergyController
+    from ._controllers import AbstractSwitch as AbstractSwitch
+    from ._controllers import BraytonMoser as BraytonMoser
+    from ._controllers import ControlQuantities as ControlQuantities
+    from ._controllers import DroopGovernor as DroopGovernor
+    from ._controllers import ExactSign as ExactSign
+    from ._controllers import FeedbackLinearization as FeedbackLinearization
+    from ._controllers import Proportional as Proportional
+    from ._controllers import SaturationSwitch as SaturationSwitch
+    from ._controllers import SlidingMode as SlidingMode
+    from ._controllers import TanhSwitch as TanhSwitch
+    from ._batch import chunked_vmap as chunked_vmap
+    from ._montecarlo import ChunkStore as ChunkStore
+    from ._montecarlo import chunk_function as chunk_function
+    from ._montecarlo import converged as converged
+    from ._montecarlo import fblc_condition as fblc_condition
+    from ._montecarlo import run_chunks as run_chunks
+    from ._montecarlo import smc_reaching_bound as smc_reaching_bound
+    from ._solution import STATUS_NAMES as STATUS_NAMES
+    from ._solution import Solution as Solution
+    from ._solution import Status as Status
+    from ._solution import status_name as status_name
+    from ._closed_loop import default_solver as default_solver
+    from ._solvers import AbstractRosenbrock as AbstractRosenbrock
+    from ._solvers import Rodas4 as Rodas4
+    from ._solvers import Rodas5 as Rodas5
+    from ._closed_loop import default_stepsize_controller as default_stepsize_controller
+    from ._closed_loop import physical_norm as physical_norm
+    from ._metrics import METRIC_NAMES as METRIC_NAMES
+    from ._metrics import metrics as metrics
+    from ._metrics import settling_time as settling_time
+    from ._linearize import LinearModel as LinearModel
+    from ._linearize import linearize as linearize

@@ -81,3 +81,42 @@ def test_results_record_versions_and_the_commit():
     if head.returncode == 0:  # a checkout (CI clones one)
         assert p["git_commit"] == head.stdout.strip() and isinstance(p["git_dirty"], bool)
     dumps(p)  # strict JSON
+
+
+def _type_checking_imports():
+    tree = ast.parse((ROOT / "energyjax" / "__init__.py").read_text())
+    block = next(n for n in tree.body if isinstance(n, ast.If)
+                 and isinstance(n.test, ast.Name) and n.test.id == "TYPE_CHECKING")
+    eager = [n for n in tree.body if isinstance(n, ast.ImportFrom) and n.level]
+    names = {a.asname: n.module for n in block.body for a in n.names}
+    return names, eager
+
+
+def test_the_lazy_exports_are_the_static_ones_and_all_resolve():
+    import energyjax as ej
+
+    names, eager = _type_checking_imports()
+    assert not eager, "energyjax/__init__.py imports a private module eagerly"
+    assert names == ej._EXPORTS
+    for name in ej._EXPORTS:
+        assert getattr(ej, name) is not None
+    assert set(ej.__all__) == set(names) and set(names) <= set(dir(ej))
+    with pytest.raises(AttributeError, match="no attribute 'not_a_name'"):
+        ej.not_a_name  # noqa: B018
+
+
+def test_import_and_cli_help_do_not_import_jax():
+    import subprocess
+    import sys
+
+    code = ("import sys\nimport energyjax\nassert 'jax' not in sys.modules\n"
+            "from energyjax.experiments.cli import main\n"
+            "for args in (['--help'], ['--version'], ['montecarlo', '--help']):\n"
+            "    try:\n        main(args)\n    except SystemExit as e:\n"
+            "        assert e.code == 0, e.code\n"
+            "assert 'jax' not in sys.modules, 'the CLI imported JAX for --help'\n"
+            "import energyjax as ej, jax.numpy as jnp\n"
+            "assert jnp.ones(1).dtype == jnp.float64\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
