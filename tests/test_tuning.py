@@ -114,7 +114,7 @@ def test_tuning_lowers_validation_cost_and_resume_reproduces_it(tmp_path):
     problem = _problem(ej.FeedbackLinearization(10.0, 10.0), rtol=1e-8, atol=1e-8,
                        bounds=(jnp.full(2, 1e-2), jnp.full(2, 1e4)))
     train, val = tn.train_validation(PLANT, FAMILY, INITIAL, 3, 3, seed=1)
-    opts = tn.TuneOptions(learning_rate=0.3, max_steps=6, checkpoint_every=2)
+    opts = tn.TuneOptions(optimizer=tn.adam(0.3), max_steps=6, checkpoint_every=2)
     full = tn.tune(problem, train, val, options=opts, checkpoint=tmp_path / "a.json",
                    fingerprint={"seed": 1})
     first, last = full.history[0], [h for h in full.history if h["accepted"]][-1]
@@ -302,7 +302,7 @@ def test_bad_inputs_name_the_quantity():
         tn.InitialStates(output=(79.0, 80.0), spread=1.5)
     with pytest.raises(ValueError, match="wear"):
         tn.CostWeights(wear=-1.0)
-    with pytest.raises(ValueError, match="optimizer"):
+    with pytest.raises(TypeError, match="optimizer must be an optax"):
         tn.TuneOptions(optimizer="sgd")
     with pytest.raises(ValueError, match="band"):
         tn.cost_scales(PLANT, 80.0, 1e3, 0.0)
@@ -341,8 +341,129 @@ def test_lbfgs_option_takes_decreasing_steps():
                        bounds=(jnp.full(2, 1e-2), jnp.full(2, 1e4)))
     train, val = tn.train_validation(PLANT, FAMILY, INITIAL, 3, 3, seed=1)
     res = tn.tune(problem, train, val,
-                  options=tn.TuneOptions(optimizer="lbfgs", learning_rate=1.0, max_steps=5))
+                  options=tn.TuneOptions(optimizer=tn.lbfgs(1.0), require_descent=True,
+                                         max_steps=5))
     accepted = [h["train_cost"] for h in res.history if h["accepted"]]
     assert len(accepted) >= 3
     assert all(b < a for a, b in zip(accepted, accepted[1:]))
     assert accepted[-1] < 0.8 * accepted[0]
+
+
+# -- the optimiser: any optax transformation; its acceptance rule an explicit option -----
+
+
+def _quadratic(problem, theta, train, validation):
+    """A stand-in evaluation: J = |θ - 3|² / 3 on train, 1.1 J on validation."""
+    t = np.asarray(theta)
+    c = float(np.sum((t - 3.0) ** 2)) / 3.0
+    return dict(train_cost=c, grad=[float(g) for g in 2 * (t - 3.0) / 3.0], train_failed=0,
+                val_cost=1.1 * c, val_failed=0, train_terms={}, val_terms={})
+
+
+@pytest.mark.parametrize(
+    "optimizer, require_descent, accepted",
+    [("sgd", False, [True] * 4), ("sgd", True, [True, False, False]),
+     ("lbfgs", True, [True, False, False])],
+    ids=["sgd", "sgd-descent", "lbfgs-descent"],
+)
+def test_a_user_transformation_steps_and_require_descent_decides(monkeypatch, optimizer,
+                                                                 require_descent, accepted):
+    """Every trial point after the start raises the train cost (1 -> 2) and lowers the
+    validation cost (1 -> 0.5): accepted unless `require_descent`, whatever the
+    transformation; the trial points are those of the transformation passed."""
+    import optax
+
+    import energyjax.tuning._optimise as opt
+
+    calls = []
+
+    def fake_evaluate(problem, theta, train, validation):
+        calls.append(np.asarray(theta))
+        first = len(calls) == 1
+        return dict(train_cost=1.0 if first else 2.0, grad=[1.0, -2.0], train_failed=0,
+                    val_cost=1.0 if first else 0.5, val_failed=0, train_terms={},
+                    val_terms={})
+
+    monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    transform = (optax.sgd(0.25) if optimizer == "sgd"
+                 else optax.chain(optax.scale_by_lbfgs(), optax.scale(-1.0)))
+    options = tn.TuneOptions(optimizer=transform, require_descent=require_descent,
+                             max_steps=3, max_backtracks=2)
+    res = tn.tune(problem, _profiles(2), _profiles(2), options=options)
+    assert [h["accepted"] for h in res.history] == accepted
+    step = calls[1] - calls[0]
+    if optimizer == "sgd":  # -0.25 ∇J
+        np.testing.assert_allclose(step, [-0.25, 0.5], rtol=1e-14)
+    else:  # L-BFGS starts along -∇J
+        np.testing.assert_allclose(step / np.linalg.norm(step),
+                                   np.array([-1.0, 2.0]) / 5**0.5, rtol=1e-14)
+    if accepted[1]:  # θ_k = θ_0 + k step, the gradient being fixed
+        for k, theta in enumerate(calls):
+            np.testing.assert_allclose(theta, calls[0] + k * step, rtol=1e-14)
+    else:  # rejected: half the step from the same point, with the same optimiser state
+        np.testing.assert_allclose(calls[2] - calls[0], step / 2, rtol=1e-14)
+        np.testing.assert_allclose(res.gains, [10.0, 10.0], rtol=1e-14)
+
+
+def test_the_lbfgs_chain_minimises_a_quadratic_in_two_steps(monkeypatch):
+    """On J = |θ - 3|²/3 the first L-BFGS step is along -∇J and the second, with the
+    curvature learnt from the first, lands on the minimum (θ = 3, gains e³)."""
+    import energyjax.tuning._optimise as opt
+
+    monkeypatch.setattr(opt, "_evaluate", _quadratic)
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    res = tn.tune(problem, _profiles(2), _profiles(2),
+                  options=tn.TuneOptions(optimizer=tn.lbfgs(1.0), require_descent=True,
+                                         max_steps=2))
+    costs = [h["train_cost"] for h in res.history]
+    assert all(h["accepted"] for h in res.history) and costs[2] < costs[1] < costs[0]
+    np.testing.assert_allclose(res.gains, np.exp(3.0), rtol=1e-12)
+
+
+def test_a_checkpoint_is_refused_by_another_optimiser(tmp_path, monkeypatch):
+    """The optimiser's fingerprint tells apart another transformation, the same one with
+    another learning rate, another name and another acceptance rule; an equal
+    transformation built again resumes."""
+    import optax
+
+    import energyjax.tuning._optimise as opt
+
+    monkeypatch.setattr(opt, "_evaluate", _quadratic)
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    prof = _profiles(2)
+    path = tmp_path / "ck.json"
+
+    def run(**kw):
+        return tn.tune(problem, prof, prof, checkpoint=path, resume=True,
+                       options=tn.TuneOptions(max_steps=2, **kw))
+
+    assert run(optimizer=optax.adam(0.1)).resumed_from is None
+    for kw, field in [(dict(optimizer=optax.adam(0.2)), "options.optimizer"),
+                      (dict(optimizer=optax.adam(0.1, b1=0.8)), "options.optimizer"),
+                      (dict(optimizer=optax.sgd(0.1)), "options.optimizer"),
+                      (dict(optimizer_name="adam 0.1"), "options.optimizer"),
+                      (dict(require_descent=True), "options.require_descent")]:
+        message = rf"different run \(it differs in {field}\)"
+        with pytest.raises(tn.CheckpointError, match=message):
+            run(**kw)
+    assert run(optimizer=tn.adam(0.1)).resumed_from == 2
+    assert run().resumed_from == 2  # TuneOptions' default, adam(0.1)
+
+
+def test_an_optimiser_that_is_not_an_optax_transformation_is_a_type_error():
+    import optax
+
+    adam = optax.adam(0.1)
+    for bad in ("adam", (adam.init, adam.update), None):
+        with pytest.raises(TypeError, match="optimizer must be an optax.GradientTransform"):
+            tn.TuneOptions(optimizer=bad)
+    with pytest.raises(TypeError, match="require_descent must be True or False"):
+        tn.TuneOptions(require_descent="yes")
+    with pytest.raises(ValueError, match="learning_rate"):
+        tn.lbfgs(float("nan"))
+    # optax.lbfgs()'s zoom line search needs a value_fn the loop does not give
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    with pytest.raises(TypeError, match=r"value_fn.*tuning\.lbfgs\(\)"):
+        tn.tune(problem, _profiles(2), _profiles(2),
+                options=tn.TuneOptions(optimizer=optax.lbfgs()))

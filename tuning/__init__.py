@@ -4,7 +4,9 @@
 - batches: `LoadFamily`, `InitialStates`, `Profiles`, `sample_profiles`, `train_validation`;
 - the problem: `TuningProblem`, `make_problem`, `GainMap`, `batch_cost`,
   `batch_value_and_grad`, `sample_cost`;
-- the loop: `TuneOptions`, `tune`, `TuneResult`, `CheckpointError`, `write_json_atomic`.
+- the loop: `TuneOptions` (any optax transformation as `optimizer`; `adam`, `lbfgs`
+  build the two the CLI offers), `tune`, `TuneResult`, `CheckpointError`,
+  `write_json_atomic`.
 """
 
 import energyjax as _ej  # noqa: F401  (float64)
@@ -31,5 +33,7 @@ from ._problem import sample_cost as sample_cost
 from ._optimise import CheckpointError as CheckpointError
 from ._optimise import TuneOptions as TuneOptions
 from ._optimise import TuneResult as TuneResult
+from ._optimise import adam as adam
+from ._optimise import lbfgs as lbfgs
 from ._optimise import tune as tune
 from ._optimise import write_json_atomic as write_json_atomic

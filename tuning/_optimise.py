@@ -6,9 +6,9 @@ validation cost, failures) the optimiser proposes $\theta' = \theta + s\,\Delta$
 ($s$ the step scale, 1 at first). $\theta'$ is evaluated on both sets and
 *accepted* only if the validation cost did not rise (beyond `val_tol`), the
 failure count (train + validation) did not rise and the train cost is finite;
-with L-BFGS the train cost must also fall. A rejected step halves $s$ and
-retries from $\theta$ with the same optimiser state (so the same direction);
-an accepted one doubles $s$ back towards 1.
+with `require_descent` (set it for L-BFGS) the train cost must also fall. A
+rejected step halves $s$ and retries from $\theta$ with the same optimiser state
+(so the same direction); an accepted one doubles $s$ back towards 1.
 
 Stops at the first of: `max_steps` iterations; $\lVert\nabla_\theta J\rVert / J$ <
 `gtol` (θ is the log-gain, so that is the relative change of J per relative change
@@ -34,19 +34,66 @@ from ._problem import batch_cost, batch_value_and_grad
 _CHECKPOINT_VERSION = 2  # 2: strict JSON (tagged non-finite floats), the state's tree
 
 
+def _is_int(v):
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_learning_rate(learning_rate):
+    lr = learning_rate
+    if not (_is_number(lr) and math.isfinite(lr) and lr > 0):
+        raise ValueError(f"learning_rate must be a finite number > 0, got {lr!r}")
+
+
+def adam(learning_rate: float = 0.1) -> optax.GradientTransformation:
+    """Adam, `optax.adam(learning_rate)`: θ is the log-gain, so the default 0.1 is
+    about a 10 % change of each gain per step. `TuneOptions`' default optimiser."""
+    _check_learning_rate(learning_rate)
+    return optax.adam(learning_rate)
+
+
+def lbfgs(learning_rate: float = 1.0) -> optax.GradientTransformation:
+    """L-BFGS without optax's line search: `optax.chain(optax.scale_by_lbfgs(),
+    optax.scale(-learning_rate))` (1.0: the full quasi-Newton step). The loop's
+    backtracking is the line search; use it with `TuneOptions(require_descent=True)`
+    so that only a step that lowers the train cost is accepted."""
+    _check_learning_rate(learning_rate)
+    return optax.chain(optax.scale_by_lbfgs(), optax.scale(-learning_rate))
+
+
 @dataclasses.dataclass(frozen=True)
 class TuneOptions:
     """Options of `tune` (see the module docs).
 
-    - `optimizer`: `"adam"` (default) or `"lbfgs"`; `learning_rate` (default 0.1
-      for Adam: about 10 % change of each gain per step; use 1.0 for L-BFGS).
+    **Arguments:**
+
+    - `optimizer`: any optax `GradientTransformation` (default `adam(0.1)`, that is
+      `optax.adam(0.1)`), e.g. `optax.sgd(0.05)`, `optax.adam(0.2)`, or L-BFGS as
+      `lbfgs(1.0)` = `optax.chain(optax.scale_by_lbfgs(), optax.scale(-1.0))`. Its
+      `update(grad, state, theta, value=J)` is called once per iteration (`value`,
+      the train cost, reaches transformations that take it, such as
+      `optax.contrib.reduce_on_plateau`); one that needs more (a line search's
+      `value_fn`, as in `optax.lbfgs()`) is refused by `tune` with a `TypeError`.
+    - `require_descent`: accept a step only if it also lowers the train cost
+      (default `False`). Set it for quasi-Newton methods such as L-BFGS, whose
+      curvature pairs assume descent; it is not inferred from the transformation.
+    - `optimizer_name`: a label of the optimiser and its hyper-parameters (e.g.
+      `"adam(learning_rate=0.2)"`) for the checkpoint's fingerprint (default
+      `None`). The fingerprint always holds the structure of the optimiser's state
+      and its updates for three fixed probe gradients, which tell apart optimisers
+      and their hyper-parameters; a difference that only shows after three steps
+      (a learning-rate schedule) is told apart only by the name.
     - `max_steps`, `gtol`, `ftol`, `patience`, `max_backtracks`: stopping.
     - `val_tol`: relative rise of the validation cost still accepted (default 0).
     - `checkpoint_every`: iterations between checkpoints (and one at the end).
     """
 
-    optimizer: str = "adam"
-    learning_rate: float = 0.1
+    optimizer: optax.GradientTransformation = adam(0.1)
+    require_descent: bool = False
+    optimizer_name: str | None = None
     max_steps: int = 50
     gtol: float = 1e-4
     ftol: float = 1e-5
@@ -56,12 +103,20 @@ class TuneOptions:
     checkpoint_every: int = 5
 
     def __post_init__(self):
-        if self.optimizer not in ("adam", "lbfgs"):
-            raise ValueError(f"TuneOptions.optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
-        for name in ("learning_rate",):
-            v = getattr(self, name)
-            if not (_is_number(v) and math.isfinite(v) and v > 0):
-                raise ValueError(f"TuneOptions.{name} must be a finite number > 0, got {v!r}")
+        if not isinstance(self.optimizer, optax.GradientTransformation):
+            hint = (" (the strings are the CLI's: use tuning.adam(lr) or tuning.lbfgs(lr))"
+                    if isinstance(self.optimizer, str) else "")
+            raise TypeError(
+                "TuneOptions.optimizer must be an optax.GradientTransformation, e.g. "
+                f"optax.adam(0.1), got {_short(self.optimizer)} of type "
+                f"{type(self.optimizer).__name__}{hint}"
+            )
+        if not isinstance(self.require_descent, bool):
+            raise TypeError(f"TuneOptions.require_descent must be True or False, got "
+                            f"{self.require_descent!r}")
+        if self.optimizer_name is not None and not isinstance(self.optimizer_name, str):
+            raise TypeError(f"TuneOptions.optimizer_name must be a string or None, got "
+                            f"{self.optimizer_name!r}")
         for name in ("max_steps", "patience", "max_backtracks", "checkpoint_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -71,10 +126,49 @@ class TuneOptions:
             if not (_is_number(v) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"TuneOptions.{name} must be a finite number >= 0, got {v!r}")
 
-    def optax_transform(self):
-        if self.optimizer == "adam":
-            return optax.adam(self.learning_rate)
-        return optax.chain(optax.scale_by_lbfgs(), optax.scale(-self.learning_rate))
+
+_N_PROBES = 3
+
+
+def _optimizer_fingerprint(opt, theta, name):
+    """What identifies the optimiser in a checkpoint's fingerprint: `name`, the tree
+    structure of its state with each leaf's dtype and shape, and its first
+    `_N_PROBES` updates from a fresh state at `theta`, each applied, for fixed generic
+    gradients (rounded to 12 digits, so that round-off of another build of the same
+    maths does not refuse a checkpoint)."""
+    state = opt.init(theta)
+    structure = dict(tree=str(jax.tree.structure(state)),
+                     leaves=[f"{np.asarray(x).dtype}{list(np.shape(x))}"
+                             for x in jax.tree.leaves(state)])
+    j = np.arange(np.size(theta), dtype=float).reshape(np.shape(theta))
+    probes = []
+    for k in range(_N_PROBES):
+        grad = jnp.asarray(np.cos(1.0 + j + 2.0 * k))
+        updates, state = opt.update(grad, state, theta, value=jnp.asarray(1.0 / (k + 1)))
+        theta = theta + updates  # quasi-Newton methods learn from the step taken
+        probes.append([float(f"{x:.12g}") for x in np.ravel(updates)])
+    return dict(name=name, state=structure, probes=probes)
+
+
+def _with_value(optimizer):
+    """`optimizer` whose `update` takes the keyword `value` (ignored by those that do
+    not use it); a `TypeError` saying so if it needs arguments the loop does not give."""
+    opt = optax.with_extra_args_support(optimizer)
+
+    def update(grad, state, params, *, value):
+        try:
+            return opt.update(grad, state, params, value=value)
+        except TypeError as e:
+            if "required" not in str(e) or "argument" not in str(e):
+                raise
+            raise TypeError(
+                f"TuneOptions.optimizer needs arguments that tune does not give ({e}): its "
+                "update gets the gradient, the state, theta and value= (the train cost). "
+                "For L-BFGS use tuning.lbfgs() (optax.scale_by_lbfgs, with the loop's "
+                "backtracking as line search) instead of optax.lbfgs()"
+            ) from e
+
+    return optax.GradientTransformation(opt.init, update)
 
 
 @dataclasses.dataclass
@@ -156,14 +250,6 @@ def _save(path, state, fingerprint):
     payload["opt_state"] = _leaves_to_json(state["opt_state"])
     payload["theta"] = np.asarray(state["theta"]).tolist()
     write_json_atomic(path, payload)
-
-
-def _is_int(v):
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_number(v):
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _same(a, b):
@@ -252,8 +338,9 @@ def _load(path, fingerprint, theta0, opt_template, problem):
         c.fail("field 'fingerprint' is missing")
     if raw["fingerprint"] != fingerprint:
         raise CheckpointError(
-            f"checkpoint {path} was written by a different run (problem, data, options or "
-            "seed differ); remove it or resume with the same arguments"
+            f"checkpoint {path} was written by a different run (it differs in "
+            f"{', '.join(_differences(raw['fingerprint'], fingerprint))}); remove it or "
+            "resume with the same arguments"
         )
     for key in _KEYS:
         if key not in raw:
@@ -326,6 +413,22 @@ def _load(path, fingerprint, theta0, opt_template, problem):
     return st
 
 
+def _differences(saved, current, prefix=""):
+    """The dotted names of the fields in which two fingerprints differ (the first level
+    of objects below `options`, `user` and the rest)."""
+    objects = isinstance(saved, dict) and isinstance(current, dict)
+    if not objects or prefix.count(".") >= 2:
+        return [prefix.rstrip(".") or "fingerprint"]
+    out = []
+    for k in list(current) + [k for k in saved if k not in current]:
+        if saved.get(k, _MISSING) != current.get(k, _MISSING):
+            out += _differences(saved.get(k), current.get(k), f"{prefix}{k}.")
+    return out or [prefix.rstrip(".") or "fingerprint"]
+
+
+_MISSING = object()
+
+
 def _opt_state(c, saved, template):
     """The optimiser state from its JSON form, checked against a fresh one (`template`):
     tree structure, every leaf's dtype and shape, integer or finite data."""
@@ -379,15 +482,21 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
       optimiser state against a fresh one, the state against its history): one
       that does not fit raises `CheckpointError`, naming the field.
     - `fingerprint`: any JSON-able description of the run (data seed, sizes,
-      experiment); a checkpoint with another fingerprint is refused.
+      experiment). A checkpoint is refused if it differs in it or in the options,
+      the starting gains, the gain names or the set sizes; the optimiser enters as
+      `options.optimizer_name`, the structure of its state and its first updates
+      for fixed probe gradients (see `TuneOptions`).
     - `callback(row)`: called after every iteration with its history row.
     """
     gains0 = problem.gains() if initial_gains is None else jnp.asarray(initial_gains, float)
     theta = problem.gain_map.to_theta(gains0)
-    opt = options.optax_transform()
+    opt = _with_value(options.optimizer)
     opt_state = opt.init(theta)
+    fp_options = {f.name: getattr(options, f.name) for f in dataclasses.fields(options)
+                  if f.name not in ("optimizer", "optimizer_name")}
+    fp_options["optimizer"] = _optimizer_fingerprint(opt, theta, options.optimizer_name)
     fp = dict(
-        options=dataclasses.asdict(options), user=fingerprint,
+        options=fp_options, user=fingerprint,
         gains0=np.asarray(gains0).tolist(), names=list(problem.gain_names),
         n_train=len(train), n_val=len(validation),
     )
@@ -415,7 +524,8 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         if stop_reason is not None:
             break
         step += 1
-        updates, new_opt_state = opt.update(jnp.asarray(ev["grad"]), opt_state, theta)
+        updates, new_opt_state = opt.update(jnp.asarray(ev["grad"]), opt_state, theta,
+                                            value=jnp.asarray(ev["train_cost"]))
         trial = theta + scale * updates
         new = _evaluate(problem, trial, train, validation)
         fails_old = ev["train_failed"] + ev["val_failed"]
@@ -426,7 +536,7 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
             and new["val_cost"] <= ev["val_cost"] * (1 + options.val_tol)
             and fails_new <= fails_old
         )
-        if options.optimizer == "lbfgs":
+        if options.require_descent:
             accept = accept and new["train_cost"] < ev["train_cost"]
         if accept:
             theta, opt_state, ev = trial, new_opt_state, new
