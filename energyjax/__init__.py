@@ -51,7 +51,7 @@ _EXPORTS = {
             "FeedbackLinearization", "Proportional", "SaturationSwitch", "SlidingMode",
             "TanhSwitch",
         ),
-        "_batch": ("chunked_vmap",),
+        "_batch": ("DEFAULT_CHUNK_SIZE", "chunked_vmap"),
         "_montecarlo": (
             "ChunkStore", "chunk_function", "converged", "fblc_condition", "run_chunks",
             "smc_reaching_bound",
@@ -119,6 +119,7 @@ if TYPE_CHECKING:
     from ._controllers import SaturationSwitch as SaturationSwitch
     from ._controllers import SlidingMode as SlidingMode
     from ._controllers import TanhSwitch as TanhSwitch
+    from ._batch import DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE
     from ._batch import chunked_vmap as chunked_vmap
     from ._montecarlo import ChunkStore as ChunkStore
     from ._montecarlo import chunk_function as chunk_function

@@ -17,11 +17,37 @@ output's largest value, with the same statuses and step counts
 XLA runs a vmapped CPU computation on one core. To use more, ask for one CPU
 device per core before JAX starts, ``XLA_FLAGS=--xla_force_host_platform_device_count=2``,
 and pass ``devices="all"``.
+
+One engine, two drivers: both split a batch into chunks of `DEFAULT_CHUNK_SIZE` samples
+(128: with 64 the fastest of 32–256 on the benchmark scenario, BENCHMARKS.md) and share
+the chunks over several devices with `jax.shard_map` on the 1-D mesh `sample_mesh`.
+`chunked_vmap` loops over the chunks inside one traced program (`jax.lax.map`), so it
+composes with `jit` and differentiation (tuning); `energyjax.run_chunks` loops from
+the host, so each chunk can be stored as it finishes (Monte Carlo).
 """
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+#: samples per chunk, for `chunked_vmap`, `run_chunks` and the tuning problems
+DEFAULT_CHUNK_SIZE = 128
+
+
+def sample_mesh(devices):
+    """`(mesh, spec)`: the 1-D mesh over `devices` (axis `"samples"`) and the partition
+    that splits a leading batch axis over it."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    return Mesh(np.array(devices), ("samples",)), PartitionSpec("samples")
+
+
+def shard_over(fn, devices):
+    """`fn` of arrays with a leading axis, that axis split over `devices` with
+    `jax.shard_map` (each device runs `fn` on its part)."""
+    mesh, spec = sample_mesh(devices)
+    return jax.shard_map(fn, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)
 
 
 def batch_size(arrays, who: str) -> int:
@@ -53,7 +79,7 @@ def resolve_devices(devices) -> list:
     return list(devices)
 
 
-def chunked_vmap(fn, chunk_size: int = 128, *, devices=None):
+def chunked_vmap(fn, chunk_size: int = DEFAULT_CHUNK_SIZE, *, devices=None):
     """`vmap(fn)` over the leading axis of every array leaf of the arguments,
     evaluated `chunk_size` samples at a time on each device (`jax.lax.map` over
     `vmap`). 64 and 128 were the fastest of 32–256 on the benchmark scenario
@@ -61,10 +87,9 @@ def chunked_vmap(fn, chunk_size: int = 128, *, devices=None):
     overhead.
 
     `devices`: `None` (default) runs on the default device; `"all"` (every device
-    of `jax.devices()`) or a list splits the chunks over them with `jax.pmap`.
-    Use several devices for forward runs only: reverse-mode differentiation
-    through the multi-device map fails inside equinox's checkpointed while loop
-    (jax 0.10.2, equinox 0.13.8), so a gradient needs `devices=None`.
+    of `jax.devices()`) or a list splits the chunks over them with `jax.shard_map`.
+    Forward-mode gradients (`diffrax.ForwardMode`, what tuning uses) work on every
+    device; reverse mode through the multi-device map is not tested.
 
     Non-array leaves are shared by all samples. Quantities common to the batch
     (gains being tuned, say) go in by closure. Batch sizes that are not a
@@ -98,12 +123,8 @@ def chunked_vmap(fn, chunk_size: int = 128, *, devices=None):
             return jax.lax.map(run, chunks)
 
         chunks = jax.tree.map(split, arrays)
-        if n_dev == 1:
-            out = loop(chunks)
-        else:
-            split_dev = lambda a: a.reshape((n_dev, per_dev) + a.shape[1:])  # noqa: E731
-            out = jax.pmap(loop, devices=devs[:n_dev])(jax.tree.map(split_dev, chunks))
-            out = jax.tree.map(lambda a: a.reshape((n_dev * per_dev,) + a.shape[2:]), out)
+        # each device maps over its `per_dev` consecutive chunks
+        out = loop(chunks) if n_dev == 1 else shard_over(loop, devs[:n_dev])(chunks)
         return jax.tree.map(lambda a: a.reshape((total,) + a.shape[2:])[:n], out)
 
     return mapped

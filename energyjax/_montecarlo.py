@@ -52,7 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._batch import batch_size, resolve_devices
+from ._batch import (DEFAULT_CHUNK_SIZE, batch_size, resolve_devices, sample_mesh,
+                     shard_over)
 from ._io import dumps, write_json
 
 #: `manifest.json`'s layout version
@@ -66,16 +67,12 @@ def chunk_function(fn, devices=None):
     batched = jax.vmap(fn)
     if len(devs) == 1:
         return jax.jit(batched), None
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    from jax.sharding import NamedSharding
 
-    mesh = Mesh(np.array(devs), ("samples",))
-    spec = PartitionSpec("samples")
-    mapped = jax.shard_map(batched, mesh=mesh, in_specs=(spec,), out_specs=spec,
-                           check_vma=False)
-    return jax.jit(mapped), NamedSharding(mesh, spec)
+    return jax.jit(shard_over(batched, devs)), NamedSharding(*sample_mesh(devs))
 
 
-def run_chunks(fn, inputs, chunk_size=256, *, devices=None, progress=None, store=None,
+def run_chunks(fn, inputs, chunk_size=DEFAULT_CHUNK_SIZE, *, devices=None, progress=None, store=None,
                fingerprint=None):
     """`fn` (one sample → PyTree of arrays) over the leading axis of `inputs`,
     `chunk_size` samples at a time.

@@ -101,7 +101,7 @@ class TuningProblem(eqx.Module):
     atol: float = 1e-8
     max_steps: int = eqx.field(static=True, default=20_000)
     solver: dfx.AbstractSolver | None = None
-    chunk_size: int = eqx.field(static=True, default=64)
+    chunk_size: int = eqx.field(static=True, default=ej.DEFAULT_CHUNK_SIZE)
     devices: str | None = eqx.field(static=True, default=None)
 
     @property
