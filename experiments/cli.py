@@ -274,9 +274,12 @@ def paper(out, strict, **options):
               help="Seed of the profile samplers.")
 @click.option("--steps", default=60, type=COUNT, show_default=True,
               help="Maximum optimiser iterations.")
-@click.option("--optimizer", type=click.Choice(["adam", "lbfgs"]), default="adam", show_default=True)
+@click.option("--optimizer", type=click.Choice(["adam", "lbfgs"]), default="adam",
+              show_default=True, help="optax Adam, or L-BFGS (optax.scale_by_lbfgs; a "
+                                      "step must also lower the train cost).")
 @click.option("--lr", "learning_rate", default=0.2, type=POSITIVE, show_default=True,
-              help="Learning rate (Adam: relative change of the gains per step).")
+              help="Learning rate (Adam: about the relative change of the gains per step; "
+                   "L-BFGS: the fraction of the quasi-Newton step, 1 the full step).")
 @click.option("--checkpoint-every", default=5, type=COUNT, show_default=True)
 @click.option("--smc-width", default=None, type=POSITIVE,
               help="tanh boundary layer for tuning SMC [W] (default: the cost's power scale).")
@@ -310,13 +313,13 @@ def tune(out, resume, strict, **options):
 
 
 @main.command("tune-report")
-@click.option("--out", default="docs/tuning", show_default=True, type=_OutDir())
+@click.option("--out", default="results/tuning", show_default=True, type=_OutDir())
 @click.option("--train", "n_train", default=64, type=click.IntRange(min=2), show_default=True)
 @click.option("--val", "n_val", default=64, type=click.IntRange(min=2), show_default=True)
 @click.option("--steps", default=60, type=COUNT, show_default=True)
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune_report(out, strict, **overrides):
-    """Tune FBLC and SMC on all three experiments; write <out>/report.md (the README's tables)."""
+    """Tune FBLC and SMC on all three experiments; write <out>/report.md."""
     import time
 
     from .tune import CONTROLLERS, EXPERIMENTS, TuneConfig, failures, run_all
@@ -395,10 +398,10 @@ def montecarlo(out, devices, gains, resume, strict, **options):
 
 
 @main.command("montecarlo-report")
-@click.option("--out", default="docs/montecarlo", show_default=True, type=_OutDir())
+@click.option("--out", default="results/montecarlo", show_default=True, type=_OutDir())
 @click.option("--samples", default=1000, type=COUNT, show_default=True)
 @click.option("--seed", default=0, type=SEED, show_default=True)
-@click.option("--tuning", "tuning_root", default="docs/tuning", show_default=True,
+@click.option("--tuning", "tuning_root", default="results/tuning", show_default=True,
               type=click.Path(exists=True, file_okay=False),
               help="Folder of `energyjax tune-report` (the tuned gains).")
 @click.option("--resume", is_flag=True,

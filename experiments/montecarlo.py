@@ -10,14 +10,17 @@ under the chosen controller with `energyjax.run_chunks`, and writes
   output on the save grid), so that a killed run continues with
   `run(out, cfg, resume=True)` (CLI: `--resume`);
 - `samples.csv`: one row per sample: every sampled input, every metric, status
-  (`energyjax.status_name`), theorem checks (pandas: `pd.read_csv`);
+  (`energyjax.status_name`), theorem checks (pandas: `pd.read_csv`), the headers
+  with units (`param_R [ohm]`, `settling_time [s]`, `x0_v1 [V]`; `column_unit`);
 - `summary.json` (strict JSON, `null` for a missing value): quantiles,
   specification and failure fractions, theorem checks, and the wall time of this
   invocation (`wall_s`; `samples_per_s` counts the samples it computed, not those
   loaded from `chunks/`);
-- `fan.png` (quantiles of the output over time), `histograms.png`,
-  `failures.png` (failures / specification misses against the two inputs most
-  correlated with them).
+- `fan.png` (quantiles of the output over time), `histograms.png` (each title
+  counts the samples it leaves out, e.g. those that did not settle), `failures.png`
+  (failures against the two inputs most rank-correlated with failing, and, apart,
+  specification misses among the ok samples against those most correlated with
+  missing).
 
 A resumed run ends with the same `samples.csv`, `summary.json` (but for its two
 timing fields) and output arrays, bit for bit, as an uninterrupted one (a resume
@@ -33,6 +36,7 @@ import csv
 import dataclasses
 import io
 import json
+import re
 import time
 from pathlib import Path
 
@@ -42,9 +46,12 @@ import numpy as np
 
 import energyjax as ej
 from energyjax import tuning as tn
-from energyjax._io import write_json, write_text
+from energyjax._io import provenance, write_json, write_text
+from energyjax._solution import label, quantity_units, state_labels
 from .paper import subplots
-from .tune import EXPERIMENTS, preset
+from .presets import STUDIES, preset
+
+EXPERIMENTS = tuple(STUDIES)
 
 CONTROLLERS = ("fblc", "smc", "benchmark")
 Range = tuple[float, float]
@@ -296,8 +303,50 @@ def summarise(cfg, spec, out):
     return summary, meets
 
 
-def write_csv(path, params, out, meets):
-    """`samples.csv`, written atomically (one row per sample, the status by name)."""
+#: units of the sampled load-profile numbers (`tuning.sample_profiles`) and of the
+#: per-sample outputs that do not depend on the plant; a key matching none has no unit
+_UNITS = (
+    (r"P0|(step|ramp|sine)\d+_amplitude|load_min", "W"),
+    (r"(step\d+|exo_step)_time|ramp\d+_(start|duration)", "s"),
+    (r"step\d+_rate", "1/s"),
+    (r"(sine\d+|exo)_frequency", "Hz"),
+    (r"(sine\d+|exo)_phase", "rad"),
+    (r"t_final|settling_time|reaching_time|reaching_bound", "s"),
+    (r"max_abs_Qdot_m", "W/s"),
+)
+
+
+def column_unit(key, plant=None) -> str:
+    """The unit of a `samples.csv` column (`""`: none, or not declared by the plant):
+    `param_R` ohm, `x0_v1` V, `y0` and the output errors in the plant's output unit,
+    `u0` in its input unit, `exo_amplitude` in its exogenous unit, load powers W,
+    times s, `effort` and `wear` as `energyjax._solution.quantity_units`."""
+    for pattern, unit in _UNITS:
+        if re.fullmatch(pattern, key):
+            return unit
+    if plant is None:
+        return ""
+    cls = plant if isinstance(plant, type) else type(plant)
+    if key.startswith("param_"):
+        return cls.parameter_units.get(key[len("param_"):], "")
+    if key.startswith("x0_"):
+        return dict(state_labels(cls)).get(key[len("x0_"):], "")
+    if key in ("y0", "peak_error", "overshoot", "undershoot", "steady_state_error"):
+        return cls.output_unit
+    if key == "u0":
+        return cls.input_unit
+    if key in ("exo_amplitude", "exo_step"):
+        return cls.exogenous_unit
+    if key in ("effort", "wear"):
+        return quantity_units(cls)[key]
+    return ""
+
+
+def write_csv(path, params, out, meets, plant=None):
+    """`samples.csv`, written atomically (one row per sample, the status by name).
+    Headers carry units where known (`param_R [ohm]`, `settling_time [s]`,
+    `x0_v1 [V]`; `column_unit`); `sample`, `status`, `meets_spec` and the counts and
+    checks have none."""
     cols = {k: np.asarray(v) for k, v in params.items()}
     for k, v in out.items():
         if k != "y":
@@ -307,31 +356,71 @@ def write_csv(path, params, out, meets):
     keys = list(cols)
     text = io.StringIO(newline="")
     w = csv.writer(text)
-    w.writerow(["sample"] + keys)
+    w.writerow(["sample"] + [label(k, column_unit(k, plant)) for k in keys])
     for i in range(len(cols["status"])):
         w.writerow([i] + [cols[k][i].item() if hasattr(cols[k][i], "item") else cols[k][i]
                           for k in keys])
     write_text(path, text.getvalue())
 
 
-def influential(params, bad):
-    """The two sampled inputs most rank-correlated with `bad` (failure or spec miss)."""
+def rank_inputs(params, bad, among=None):
+    """`[(name, score)]`: the sampled inputs by the strength of their rank
+    correlation with `bad` (a boolean per sample), strongest first, over the samples
+    `among` (default all). Empty where `bad` is constant there (nothing to explain);
+    inputs constant there are left out."""
+    among = np.ones(len(bad), bool) if among is None else np.asarray(among, bool)
+    b = np.asarray(bad, float)[among]
+    if len(b) < 2 or b.std() == 0:
+        return []
     scores = {}
-    b = bad.astype(float)
-    if b.std() == 0:
-        return list(params)[:2]
     for k, v in params.items():
-        v = np.asarray(v, float)
+        v = np.asarray(v, float)[among]
         if v.std() == 0:
             continue
         r = np.argsort(np.argsort(v)).astype(float)
-        scores[k] = abs(np.corrcoef(r, b)[0, 1])
-    return sorted(scores, key=scores.get, reverse=True)[:2]
+        scores[k] = float(abs(np.corrcoef(r, b)[0, 1]))
+    return sorted(scores.items(), key=lambda kv: kv[1], reverse=True)
 
 
-def fan_chart(ax, ts, out, y_ref):
-    """Quantiles (5–95 %, 25–75 %, median) of the saved output over the `ok` samples.
-    `out["y"]` may be memory-mapped: it is read a block of save instants at a time."""
+def influential(params, bad):
+    """The two sampled inputs most rank-correlated with `bad` (the first two inputs
+    where `bad` is constant)."""
+    ranked = rank_inputs(params, bad)
+    return [k for k, _ in ranked[:2]] if ranked else list(params)[:2]
+
+
+def failure_causes(params, out, meets, k=2):
+    """The inputs that best explain failures and, separately, specification misses:
+    `{"failures": [(name, score)] * k, "misses": [...]}`, `rank_inputs` of
+    "did not end ok" over every sample and of "missed the specification" over the
+    samples that ended ok (a failure is no miss, so frequent misses with one cause do
+    not hide rarer failures with another)."""
+    ok = np.asarray(out["status"]) == ej.Status.OK
+    return dict(failures=rank_inputs(params, ~ok)[:k],
+                misses=rank_inputs(params, ~np.asarray(meets, bool), among=ok)[:k])
+
+
+def histogram_values(key, values, unit=""):
+    """`(finite values, title)` for a histogram of `values`: the title is
+    `label(key, unit)` and, where any were left out, how many of how many: `(789 of
+    981 not settled, not shown)` for infinite settling times, `(3 of 981 non-finite,
+    not shown)` otherwise."""
+    v = np.asarray(values, float).reshape(-1)
+    finite = np.isfinite(v)
+    title = label(key, unit)
+    dropped = int(np.sum(~finite))
+    if dropped:
+        settled = key == "settling_time" and np.all(np.isposinf(v[~finite]))
+        title += (f" ({dropped} of {len(v)} {'not settled' if settled else 'non-finite'}, "
+                  "not shown)")
+    return v[finite], title
+
+
+def fan_chart(ax, ts, out, y_ref, plant=None):
+    """Quantiles (5–95 %, 25–75 %, median) of the saved output over the `ok` samples
+    (y-axis labelled with the plant's output and unit, `v1 [V]`, where `plant` is
+    given). `out["y"]` may be memory-mapped: it is read a block of save instants at
+    a time."""
     ok = np.asarray(out["status"]) == ej.Status.OK
     y = out["y"]
     if ok.any():
@@ -344,29 +433,66 @@ def fan_chart(ax, ts, out, y_ref):
         ax.plot(ts, p[2], lw=1.5, label="median")
     ax.axhline(y_ref, color="k", ls=":", lw=0.8)
     ax.set_xlabel("t [s]")
+    if plant is not None:
+        ax.set_ylabel(label(plant.output_name, plant.output_unit))
     ax.grid(alpha=0.3)
     return int(ok.sum())
 
 
-def failure_map(ax, out, params, meets):
-    """Every sample against the two inputs most rank-correlated with missing the
-    specification or failing (`influential`): meets / misses / failed."""
-    ok = out["status"] == ej.Status.OK
-    a, b = influential(params, ~meets)
-    for mask, label, style in ((meets, "meets spec", "."), (ok & ~meets, "misses spec", "x"),
-                               (~ok, "failed", "o")):
+def _scatter(ax, params, names, groups, plant):
+    """Samples in `groups` (`[(mask, label, marker)]`) against the inputs `names`
+    (one input: against the sample index)."""
+    n = len(groups[0][0])
+    xs = np.asarray(params[names[0]], float)
+    ys = np.asarray(params[names[1]], float) if len(names) > 1 else np.arange(n)
+    for mask, name, style in groups:
         if np.any(mask):
-            ax.plot(np.asarray(params[a])[mask], np.asarray(params[b])[mask], style, ms=4,
-                    label=f"{label} ({int(mask.sum())})")
-    ax.set_xlabel(a)
-    ax.set_ylabel(b)
+            ax.plot(xs[mask], ys[mask], style, ms=4, label=f"{name} ({int(mask.sum())})")
+    ax.set_xlabel(label(names[0], column_unit(names[0], plant)))
+    ax.set_ylabel(label(names[1], column_unit(names[1], plant)) if len(names) > 1
+                  else "sample")
     ax.legend(fontsize=8)
 
 
+def failure_map(axes, out, params, meets, plant=None):
+    """Two panels (`axes`, a pair): every sample against the two inputs most
+    rank-correlated with failing, by status; and the samples that ended ok against
+    the two most rank-correlated with missing the specification among them
+    (`failure_causes`). `plant` labels the inputs with units.
+
+    **Returns:** `failure_causes(params, out, meets)`.
+    """
+    ax_f, ax_m = axes
+    status = np.asarray(out["status"])
+    ok = status == ej.Status.OK
+    meets = np.asarray(meets, bool)
+    causes = failure_causes(params, out, meets)
+    if causes["failures"]:
+        groups = [(ok, "ok", ".")] + [
+            (status == code, ej.status_name(code), "o")
+            for code in np.unique(status[~ok])]
+        _scatter(ax_f, params, [k for k, _ in causes["failures"]], groups, plant)
+    else:
+        ax_f.text(0.5, 0.5, "no failures" if ok.all() else "every sample failed",
+                  ha="center", va="center", transform=ax_f.transAxes)
+    ax_f.set_title(f"failures: {int((~ok).sum())} of {len(ok)}", fontsize=10)
+    if causes["misses"]:
+        _scatter(ax_m, params, [k for k, _ in causes["misses"]],
+                 [(ok & meets, "meets spec", "."), (ok & ~meets, "misses spec", "x")], plant)
+    else:
+        ax_m.text(0.5, 0.5, "no ok samples" if not ok.any() else (
+            "every ok sample meets the specification" if meets[ok].all()
+            else "no ok sample meets the specification"),
+            ha="center", va="center", transform=ax_m.transAxes)
+    ax_m.set_title(f"specification misses among the ok: {int((ok & ~meets).sum())} of "
+                   f"{int(ok.sum())}", fontsize=10)
+    return causes
+
+
 def plot(out_dir, cfg, spec, ts, out, params, meets):
+    plant = spec["plant"]
     fig, ax = subplots(figsize=(8, 4))
-    n_ok = fan_chart(ax, ts, out, spec["y_ref"])
-    ax.set_ylabel(spec["plant"].output_name)
+    n_ok = fan_chart(ax, ts, out, spec["y_ref"], plant)
     ax.set_title(f"{cfg.experiment}, {cfg.controller}: {n_ok} of {len(meets)} samples ok")
     if n_ok:  # no quantiles to label otherwise
         ax.legend()
@@ -378,17 +504,18 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
                         "effort", "wear") if k in out]
     fig, axes = subplots(2, 3, figsize=(12, 6))
     for ax, k in zip(axes.flat, keys):
-        v = np.asarray(out[k], float)[ok]
-        v = v[np.isfinite(v)]
+        v, title = histogram_values(k, np.asarray(out[k], float)[ok], column_unit(k, plant))
         if len(v):
             ax.hist(v, bins=40)
-        ax.set_title(k, fontsize=9)
+        ax.set_title(title, fontsize=9)
+    fig.suptitle(f"over the {int(ok.sum())} of {len(ok)} samples that ended ok", fontsize=10)
     fig.tight_layout()
     fig.savefig(out_dir / "histograms.png", dpi=100)
 
-    fig, ax = subplots(figsize=(6, 5))
-    failure_map(ax, out, params, meets)
-    ax.set_title("failures and specification misses")
+    fig, axes = subplots(1, 2, figsize=(12, 5))
+    failure_map(axes, out, params, meets, plant)
+    fig.suptitle("failures and specification misses, each against the inputs most "
+                 "rank-correlated with it", fontsize=10)
     fig.tight_layout()
     fig.savefig(out_dir / "failures.png", dpi=100)
 
@@ -447,8 +574,9 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
     summary, meets = summarise(cfg, spec, out)
     summary["wall_s"] = wall
     summary["samples_per_s"] = (cfg.samples - stored) / wall
-    write_csv(out_dir / "samples.csv", params, out, meets)
+    write_csv(out_dir / "samples.csv", params, out, meets, spec["plant"])
     write_json(out_dir / "summary.json", summary)
+    write_json(out_dir / "provenance.json", provenance())
     plot(out_dir, cfg, spec, np.asarray(ts), out, params, meets)
     echo(f"  {cfg.samples} samples in {wall:.1f} s: {summary['fraction_ok']:.1%} ok, "
          f"{summary['fraction_meeting_spec']:.1%} meet the specification")
@@ -458,7 +586,7 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
 # -- the study: paper against tuned gains on every experiment ----------------------
 
 
-def tuned_gains(experiment, controller, root="docs/tuning"):
+def tuned_gains(experiment, controller, root="results/tuning"):
     """The gains `energyjax tune-report` found (`<root>/<experiment>-<controller>/gains.json`)."""
     path = Path(root) / f"{experiment}-{controller}" / "gains.json"
     if not path.exists():
@@ -467,7 +595,7 @@ def tuned_gains(experiment, controller, root="docs/tuning"):
     return tuple(json.loads(path.read_text())["tuned_gains"].values())
 
 
-def studies(tuning_root="docs/tuning"):
+def studies(tuning_root="results/tuning"):
     """`{name: (label, MonteCarloConfig kwargs)}`: per experiment, FBLC and exact-sign
     SMC at the paper's and the tuned gains, tuned SMC with the tanh layer it was
     tuned with, and the conventional benchmark; and the time-varying RLC again
@@ -561,7 +689,7 @@ def _group(name):
     return max((g for g in GROUPS if name.startswith(g + "-")), key=len)
 
 
-def write_report(out="docs/montecarlo", tuning_root="docs/tuning"):
+def write_report(out="results/montecarlo", tuning_root="results/tuning"):
     """`<out>/report.md` from the studies' `summary.json` files (rerunnable alone)."""
     out = Path(out)
     lines = []
@@ -581,7 +709,7 @@ def write_report(out="docs/montecarlo", tuning_root="docs/tuning"):
     return text
 
 
-def run_report(out="docs/montecarlo", *, samples=1000, seed=0, tuning_root="docs/tuning",
+def run_report(out="results/montecarlo", *, samples=1000, seed=0, tuning_root="results/tuning",
                resume=False, echo=print, progress=None):
     """Run every study (`studies`) and write `<out>/report.md`. `resume=True`
     continues the studies that `<out>/<study>/chunks/` holds and starts the others;

@@ -13,12 +13,14 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax._io import write_json, write_text
+from energyjax._io import provenance, write_json, write_text
+
+from .presets import STUDIES
 
 
 @dataclasses.dataclass(frozen=True)
 class PaperConfig:
-    """Choices the paper leaves open (defaults documented in the README).
+    """Choices the paper leaves open (defaults documented on the docs' paper page).
 
     - `rlc_constant_horizon`, `rlc_timevarying_horizon`, `generator_horizon` [s].
     - Time-varying RLC load: 1 kW + a +400 W sigmoid step at 2 s and a −600 W
@@ -31,7 +33,7 @@ class PaperConfig:
     - `rlc_band` [V], `generator_band` [rad/s]: settling bands.
     - `n_save`: points on the save grid.
     - `solver`: `auto` (default: Rodas5 for the stiff RLC loops, Tsit5 for the
-      non-stiff generator loops; measured in the README), `kvaerno5` or `tsit5`.
+      non-stiff generator loops; measured on the docs' solvers page), `kvaerno5` or `tsit5`.
     - `workers`: processes that run the nine simulations (compile time dominates).
     """
 
@@ -117,68 +119,52 @@ def _switch(cfg):
 
 
 def timevarying_load():
-    return (
-        ej.ConstantLoad(1000.0)
-        + ej.SigmoidStep(400.0, 2.0, 4.0)
-        + ej.SigmoidStep(-600.0, 6.0, 4.0)
-        + ej.Sinusoid(100.0, 0.25)
-    )
+    """The paper's time-varying RLC load (the `rlc-timevarying` study's `paper_load`)."""
+    return STUDIES["rlc-timevarying"].paper_load
+
+
+#: the paper's runs (the names of their figures and rows) and the studies they are
+RUNS = {"rlc_constant": "rlc-constant", "rlc_timevarying": "rlc-timevarying",
+        "generator_step": "generator"}
 
 
 def experiments(cfg: PaperConfig = PaperConfig()):
-    """The three studies as `name -> dict` of plant, load, x0, horizon, band and
-    `{controller label: (controller, u0)}`."""
-    rlc, gen = ej.InverterRLC(), ej.SynchronousGenerator()
-    rlc_x0 = jnp.array([12.8, 79.0])
-    gen_x0 = jnp.array([373.23, 1000.0])
-    smc_rlc = ej.SlidingMode(5.4, 2.9, _switch(cfg))
-    return {
-        "rlc_constant": dict(
-            title="RLC, constant 1 kW load",
-            plant=rlc,
-            load=ej.ConstantLoad(1000.0),
-            x0=rlc_x0,
-            y_ref=80.0,
-            horizon=cfg.rlc_constant_horizon,
-            band=cfg.rlc_band,
+    """The paper's three runs as `name -> dict` of plant, load, x0, horizon, band and
+    `{controller label: (controller, u0)}`, from the registry (`experiments.presets`)
+    with `cfg`'s choices: horizons, bands, the generator's load step, the SMC switch
+    and the droop governor's time constant and initial valve."""
+    horizons = dict(rlc_constant=cfg.rlc_constant_horizon,
+                    rlc_timevarying=cfg.rlc_timevarying_horizon,
+                    generator_step=cfg.generator_horizon)
+    out = {}
+    for run, name in RUNS.items():
+        s = STUDIES[name]
+        bench_label, bench = s.benchmark
+        generator = isinstance(s.plant, ej.SynchronousGenerator)
+        if generator:
+            bench = ej.DroopGovernor(bench.r, cfg.droop_Tg, cfg.droop_a0)
+        u0 = s.paper_u0  # the energy laws' initial applied voltage (RLC)
+        spec = dict(
+            title=s.title,
+            plant=s.plant,
+            load=(ej.ConstantLoad(1000.0)
+                  + ej.SigmoidStep(cfg.gen_step, cfg.gen_step_time, cfg.gen_step_rate)
+                  if generator else s.paper_load),
+            x0=jnp.array(s.paper_x0),
+            y_ref=s.y_ref,
+            horizon=horizons[run],
+            band=cfg.generator_band if generator else cfg.rlc_band,
             controllers={
-                "proportional": (ej.Proportional(5.0, 0.5), None),
-                "FBLC": (ej.FeedbackLinearization(10.0, 10.0), 79.0),
-                "SMC": (smc_rlc, 79.0),
+                bench_label: (bench, None),
+                "FBLC": (s.paper_controller("fblc"), u0),
+                "SMC": (s.paper_controller("smc", _switch(cfg)), u0),
             },
-        ),
-        "rlc_timevarying": dict(
-            title="RLC, time-varying load",
-            plant=rlc,
-            load=timevarying_load(),
-            x0=rlc_x0,
-            y_ref=80.0,
-            horizon=cfg.rlc_timevarying_horizon,
-            band=cfg.rlc_band,
-            controllers={
-                "Brayton-Moser": (ej.BraytonMoser(8.0, 1.0, 2.0, 3000.0), None),
-                "FBLC": (ej.FeedbackLinearization(10.0, 10.0), 79.0),
-                "SMC": (smc_rlc, 79.0),
-            },
-        ),
-        "generator_step": dict(
-            title="Generator, sigmoid load step",
-            plant=gen,
-            load=ej.ConstantLoad(1000.0)
-            + ej.SigmoidStep(cfg.gen_step, cfg.gen_step_time, cfg.gen_step_rate),
-            x0=gen_x0,
-            y_ref=377.0,
-            horizon=cfg.generator_horizon,
-            band=cfg.generator_band,
+        )
+        if generator:
             # P_m settling is measured from the start of the step (10 % of its rise).
-            Pm_settle_from=cfg.gen_step_time - 2.197 / cfg.gen_step_rate,
-            controllers={
-                "droop": (ej.DroopGovernor(0.2, cfg.droop_Tg, cfg.droop_a0), None),
-                "FBLC": (ej.FeedbackLinearization(10.0, 10.0), None),
-                "SMC": (ej.SlidingMode(10.0, 1.0, _switch(cfg)), None),
-            },
-        ),
-    }
+            spec["Pm_settle_from"] = cfg.gen_step_time - 2.197 / cfg.gen_step_rate
+        out[run] = spec
+    return out
 
 
 def make_solver(name, plant=None):
@@ -373,6 +359,7 @@ def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print
     table = markdown_table(results, specs)
     write_text(outdir / "metrics.md", table)
     write_json(outdir / "metrics.json", metrics_payload(dataclasses.asdict(cfg), results))
+    write_json(outdir / "provenance.json", provenance())
     return results, table
 
 

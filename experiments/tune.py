@@ -9,12 +9,13 @@ experiment's load family and writes:
 - `history.csv`: one row per iteration (gains, costs, terms, failures, accepted);
 - `convergence.png`, `before_after.png` (validation profiles, paper vs tuned gains
   vs the experiment's benchmark controller);
-- `comparison.md`: the table for the README;
+- `comparison.md`: the comparison table (the docs' tuning page shows them);
 - `checkpoint.json`: the loop's state, for `--resume`.
 """
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import time
@@ -27,59 +28,19 @@ import numpy as np
 
 import energyjax as ej
 from energyjax import tuning as tn
-from energyjax._io import write_json, write_text
+from energyjax._io import provenance, write_json, write_text
+from energyjax._solution import label
 from . import paper
+from .presets import STUDIES, preset
 
-EXPERIMENTS = ("rlc-constant", "rlc-timevarying", "generator")
+EXPERIMENTS = tuple(STUDIES)
 CONTROLLERS = ("fblc", "smc")
-
-
-def preset(experiment: str) -> dict:
-    """The paper's experiment (section 6) as a tuning problem: plant, reference,
-    band, horizon, paper gains, benchmark controller, and the load family and
-    initial states that the train and validation profiles are drawn from."""
-    if experiment == "rlc-constant":
-        return dict(
-            plant=ej.InverterRLC(), y_ref=80.0, band=0.1, horizon=5.0, nominal_load=1000.0,
-            family=tn.LoadFamily.constant(base=(500.0, 1500.0)),
-            # the paper starts at 79 V with the current of the load and u1(0) = 79 V
-            initial=tn.InitialStates(output=(78.0, 80.0), consistent=False, spread=0.02),
-            paper=dict(fblc=(10.0, 10.0), smc=(5.4, 2.9)),
-            benchmark=("proportional", ej.Proportional(5.0, 0.5)),
-        )
-    if experiment == "rlc-timevarying":
-        return dict(
-            plant=ej.InverterRLC(), y_ref=80.0, band=0.1, horizon=10.0, nominal_load=1000.0,
-            family=tn.LoadFamily.sums(
-                base=(800.0, 1200.0), n_steps=2, step_amplitude=(-500.0, 500.0),
-                step_time=(1.0, 8.0), step_rate=(3.0, 10.0), n_ramps=1,
-                ramp_amplitude=(-300.0, 300.0), ramp_start=(1.0, 7.0), ramp_duration=(0.5, 2.0),
-                n_sines=1, sine_amplitude=(0.0, 150.0), sine_frequency=(0.1, 0.5),
-            ),
-            initial=tn.InitialStates(output=(78.5, 79.5), consistent=False, spread=0.02),
-            paper=dict(fblc=(10.0, 10.0), smc=(5.4, 2.9)),
-            benchmark=("Brayton-Moser", ej.BraytonMoser(8.0, 1.0, 2.0, 3000.0)),
-        )
-    if experiment == "generator":
-        return dict(
-            plant=ej.SynchronousGenerator(), y_ref=377.0, band=0.1, horizon=15.0,
-            nominal_load=1000.0,
-            family=tn.LoadFamily.steps(
-                n=1, base=(800.0, 1200.0), step_amplitude=(500.0, 1500.0),
-                step_time=(3.0, 7.0), step_rate=(2.0, 8.0),
-            ),
-            initial=tn.InitialStates(output=(372.0, 375.0), consistent=True),
-            paper=dict(fblc=(10.0, 10.0), smc=(10.0, 1.0)),
-            benchmark=("droop", ej.DroopGovernor(0.2, 0.2)),
-            # |sigma(0)| is ~1e4 W here: M0 must be free to reach that scale
-            bounds=(1e-2, 1e6),
-        )
-    raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {experiment!r}")
 
 
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
-    """One tuning run. `smc_width`: the tanh boundary layer SMC is tuned with [W]
+    """One tuning run. `optimizer`: `"adam"` or `"lbfgs"`, with `learning_rate` (see
+    `options()`); `smc_width`: the tanh boundary layer SMC is tuned with [W]
     (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
     `bounds`: `(lower, upper)` of both gains (default: the preset's, 1e-2 .. 1e4,
     on the generator 1e-2 .. 1e6)."""
@@ -117,13 +78,22 @@ class TuneConfig:
             lo, hi = self.bounds
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
                 raise ValueError(f"bounds must be finite with 0 < lower < upper, got {self.bounds!r}")
-        self.options()  # optimizer, learning_rate, checkpoint_every (TuneOptions checks them)
+        self.options()  # optimizer, learning_rate, checkpoint_every
 
     def options(self) -> tn.TuneOptions:
-        """The tuning loop's options."""
+        """The tuning loop's options: `optimizer` `"adam"` is `tuning.adam(learning_rate)`,
+        `"lbfgs"` is `tuning.lbfgs(learning_rate)` with `require_descent=True` (a step
+        must lower the train cost); `optimizer_name` records the choice (`"adam"`, the
+        rate) for the checkpoint's fingerprint."""
+        builders = {"adam": tn.adam, "lbfgs": tn.lbfgs}
+        if self.optimizer not in builders:
+            raise ValueError(f"optimizer must be one of {tuple(builders)}, "
+                             f"got {self.optimizer!r}")
         return tn.TuneOptions(
-            optimizer=self.optimizer, learning_rate=self.learning_rate, max_steps=self.steps,
-            checkpoint_every=self.checkpoint_every,
+            optimizer=builders[self.optimizer](self.learning_rate),
+            require_descent=self.optimizer == "lbfgs",
+            optimizer_name=f"{self.optimizer}(learning_rate={float(self.learning_rate)!r})",
+            max_steps=self.steps, checkpoint_every=self.checkpoint_every,
         )
 
 
@@ -138,7 +108,7 @@ def build(cfg: TuneConfig):
     else:
         width = float(scales.p) if cfg.smc_width is None else cfg.smc_width
         controller = ej.SlidingMode(*paper, ej.TanhSwitch(width))
-    lo, hi = spec.get("bounds", (1e-2, 1e4)) if cfg.bounds is None else cfg.bounds
+    lo, hi = spec["bounds"] if cfg.bounds is None else cfg.bounds
     problem = tn.make_problem(
         plant, controller, horizon=spec["horizon"], y_ref=spec["y_ref"], band=spec["band"],
         nominal_load=spec["nominal_load"], scales=scales,
@@ -232,13 +202,24 @@ def comparison_table(title, rows: dict, n_val) -> str:
 # -- files ----------------------------------------------------------------------
 
 
+#: the energy laws' gains: FBLC's K1 [1/s²], K2 [1/s]; SMC's M0 [W/s], M1 [1/s]
+_GAIN_UNITS = {"K1": "1/s^2", "K2": "1/s", "M0": "W/s", "M1": "1/s"}
+
+
+def _gain_label(name):
+    return label(name, _GAIN_UNITS.get(name, ""))
+
+
 def write_history(path, history):
+    """`history.csv`, written atomically: one row per iteration, the gain columns
+    with their units (`K1 [1/s^2]`); costs and terms are dimensionless (scaled)."""
     keys = list(history[0])
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        for row in history:
-            w.writerow(row)
+    text = io.StringIO(newline="")
+    w = csv.writer(text)
+    w.writerow([_gain_label(k) if k in _GAIN_UNITS else k for k in keys])
+    for row in history:
+        w.writerow([row[k] for k in keys])
+    write_text(path, text.getvalue())
 
 
 def plot_convergence(history, names, path):
@@ -252,14 +233,14 @@ def plot_convergence(history, names, path):
     if rej:
         ax.semilogy([h["step"] for h in rej], [h["val_cost"] for h in rej], "rx", label="rejected (val)")
     ax.set_xlabel("iteration")
-    ax.set_ylabel("batch cost")
+    ax.set_ylabel("batch cost (scaled, dimensionless)")
     ax.legend()
     ax.grid(alpha=0.3)
     ax = axes[1]
     for n in names:
-        ax.semilogy([h["step"] for h in acc], [h[n] for h in acc], label=n)
+        ax.semilogy([h["step"] for h in acc], [h[n] for h in acc], label=_gain_label(n))
     ax.set_xlabel("iteration")
-    ax.set_ylabel("gain")
+    ax.set_ylabel("gain (accepted steps)")
     ax.legend()
     ax.grid(alpha=0.3)
     ax = axes[2]
@@ -271,24 +252,41 @@ def plot_convergence(history, names, path):
     fig.savefig(path, dpi=100)
 
 
+def curve_limits(curves, include=(), margin=0.05):
+    """`(lower, upper)` y-limits that show every finite value of `curves` (arrays)
+    and of `include` (e.g. the reference), widened by `margin` of the span on each
+    side; `None` where nothing is finite."""
+    values = [np.asarray(c, float).reshape(-1) for c in curves]
+    values.append(np.asarray(include, float).reshape(-1))
+    v = np.concatenate(values)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return None
+    lo, hi = float(v.min()), float(v.max())
+    pad = margin * (hi - lo) if hi > lo else max(abs(hi), 1.0) * margin
+    return lo - pad, hi + pad
+
+
 def plot_before_after(spec, evs: dict, path, n_show=6):
 
     n_show = min(n_show, len(next(iter(evs.values()))["status"]))
+    plant = spec["plant"]
     fig, axes = paper.subplots(2, 3, figsize=(13, 6.5), sharex=True)
     styles = ["-", "-", "--", ":"]
     for i, ax in enumerate(axes.flat[:n_show]):
-        for (label, ev), ls in zip(evs.items(), styles):
-            ax.plot(ev["ts"], ev["y"][i], ls, lw=1.3, label=label)
+        for (name, ev), ls in zip(evs.items(), styles):
+            ax.plot(ev["ts"], ev["y"][i], ls, lw=1.3, label=name)
         ax.axhline(spec["y_ref"], color="k", lw=0.6, ls=":")
         ax.set_title(f"validation profile {i}", fontsize=9)
         ax.grid(alpha=0.3)
-        lo = spec["y_ref"] - 20 * spec["band"]
-        hi = spec["y_ref"] + 10 * spec["band"]
-        ax.set_ylim(lo, hi)
+        # every curve in full: a fixed window around y_ref clipped the paper gains'
+        limits = curve_limits([ev["y"][i] for ev in evs.values()], include=spec["y_ref"])
+        if limits is not None:
+            ax.set_ylim(*limits)
     for ax in axes[1]:
         ax.set_xlabel("t [s]")
-    axes[0, 0].set_ylabel(spec["plant"].output_name)
-    axes[1, 0].set_ylabel(spec["plant"].output_name)
+    for ax in axes[:, 0]:
+        ax.set_ylabel(label(plant.output_name, plant.output_unit))
     axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -377,6 +375,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         total_wall_s=time.perf_counter() - start,
     )
     write_json(out / "gains.json", payload)
+    write_json(out / "provenance.json", provenance())
     write_text(out / "comparison.md", table)
     echo(f"  {title}: {_gain_str(names, result.initial_gains)} -> "
          f"{_gain_str(names, result.gains)} ({result.stop_reason}; "
@@ -391,7 +390,7 @@ def failures(payload) -> dict:
     return {k: n for k, n in payload["failed"].items() if n}
 
 
-def run_all(out="docs/tuning", *, echo=print, **overrides):
+def run_all(out="results/tuning", *, echo=print, **overrides):
     """Every experiment × energy controller with the default `TuneConfig` (plus
     `overrides`); writes `<out>/<experiment>-<controller>/` and `<out>/report.md`."""
     out = Path(out)
@@ -402,7 +401,7 @@ def run_all(out="docs/tuning", *, echo=print, **overrides):
     return write_report(out)
 
 
-def write_report(out="docs/tuning"):
+def write_report(out="results/tuning"):
     """Join the six runs' `comparison.md` into `<out>/report.md` and their gains and
     timings into `<out>/summary.json` (also after rerunning one of them)."""
     out = Path(out)

@@ -283,6 +283,36 @@ def test_a_corrupt_checkpoint_is_refused_in_one_line(tuned, fakes, tmp_path, nam
     assert_usage_error(r, "'--resume'", "checkpoint.json", message)
 
 
+# no step accepted: the gain plot's one point warns (experiments/tune.py's plot_convergence)
+@pytest.mark.filterwarnings("ignore:Attempting to set identical low and high ylims")
+def test_tune_lbfgs_runs_and_its_checkpoint_is_refused_by_adam(fakes, monkeypatch,
+                                                               tmp_path):
+    """`--optimizer lbfgs --lr 1`: L-BFGS's first step is the normalised -grad (0.71 in
+    each θ: a validation sample fails, as at half of it), not Adam's 0.2; the
+    fingerprint names the optimiser, and Adam cannot resume its checkpoint."""
+    thetas = []
+
+    def recording(problem, theta, *args):
+        thetas.append(np.asarray(theta))
+        return _fake_batch(problem, theta, *args)
+
+    monkeypatch.setattr(opt, "_evaluate", recording)
+    out = tmp_path / "lbfgs"
+    r = invoke(*TUNE, "--optimizer", "lbfgs", "--lr", 1, "--out", out)
+    assert r.exit_code == 0, (r.output, r.exception)
+    saved = strict_json((out / "checkpoint.json").read_text())
+    options = saved["fingerprint"]["options"]
+    assert options["require_descent"] is True
+    assert options["optimizer"]["name"] == "lbfgs(learning_rate=1.0)"
+    assert "ScaleByLBFGSState" in options["optimizer"]["state"]["tree"]
+    assert [row["accepted"] for row in saved["history"]] == [True, False, False]
+    assert len(thetas) == 3
+    for theta, scale in zip(thetas[1:], (1.0, 0.5)):
+        np.testing.assert_allclose(theta - thetas[0], scale / 2**0.5, rtol=1e-12)
+    r = invoke(*TUNE, "--optimizer", "adam", "--lr", 1, "--resume", "--out", out)
+    assert_usage_error(r, "'--resume'", "different run", "options.optimizer")
+
+
 def test_paper_strict_exits_3_and_its_metrics_are_strict_json(tmp_path, monkeypatch):
     import energyjax.experiments.paper as ep
     from energyjax._io import dumps

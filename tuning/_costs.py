@@ -36,7 +36,7 @@ class CostWeights(eqx.Module):
     bounds them, because for an error decaying at rate λ, $\int \dot e^2 = e_0^2 λ/2$
     grows with λ while $\int e^2 = e_0^2/(2λ)$ shrinks. Effort, wear and overshoot
     carry small weights. Chosen by looking at the terms over a grid of gains
-    (README, "Gain tuning").
+    (docs: "Tune gains").
     """
 
     tracking: float = 1.0

@@ -1,7 +1,8 @@
 """The abstract component of the paper's eq. (StateGeneralDyn)."""
 
 import abc
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import ClassVar
 
 import equinox as eqx
@@ -40,6 +41,16 @@ class AbstractPlant(eqx.Module):
       load is an effort (a voltage), `"flow"` if it is a flow (a speed).
     - `n_map_states`: number of states the map back from $u_z$ carries
       (1 for the RLC's integrated applied voltage, 0 for an algebraic map).
+
+    Optional units, as plain strings such as `"V"`, `"rad/s"`, `"kg m^2"` (they label
+    results: `Solution.to_dataframe`, `Solution.to_xarray`, the Monte Carlo CSV and
+    plots). Each defaults to empty, meaning "not declared", and results are then
+    labelled by name alone:
+
+    - `state_units`: one unit per entry of `state_names` (RLC: `("A", "V")`), or `()`.
+    - `input_unit`, `output_unit`: units of `u` and `y`.
+    - `exogenous_unit`: unit of the exogenous input `m` (RLC: `"A"`).
+    - `parameter_units`: unit of each parameter field by name (RLC: `R` `"ohm"`).
     """
 
     state_names: ClassVar[tuple[str, ...]]
@@ -47,6 +58,11 @@ class AbstractPlant(eqx.Module):
     output_name: ClassVar[str]
     port_shared: ClassVar[str]
     n_map_states: ClassVar[int]
+    state_units: ClassVar[tuple[str, ...]] = ()
+    input_unit: ClassVar[str] = ""
+    output_unit: ClassVar[str] = ""
+    exogenous_unit: ClassVar[str] = ""
+    parameter_units: ClassVar[Mapping[str, str]] = MappingProxyType({})
 
     # -- physical model -------------------------------------------------------
     @abc.abstractmethod

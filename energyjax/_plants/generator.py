@@ -1,5 +1,7 @@
 """Synchronous generator with an IEEE Type-1 turbine (paper's section 6.2)."""
 
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import ClassVar
 
 import jax.numpy as jnp
@@ -38,6 +40,12 @@ class SynchronousGenerator(AbstractPlant):
     output_name: ClassVar[str] = "omega1"
     port_shared: ClassVar[str] = "flow"
     n_map_states: ClassVar[int] = 0
+    state_units: ClassVar[tuple[str, ...]] = ("rad/s", "W")
+    input_unit: ClassVar[str] = "cm"
+    output_unit: ClassVar[str] = "rad/s"
+    exogenous_unit: ClassVar[str] = "W"
+    parameter_units: ClassVar[Mapping[str, str]] = MappingProxyType(
+        {"J": "kg m^2", "D": "N m s/rad", "T_t": "s", "K_t": "W/cm"})
 
     def __init__(self, J=10.0, D=0.01, T_t=0.5, K_t=1000.0):
         self.J, self.D = as_float(J), as_float(D)

@@ -1,5 +1,7 @@
 """Inverter-fed RLC circuit of the paper's section 6.1."""
 
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import ClassVar
 
 import jax.numpy as jnp
@@ -34,6 +36,12 @@ class InverterRLC(AbstractPlant):
     output_name: ClassVar[str] = "v1"
     port_shared: ClassVar[str] = "effort"
     n_map_states: ClassVar[int] = 1
+    state_units: ClassVar[tuple[str, ...]] = ("A", "V")
+    input_unit: ClassVar[str] = "V"
+    output_unit: ClassVar[str] = "V"
+    exogenous_unit: ClassVar[str] = "A"
+    parameter_units: ClassVar[Mapping[str, str]] = MappingProxyType(
+        {"R": "ohm", "L": "H", "C": "F"})
 
     def __init__(self, R=0.1, L=1.12e-3, C=6.8e-3):
         self.R, self.L, self.C = as_float(R), as_float(L), as_float(C)

@@ -1,0 +1,133 @@
+"""The registry of the paper's studies: one typed, frozen description of each, used by
+the paper reproduction, tuning, Monte Carlo and the `energyjax` command alike.
+
+Each `Study` holds the plant, the reference and band, the paper's own run (its load,
+initial state and horizon, section 6), the paper's gains of the two energy laws, the
+conventional benchmark the paper compares with, and the load family and initial states
+that tuning and Monte Carlo draw their profiles from. `STUDIES[name]` looks one up;
+`study(name)` does so with a clear error.
+"""
+
+import dataclasses
+
+import energyjax as ej
+from energyjax import tuning as tn
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """One of the paper's experiments.
+
+    - `name`, `title`: the registry key (`rlc-constant`) and a line for plots.
+    - `plant`, `y_ref` (units of y), `band` (settling band, units of y).
+    - `horizon` [s]: of the paper's run, and of tuning and Monte Carlo profiles.
+    - `paper_load`, `paper_x0`, `paper_u0`: the paper's run (section 6); `paper_u0`
+      is the initial applied voltage of the RLC under the energy laws (`None`: the
+      steady input).
+    - `paper_gains`: `{"fblc": (K1, K2), "smc": (M0, M1)}` as published.
+    - `benchmark`: `(label, controller)`, the conventional controller compared with.
+    - `nominal_load` [W]: the cost scales' operating point; `family`, `initial`: the
+      load profiles and initial states tuning and Monte Carlo draw.
+    - `gain_bounds`: `(lower, upper)` of both tuned gains.
+    """
+
+    name: str
+    title: str
+    plant: ej.AbstractPlant
+    y_ref: float
+    band: float
+    horizon: float
+    paper_load: ej.AbstractLoad
+    paper_x0: tuple
+    paper_u0: float | None
+    paper_gains: dict
+    benchmark: tuple
+    nominal_load: float
+    family: tn.LoadFamily
+    initial: tn.InitialStates
+    gain_bounds: tuple = (1e-2, 1e4)
+
+    def paper_controller(self, law: str, switch=None):
+        """The energy law `"fblc"` or `"smc"` at the paper's gains (`switch`: the SMC
+        sign, default exact)."""
+        if law == "fblc":
+            return ej.FeedbackLinearization(*self.paper_gains["fblc"])
+        if law == "smc":
+            return ej.SlidingMode(*self.paper_gains["smc"],
+                                  ej.ExactSign() if switch is None else switch)
+        raise ValueError(f"law must be 'fblc' or 'smc', got {law!r}")
+
+    def as_dict(self) -> dict:
+        """The fields by name (what `experiments.tune.preset` returns)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["paper"] = out["paper_gains"]
+        out["bounds"] = out["gain_bounds"]
+        return out
+
+
+def _timevarying_load():
+    return (ej.ConstantLoad(1000.0) + ej.SigmoidStep(400.0, 2.0, 4.0)
+            + ej.SigmoidStep(-600.0, 6.0, 4.0) + ej.Sinusoid(100.0, 0.25))
+
+
+def _studies():
+    rlc, gen = ej.InverterRLC(), ej.SynchronousGenerator()
+    rlc_gains = dict(fblc=(10.0, 10.0), smc=(5.4, 2.9))
+    return (
+        Study(
+            name="rlc-constant", title="RLC, constant 1 kW load", plant=rlc, y_ref=80.0,
+            band=0.1, horizon=5.0, paper_load=ej.ConstantLoad(1000.0),
+            paper_x0=(12.8, 79.0), paper_u0=79.0, paper_gains=rlc_gains,
+            benchmark=("proportional", ej.Proportional(5.0, 0.5)), nominal_load=1000.0,
+            family=tn.LoadFamily.constant(base=(500.0, 1500.0)),
+            # the paper starts at 79 V with the current of the load and u1(0) = 79 V
+            initial=tn.InitialStates(output=(78.0, 80.0), consistent=False, spread=0.02),
+        ),
+        Study(
+            name="rlc-timevarying", title="RLC, time-varying load", plant=rlc, y_ref=80.0,
+            band=0.1, horizon=10.0, paper_load=_timevarying_load(),
+            paper_x0=(12.8, 79.0), paper_u0=79.0, paper_gains=rlc_gains,
+            benchmark=("Brayton-Moser", ej.BraytonMoser(8.0, 1.0, 2.0, 3000.0)),
+            nominal_load=1000.0,
+            family=tn.LoadFamily.sums(
+                base=(800.0, 1200.0), n_steps=2, step_amplitude=(-500.0, 500.0),
+                step_time=(1.0, 8.0), step_rate=(3.0, 10.0), n_ramps=1,
+                ramp_amplitude=(-300.0, 300.0), ramp_start=(1.0, 7.0),
+                ramp_duration=(0.5, 2.0),
+                n_sines=1, sine_amplitude=(0.0, 150.0), sine_frequency=(0.1, 0.5),
+            ),
+            initial=tn.InitialStates(output=(78.5, 79.5), consistent=False, spread=0.02),
+        ),
+        Study(
+            name="generator", title="Generator, sigmoid load step", plant=gen, y_ref=377.0,
+            band=0.1, horizon=15.0,
+            paper_load=ej.ConstantLoad(1000.0) + ej.SigmoidStep(1000.0, 5.0, 5.0),
+            paper_x0=(373.23, 1000.0), paper_u0=None,
+            paper_gains=dict(fblc=(10.0, 10.0), smc=(10.0, 1.0)),
+            benchmark=("droop", ej.DroopGovernor(0.2, 0.2)), nominal_load=1000.0,
+            family=tn.LoadFamily.steps(
+                n=1, base=(800.0, 1200.0), step_amplitude=(500.0, 1500.0),
+                step_time=(3.0, 7.0), step_rate=(2.0, 8.0),
+            ),
+            initial=tn.InitialStates(output=(372.0, 375.0), consistent=True),
+            # |sigma(0)| is ~1e4 W here: M0 must be free to reach that scale
+            gain_bounds=(1e-2, 1e6),
+        ),
+    )
+
+
+#: the studies by name, in the paper's order
+STUDIES = {s.name: s for s in _studies()}
+
+
+def study(name: str) -> Study:
+    """`STUDIES[name]`, or a `ValueError` naming the studies there are."""
+    if name not in STUDIES:
+        raise ValueError(f"experiment must be one of {tuple(STUDIES)}, got {name!r}")
+    return STUDIES[name]
+
+
+def preset(name: str) -> dict:
+    """`study(name).as_dict()`: the study's fields by name, with `paper` (the gains)
+    and `bounds` (the gain bounds), as tuning and Monte Carlo read them."""
+    return study(name).as_dict()
