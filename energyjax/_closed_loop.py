@@ -357,12 +357,7 @@ def simulate(
     """
     x0 = plant.check_state(x0)
     check_finite("x0", x0)
-    if exogenous is None:
-        exogenous = ConstantLoad(0.0)
-    elif not isinstance(exogenous, AbstractLoad):
-        raise TypeError(
-            f"exogenous must be an AbstractLoad (e.g. ej.ConstantLoad(0.0), ej.Sinusoid(...)), "
-            f"got {type(exogenous).__name__}")
+    exogenous = exogenous_input(exogenous)
     _check_arguments(plant, controller, model, t0=t0, t1=t1, ts=ts, n_save=n_save, dt0=dt0,
                      max_steps=max_steps, map_tol=map_tol, y_ref=y_ref, u0=u0,
                      overshoot_band=overshoot_band)
@@ -375,6 +370,17 @@ def simulate(
         stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
         interactions=interactions, adjoint=adjoint, map_tol=map_tol,
     )
+
+
+def exogenous_input(exogenous) -> AbstractLoad:
+    """`exogenous` checked to be an `AbstractLoad`; `None` is no input (zero)."""
+    if exogenous is None:
+        return ConstantLoad(0.0)
+    if not isinstance(exogenous, AbstractLoad):
+        raise TypeError(
+            f"exogenous must be an AbstractLoad (e.g. ej.ConstantLoad(0.0), ej.Sinusoid(...)), "
+            f"got {type(exogenous).__name__}")
+    return exogenous
 
 
 def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_steps, map_tol,

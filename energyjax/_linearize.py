@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._closed_loop import ClosedLoop
+from ._closed_loop import ClosedLoop, exogenous_input
 from ._controllers import AbstractController
 from ._loads import AbstractLoad, ConstantLoad
 from ._plants import AbstractPlant
@@ -247,12 +247,7 @@ def linearize(
     """
     if not isinstance(plant, AbstractPlant):
         raise TypeError(f"plant must be an AbstractPlant, got {type(plant).__name__}")
-    if exogenous is None:
-        exogenous = ConstantLoad(0.0)
-    elif not isinstance(exogenous, AbstractLoad):
-        raise TypeError(
-            f"exogenous must be an AbstractLoad (e.g. ej.ConstantLoad(0.0)), "
-            f"got {type(exogenous).__name__}")
+    exogenous = exogenous_input(exogenous)
     if root_finder is not None and not isinstance(root_finder, optx.AbstractRootFinder):
         raise TypeError(f"root_finder must be an optimistix root finder (e.g. "
                         f"optx.Newton(1e-10, 1e-10)), got {type(root_finder).__name__}")
