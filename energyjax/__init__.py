@@ -53,13 +53,14 @@ _EXPORTS = {
         ),
         "_batch": ("DEFAULT_CHUNK_SIZE", "chunked_vmap"),
         "_montecarlo": (
-            "ChunkStore", "chunk_function", "converged", "fblc_condition", "run_chunks",
-            "smc_reaching_bound",
+            "ChunkStore", "StoreError", "chunk_function", "converged", "fblc_condition",
+            "run_chunks", "smc_reaching_bound",
         ),
         "_solution": ("STATUS_NAMES", "Solution", "Status", "status_name"),
         "_solvers": ("AbstractRosenbrock", "Rodas4", "Rodas5"),
         "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
+        "_limits": ("Limits",),
     }.items()
     for name in names
 }
@@ -122,6 +123,7 @@ if TYPE_CHECKING:
     from ._batch import DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE
     from ._batch import chunked_vmap as chunked_vmap
     from ._montecarlo import ChunkStore as ChunkStore
+    from ._montecarlo import StoreError as StoreError
     from ._montecarlo import chunk_function as chunk_function
     from ._montecarlo import converged as converged
     from ._montecarlo import fblc_condition as fblc_condition
@@ -140,5 +142,6 @@ if TYPE_CHECKING:
     from ._metrics import METRIC_NAMES as METRIC_NAMES
     from ._metrics import metrics as metrics
     from ._metrics import settling_time as settling_time
+    from ._limits import Limits as Limits
     from ._linearize import LinearModel as LinearModel
     from ._linearize import linearize as linearize

@@ -20,6 +20,7 @@ from ._controllers.energy import (
 )
 from ._energy import lift
 from ._fail_fast import fail_fast
+from ._limits import Limits
 from ._loads import AbstractLoad, ConstantLoad
 from ._plants import AbstractPlant
 from ._solution import Solution, Status
@@ -32,7 +33,8 @@ _PORTS = ("port", "control", "exogenous")
 class ClosedLoop(eqx.Module):
     """Plant, load, exogenous input, controller and output reference `y_ref`;
     `overshoot_band` is the band of the `overshoot` cost integral; `model`, the plant
-    the controller is designed on (`None`: the plant itself, a perfect model)."""
+    the controller is designed on (`None`: the plant itself, a perfect model);
+    `limits`, the actuator and state limits (`Limits`; `None`: none)."""
 
     plant: AbstractPlant
     load: AbstractLoad
@@ -41,6 +43,7 @@ class ClosedLoop(eqx.Module):
     y_ref: jnp.ndarray
     overshoot_band: jnp.ndarray = 0.0
     model: AbstractPlant | None = None
+    limits: Limits | None = None
 
     def __check_init__(self):
         if not isinstance(self.plant, AbstractPlant):
@@ -70,6 +73,33 @@ class ClosedLoop(eqx.Module):
                 "phase uses the equivalent sign of a perfect model; use a boundary layer "
                 "(TanhSwitch or SaturationSwitch)"
             )
+        if self.limits is not None:
+            if not isinstance(self.limits, Limits):
+                raise TypeError(f"limits must be energyjax.Limits or None, got "
+                                f"{type(self.limits).__name__}")
+            self.limits.check_states(len(self.plant.state_names), type(self.plant).__name__)
+            if isinstance(self.controller, SlidingMode) and isinstance(self.controller.switch,
+                                                                       ExactSign):
+                raise NotImplementedError(
+                    "exact-sign SMC with input limits: its sliding phase assumes the "
+                    "commanded input is applied; use a boundary layer (TanhSwitch or "
+                    "SaturationSwitch)")
+
+    @property
+    def quadrature_names(self) -> tuple[str, ...]:
+        """The running integrals of the loop (`Solution.quadratures`): the cost's, and
+        `limit` where state ratings are given."""
+        if self.limits is not None and self.limits.x_max is not None:
+            return _QUAD + ("limit",)
+        return _QUAD
+
+    def applied_input(self, t, x, c):
+        """`(u, c_dot)`: the input the plant receives (the controller's, saturated by
+        `limits`) and the rate of the controller's state."""
+        u, c_dot = self.controller.input_and_rate(t, x, c, self.controller_view)
+        if self.limits is not None:
+            u = self.limits.saturate(u)
+        return u, c_dot
 
     @property
     def controller_view(self):
@@ -138,7 +168,7 @@ class ClosedLoop(eqx.Module):
         """$\\dot u$ along the closed loop, by `jax.jvp` of the controller."""
 
         def u_of(t, x, c):
-            return self.controller.input_and_rate(t, x, c, self.controller_view)[0]
+            return self.applied_input(t, x, c)[0]
 
         t = jnp.asarray(t, dtype=float)
         return jax.jvp(u_of, (t, x, c), (jnp.ones_like(t), x_dot, c_dot))[1]
@@ -147,7 +177,7 @@ class ClosedLoop(eqx.Module):
         """Everything `Solution` reports at one instant."""
         x, c = y["x"], y["c"]
         r, r_dot, m, m_dot = self.signals(t)
-        u, c_dot = self.controller.input_and_rate(t, x, c, self.controller_view)
+        u, c_dot = self.applied_input(t, x, c)
         x_dot = self.plant.vector_field(x, u, r, m)
         u_dot = self.input_rate(t, x, c, x_dot, c_dot)
         st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
@@ -174,7 +204,7 @@ class ClosedLoop(eqx.Module):
     def vector_field(self, t, y, args):
         x, c = y["x"], y["c"]
         r, r_dot, m, m_dot = self.signals(t)
-        u, c_dot = self.controller.input_and_rate(t, x, c, self.controller_view)
+        u, c_dot = self.applied_input(t, x, c)
         x_dot = self.plant.vector_field(x, u, r, m)
         out = {"x": x_dot, "c": c_dot}
         u_dot = self.input_rate(t, x, c, x_dot, c_dot)
@@ -184,17 +214,18 @@ class ClosedLoop(eqx.Module):
         E_ref, p_ref, _ = self.reference(t)
         u_ss = self.plant.steady_input(self.y_ref, r)
         err = self.plant.output(x) - self.y_ref
-        out["q"] = jnp.stack(
-            [
-                err**2,
-                (u - u_ss) ** 2,
-                u_dot**2,
-                (st.E - E_ref) ** 2,
-                (st.p - p_ref) ** 2,
-                t * err**2,
-                jnp.maximum(err - self.overshoot_band, 0.0) ** 2,
-            ]
-        )
+        q = [
+            err**2,
+            (u - u_ss) ** 2,
+            u_dot**2,
+            (st.E - E_ref) ** 2,
+            (st.p - p_ref) ** 2,
+            t * err**2,
+            jnp.maximum(err - self.overshoot_band, 0.0) ** 2,
+        ]
+        if len(self.quadrature_names) > len(_QUAD):
+            q.append(self.limits.excess(x))
+        out["q"] = jnp.stack(q)
         return out
 
 
@@ -308,6 +339,7 @@ def simulate(
     map_tol=1e-3,
     overshoot_band=0.0,
     model: AbstractPlant | None = None,
+    limits: Limits | None = None,
 ) -> Solution:
     r"""Integrate the closed loop plant + load + controller in float64 with diffrax.
 
@@ -332,6 +364,12 @@ def simulate(
     - `model`: the plant the controller is designed on, of the plant's type, for
       plant-model mismatch (e.g. nominal parameters against a perturbed plant).
       Default `None`: the controller knows the plant. Not with exact-sign SMC.
+    - `limits`: actuator and state limits (`Limits`, e.g. `plant.rated_limits()`):
+      the plant receives the controller's input saturated to `[u_min, u_max]`
+      (`Solution.u` is that applied input; a controller's own state, such as the
+      RLC energy laws' integrated voltage in `Solution.c`, is not limited and can
+      wind up), and the relative excess over the state ratings is integrated as
+      the quadrature `limit`. Default `None`: no limits. Not with exact-sign SMC.
 
     Exact-sign SMC has a discontinuous right-hand side. It is integrated in two
     smooth phases: a reaching phase with the sign frozen at $\mathrm{sign}(\sigma(0))$
@@ -363,7 +401,7 @@ def simulate(
                      overshoot_band=overshoot_band)
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
-        jnp.asarray(overshoot_band, dtype=float), model,
+        jnp.asarray(overshoot_band, dtype=float), model, limits,
     )
     return _simulate(
         loop, x0, t1, u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
@@ -447,7 +485,7 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
     if u0 is None:
         u0 = plant.steady_input(plant.output(x0), load.power(t0))
     c0 = controller.init_state(loop.controller_view, x0, u0)
-    y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(_QUAD))}
+    y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(loop.quadrature_names))}
     if interactions:
         y0["z"] = jnp.zeros((3, 3))
     solver = default_solver() if solver is None else solver
@@ -615,7 +653,7 @@ def _package(loop, ts, sols, y0, t0, *, reaching, switch_time=None, reached=None
         sigma=mask(sigma),
         Qdot_m=mask(st.exogenous.Qdot),
         interactions=interactions,
-        quadratures={k: mask(ys["q"][:, i]) for i, k in enumerate(_QUAD)},
+        quadratures={k: mask(ys["q"][:, i]) for i, k in enumerate(loop.quadrature_names)},
         y_ref=loop.y_ref,
         status=jnp.asarray(status),
         t_final=t_final,

@@ -99,7 +99,8 @@ def write_text(path, text: str, *, atomic=True):
 def provenance() -> dict:
     """What produced a result: the versions of energyjax and the libraries it runs on,
     Python, the platform and JAX's devices, the time, and the git commit of the source
-    tree (with `dirty` true if it had uncommitted changes; `None` outside a checkout).
+    tree (with `dirty` true if it had uncommitted changes or untracked files; `None`
+    outside a checkout of energyjax, e.g. an installed copy).
     Every results folder the `energyjax` command writes records it."""
     import datetime
     import importlib.metadata
@@ -120,9 +121,13 @@ def provenance() -> dict:
     commit = dirty = None
     try:
         run = dict(cwd=source, capture_output=True, text=True, timeout=10, check=True)
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], **run).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                    **run).stdout.strip())
+        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], **run).stdout.strip()
+        # only a checkout of energyjax itself (not one that holds an installed copy)
+        if Path(top).resolve() == source:
+            commit = subprocess.run(["git", "rev-parse", "HEAD"], **run).stdout.strip()
+            # untracked files count (a new module is a change), ignored ones do not
+            dirty = bool(subprocess.run(["git", "status", "--porcelain"],
+                                        **run).stdout.strip())
     except (OSError, subprocess.SubprocessError):
         pass
     return dict(

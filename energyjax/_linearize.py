@@ -251,6 +251,8 @@ def linearize(
     if root_finder is not None and not isinstance(root_finder, optx.AbstractRootFinder):
         raise TypeError(f"root_finder must be an optimistix root finder (e.g. "
                         f"optx.Newton(1e-10, 1e-10)), got {type(root_finder).__name__}")
+    if y_ref is None:
+        raise TypeError("linearize: y_ref (the output reference) is required, got None")
     for name, value in (("y_ref", y_ref), ("u0", u0), ("t", t)):
         if value is not None:
             check_scalar(name, value)

@@ -56,6 +56,8 @@ from ._batch import (DEFAULT_CHUNK_SIZE, batch_size, resolve_devices, sample_mes
                      shard_over)
 from ._io import dumps, write_json
 
+#: the fields every manifest holds (`run_chunks` writes them all)
+_MANIFEST_KEYS = ("format", "n", "chunk_size", "devices", "inputs", "fingerprint", "outputs")
 #: `manifest.json`'s layout version
 STORE_FORMAT = 1
 
@@ -205,6 +207,12 @@ def _leaf_names(leaves):
     return names
 
 
+class StoreError(ValueError):
+    """A chunk store (`run_chunks(store=...)`) that cannot be used for this run: its
+    manifest is not a run's, or it holds the chunks of another run (the message names
+    what differs). A `ValueError`."""
+
+
 class ChunkStore:
     """A folder of `run_chunks` results, one file per chunk, written as each chunk
     finishes, so that a run killed part-way continues from its complete chunks.
@@ -238,16 +246,24 @@ class ChunkStore:
         if not self.manifest_path.exists():
             return None
         try:
-            return json.loads(self.manifest_path.read_text())
+            manifest = json.loads(self.manifest_path.read_text())
         except ValueError as e:
-            raise ValueError(f"{self.manifest_path} is not a run's manifest ({e}): use "
+            raise StoreError(f"{self.manifest_path} is not a run's manifest ({e}): use "
                              "another folder, or delete it to start over") from None
+        missing = (sorted(set(_MANIFEST_KEYS) - set(manifest))
+                   if isinstance(manifest, dict) else None)
+        if missing is None or missing:
+            what = (f"a JSON {type(manifest).__name__}" if missing is None
+                    else "missing " + ", ".join(missing))
+            raise StoreError(f"{self.manifest_path} is not a run's manifest ({what}): use "
+                             "another folder, or delete it to start over")
+        return manifest
 
     def chunk_path(self, k: int) -> Path:
         return self.path / f"{k:05d}.npz"
 
     def check(self, manifest):
-        """Raise `ValueError` if the folder holds another run than `manifest`
+        """Raise `StoreError` if the folder holds another run than `manifest`
         describes (its fields present in both are compared)."""
         old = self.manifest()
         if old is None:
@@ -263,7 +279,7 @@ class ChunkStore:
                 diffs.append(f"{key}: {_describe(key, old[key])} there, "
                              f"{_describe(key, value)} here")
         if diffs:
-            raise ValueError(f"{self.path} holds the chunks of another run ("
+            raise StoreError(f"{self.path} holds the chunks of another run ("
                              + "; ".join(diffs) + "): use another folder, or delete it to "
                              "start over")
 

@@ -17,6 +17,7 @@ they are still empty.
 """
 
 import contextlib
+import dataclasses
 import functools
 import json
 import math
@@ -26,6 +27,9 @@ import sys
 from pathlib import Path
 
 import click
+
+from . import configs
+from .configs import MonteCarloConfig, PaperConfig, TuneConfig
 
 EXIT_USAGE = 2
 EXIT_FAILED = 3
@@ -197,6 +201,20 @@ def _default_out(ctx, default):
     return _OutDir().convert(default, param, ctx)
 
 
+def _option(config, field, *decls, **kw):
+    """A click option for field `field` of the config dataclass `config`, named
+    `--<field with dashes>` unless `decls` are given, with the field's default (a
+    `None` default is the study's value: said in the help)."""
+    value = configs.default(config, field)
+    decls = decls or (f"--{field.replace('_', '-').lower()}",)
+    if value is None:
+        help_ = kw.pop("help", "").rstrip()
+        if "(default" not in help_:
+            help_ = f"{help_} (default: the study's; see `energyjax studies`)".lstrip()
+        return click.option(*decls, field, default=None, help=help_, **kw)
+    return click.option(*decls, field, default=value, show_default=True, **kw)
+
+
 # -- the commands ---------------------------------------------------------------------
 
 
@@ -213,82 +231,96 @@ def main(debug):
 
 
 @main.command()
+def studies():
+    """List the studies of the registry: plant, reference and band, horizon, the
+    paper's gains and the benchmark (the values the other commands default to)."""
+    from .paper import resolve
+    from .presets import STUDIES
+
+    for s in STUDIES.values():
+        unit = s.plant.output_unit
+        gains = ", ".join(f"{law.upper()} {a:g} {b:g}" for law, (a, b) in s.paper_gains.items())
+        label, bench = s.benchmark
+        click.echo(f"{s.name}: {s.title}\n"
+                   f"  plant {type(s.plant).__name__}, output {s.plant.output_name}, "
+                   f"reference {s.y_ref:g} {unit}, band ±{s.band:g} {unit}, "
+                   f"horizon {s.horizon:g} s\n"
+                   f"  paper gains {gains}; benchmark {label} ({type(bench).__name__}); "
+                   f"tuned gains in [{s.gain_bounds[0]:g}, {s.gain_bounds[1]:g}]\n"
+                   f"  paper run: x0 " + ", ".join(
+                       f"{n} = {v:g} {u}" for n, v, u in
+                       zip(s.plant.state_names, s.paper_x0, s.plant.state_units)))
+    cfg = dataclasses.asdict(resolve())
+    click.echo("energyjax paper, from the studies: " + ", ".join(
+        f"--{k.replace('_', '-').lower()} {v:g}" for k, v in cfg.items()
+        if configs.default(PaperConfig, k) is None and v is not None))
+
+
+@main.command()
 @click.option("--out", default="results/paper", show_default=True, type=_OutDir(),
               help="Output folder.")
-@click.option("--smc-switch", type=click.Choice(["exact", "tanh", "sat"]), default="exact",
-              show_default=True, help="Realisation of sign(sigma) in the SMC law.")
-@click.option("--smc-width", default=0.01, type=POSITIVE, show_default=True,
-              help="Boundary-layer width [W].")
-@click.option("--droop-tg", default=0.2, type=POSITIVE, show_default=True,
-              help="Governor time constant T_g [s].")
-@click.option("--droop-a0", default=None, type=FINITE,
-              help="Initial valve [cm] (default: Pm(0)/K_t).")
-@click.option("--gen-step", default=1000.0, type=FINITE, show_default=True,
-              help="Generator load step [W].")
-@click.option("--gen-step-time", default=5.0, type=NONNEGATIVE, show_default=True,
-              help="Step time [s].")
-@click.option("--gen-step-rate", default=5.0, type=POSITIVE, show_default=True,
-              help="Sigmoid rate [1/s].")
-@click.option("--rlc-constant-horizon", default=5.0, type=POSITIVE, show_default=True)
-@click.option("--rlc-timevarying-horizon", default=10.0, type=POSITIVE, show_default=True)
-@click.option("--generator-horizon", default=15.0, type=POSITIVE, show_default=True)
-@click.option("--rlc-band", default=0.1, type=POSITIVE, show_default=True,
-              help="Settling band [V].")
-@click.option("--generator-band", default=0.1, type=POSITIVE, show_default=True,
-              help="Settling band [rad/s].")
-@click.option("--solver", type=click.Choice(["auto", "rodas5", "kvaerno5", "tsit5"]), default="auto",
-              show_default=True)
-@click.option("--workers", default=2, type=COUNT, show_default=True, help="Parallel processes.")
+@_option(PaperConfig, "smc_switch", type=click.Choice(configs.SMC_SWITCHES),
+         help="Realisation of sign(sigma) in the SMC law.")
+@_option(PaperConfig, "smc_width", type=POSITIVE, help="Boundary-layer width [W].")
+@_option(PaperConfig, "droop_Tg", "--droop-tg", type=POSITIVE,
+         help="Governor time constant T_g [s].")
+@_option(PaperConfig, "droop_a0", type=FINITE, help="Initial valve [cm] (default: Pm(0)/K_t).")
+@_option(PaperConfig, "gen_step", type=FINITE, help="Generator load step [W].")
+@_option(PaperConfig, "gen_step_time", type=NONNEGATIVE, help="Step time [s].")
+@_option(PaperConfig, "gen_step_rate", type=POSITIVE, help="Sigmoid rate [1/s].")
+@_option(PaperConfig, "rlc_constant_horizon", type=POSITIVE, help="Horizon [s].")
+@_option(PaperConfig, "rlc_timevarying_horizon", type=POSITIVE, help="Horizon [s].")
+@_option(PaperConfig, "generator_horizon", type=POSITIVE, help="Horizon [s].")
+@_option(PaperConfig, "rlc_band", type=POSITIVE, help="Settling band [V].")
+@_option(PaperConfig, "generator_band", type=POSITIVE, help="Settling band [rad/s].")
+@_option(PaperConfig, "solver", type=click.Choice(configs.SOLVERS),
+         help="ODE solver (auto: Rodas5 on the RLC, Tsit5 on the generator).")
+@_option(PaperConfig, "workers", type=COUNT, help="Parallel processes.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def paper(out, strict, **options):
     """Run the paper's three experiments (section 6): figures and metrics table."""
     import time
 
-    from .paper import PaperConfig, failures, run_all
+    from .paper import failures, run_all
 
     start = time.perf_counter()
-    options["droop_Tg"] = options.pop("droop_tg")
     with _user_errors(ValueError, TypeError):
         cfg = PaperConfig(**options)
     _info(f"energyjax paper -> {out}")
     with _output_folder(out):
         results, table = run_all(out, cfg, echo=_info)
     click.echo(table)
-    _info(f"wrote {out}/{{rlc_constant,rlc_timevarying,generator_step}}.png, "
+    _info(f"wrote {out}/{{{','.join(configs.STUDY_NAMES)}}}.png, "
           f"metrics.md, metrics.json in {time.perf_counter() - start:.1f} s")
     failed = failures(results)
     _check(strict, failed, f"{len(failed)} of {sum(map(len, results.values()))} experiments")
 
 
 @main.command()
-@click.option("--experiment", type=click.Choice(["rlc-constant", "rlc-timevarying", "generator"]),
-              default="rlc-constant", show_default=True)
-@click.option("--controller", type=click.Choice(["fblc", "smc"]), default="fblc", show_default=True)
+@_option(TuneConfig, "experiment", type=click.Choice(configs.STUDY_NAMES),
+         help="The study (`energyjax studies` lists them).")
+@_option(TuneConfig, "controller", type=click.Choice(configs.TUNE_CONTROLLERS))
 @click.option("--out", default=None, type=_OutDir(),
               help="Results folder (default results/tune/<experiment>-<controller>).")
-@click.option("--train", "n_train", default=64, type=click.IntRange(min=2), show_default=True,
-              help="Training profiles.")
-@click.option("--val", "n_val", default=64, type=click.IntRange(min=2), show_default=True,
-              help="Validation profiles.")
-@click.option("--seed", default=0, type=SEED, show_default=True,
-              help="Seed of the profile samplers.")
-@click.option("--steps", default=60, type=COUNT, show_default=True,
-              help="Maximum optimiser iterations.")
-@click.option("--optimizer", type=click.Choice(["adam", "lbfgs"]), default="adam",
-              show_default=True, help="optax Adam, or L-BFGS (optax.scale_by_lbfgs; a "
-                                      "step must also lower the train cost).")
-@click.option("--lr", "learning_rate", default=0.2, type=POSITIVE, show_default=True,
-              help="Learning rate (Adam: about the relative change of the gains per step; "
-                   "L-BFGS: the fraction of the quasi-Newton step, 1 the full step).")
-@click.option("--checkpoint-every", default=5, type=COUNT, show_default=True)
-@click.option("--smc-width", default=None, type=POSITIVE,
-              help="tanh boundary layer for tuning SMC [W] (default: the cost's power scale).")
+@_option(TuneConfig, "n_train", "--train", type=click.IntRange(min=2), help="Training profiles.")
+@_option(TuneConfig, "n_val", "--val", type=click.IntRange(min=2), help="Validation profiles.")
+@_option(TuneConfig, "seed", type=SEED, help="Seed of the profile samplers.")
+@_option(TuneConfig, "steps", type=COUNT, help="Maximum optimiser iterations.")
+@_option(TuneConfig, "optimizer", type=click.Choice(configs.OPTIMIZERS),
+         help="optax Adam, or L-BFGS (optax.scale_by_lbfgs; a step must also lower the "
+              "train cost).")
+@_option(TuneConfig, "learning_rate", "--lr", type=POSITIVE,
+         help="Learning rate (Adam: about the relative change of the gains per step; "
+              "L-BFGS: the fraction of the quasi-Newton step, 1 the full step).")
+@_option(TuneConfig, "checkpoint_every", type=COUNT, help="Iterations between checkpoints.")
+@_option(TuneConfig, "smc_width", type=POSITIVE,
+         help="tanh boundary layer for tuning SMC [W] (default: the cost's power scale).")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):
     """Tune FBLC or SMC gains on a batch of load profiles (optax, forward-mode gradients)."""
     from energyjax import tuning as tn
-    from .tune import TuneConfig, failures, run
+    from .tune import failures, run
 
     with _user_errors(ValueError, TypeError):
         cfg = TuneConfig(**options)
@@ -297,7 +329,6 @@ def tune(out, resume, strict, **options):
     _info(f"energyjax tune {cfg.experiment} {cfg.controller} -> {out}"
           f"{' (resuming)' if resume else ''}; compiling the batch cost and its gradient ...")
     with (_output_folder(out), _user_errors(tn.CheckpointError, hint="'--resume'"),
-          _user_errors(FileNotFoundError),
           _progressbar(length=cfg.steps, label="tuning", item_show_func=lambda r: r) as bar):
         def progress(row):
             bar.update(0 if row["step"] == 0 else 1,
@@ -314,15 +345,15 @@ def tune(out, resume, strict, **options):
 
 @main.command("tune-report")
 @click.option("--out", default="results/tuning", show_default=True, type=_OutDir())
-@click.option("--train", "n_train", default=64, type=click.IntRange(min=2), show_default=True)
-@click.option("--val", "n_val", default=64, type=click.IntRange(min=2), show_default=True)
-@click.option("--steps", default=60, type=COUNT, show_default=True)
+@_option(TuneConfig, "n_train", "--train", type=click.IntRange(min=2), help="Training profiles.")
+@_option(TuneConfig, "n_val", "--val", type=click.IntRange(min=2), help="Validation profiles.")
+@_option(TuneConfig, "steps", type=COUNT, help="Maximum optimiser iterations.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune_report(out, strict, **overrides):
     """Tune FBLC and SMC on all three experiments; write <out>/report.md."""
     import time
 
-    from .tune import CONTROLLERS, EXPERIMENTS, TuneConfig, failures, run_all
+    from .tune import CONTROLLERS, EXPERIMENTS, failures, run_all
 
     with _user_errors(ValueError, TypeError):
         TuneConfig(**overrides)
@@ -343,24 +374,25 @@ def _montecarlo_failures(summary) -> dict:
 
 
 @main.command()
-@click.option("--experiment", type=click.Choice(["rlc-constant", "rlc-timevarying", "generator"]),
-              default="rlc-timevarying", show_default=True)
-@click.option("--controller", type=click.Choice(["fblc", "smc", "benchmark"]), default="fblc",
-              show_default=True)
-@click.option("--samples", default=1000, type=COUNT, show_default=True)
-@click.option("--seed", default=0, type=SEED, show_default=True)
-@click.option("--chunk-size", default=128, type=COUNT, show_default=True)
+@_option(MonteCarloConfig, "experiment", type=click.Choice(configs.STUDY_NAMES),
+         help="The study (`energyjax studies` lists them).")
+@_option(MonteCarloConfig, "controller", type=click.Choice(configs.MONTECARLO_CONTROLLERS),
+         help="An energy law, or the study's conventional benchmark.")
+@_option(MonteCarloConfig, "samples", type=COUNT, help="Disturbance samples.")
+@_option(MonteCarloConfig, "seed", type=SEED, help="Seed of the disturbance samplers.")
+@_option(MonteCarloConfig, "chunk_size", type=COUNT, help="Samples per compiled chunk.")
 @click.option("--gains", nargs=2, type=FINITE, default=None,
               help="Two gains (K1 K2 or M0 M1); default the paper's.")
 @click.option("--devices", type=click.Choice(["one", "all"]), default="one", show_default=True,
               help="'all': shard chunks over every JAX device (on a CPU, export "
                    "XLA_FLAGS=--xla_force_host_platform_device_count=N first).")
-@click.option("--smc-switch", type=click.Choice(["exact", "tanh"]), default="exact", show_default=True,
-              help="SMC sign: exact (the paper's, two-phase Filippov solve) or the tanh layer "
-                   "SMC is tuned with (width --smc-width, default the cost's power scale).")
-@click.option("--family", type=click.Choice(["preset", "band-limited"]), default="preset",
-              show_default=True, help="Load family: the experiment's preset or a random multisine.")
-@click.option("--smc-width", default=None, type=POSITIVE)
+@_option(MonteCarloConfig, "smc_switch", type=click.Choice(configs.MONTECARLO_SMC_SWITCHES),
+         help="SMC sign: exact (the paper's, two-phase Filippov solve) or the tanh layer "
+              "SMC is tuned with (width --smc-width, default the cost's power scale).")
+@_option(MonteCarloConfig, "family", type=click.Choice(configs.FAMILIES),
+         help="Load family: the study's, or a random multisine on its base load.")
+@_option(MonteCarloConfig, "smc_width", type=POSITIVE,
+         help="tanh boundary layer [W] (default: the cost's power scale).")
 @click.option("--mismatch", is_flag=True,
               help="Design the controller on the nominal plant (the sampled parameters unknown to it).")
 @click.option("--out", default=None, type=_OutDir(),
@@ -370,8 +402,9 @@ def _montecarlo_failures(summary) -> dict:
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def montecarlo(out, devices, gains, resume, strict, **options):
     """Monte Carlo over load, parameter, exogenous and initial-state disturbances."""
+    from energyjax import StoreError
     from energyjax._io import dumps
-    from .montecarlo import MonteCarloConfig, run
+    from .montecarlo import run
 
     with _user_errors(ValueError, TypeError):
         cfg = MonteCarloConfig(devices=None if devices == "one" else "all",
@@ -380,7 +413,11 @@ def montecarlo(out, devices, gains, resume, strict, **options):
     out = out or _default_out(ctx, f"results/montecarlo/{cfg.experiment}-{cfg.controller}")
     _info(f"energyjax montecarlo {cfg.experiment} {cfg.controller}: {cfg.samples} samples "
           f"-> {out}{' (resuming)' if resume else ''} (the first chunk compiles)")
-    with (_output_folder(out), _user_errors(ValueError, FileNotFoundError),
+    with _user_errors(ValueError):
+        import jax
+
+        cfg.check_devices(len(jax.devices()) if cfg.devices == "all" else 1)
+    with (_output_folder(out), _user_errors(StoreError, hint="'--out' / '--resume'"),
           _progressbar(length=cfg.samples, label="samples") as bar):
         state = {"done": 0}
 
@@ -399,8 +436,8 @@ def montecarlo(out, devices, gains, resume, strict, **options):
 
 @main.command("montecarlo-report")
 @click.option("--out", default="results/montecarlo", show_default=True, type=_OutDir())
-@click.option("--samples", default=1000, type=COUNT, show_default=True)
-@click.option("--seed", default=0, type=SEED, show_default=True)
+@_option(MonteCarloConfig, "samples", type=COUNT, help="Disturbance samples per study.")
+@_option(MonteCarloConfig, "seed", type=SEED, help="Seed of the disturbance samplers.")
 @click.option("--tuning", "tuning_root", default="results/tuning", show_default=True,
               type=click.Path(exists=True, file_okay=False),
               help="Folder of `energyjax tune-report` (the tuned gains).")
@@ -409,15 +446,17 @@ def montecarlo(out, devices, gains, resume, strict, **options):
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
     """Paper against tuned gains, every experiment and controller; writes <out>/report.md."""
+    from energyjax import StoreError
     from .montecarlo import run_report, studies
 
-    with _output_folder(out), _user_errors(FileNotFoundError, hint="'--tuning'"), \
-            _user_errors(ValueError):
+    with _user_errors(FileNotFoundError, ValueError, hint="'--tuning'"):
+        names = studies(tuning_root)  # reads the tuned gains
+    with _output_folder(out), _user_errors(StoreError, hint="'--out' / '--resume'"):
         report = run_report(out, samples=samples, seed=seed, tuning_root=tuning_root,
                             resume=resume, echo=_info)
     click.echo(report)
     failed = {}
-    for name in studies(tuning_root):
+    for name in names:
         summary = json.loads((Path(out) / name / "summary.json").read_text())
         failed.update({f"{name} {k}": v for k, v in _montecarlo_failures(summary).items()})
     _check(strict, failed, "samples")

@@ -47,13 +47,13 @@ import numpy as np
 import energyjax as ej
 from energyjax import tuning as tn
 from energyjax._io import provenance, write_json, write_text
+from energyjax._montecarlo import StoreError
 from energyjax._solution import label, quantity_units, state_labels
 from .paper import subplots
-from .presets import STUDIES, preset
-
-EXPERIMENTS = tuple(STUDIES)
-
-CONTROLLERS = ("fblc", "smc", "benchmark")
+from .configs import FAMILIES, MonteCarloConfig
+from .configs import MONTECARLO_CONTROLLERS as CONTROLLERS
+from .configs import STUDY_NAMES as EXPERIMENTS
+from .presets import preset
 Range = tuple[float, float]
 
 #: plant parameters drawn around their nominal values
@@ -80,9 +80,6 @@ class Disturbances:
     exo_frequency: Range = (0.1, 1.0)
     exo_step: Range = (0.0, 0.0)
     exo_step_time: Range = (1.0, 4.0)
-
-
-FAMILIES = ("preset", "band-limited")
 
 
 def band_limited_family(experiment):
@@ -146,53 +143,6 @@ def sample(experiment, disturbances: Disturbances, n, seed):
     params["u0"] = np.asarray(u0)
     inputs = dict(plant=plant, load=prof.load, exogenous=exogenous, x0=x0, u0=u0)
     return inputs, params
-
-
-@dataclasses.dataclass(frozen=True)
-class MonteCarloConfig:
-    """One Monte Carlo run. `gains`: `None` for the paper's, else two numbers;
-    `region`: the operating region, |y − y_ref| ≤ region·y_ref (else `left_region`);
-    `spec_settling` [s]: the specification is settling into the band within this
-    time and a steady-state error within the band. `smc_switch`: `"exact"` (default,
-    the paper's law, two-phase Filippov solve) or `"tanh"` (the boundary layer SMC is
-    tuned with; width `smc_width`, default the cost's power scale s_p). `family`:
-    the preset's load family or `"band-limited"` (`band_limited_family`).
-    `mismatch`: the controller is designed on the nominal plant while each sample's
-    plant has its drawn parameters (default `False`: the controller knows them); not
-    with exact-sign SMC, whose sliding phase assumes a perfect model."""
-
-    experiment: str = "rlc-timevarying"
-    controller: str = "fblc"
-    samples: int = 1000
-    seed: int = 0
-    chunk_size: int = 128
-    gains: tuple | None = None
-    n_save: int = 201
-    region: float = 0.2
-    spec_settling: float = 3.0
-    rtol: float = 1e-6
-    atol: float = 1e-8
-    max_steps: int = 20_000
-    devices: str | None = None
-    smc_switch: str = "exact"
-    smc_width: float | None = None
-    family: str = "preset"
-    mismatch: bool = False
-
-    def __post_init__(self):
-        if self.experiment not in EXPERIMENTS:
-            raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {self.experiment!r}")
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
-        if self.smc_switch not in ("tanh", "exact"):
-            raise ValueError(f"smc_switch must be 'tanh' or 'exact', got {self.smc_switch!r}")
-        if self.mismatch and self.controller == "smc" and self.smc_switch == "exact":
-            raise ValueError("mismatch needs smc_switch='tanh': exact-sign SMC's sliding "
-                             "phase assumes a perfect model")
-        if self.family not in FAMILIES:
-            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
-        if not isinstance(self.samples, int) or self.samples < 1:
-            raise ValueError(f"samples must be a positive int, got {self.samples!r}")
 
 
 def controller_for(cfg, spec):
@@ -537,8 +487,8 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
     so that a forgotten `--resume` cannot overwrite hours of results: delete it to
     start over. `resume=True` loads the complete chunks, recomputes missing or
     unusable (truncated, corrupt) ones and writes every output again;
-    `FileNotFoundError` if `out` holds nothing to resume, `ValueError` naming what
-    differs if its chunks are another run's (other config, samples or inputs).
+    `energyjax.StoreError` if `out` holds nothing to resume, or a run while `resume`
+    is false, or naming what differs if its chunks are another run's (other config, samples or inputs).
     Nothing is created in `out` before the configuration is checked and the inputs
     are sampled. One process only (the chunk store does not run under
     `jax.distributed`; use `energyjax.run_chunks` without a store there).
@@ -555,11 +505,11 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
     store = out_dir / "chunks"
     held = (store / "manifest.json").exists()
     if resume and not held:
-        raise FileNotFoundError(f"nothing to resume in {out_dir}: "
+        raise StoreError(f"nothing to resume in {out_dir}: "
                                 f"{store / 'manifest.json'} is missing (run without "
                                 "resume to start)")
     if held and not resume:
-        raise ValueError(f"{out_dir} already holds a Monte Carlo run ({store}): resume it "
+        raise StoreError(f"{out_dir} already holds a Monte Carlo run ({store}): resume it "
                          "(resume=True, CLI --resume), or delete the folder to start over")
     stored = _stored_samples(store, cfg) if held else 0
     if stored:
@@ -587,12 +537,20 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
 
 
 def tuned_gains(experiment, controller, root="results/tuning"):
-    """The gains `energyjax tune-report` found (`<root>/<experiment>-<controller>/gains.json`)."""
+    """The gains `energyjax tune-report` found (`<root>/<experiment>-<controller>/gains.json`):
+    `FileNotFoundError` if it is missing, `ValueError` if it is not such a file."""
     path = Path(root) / f"{experiment}-{controller}" / "gains.json"
     if not path.exists():
         raise FileNotFoundError(f"tuned gains for {experiment}/{controller}: {path} is missing "
                                 "(run `energyjax tune-report`)")
-    return tuple(json.loads(path.read_text())["tuned_gains"].values())
+    try:
+        gains = tuple(float(g) for g in json.loads(path.read_text())["tuned_gains"].values())
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path} is not the gains.json of `energyjax tune` "
+                         f"({type(e).__name__}: {e})") from None
+    if len(gains) != 2:
+        raise ValueError(f"{path} holds {len(gains)} tuned gains, not 2")
+    return gains
 
 
 def studies(tuning_root="results/tuning"):

@@ -15,70 +15,8 @@ import numpy as np
 import energyjax as ej
 from energyjax._io import provenance, write_json, write_text
 
+from .configs import PaperConfig
 from .presets import STUDIES
-
-
-@dataclasses.dataclass(frozen=True)
-class PaperConfig:
-    """Choices the paper leaves open (defaults documented on the docs' paper page).
-
-    - `rlc_constant_horizon`, `rlc_timevarying_horizon`, `generator_horizon` [s].
-    - Time-varying RLC load: 1 kW + a +400 W sigmoid step at 2 s and a −600 W
-      step at 6 s (rate 4 1/s each) + a 100 W, 0.25 Hz sinusoid (0.5–1.5 kW).
-    - Generator load: 1 kW + `gen_step` W sigmoid step at `gen_step_time` s with
-      rate `gen_step_rate` 1/s.
-    - `droop_Tg`: governor time constant [s]; `droop_a0`: initial valve [cm]
-      (`None`: turbine equilibrium $P_m(0)/K_t$ = 1 cm).
-    - `smc_switch`: `exact`, `tanh` or `sat`; `smc_width`: boundary layer [W].
-    - `rlc_band` [V], `generator_band` [rad/s]: settling bands.
-    - `n_save`: points on the save grid.
-    - `solver`: `auto` (default: Rodas5 for the stiff RLC loops, Tsit5 for the
-      non-stiff generator loops; measured on the docs' solvers page), `kvaerno5` or `tsit5`.
-    - `workers`: processes that run the nine simulations (compile time dominates).
-    """
-
-    rlc_constant_horizon: float = 5.0
-    rlc_timevarying_horizon: float = 10.0
-    generator_horizon: float = 15.0
-    gen_step: float = 1000.0
-    gen_step_time: float = 5.0
-    gen_step_rate: float = 5.0
-    droop_Tg: float = 0.2
-    droop_a0: float | None = None
-    smc_switch: str = "exact"
-    smc_width: float = 0.01
-    rlc_band: float = 0.1
-    generator_band: float = 0.1
-    n_save: int = 2001
-    solver: str = "auto"
-    workers: int = 2
-
-    def __post_init__(self):
-        positive = ("rlc_constant_horizon", "rlc_timevarying_horizon", "generator_horizon",
-                    "gen_step_rate", "droop_Tg", "smc_width", "rlc_band", "generator_band")
-        for name in positive + ("gen_step", "gen_step_time", "droop_a0"):
-            v = getattr(self, name)
-            if v is None and name == "droop_a0":
-                continue
-            if not _finite_number(v) or (name in positive and not v > 0):
-                need = "a finite number > 0" if name in positive else "a finite number"
-                raise ValueError(f"PaperConfig.{name} must be {need}, got {v!r}")
-        if not self.gen_step_time >= 0:
-            raise ValueError(f"PaperConfig.gen_step_time must be >= 0, got {self.gen_step_time!r}")
-        if self.smc_switch not in ("exact", "tanh", "sat"):
-            raise ValueError(f"PaperConfig.smc_switch must be exact, tanh or sat, got "
-                             f"{self.smc_switch!r}")
-        if self.solver not in ("auto", "rodas5", "kvaerno5", "tsit5"):
-            raise ValueError(f"PaperConfig.solver must be auto, rodas5, kvaerno5 or tsit5, "
-                             f"got {self.solver!r}")
-        for name, lo in (("n_save", 2), ("workers", 1)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ValueError(f"PaperConfig.{name} must be an int >= {lo}, got {v!r}")
-
-
-def _finite_number(v):
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 #: what a `null` in the JSON results stands for; `nonfinite` says which it was
@@ -123,37 +61,61 @@ def timevarying_load():
     return STUDIES["rlc-timevarying"].paper_load
 
 
-#: the paper's runs (the names of their figures and rows) and the studies they are
-RUNS = {"rlc_constant": "rlc-constant", "rlc_timevarying": "rlc-timevarying",
-        "generator_step": "generator"}
+def _generator_step(study):
+    """The `SigmoidStep` of the generator study's paper load."""
+    return next(t for t in study.paper_load.terms if isinstance(t, ej.SigmoidStep))
+
+
+def resolve(cfg: PaperConfig = PaperConfig()) -> PaperConfig:
+    """`cfg` with every `None` replaced by its study's value in the registry: the
+    horizons and bands, the generator's load step and the droop governor's `T_g`
+    (`droop_a0` stays `None`, the turbine's equilibrium; `rlc_band` is filled only
+    where both RLC studies have one band). `metrics.json` records this."""
+    rc, rt, gen = STUDIES["rlc-constant"], STUDIES["rlc-timevarying"], STUDIES["generator"]
+    step = _generator_step(gen)
+    study_values = dict(
+        rlc_constant_horizon=rc.horizon, rlc_timevarying_horizon=rt.horizon,
+        generator_horizon=gen.horizon, gen_step=float(step.amplitude),
+        gen_step_time=float(step.t_step), gen_step_rate=float(step.rate),
+        droop_Tg=float(gen.benchmark[1].T_g), generator_band=gen.band,
+        rlc_band=rc.band if rc.band == rt.band else None,
+    )
+    return dataclasses.replace(cfg, **{k: v for k, v in study_values.items()
+                                       if getattr(cfg, k) is None})
 
 
 def experiments(cfg: PaperConfig = PaperConfig()):
-    """The paper's three runs as `name -> dict` of plant, load, x0, horizon, band and
-    `{controller label: (controller, u0)}`, from the registry (`experiments.presets`)
-    with `cfg`'s choices: horizons, bands, the generator's load step, the SMC switch
-    and the droop governor's time constant and initial valve."""
-    horizons = dict(rlc_constant=cfg.rlc_constant_horizon,
-                    rlc_timevarying=cfg.rlc_timevarying_horizon,
-                    generator_step=cfg.generator_horizon)
+    """The paper's three runs as `study name -> dict` of plant, load, x0, horizon,
+    band and `{controller label: (controller, u0)}`, from the registry
+    (`experiments.presets`) with `cfg`'s choices: horizons, bands, the generator's
+    load step, the SMC switch and the droop governor's time constant and initial
+    valve."""
+    bands = {"rlc-constant": cfg.rlc_band, "rlc-timevarying": cfg.rlc_band,
+             "generator": cfg.generator_band}
+    cfg = resolve(cfg)
+    horizons = {"rlc-constant": cfg.rlc_constant_horizon,
+                "rlc-timevarying": cfg.rlc_timevarying_horizon,
+                "generator": cfg.generator_horizon}
     out = {}
-    for run, name in RUNS.items():
-        s = STUDIES[name]
+    for name, s in STUDIES.items():
         bench_label, bench = s.benchmark
         generator = isinstance(s.plant, ej.SynchronousGenerator)
+        load = s.paper_load
         if generator:
-            bench = ej.DroopGovernor(bench.r, cfg.droop_Tg, cfg.droop_a0)
+            bench = ej.DroopGovernor(bench.r, cfg.droop_Tg,
+                                     bench.a0 if cfg.droop_a0 is None else cfg.droop_a0)
+            step = _generator_step(s)
+            new = ej.SigmoidStep(cfg.gen_step, cfg.gen_step_time, cfg.gen_step_rate)
+            load = ej.SumLoad(tuple(new if t is step else t for t in s.paper_load.terms))
         u0 = s.paper_u0  # the energy laws' initial applied voltage (RLC)
         spec = dict(
             title=s.title,
             plant=s.plant,
-            load=(ej.ConstantLoad(1000.0)
-                  + ej.SigmoidStep(cfg.gen_step, cfg.gen_step_time, cfg.gen_step_rate)
-                  if generator else s.paper_load),
+            load=load,
             x0=jnp.array(s.paper_x0),
             y_ref=s.y_ref,
-            horizon=horizons[run],
-            band=cfg.generator_band if generator else cfg.rlc_band,
+            horizon=horizons[name],
+            band=s.band if bands[name] is None else bands[name],
             controllers={
                 bench_label: (bench, None),
                 "FBLC": (s.paper_controller("fblc"), u0),
@@ -163,7 +125,7 @@ def experiments(cfg: PaperConfig = PaperConfig()):
         if generator:
             # P_m settling is measured from the start of the step (10 % of its rise).
             spec["Pm_settle_from"] = cfg.gen_step_time - 2.197 / cfg.gen_step_rate
-        out[run] = spec
+        out[name] = spec
     return out
 
 
@@ -252,7 +214,7 @@ def markdown_table(results, specs) -> str:
     lines = []
     for name, rows in results.items():
         spec = specs[name]
-        unit = "V" if spec["plant"].output_name == "v1" else "rad/s"
+        unit = spec["plant"].output_unit
         lines.append(
             f"**{spec['title']}** (band ±{spec['band']} {unit}, horizon {spec['horizon']} s; "
             f"overshoot/undershoot/error in {unit})\n"
@@ -358,7 +320,8 @@ def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print
             echo(f"  {name:16s} {label:14s} {sol.message:28s} {w:6.1f} s")
     table = markdown_table(results, specs)
     write_text(outdir / "metrics.md", table)
-    write_json(outdir / "metrics.json", metrics_payload(dataclasses.asdict(cfg), results))
+    write_json(outdir / "metrics.json",
+               metrics_payload(dataclasses.asdict(resolve(cfg)), results))
     write_json(outdir / "provenance.json", provenance())
     return results, table
 

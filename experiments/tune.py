@@ -31,70 +31,10 @@ from energyjax import tuning as tn
 from energyjax._io import provenance, write_json, write_text
 from energyjax._solution import label
 from . import paper
-from .presets import STUDIES, preset
-
-EXPERIMENTS = tuple(STUDIES)
-CONTROLLERS = ("fblc", "smc")
-
-
-@dataclasses.dataclass(frozen=True)
-class TuneConfig:
-    """One tuning run. `optimizer`: `"adam"` or `"lbfgs"`, with `learning_rate` (see
-    `options()`); `smc_width`: the tanh boundary layer SMC is tuned with [W]
-    (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
-    `bounds`: `(lower, upper)` of both gains (default: the preset's, 1e-2 .. 1e4,
-    on the generator 1e-2 .. 1e6)."""
-
-    experiment: str = "rlc-constant"
-    controller: str = "fblc"
-    n_train: int = 64
-    n_val: int = 64
-    seed: int = 0
-    steps: int = 60
-    optimizer: str = "adam"
-    learning_rate: float = 0.2
-    checkpoint_every: int = 5
-    smc_width: float | None = None
-    bounds: tuple | None = None
-    n_save: int = 401
-    rtol: float = 1e-8
-    atol: float = 1e-8
-
-    def __post_init__(self):
-        if self.experiment not in EXPERIMENTS:
-            raise ValueError(f"experiment must be one of {EXPERIMENTS}, got {self.experiment!r}")
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
-        for name, lo in (("n_train", 2), ("n_val", 2), ("steps", 1), ("n_save", 2), ("seed", 0)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
-        for name in ("smc_width", "rtol", "atol"):
-            v = getattr(self, name)
-            if (v is not None or name != "smc_width") and not (
-                    isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        if self.bounds is not None:
-            lo, hi = self.bounds
-            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
-                raise ValueError(f"bounds must be finite with 0 < lower < upper, got {self.bounds!r}")
-        self.options()  # optimizer, learning_rate, checkpoint_every
-
-    def options(self) -> tn.TuneOptions:
-        """The tuning loop's options: `optimizer` `"adam"` is `tuning.adam(learning_rate)`,
-        `"lbfgs"` is `tuning.lbfgs(learning_rate)` with `require_descent=True` (a step
-        must lower the train cost); `optimizer_name` records the choice (`"adam"`, the
-        rate) for the checkpoint's fingerprint."""
-        builders = {"adam": tn.adam, "lbfgs": tn.lbfgs}
-        if self.optimizer not in builders:
-            raise ValueError(f"optimizer must be one of {tuple(builders)}, "
-                             f"got {self.optimizer!r}")
-        return tn.TuneOptions(
-            optimizer=builders[self.optimizer](self.learning_rate),
-            require_descent=self.optimizer == "lbfgs",
-            optimizer_name=f"{self.optimizer}(learning_rate={float(self.learning_rate)!r})",
-            max_steps=self.steps, checkpoint_every=self.checkpoint_every,
-        )
+from .configs import STUDY_NAMES as EXPERIMENTS
+from .configs import TUNE_CONTROLLERS as CONTROLLERS
+from .configs import TuneConfig
+from .presets import preset
 
 
 def build(cfg: TuneConfig):
@@ -304,12 +244,12 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     """Tune, evaluate on the validation profiles, write the results folder.
     `progress(row)` is called after every iteration (the CLI's progress bar).
 
-    `resume`: continue from `<out>/checkpoint.json` (`FileNotFoundError` if there is
-    none; `tuning.CheckpointError` if it does not fit this run)."""
+    `resume`: continue from `<out>/checkpoint.json` (`tuning.CheckpointError` if
+    there is none or it does not fit this run)."""
     out = Path(out)
     checkpoint = out / "checkpoint.json"
     if resume and not checkpoint.is_file():
-        raise FileNotFoundError(f"no checkpoint to resume from: {checkpoint} does not exist")
+        raise tn.CheckpointError(f"no checkpoint to resume from: {checkpoint} does not exist")
     start = time.perf_counter()
     spec, problem, train, val = build(cfg)
     options = cfg.options()
@@ -321,7 +261,9 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
             callback(row)
 
     result = tn.tune(problem, train, val, options=options, checkpoint=checkpoint,
-                     resume=resume, fingerprint=dataclasses.asdict(cfg), callback=cb)
+                     resume=resume, callback=cb,
+                     # chunks split over another device count move results at round-off
+                     fingerprint=dict(dataclasses.asdict(cfg), devices=len(jax.devices())))
     t_tune = time.perf_counter() - start
     out.mkdir(parents=True, exist_ok=True)
     names = problem.gain_names

@@ -99,7 +99,7 @@ def test_debug_shows_the_traceback(tmp_path):
     p = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=120)
     assert p.returncode == 1, p.stderr
     assert "Traceback (most recent call last)" in p.stderr
-    assert "FileNotFoundError: no checkpoint to resume from" in p.stderr
+    assert "CheckpointError: no checkpoint to resume from" in p.stderr
     assert not out.exists()
 
 
@@ -317,7 +317,7 @@ def test_paper_strict_exits_3_and_its_metrics_are_strict_json(tmp_path, monkeypa
     import energyjax.experiments.paper as ep
     from energyjax._io import dumps
 
-    results = {"rlc_constant": {
+    results = {"rlc-constant": {
         "FBLC": {"settling_time": float("inf"), "reaching_time": float("nan"), "status": "ok"},
         "SMC": {"settling_time": 1.5, "reaching_time": 0.5, "status": "max_steps_reached"},
     }}
@@ -329,8 +329,8 @@ def test_paper_strict_exits_3_and_its_metrics_are_strict_json(tmp_path, monkeypa
     r = invoke("paper", "--out", out, "--strict")
     assert r.exit_code == EXIT_FAILED and r.stdout.strip() == "the table"
     assert r.stderr.strip().splitlines()[-1] == (
-        "Error: 1 of 2 experiments did not end ok: rlc_constant/SMC max_steps_reached")
-    m = strict_json(dumps(ep.metrics_payload({}, results)))["results"]["rlc_constant"]
+        "Error: 1 of 2 experiments did not end ok: rlc-constant/SMC max_steps_reached")
+    m = strict_json(dumps(ep.metrics_payload({}, results)))["results"]["rlc-constant"]
     assert m["FBLC"]["settling_time"] is None and m["FBLC"]["reaching_time"] is None
     assert m["FBLC"]["nonfinite"] == {"settling_time": "inf", "reaching_time": "nan"}
     assert m["SMC"]["nonfinite"] == {} and m["SMC"]["settling_time"] == 1.5

@@ -123,19 +123,19 @@ def test_smc_boundary_layer_enters_layer_within_bound():
 
 
 HAND = {
-    ("rlc_constant", "proportional"): lambda: ref.solve(ref.rlc_prop(ref.load_constant(1000.0)), [12.8, 79.0], TS5),
-    ("rlc_constant", "FBLC"): lambda: ref.solve(ref.rlc_fblc(ref.load_constant(1000.0)), [12.8, 79.0, 79.0], TS5),
-    ("rlc_constant", "SMC"): lambda: ref.solve_smc(
+    ("rlc-constant", "proportional"): lambda: ref.solve(ref.rlc_prop(ref.load_constant(1000.0)), [12.8, 79.0], TS5),
+    ("rlc-constant", "FBLC"): lambda: ref.solve(ref.rlc_fblc(ref.load_constant(1000.0)), [12.8, 79.0, 79.0], TS5),
+    ("rlc-constant", "SMC"): lambda: ref.solve_smc(
         lambda s: ref.rlc_smc(ref.load_constant(1000.0), s), ref.rlc_smc(ref.load_constant(1000.0), 0)[1], [12.8, 79.0, 79.0], TS5
     )[0],
-    ("rlc_timevarying", "Brayton-Moser"): lambda: ref.solve(ref.rlc_bm(ref.load_timevarying), [12.8, 79.0], TS10),
-    ("rlc_timevarying", "FBLC"): lambda: ref.solve(ref.rlc_fblc(ref.load_timevarying), [12.8, 79.0, 79.0], TS10),
-    ("rlc_timevarying", "SMC"): lambda: ref.solve_smc(
+    ("rlc-timevarying", "Brayton-Moser"): lambda: ref.solve(ref.rlc_bm(ref.load_timevarying), [12.8, 79.0], TS10),
+    ("rlc-timevarying", "FBLC"): lambda: ref.solve(ref.rlc_fblc(ref.load_timevarying), [12.8, 79.0, 79.0], TS10),
+    ("rlc-timevarying", "SMC"): lambda: ref.solve_smc(
         lambda s: ref.rlc_smc(ref.load_timevarying, s), ref.rlc_smc(ref.load_timevarying, 0)[1], [12.8, 79.0, 79.0], TS10
     )[0],
-    ("generator_step", "droop"): lambda: ref.solve(ref.gen_droop(ref.load_generator), [373.23, 1000.0, 1.0], TS15),
-    ("generator_step", "FBLC"): lambda: ref.solve(ref.gen_fblc(ref.load_generator), [373.23, 1000.0], TS15),
-    ("generator_step", "SMC"): lambda: ref.solve_smc(
+    ("generator", "droop"): lambda: ref.solve(ref.gen_droop(ref.load_generator), [373.23, 1000.0, 1.0], TS15),
+    ("generator", "FBLC"): lambda: ref.solve(ref.gen_fblc(ref.load_generator), [373.23, 1000.0], TS15),
+    ("generator", "SMC"): lambda: ref.solve_smc(
         lambda s: ref.gen_smc(ref.load_generator, s), ref.gen_smc(ref.load_generator, 0)[1], [373.23, 1000.0], TS15
     )[0],
 }

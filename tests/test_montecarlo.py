@@ -333,7 +333,7 @@ def test_montecarlo_run_refuses_other_runs_and_resumes_bit_identically(tmp_path)
     # and are counted under that name
     cfg = mc.MonteCarloConfig(experiment="rlc-constant", controller="fblc", samples=5,
                               chunk_size=2, n_save=11, region=0.015)
-    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+    with pytest.raises(ej.StoreError, match="nothing to resume"):
         mc.run(folder, cfg, resume=True, echo=quiet)
     assert not folder.exists()
     s1, o1, p1 = mc.run(folder, cfg, echo=quiet)

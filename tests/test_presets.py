@@ -6,17 +6,19 @@ import dataclasses
 import pytest
 
 import energyjax as ej
-from energyjax.experiments import montecarlo, paper, tune
+from energyjax.experiments import configs, montecarlo, paper, tune
 from energyjax.experiments.cli import main
 from energyjax.experiments.presets import STUDIES, Study, study
 
 
 def test_every_reader_takes_the_registry():
-    assert tune.EXPERIMENTS == montecarlo.EXPERIMENTS == tuple(STUDIES)
+    assert tune.EXPERIMENTS == montecarlo.EXPERIMENTS == configs.STUDY_NAMES == tuple(STUDIES)
     runs = paper.experiments()
-    for run, name in paper.RUNS.items():
-        s, spec = STUDIES[name], runs[run]
+    assert tuple(runs) == tuple(STUDIES)
+    for name, spec in runs.items():
+        s = STUDIES[name]
         assert spec["plant"] is s.plant and spec["y_ref"] == s.y_ref
+        assert spec["horizon"] == s.horizon and spec["band"] == s.band
         fblc, smc = spec["controllers"]["FBLC"][0], spec["controllers"]["SMC"][0]
         assert (float(fblc.K1), float(fblc.K2)) == s.paper_gains["fblc"]
         assert (float(smc.M0), float(smc.M1)) == s.paper_gains["smc"]
@@ -28,6 +30,24 @@ def test_every_reader_takes_the_registry():
     with pytest.raises(dataclasses.FrozenInstanceError):
         STUDIES["rlc-constant"].y_ref = 1.0
     assert isinstance(STUDIES["rlc-constant"].paper_controller("smc").switch, ej.ExactSign)
+    assert configs.default(montecarlo.MonteCarloConfig, "chunk_size") == ej.DEFAULT_CHUNK_SIZE
+
+
+def test_paper_config_takes_the_studies_values_and_its_own():
+    gen = STUDIES["generator"]
+    resolved = paper.resolve()
+    assert resolved.generator_horizon == gen.horizon and resolved.rlc_band == 0.1
+    assert resolved.droop_Tg == float(gen.benchmark[1].T_g) and resolved.gen_step == 1000.0
+    assert resolved.droop_a0 is None  # the turbine's equilibrium, not a study value
+    # the paper run's load is the study's, bit for bit, unless the config changes it
+    load = paper.experiments()["generator"]["load"]
+    for t in (0.0, 4.0, 5.0, 9.0):
+        assert float(load.power(t)) == float(gen.paper_load.power(t))
+    changed = paper.experiments(configs.PaperConfig(gen_step=500.0, generator_horizon=3.0))
+    assert float(changed["generator"]["load"].power(30.0)) == pytest.approx(1500.0)
+    assert changed["generator"]["horizon"] == 3.0
+    with pytest.raises(ValueError, match="PaperConfig.generator_band must be a finite number > 0"):
+        configs.PaperConfig(generator_band=-1.0)
 
 
 def _params(command):
@@ -35,7 +55,7 @@ def _params(command):
 
 
 @pytest.mark.parametrize("command, config, renamed", [
-    ("paper", paper.PaperConfig, {"droop_tg": "droop_Tg"}),
+    ("paper", paper.PaperConfig, {}),
     ("tune", tune.TuneConfig, {}),
     ("montecarlo", montecarlo.MonteCarloConfig, {"devices": None}),  # "one" means None
 ])
@@ -45,10 +65,28 @@ def test_the_cli_defaults_are_the_configs(command, config, renamed):
     checked = 0
     for name, p in params.items():
         field = renamed.get(name, name)
-        if (field is not None and field in fields and p.default is not None
-                and not p.is_flag):
+        if field is not None and field in fields and not p.is_flag:
             assert p.default == fields[field], (command, name, p.default, fields[field])
+            if fields[field] is None:  # the study's value: the help says so
+                assert "default" in p.help, (command, name)
             checked += 1
     assert checked >= 4
     if "experiment" in params:
         assert tuple(params["experiment"].type.choices) == tuple(STUDIES)
+
+
+def test_the_help_shows_the_defaults_and_studies_lists_the_registry():
+    from click.testing import CliRunner
+
+    runner = CliRunner()
+    mc_help = " ".join(runner.invoke(main, ["montecarlo", "--help"]).output.split())
+    assert f"Samples per compiled chunk. [default: {ej.DEFAULT_CHUNK_SIZE}" in mc_help
+    assert "Disturbance samples. [default: 1000" in mc_help
+    paper_help = " ".join(runner.invoke(main, ["paper", "--help"]).output.split())
+    assert "Settling band [rad/s]. (default: the study's; see `energyjax studies`)" in paper_help
+    r = runner.invoke(main, ["studies"])
+    assert r.exit_code == 0, r.output
+    for s in STUDIES.values():
+        assert f"{s.name}: {s.title}" in r.output
+    assert "paper gains FBLC 10 10, SMC 5.4 2.9" in r.output
+    assert "--generator-horizon 15" in r.output  # the study values `paper` defaults to

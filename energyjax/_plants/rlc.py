@@ -6,6 +6,7 @@ from typing import ClassVar
 
 import jax.numpy as jnp
 
+from .._limits import Limits
 from .._validation import as_float, check_positive
 from ._base import AbstractPlant
 
@@ -94,6 +95,16 @@ class InverterRLC(AbstractPlant):
 
     def steady_input(self, y_ref, load_power):
         return y_ref + self.R * load_power / y_ref
+
+    def rated_limits(self, *, v_dc=160.0, i_rated=25.0, width=0.0) -> Limits:
+        r"""The inverter's limits (`Limits`) at the paper's operating point: the
+        applied voltage in $[0, v_{dc}]$ (a half bridge applies 0 to its DC-link
+        voltage; default a DC link of 2 × 80 V) and the inductor current rated at
+        `i_rated` [A] (default 25 A: twice the 12.5 A that 1 kW draws at 80 V; a
+        rating enters a tuning cost through its `limit` term). `width` [V]: the
+        saturation's smoothing (0: the exact clip)."""
+        return Limits(u_min=0.0, u_max=v_dc, x_max=jnp.array([i_rated, jnp.inf]),
+                      width=width)
 
     def equilibrium(self, y, load_power):
         y = jnp.asarray(y, dtype=float)

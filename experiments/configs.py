@@ -1,0 +1,232 @@
+"""The configurations of the `energyjax` commands: one frozen dataclass per command,
+each field an option of the command with the same name and default.
+
+This module imports no JAX (the command's `--help` reads its defaults here and answers
+at once). A field whose default is `None` takes the value of the study in the registry
+(`experiments.presets.STUDIES`), where each study is described once.
+"""
+
+import dataclasses
+import math
+
+#: the studies of the registry, by name (`experiments.presets.STUDIES` has these keys;
+#: a test checks it)
+STUDY_NAMES = ("rlc-constant", "rlc-timevarying", "generator")
+#: the energy laws tuning tunes
+TUNE_CONTROLLERS = ("fblc", "smc")
+#: the controllers a Monte Carlo run can use (`benchmark`: the study's conventional one)
+MONTECARLO_CONTROLLERS = ("fblc", "smc", "benchmark")
+#: Monte Carlo load families: the study's own, or a random multisine on its base load
+FAMILIES = ("preset", "band-limited")
+#: the SMC signs a Monte Carlo run can use (the exact sign, or the tanh layer)
+MONTECARLO_SMC_SWITCHES = ("exact", "tanh")
+SMC_SWITCHES = ("exact", "tanh", "sat")
+SOLVERS = ("auto", "rodas5", "kvaerno5", "tsit5")
+OPTIMIZERS = ("adam", "lbfgs")
+
+
+def default(config, name):
+    """The default of field `name` of the dataclass `config`."""
+    return {f.name: f for f in dataclasses.fields(config)}[name].default
+
+
+def _finite_number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_int(owner, name, v, lo):
+    if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+        raise ValueError(f"{owner}.{name} must be an int >= {lo}, got {v!r}")
+
+
+def _check_choice(owner, name, v, choices):
+    if v not in choices:
+        raise ValueError(f"{owner}.{name} must be one of {choices}, got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperConfig:
+    """Choices the paper leaves open (defaults documented on the docs' paper page).
+    `None` is the study's value in the registry (`energyjax studies` lists them).
+
+    - `rlc_constant_horizon`, `rlc_timevarying_horizon`, `generator_horizon` [s].
+    - Generator load: 1 kW + `gen_step` W sigmoid step at `gen_step_time` s with
+      rate `gen_step_rate` 1/s.
+    - `droop_Tg`: governor time constant [s]; `droop_a0`: initial valve [cm]
+      (`None`: turbine equilibrium $P_m(0)/K_t$ = 1 cm).
+    - `smc_switch`: `exact`, `tanh` or `sat`; `smc_width`: boundary layer [W].
+    - `rlc_band` [V], `generator_band` [rad/s]: settling bands.
+    - `n_save`: points on the save grid.
+    - `solver`: `auto` (default: Rodas5 for the stiff RLC loops, Tsit5 for the
+      non-stiff generator loops; measured on the docs' solvers page), `rodas5`,
+      `kvaerno5` or `tsit5`.
+    - `workers`: processes that run the nine simulations (compile time dominates).
+    """
+
+    rlc_constant_horizon: float | None = None
+    rlc_timevarying_horizon: float | None = None
+    generator_horizon: float | None = None
+    gen_step: float | None = None
+    gen_step_time: float | None = None
+    gen_step_rate: float | None = None
+    droop_Tg: float | None = None
+    droop_a0: float | None = None
+    smc_switch: str = "exact"
+    smc_width: float = 0.01
+    rlc_band: float | None = None
+    generator_band: float | None = None
+    n_save: int = 2001
+    solver: str = "auto"
+    workers: int = 2
+
+    def __post_init__(self):
+        positive = ("rlc_constant_horizon", "rlc_timevarying_horizon", "generator_horizon",
+                    "gen_step_rate", "droop_Tg", "smc_width", "rlc_band", "generator_band")
+        for name in positive + ("gen_step", "gen_step_time", "droop_a0"):
+            v = getattr(self, name)
+            if v is None and name != "smc_width":
+                continue
+            if not _finite_number(v) or (name in positive and not v > 0):
+                need = "a finite number > 0" if name in positive else "a finite number"
+                raise ValueError(f"PaperConfig.{name} must be {need}, got {v!r}")
+        if self.gen_step_time is not None and not self.gen_step_time >= 0:
+            raise ValueError(f"PaperConfig.gen_step_time must be >= 0, got {self.gen_step_time!r}")
+        _check_choice("PaperConfig", "smc_switch", self.smc_switch, SMC_SWITCHES)
+        _check_choice("PaperConfig", "solver", self.solver, SOLVERS)
+        _check_int("PaperConfig", "n_save", self.n_save, 2)
+        _check_int("PaperConfig", "workers", self.workers, 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """One tuning run. `optimizer`: `"adam"` or `"lbfgs"`, with `learning_rate` (see
+    `options()`); `smc_width`: the tanh boundary layer SMC is tuned with [W]
+    (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
+    `bounds`: `(lower, upper)` of both gains (default: the study's, 1e-2 .. 1e4,
+    on the generator 1e-2 .. 1e6)."""
+
+    experiment: str = "rlc-constant"
+    controller: str = "fblc"
+    n_train: int = 64
+    n_val: int = 64
+    seed: int = 0
+    steps: int = 60
+    optimizer: str = "adam"
+    learning_rate: float = 0.2
+    checkpoint_every: int = 5
+    smc_width: float | None = None
+    bounds: tuple | None = None
+    n_save: int = 401
+    rtol: float = 1e-8
+    atol: float = 1e-8
+
+    def __post_init__(self):
+        if self.experiment not in STUDY_NAMES:
+            raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
+        if self.controller not in TUNE_CONTROLLERS:
+            raise ValueError(f"controller must be one of {TUNE_CONTROLLERS}, "
+                             f"got {self.controller!r}")
+        for name, lo in (("n_train", 2), ("n_val", 2), ("steps", 1), ("n_save", 2), ("seed", 0),
+                         ("checkpoint_every", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+        for name in ("smc_width", "rtol", "atol", "learning_rate"):
+            v = getattr(self, name)
+            if (v is not None or name != "smc_width") and not (_finite_number(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.bounds is not None:
+            lo, hi = self.bounds
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+                raise ValueError(f"bounds must be finite with 0 < lower < upper, "
+                                 f"got {self.bounds!r}")
+
+    def options(self):
+        """The tuning loop's `tuning.TuneOptions`: `optimizer` `"adam"` is
+        `tuning.adam(learning_rate)`, `"lbfgs"` is `tuning.lbfgs(learning_rate)` with
+        `require_descent=True` (a step must lower the train cost); `optimizer_name`
+        records the choice (`"adam"`, the rate) for the checkpoint's fingerprint."""
+        from energyjax import tuning as tn
+
+        builders = {"adam": tn.adam, "lbfgs": tn.lbfgs}
+        return tn.TuneOptions(
+            optimizer=builders[self.optimizer](self.learning_rate),
+            require_descent=self.optimizer == "lbfgs",
+            optimizer_name=f"{self.optimizer}(learning_rate={float(self.learning_rate)!r})",
+            max_steps=self.steps, checkpoint_every=self.checkpoint_every,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloConfig:
+    """One Monte Carlo run. `gains`: `None` for the paper's, else two numbers;
+    `region`: the operating region, |y − y_ref| ≤ region·y_ref (else `left_region`);
+    `spec_settling` [s]: the specification is settling into the band within this
+    time and a steady-state error within the band. `smc_switch`: `"exact"` (default,
+    the paper's law, two-phase Filippov solve) or `"tanh"` (the boundary layer SMC is
+    tuned with; width `smc_width`, default the cost's power scale s_p). `family`:
+    the study's load family or `"band-limited"` (`band_limited_family`).
+    `mismatch`: the controller is designed on the nominal plant while each sample's
+    plant has its drawn parameters (default `False`: the controller knows them); not
+    with exact-sign SMC, whose sliding phase assumes a perfect model. `chunk_size`:
+    samples per compiled chunk (`energyjax.DEFAULT_CHUNK_SIZE`, a test checks)."""
+
+    experiment: str = "rlc-timevarying"
+    controller: str = "fblc"
+    samples: int = 1000
+    seed: int = 0
+    chunk_size: int = 128
+    gains: tuple | None = None
+    n_save: int = 201
+    region: float = 0.2
+    spec_settling: float = 3.0
+    rtol: float = 1e-6
+    atol: float = 1e-8
+    max_steps: int = 20_000
+    devices: str | None = None
+    smc_switch: str = "exact"
+    smc_width: float | None = None
+    family: str = "preset"
+    mismatch: bool = False
+
+    def __post_init__(self):
+        if self.experiment not in STUDY_NAMES:
+            raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
+        if self.controller not in MONTECARLO_CONTROLLERS:
+            raise ValueError(f"controller must be one of {MONTECARLO_CONTROLLERS}, "
+                             f"got {self.controller!r}")
+        if self.smc_switch not in MONTECARLO_SMC_SWITCHES:
+            raise ValueError(f"smc_switch must be one of {MONTECARLO_SMC_SWITCHES}, "
+                             f"got {self.smc_switch!r}")
+        if self.mismatch and self.controller == "smc" and self.smc_switch == "exact":
+            raise ValueError("mismatch needs smc_switch='tanh': exact-sign SMC's sliding "
+                             "phase assumes a perfect model")
+        if self.family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
+        for name, lo in (("samples", 1), ("seed", 0), ("chunk_size", 1), ("n_save", 2),
+                         ("max_steps", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+        for name in ("region", "spec_settling", "rtol", "atol", "smc_width"):
+            v = getattr(self, name)
+            if (v is not None or name != "smc_width") and not (_finite_number(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.gains is not None and not (
+                len(self.gains) == 2 and all(_finite_number(g) and g > 0 for g in self.gains)):
+            raise ValueError(f"gains must be two finite numbers > 0 (K1 K2 or M0 M1), "
+                             f"got {self.gains!r}")
+        if self.gains is not None and self.controller == "benchmark":
+            raise ValueError("gains are the energy laws' (K1 K2 or M0 M1): not with "
+                             "controller='benchmark'")
+        if self.devices not in (None, "all"):
+            raise ValueError(f"devices must be None (one device) or 'all', got {self.devices!r}")
+
+    def check_devices(self, n_devices: int):
+        """With `devices="all"`, a `ValueError` unless `chunk_size` is a multiple of
+        the `n_devices` the chunks are sharded over."""
+        if self.devices == "all" and self.chunk_size % n_devices:
+            raise ValueError(f"chunk_size ({self.chunk_size}) must be a multiple of the "
+                             f"number of devices ({n_devices}) with devices='all'")

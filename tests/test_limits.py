@@ -1,0 +1,102 @@
+"""Actuator and state limits (`energyjax.Limits`): the saturation is respected along
+trajectories, inactive limits change nothing, the smooth limit is differentiable
+(gradients equal central finite differences) and the excess over a rating is
+integrated."""
+
+import math
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import energyjax as ej
+from energyjax import tuning as tn
+
+RLC = ej.InverterRLC()
+# 1.5 kW from 78 V: the steady input is 81.9 V, fast FBLC gains ask for 89 V on the way
+LOAD = ej.ConstantLoad(1500.0)
+X0 = jnp.array([12.8, 78.0])
+U_MAX = 85.0
+
+
+def _run(controller, limits, **kw):
+    kw = dict(dict(y_ref=80.0, u0=78.0, n_save=1001), **kw)
+    return ej.simulate(RLC, LOAD, controller, X0, 0.05, limits=limits, **kw)
+
+
+@pytest.fixture(scope="module")
+def fast_fblc():
+    """FBLC at gains fast enough to ask for more than an 85 V DC link."""
+    return ej.FeedbackLinearization(1e4, 3249.0)
+
+
+def test_saturation_is_respected_and_the_integrator_winds_up(fast_fblc):
+    free = _run(fast_fblc, None)
+    assert ej.status_name(free.status) == "ok"
+    assert float(jnp.max(free.u)) > 88.0  # the free loop asks for more
+    limits = ej.Limits(u_min=0.0, u_max=U_MAX)
+    sol = _run(fast_fblc, limits)
+    assert ej.status_name(sol.status) == "ok", sol.message
+    u = np.asarray(sol.u)
+    assert u.max() <= U_MAX and u.min() >= 0.0
+    assert np.isclose(u.max(), U_MAX)  # it is active
+    # the energy law's integrated voltage (its state) is not limited: it winds up
+    assert float(jnp.max(sol.c[:, 0])) > U_MAX + 1.0
+    smooth = _run(fast_fblc, limits.smooth(0.5))
+    assert float(jnp.max(smooth.u)) <= U_MAX + 1e-12
+    assert float(jnp.max(smooth.u)) > U_MAX - 0.5 * math.log(2) - 1e-9
+
+
+def test_inactive_limits_change_nothing(fast_fblc):
+    free = _run(fast_fblc, None)
+    wide = _run(fast_fblc, ej.Limits(u_min=-1e6, u_max=1e6))
+    # the clip is the identity there; another compiled program moves round-off only
+    np.testing.assert_allclose(np.asarray(free.x), np.asarray(wide.x), rtol=1e-10)
+    assert int(free.num_steps) == int(wide.num_steps)
+    assert "limit" not in wide.quadratures
+
+
+def test_the_excess_over_a_rating_is_integrated(fast_fblc):
+    rating = ej.Limits(x_max=jnp.array([15.0, math.inf]))
+    sol = _run(fast_fblc, rating)
+    i1 = np.asarray(sol.x[:, 0])
+    assert i1.max() > 17.0
+    ts = np.asarray(sol.ts)
+    expect = np.trapezoid(np.maximum(np.abs(i1) / 15.0 - 1.0, 0.0) ** 2, ts)
+    assert float(sol.quadratures["limit"][-1]) == pytest.approx(expect, rel=2e-3)
+    rated = RLC.rated_limits()
+    assert float(rated.u_max) == 160.0 and float(rated.x_max[0]) == 25.0
+
+
+def test_the_smooth_limit_has_the_gradient_of_finite_differences():
+    limits = ej.Limits(u_min=0.0, u_max=U_MAX, x_max=jnp.array([15.0, math.inf]), width=0.5)
+    ts = jnp.array([0.0, 0.05])
+
+    def cost(log_k1):
+        c = ej.FeedbackLinearization(jnp.exp(log_k1), 3249.0)
+        sol = _run(c, limits, ts=ts, adjoint=dfx.ForwardMode())
+        q = sol.quadratures
+        return q["tracking"][-1] + q["limit"][-1] + 1e-4 * q["effort"][-1]
+
+    x = jnp.log(5e3)
+    value, slope = jax.jvp(cost, (x,), (1.0,))
+    h = 1e-4
+    fd = (cost(x + h) - cost(x - h)) / (2 * h)
+    assert np.isfinite(float(value))
+    assert float(slope) == pytest.approx(float(fd), rel=1e-4)
+
+
+def test_bad_limits_are_refused():
+    with pytest.raises(ValueError, match="u_min must be < u_max"):
+        ej.Limits(u_min=5.0, u_max=1.0)
+    with pytest.raises(ValueError, match="Limits.width"):
+        ej.Limits(width=-1.0)
+    with pytest.raises(ValueError, match="one rating per state of InverterRLC"):
+        _run(ej.FeedbackLinearization(10.0, 10.0), ej.Limits(x_max=jnp.ones(3)))
+    with pytest.raises(NotImplementedError, match="exact-sign SMC with input limits"):
+        _run(ej.SlidingMode(5.4, 2.9), ej.Limits(u_max=100.0))
+    with pytest.raises(TypeError, match="limits must be energyjax.Limits"):
+        _run(ej.FeedbackLinearization(10.0, 10.0), (0.0, 100.0))
+    assert tn  # the tuning package imports with limits defined
