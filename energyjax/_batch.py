@@ -10,8 +10,8 @@ number of devices: XLA compiles each batch width separately. A batch of one
 sample is compiled as unbatched code, which is furthest from the others (up to
 0.6 % and other step counts with the benchmark controller, 4e-10 relative with
 FBLC); `energyjax.run_chunks` pads such chunks to two, `chunked_vmap` does not.
-Chunk sizes from 2 to 32 gave the same bits and 128 differed by at most 4e-6 of an
-output's largest value, with the same statuses and step counts
+Chunk sizes from 2 to 32 gave the same bits, 64 (the default) too but for one value
+at 2e-16, and 128 differed by at most 4e-6 of an output's largest value, with the same statuses and step counts
 (`benchmarks/chunk_roundoff.py`, via `run_chunks`; see `energyjax._montecarlo`).
 
 XLA runs a vmapped CPU computation on one core. To use more, ask for one CPU
@@ -19,7 +19,8 @@ device per core before JAX starts, ``XLA_FLAGS=--xla_force_host_platform_device_
 and pass ``devices="all"``.
 
 One engine, two drivers: both split a batch into chunks of `DEFAULT_CHUNK_SIZE` samples
-(128: with 64 the fastest of 32–256 on the benchmark scenario, BENCHMARKS.md) and share
+(64: the fastest of 32–256 on the benchmark scenario, 7–29 % ahead of 128 in each of
+three runs, BENCHMARKS.md) and share
 the chunks over several devices with `jax.shard_map` on the 1-D mesh `sample_mesh`.
 `chunked_vmap` loops over the chunks inside one traced program (`jax.lax.map`), so it
 composes with `jit` and differentiation (tuning); `energyjax.run_chunks` loops from
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 #: samples per chunk, for `chunked_vmap`, `run_chunks` and the tuning problems
-DEFAULT_CHUNK_SIZE = 128
+DEFAULT_CHUNK_SIZE = 64
 
 
 def sample_mesh(devices):

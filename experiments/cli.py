@@ -307,11 +307,12 @@ def paper(out, strict, **options):
 @_option(TuneConfig, "seed", type=SEED, help="Seed of the profile samplers.")
 @_option(TuneConfig, "steps", type=COUNT, help="Maximum optimiser iterations.")
 @_option(TuneConfig, "optimizer", type=click.Choice(configs.OPTIMIZERS),
-         help="optax Adam, or L-BFGS (optax.scale_by_lbfgs; a step must also lower the "
-              "train cost).")
+         help="L-BFGS (optax.scale_by_lbfgs with an Armijo backtracking line search), or "
+              "optax Adam.")
 @_option(TuneConfig, "learning_rate", "--lr", type=POSITIVE,
-         help="Learning rate (Adam: about the relative change of the gains per step; "
-              "L-BFGS: the fraction of the quasi-Newton step, 1 the full step).")
+         help="Learning rate (L-BFGS: the fraction of the quasi-Newton step, default 1, the "
+              "full step; Adam: about the relative change of the gains per step, default "
+              "0.2).")
 @_option(TuneConfig, "checkpoint_every", type=COUNT, help="Iterations between checkpoints.")
 @_option(TuneConfig, "smc_width", type=POSITIVE,
          help="tanh boundary layer for tuning SMC [W] (default: the cost's power scale).")
@@ -348,6 +349,10 @@ def tune(out, resume, strict, **options):
 @_option(TuneConfig, "n_train", "--train", type=click.IntRange(min=2), help="Training profiles.")
 @_option(TuneConfig, "n_val", "--val", type=click.IntRange(min=2), help="Validation profiles.")
 @_option(TuneConfig, "steps", type=COUNT, help="Maximum optimiser iterations.")
+@_option(TuneConfig, "optimizer", type=click.Choice(configs.OPTIMIZERS),
+         help="L-BFGS (Armijo line search) or Adam.")
+@_option(TuneConfig, "learning_rate", "--lr", type=POSITIVE,
+         help="Learning rate (default: L-BFGS 1, Adam 0.2).")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune_report(out, strict, **overrides):
     """Tune FBLC and SMC on all three experiments; write <out>/report.md."""

@@ -99,8 +99,11 @@ class PaperConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
-    """One tuning run. `optimizer`: `"adam"` or `"lbfgs"`, with `learning_rate` (see
-    `options()`); `smc_width`: the tanh boundary layer SMC is tuned with [W]
+    """One tuning run. `optimizer`: `"lbfgs"` (default: L-BFGS with an Armijo line
+    search, which converged on every preset where Adam did not, BENCHMARKS.md) or
+    `"adam"`, with `learning_rate` (default `None`: 1.0 for L-BFGS, the full
+    quasi-Newton step, 0.2 for Adam; see `options()`); `steps`: the most iterations
+    (the loop stops earlier on convergence); `smc_width`: the tanh boundary layer SMC is tuned with [W]
     (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
     `bounds`: `(lower, upper)` of both gains (default: the study's, 1e-2 .. 1e4,
     on the generator 1e-2 .. 1e6)."""
@@ -110,9 +113,9 @@ class TuneConfig:
     n_train: int = 64
     n_val: int = 64
     seed: int = 0
-    steps: int = 60
-    optimizer: str = "adam"
-    learning_rate: float = 0.2
+    steps: int = 100
+    optimizer: str = "lbfgs"
+    learning_rate: float | None = None
     checkpoint_every: int = 5
     smc_width: float | None = None
     bounds: tuple | None = None
@@ -133,7 +136,8 @@ class TuneConfig:
                 raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
         for name in ("smc_width", "rtol", "atol", "learning_rate"):
             v = getattr(self, name)
-            if (v is not None or name != "smc_width") and not (_finite_number(v) and v > 0):
+            optional = name in ("smc_width", "learning_rate")
+            if (v is not None or not optional) and not (_finite_number(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
@@ -143,6 +147,13 @@ class TuneConfig:
                 raise ValueError(f"bounds must be finite with 0 < lower < upper, "
                                  f"got {self.bounds!r}")
 
+    @property
+    def resolved_learning_rate(self) -> float:
+        """`learning_rate`, or the optimiser's default (L-BFGS 1.0, Adam 0.2)."""
+        if self.learning_rate is not None:
+            return float(self.learning_rate)
+        return {"lbfgs": 1.0, "adam": 0.2}[self.optimizer]
+
     def options(self):
         """The tuning loop's `tuning.TuneOptions`: `optimizer` `"adam"` is
         `tuning.adam(learning_rate)`, `"lbfgs"` is `tuning.lbfgs(learning_rate)` with
@@ -151,10 +162,11 @@ class TuneConfig:
         from energyjax import tuning as tn
 
         builders = {"adam": tn.adam, "lbfgs": tn.lbfgs}
+        lr = self.resolved_learning_rate
         return tn.TuneOptions(
-            optimizer=builders[self.optimizer](self.learning_rate),
+            optimizer=builders[self.optimizer](lr),
             require_descent=self.optimizer == "lbfgs",
-            optimizer_name=f"{self.optimizer}(learning_rate={float(self.learning_rate)!r})",
+            optimizer_name=f"{self.optimizer}(learning_rate={float(lr)!r})",
             max_steps=self.steps, checkpoint_every=self.checkpoint_every,
         )
 
@@ -177,7 +189,7 @@ class MonteCarloConfig:
     controller: str = "fblc"
     samples: int = 1000
     seed: int = 0
-    chunk_size: int = 128
+    chunk_size: int = 64
     gains: tuple | None = None
     n_save: int = 201
     region: float = 0.2

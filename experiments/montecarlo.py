@@ -26,7 +26,8 @@ A resumed run ends with the same `samples.csv`, `summary.json` (but for its two
 timing fields) and output arrays, bit for bit, as an uninterrupted one (a resume
 needs the same configuration, chunk size included). Another `chunk_size` or device
 count moves the results at round-off, with the same statuses and step counts:
-chunk sizes 1 to 32 gave the same bits, and 128 (the default) differed from them
+chunk sizes 1 to 32 gave the same bits, 64 (the default) too but for one value at
+2e-16, and 128 differed from them
 by at most 1e-11 of an output's largest value with FBLC, 3e-7 with SMC and 4e-6
 with the benchmark controller (`benchmarks/chunk_roundoff.py`; see
 `energyjax.run_chunks`).

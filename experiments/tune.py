@@ -162,12 +162,25 @@ def write_history(path, history):
     write_text(path, text.getvalue())
 
 
+def _log_limits(ax, values):
+    """Explicit log-scale y-limits, set before plotting, where every finite positive
+    value is the same (one accepted point: matplotlib's autoscale would warn of
+    identical limits)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v) & (v > 0)]
+    if len(v) and v.min() == v.max():
+        ax.set_yscale("log")
+        ax.set_autoscaley_on(False)
+        ax.set_ylim(v.min() / 2, v.max() * 2)
+
+
 def plot_convergence(history, names, path):
 
     acc = [h for h in history if h["accepted"]]
     rej = [h for h in history if not h["accepted"]]
     fig, axes = paper.subplots(1, 3, figsize=(13, 3.6))
     ax = axes[0]
+    _log_limits(ax, [h[k] for h in history for k in ("train_cost", "val_cost")])
     ax.semilogy([h["step"] for h in acc], [h["train_cost"] for h in acc], "o-", ms=3, label="train")
     ax.semilogy([h["step"] for h in acc], [h["val_cost"] for h in acc], "s-", ms=3, label="validation")
     if rej:
@@ -177,6 +190,7 @@ def plot_convergence(history, names, path):
     ax.legend()
     ax.grid(alpha=0.3)
     ax = axes[1]
+    _log_limits(ax, [h[n] for h in acc for n in names])
     for n in names:
         ax.semilogy([h["step"] for h in acc], [h[n] for h in acc], label=_gain_label(n))
     ax.set_xlabel("iteration")
@@ -297,7 +311,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     write_history(out / "history.csv", result.history)
     final = [h for h in result.history if h["accepted"]][-1]
     payload = dict(
-        config=dataclasses.asdict(cfg),
+        config=dict(dataclasses.asdict(cfg), learning_rate=cfg.resolved_learning_rate),
         names=list(names),
         paper_gains=dict(zip(names, map(float, result.initial_gains))),
         tuned_gains=dict(zip(names, map(float, result.gains))),

@@ -23,7 +23,8 @@ from energyjax import tuning as tn
 import energyjax.tuning._optimise as opt
 from energyjax.experiments.cli import EXIT_FAILED, main
 
-TUNE = ("tune", "--train", "2", "--val", "2", "--steps", "2", "--checkpoint-every", "1")
+TUNE = ("tune", "--train", "2", "--val", "2", "--steps", "2", "--checkpoint-every", "1",
+        "--optimizer", "adam", "--lr", "0.2")  # the stand-in cost is sized to Adam's steps
 
 
 def invoke(*args):

@@ -467,3 +467,44 @@ def test_an_optimiser_that_is_not_an_optax_transformation_is_a_type_error():
     with pytest.raises(TypeError, match=r"value_fn.*tuning\.lbfgs\(\)"):
         tn.tune(problem, _profiles(2), _profiles(2),
                 options=tn.TuneOptions(optimizer=optax.lbfgs()))
+
+
+def test_with_require_descent_a_step_needs_the_armijo_decrease(monkeypatch):
+    """A fall of the train cost smaller than c ∇J·Δθ is rejected; with c = 0 it is taken."""
+    import energyjax.tuning._optimise as opt
+
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+
+    def run(armijo):
+        calls = []
+
+        def fake_evaluate(problem, theta, train, validation):
+            calls.append(np.asarray(theta))
+            # the first trial lowers J by 1e-6 only, along a gradient of norm ~1.4
+            J = 1.0 if len(calls) == 1 else 1.0 - 1e-6
+            return dict(train_cost=J, grad=[1.0, 1.0], train_failed=0, val_cost=1.0,
+                        val_failed=0, train_terms={}, val_terms={})
+
+        monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
+        options = tn.TuneOptions(optimizer=tn.lbfgs(1.0), require_descent=True, max_steps=1,
+                                 armijo=armijo)
+        return tn.tune(problem, _profiles(2), _profiles(2, seed=5), options=options)
+
+    assert [h["accepted"] for h in run(1e-4).history] == [True, False]
+    assert [h["accepted"] for h in run(0.0).history] == [True, True]
+    with pytest.raises(ValueError, match="TuneOptions.armijo"):
+        tn.TuneOptions(armijo=-1.0)
+
+
+def test_limits_enter_the_tuning_cost():
+    """A current rating below the transient's peak shows in the `limit` term, weighted
+    into the cost, with a finite gradient through the smooth saturation."""
+    limits = ej.Limits(u_min=0.0, u_max=160.0, x_max=jnp.array([12.0, jnp.inf]), width=0.5)
+    weights = tn.CostWeights(limit=2.0)
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0), limits=limits, weights=weights)
+    theta = problem.gain_map.to_theta(problem.gains())
+    out = tn.batch_value_and_grad(problem, theta, _profiles(2))
+    assert int(out.n_failed) == 0 and float(out.terms["limit"]) > 0
+    total = sum(getattr(weights, k) * float(v) for k, v in out.terms.items())
+    assert float(out.cost) == pytest.approx(total, rel=1e-12)
+    assert np.all(np.isfinite(np.asarray(out.grad)))

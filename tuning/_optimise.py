@@ -6,7 +6,8 @@ validation cost, failures) the optimiser proposes $\theta' = \theta + s\,\Delta$
 ($s$ the step scale, 1 at first). $\theta'$ is evaluated on both sets and
 *accepted* only if the validation cost did not rise (beyond `val_tol`), the
 failure count (train + validation) did not rise and the train cost is finite;
-with `require_descent` (set it for L-BFGS) the train cost must also fall. A
+with `require_descent` (set it for L-BFGS) the train cost must also fall by the Armijo
+rule (`armijo`), which makes the backtracking a line search. A
 rejected step halves $s$ and retries from $\theta$ with the same optimiser state
 (so the same direction); an accepted one doubles $s$ back towards 1.
 
@@ -86,6 +87,9 @@ class TuneOptions:
       and its updates for three fixed probe gradients, which tell apart optimisers
       and their hyper-parameters; a difference that only shows after three steps
       (a learning-rate schedule) is told apart only by the name.
+    - `armijo`: with `require_descent`, the sufficient decrease a step must bring,
+      J(θ') ≤ J(θ) + c ∇J·(θ' − θ) with c = `armijo` (default 1e-4): the loop's
+      backtracking is then an Armijo line search.
     - `max_steps`, `gtol`, `ftol`, `patience`, `max_backtracks`: stopping.
     - `val_tol`: relative rise of the validation cost still accepted (default 0).
     - `checkpoint_every`: iterations between checkpoints (and one at the end).
@@ -101,6 +105,7 @@ class TuneOptions:
     max_backtracks: int = 6
     val_tol: float = 0.0
     checkpoint_every: int = 5
+    armijo: float = 1e-4
 
     def __post_init__(self):
         if not isinstance(self.optimizer, optax.GradientTransformation):
@@ -121,7 +126,7 @@ class TuneOptions:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"TuneOptions.{name} must be an int >= 1, got {v!r}")
-        for name in ("gtol", "ftol", "val_tol"):
+        for name in ("gtol", "ftol", "val_tol", "armijo"):
             v = getattr(self, name)
             if not (_is_number(v) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"TuneOptions.{name} must be a finite number >= 0, got {v!r}")
@@ -537,7 +542,9 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
             and fails_new <= fails_old
         )
         if options.require_descent:
-            accept = accept and new["train_cost"] < ev["train_cost"]
+            slope = float(np.dot(ev["grad"], np.asarray(trial - theta)))
+            accept = accept and (new["train_cost"] < ev["train_cost"]) and (
+                new["train_cost"] <= ev["train_cost"] + options.armijo * slope)
         if accept:
             theta, opt_state, ev = trial, new_opt_state, new
             scale, rejections = min(1.0, 2 * scale), 0

@@ -87,6 +87,10 @@ class TuningProblem(eqx.Module):
     - `gain_map`: `GainMap` (default: exp, no bounds).
     - `rtol`, `atol`, `max_steps`, `solver` (default `simulate`'s): the solve.
     - `chunk_size`, `devices`: passed to `ej.chunked_vmap`.
+    - `limits`: actuator and state limits of the loop (`ej.Limits`, e.g.
+      `plant.rated_limits(width=...)`; default `None`). Tune with a smooth saturation
+      (`width > 0`: the cost is differentiable) and evaluate with `limits.exact()`;
+      the state ratings enter the cost through its `limit` term.
     """
 
     plant: ej.AbstractPlant
@@ -103,6 +107,7 @@ class TuningProblem(eqx.Module):
     solver: dfx.AbstractSolver | None = None
     chunk_size: int = eqx.field(static=True, default=ej.DEFAULT_CHUNK_SIZE)
     devices: str | None = eqx.field(static=True, default=None)
+    limits: ej.Limits | None = None
 
     @property
     def gain_names(self):
@@ -137,6 +142,7 @@ class TuningProblem(eqx.Module):
             interactions=False,
             adjoint=adjoint,
             overshoot_band=self.weights.overshoot_band * self.scales.y,
+            limits=self.limits,
         )
 
     def sample_cost(self, theta, profile):

@@ -1,0 +1,363 @@
+"""Gradient tuning against derivative-free optimisers on the same batch cost.
+
+    python benchmarks/tuning_baselines.py [--experiment rlc-constant] [--controller fblc]
+        [--n 64] [--budget 300] [--out benchmarks/results/tuning_baselines.json]
+
+One preset of `energyjax tune` (its training profiles, seed 0, the default weights and
+gain bounds, the same parametrisation θ of the gains), one device. Every method
+minimises the *training* batch cost J(θ) (`tuning.batch_cost`); each is charged in
+forward-equivalent evaluations: one value is 1, one value and gradient
+(`tuning.batch_value_and_grad`, forward mode, one tangent per gain) is the ratio of
+their wall times measured here. energyjax's own loop also evaluates the validation
+cost at every trial point (charged as 1 more; the others do not need it).
+
+Methods: energyjax's `tune` with L-BFGS (`tuning.lbfgs`, backtracking with Armijo
+descent) and with Adam (as the CLI runs it); SciPy's L-BFGS-B with energyjax's gradient;
+SciPy's Nelder–Mead (initial simplex: θ0 plus a unit step per coordinate); CMA-ES
+(`cma`, σ0 = 1, seeds 0 and 1; skipped if `cma` is not installed, extra `bench`);
+random search (θ uniform in the box where the gains span their bounds, seed 0).
+
+Reported per method: the best J found, the forward-equivalent evaluations and the wall
+time to come within 1 % of the best J any method found, and the gains there.
+
+`--schedule G`: many parameters. A gain schedule over the load: the training profiles are
+split into G equal-count bands of their base load P0, each band with its own (K1, K2), so
+2G parameters; J is the mean cost over all profiles, each under its band's gains. The
+gradient is forward mode with two tangents per sample (a sample depends on its own band's
+two gains only), so one value and gradient costs the same few forward passes for any G;
+reverse mode (adjoint with checkpointing) would be the choice where every sample depends on
+every parameter. Methods: SciPy L-BFGS-B with that gradient, CMA-ES, Nelder–Mead.
+"""
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import energyjax as ej  # noqa: E402
+from energyjax import tuning as tn  # noqa: E402
+from energyjax.tuning._problem import _reduce  # noqa: E402
+from energyjax._io import dumps  # noqa: E402
+from energyjax.experiments.configs import TuneConfig  # noqa: E402
+from energyjax.experiments.tune import build  # noqa: E402
+
+
+@eqx.filter_jit
+def schedule_cost(problem, theta, profiles, bands):
+    """The batch cost with gains `theta[band]` (shape (G, 2)) per sample."""
+    def one(profile, band):
+        return problem.sample_cost(theta[band], profile)
+    costs, terms, status = ej.chunked_vmap(one, problem.chunk_size)(profiles, bands)
+    return _reduce(costs, None, terms, status)
+
+
+@eqx.filter_jit
+def schedule_value_and_grad(problem, theta, profiles, bands):
+    """Value and gradient in all 2G parameters: per sample, forward mode along its own
+    band's two gains, scattered into the (G, 2) gradient."""
+    basis = jnp.eye(theta.shape[1], dtype=theta.dtype)
+
+    def one(profile, band):
+        def f(th):
+            c, terms, status = problem.sample_cost(th, profile)
+            return c, (terms, status)
+        c, dc, (terms, status) = jax.vmap(
+            lambda v: jax.jvp(f, (theta[band],), (v,), has_aux=True))(basis)
+        return c[0], dc, jax.tree.map(lambda a: a[0], terms), status[0]
+
+    costs, jac, terms, status = ej.chunked_vmap(one, problem.chunk_size)(profiles, bands)
+    n = costs.shape[0]
+    full = jnp.zeros((n,) + theta.shape, theta.dtype).at[jnp.arange(n), bands].set(jac)
+    return _reduce(costs, full.reshape(n, -1), terms, status)
+
+
+class Scheduled:
+    """`problem` with its gains scheduled over G load bands: the same interface as the
+    plain problem for `Counted` (θ flat, 2G long)."""
+
+    def __init__(self, problem, train, G):
+        self.problem, self.G = problem, G
+        P0 = np.asarray(train.params["P0"])
+        edges = np.quantile(P0, np.linspace(0, 1, G + 1)[1:-1])
+        self.bands = jnp.asarray(np.searchsorted(edges, P0), jnp.int32)
+        self.gain_map = self
+        self.gain_names = tuple(f"{n}[{g}]" for g in range(G) for n in problem.gain_names)
+
+    def to_gains(self, theta):
+        return jax.vmap(self.problem.gain_map.to_gains)(jnp.reshape(theta, (self.G, -1))
+                                                        ).ravel()
+
+    def value(self, theta, train):
+        return schedule_cost(self.problem, jnp.reshape(theta, (self.G, -1)), train,
+                             self.bands)
+
+    def value_and_grad(self, theta, train):
+        return schedule_value_and_grad(self.problem, jnp.reshape(theta, (self.G, -1)), train,
+                                       self.bands)
+
+
+class Counted:
+    """J(θ) and ∇J(θ) on the training batch, counting forward-equivalent evaluations
+    and recording (evaluations, wall, J, gains) after each call."""
+
+    def __init__(self, problem, train, grad_cost):
+        self.problem, self.train, self.grad_cost = problem, train, grad_cost
+        self.evals, self.trace, self.start = 0.0, [], time.perf_counter()
+
+    def _record(self, theta, J):
+        gains = np.asarray(self.problem.gain_map.to_gains(jnp.asarray(theta)))
+        self.trace.append((self.evals, time.perf_counter() - self.start, J, gains.tolist()))
+
+    def value(self, theta):
+        if isinstance(self.problem, Scheduled):
+            out = self.problem.value(jnp.asarray(theta, float), self.train)
+        else:
+            out = tn.batch_cost(self.problem, jnp.asarray(theta, float), self.train)
+        J = float(out.cost)
+        self.evals += 1
+        self._record(theta, J)
+        return J if math.isfinite(J) else 1e30
+
+    def value_and_grad(self, theta):
+        if isinstance(self.problem, Scheduled):
+            out = self.problem.value_and_grad(jnp.asarray(theta, float), self.train)
+        else:
+            out = tn.batch_value_and_grad(self.problem, jnp.asarray(theta, float), self.train)
+        J = float(out.cost)
+        self.evals += self.grad_cost
+        self._record(theta, J)
+        if not math.isfinite(J):
+            return 1e30, np.zeros(len(theta))
+        return J, np.asarray(out.grad, float)
+
+
+def wall_ratio(problem, theta, train, repeats=3):
+    """Median wall time of value+gradient over value, both compiled."""
+    def timed(fn):
+        jax.block_until_ready(fn(problem, theta, train))  # compile
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(problem, theta, train))
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts))
+    fwd, vg = timed(tn.batch_cost), timed(tn.batch_value_and_grad)
+    return vg / fwd, fwd, vg
+
+
+def run_tune(problem, train, val, optimizer, require_descent, budget_steps, grad_cost):
+    """energyjax's loop; each iteration charged value+grad on train and a value on
+    validation."""
+    start = time.perf_counter()
+    trace = []
+    ev = {"n": 0.0}
+
+    def cb(row):
+        ev["n"] += grad_cost + 1
+        if row["accepted"]:
+            trace.append((ev["n"], time.perf_counter() - start, row["train_cost"],
+                          [row[n] for n in problem.gain_names]))
+    opts = tn.TuneOptions(optimizer=optimizer, require_descent=require_descent,
+                          max_steps=budget_steps, checkpoint_every=budget_steps)
+    result = tn.tune(problem, train, val, options=opts, callback=cb)
+    return trace, result.stop_reason
+
+
+def first_within(trace, target):
+    best = math.inf
+    for evals, wall, J, gains in trace:
+        best = min(best, J)
+        if J <= target:
+            return dict(evals=evals, wall_s=wall, cost=J, gains=gains)
+    return None
+
+
+def improvements(traces):
+    """Each trace thinned to the evaluations that lowered its best cost (and its last):
+    what the 1 % counts are read from, small enough to keep."""
+    out = {}
+    for name, tr in traces.items():
+        best, kept = math.inf, []
+        for i, t in enumerate(tr):
+            if t[2] < best or i == len(tr) - 1:
+                best = min(best, t[2])
+                kept.append(t)
+        out[name] = kept
+    return out
+
+
+def report(traces, notes, names, args, extra):
+    best = min(min(t[2] for t in tr) for tr in traces.values() if tr)
+    rows = {}
+    print(f"\nbest training cost found: {best:.6g}\n")
+    print("| method | best J | forward-equivalent evaluations to 1 % of the best | "
+          "wall [s] to 1 % | gains there | stop |")
+    print("|---|---|---|---|---|---|")
+    for name, tr in traces.items():
+        hit = first_within(tr, best * 1.01)
+        bestJ = min(t[2] for t in tr) if tr else math.nan
+        rows[name] = dict(best=bestJ, within_1pct=hit, note=notes.get(name),
+                          evaluations=tr[-1][0] if tr else 0)
+        cell = ("not reached" if hit is None else f"{hit['evals']:.0f}")
+        wall = "–" if hit is None else f"{hit['wall_s']:.1f}"
+        gains = "–" if hit is None else ", ".join(f"{g:.4g}" for g in hit["gains"][:4]) + (
+            ", ..." if len(hit["gains"]) > 4 else "")
+        print(f"| {name} | {bestJ:.5g} | {cell} | {wall} | {gains} | {notes.get(name, '')} |")
+    if args.out:
+        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+        with open(args.out, "w") as f:
+            f.write(dumps(dict(
+                experiment=args.experiment, controller=args.controller, n=args.n,
+                budget=args.budget, best=best, methods=rows, traces=improvements(traces),
+                gain_names=list(names), **extra,
+                machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
+                             devices=[str(d) for d in jax.devices()])), indent=1))
+
+
+def scheduled(args, problem, train):
+    import scipy.optimize as so
+
+    sp = Scheduled(problem, train, args.schedule)
+    theta0 = np.tile(np.asarray(problem.gain_map.to_theta(problem.gains())), args.schedule)
+
+    def timed(fn, repeats=3):
+        jax.block_until_ready(fn(jnp.asarray(theta0), train))
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(jnp.asarray(theta0), train))
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts))
+    t_fwd, t_vg = timed(sp.value), timed(sp.value_and_grad)
+    ratio = t_vg / t_fwd
+    print(f"schedule of {args.schedule} bands ({theta0.size} parameters): value {t_fwd:.3f} s, "
+          f"value+grad {t_vg:.3f} s, ratio {ratio:.2f}", flush=True)
+    traces, notes = {}, {}
+    c = Counted(sp, train, ratio)
+    r = so.minimize(c.value_and_grad, theta0, jac=True, method="L-BFGS-B",
+                    options=dict(maxiter=1000, maxfun=max(10, int(args.budget / ratio))))
+    traces["SciPy L-BFGS-B (energyjax gradient)"] = c.trace
+    notes["SciPy L-BFGS-B (energyjax gradient)"] = str(r.message)
+    print("L-BFGS-B done", r.fun, flush=True)
+    try:
+        import cma
+    except ImportError:
+        cma = None
+    if cma is not None:
+        c = Counted(sp, train, ratio)
+        es = cma.CMAEvolutionStrategy(theta0.tolist(), 1.0,
+                                      dict(seed=1, maxfevals=args.budget, verbose=-9))
+        while not es.stop():
+            xs = es.ask()
+            es.tell(xs, [c.value(x) for x in xs])
+        traces["CMA-ES (cma, sigma0 1, seed 0)"] = c.trace
+        notes["CMA-ES (cma, sigma0 1, seed 0)"] = str(dict(es.stop()))
+        print("CMA-ES done", es.result.fbest, flush=True)
+    c = Counted(sp, train, ratio)
+    simplex = np.vstack([theta0] + [theta0 + np.eye(theta0.size)[i] for i in range(theta0.size)])
+    r = so.minimize(c.value, theta0, method="Nelder-Mead",
+                    options=dict(initial_simplex=simplex, maxfev=args.budget))
+    traces["SciPy Nelder-Mead"], notes["SciPy Nelder-Mead"] = c.trace, str(r.message)
+    print("Nelder-Mead done", r.fun, flush=True)
+    report(traces, notes, sp.gain_names, args,
+           dict(schedule=args.schedule, value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--experiment", default="rlc-constant")
+    ap.add_argument("--controller", default="fblc")
+    ap.add_argument("--n", type=int, default=64)
+    ap.add_argument("--budget", type=int, default=300,
+                    help="forward-equivalent evaluations per derivative-free method")
+    ap.add_argument("--schedule", type=int, default=None,
+                    help="G load bands with their own gains (2G parameters)")
+    ap.add_argument("--random", type=int, default=None,
+                    help="random-search samples (default: --budget); on the generator, gains "
+                         "near the upper bound 1e6 make stiff solves of up to max_steps each")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    n_random = args.budget if args.random is None else args.random
+
+    cfg = TuneConfig(experiment=args.experiment, controller=args.controller,
+                     n_train=args.n, n_val=args.n)
+    _, problem, train, val = build(cfg)
+    problem = dataclasses.replace(problem, devices=None)
+    theta0 = np.asarray(problem.gain_map.to_theta(problem.gains()))
+    if args.schedule:
+        return scheduled(args, problem, train)
+    ratio, t_fwd, t_vg = wall_ratio(problem, jnp.asarray(theta0), train)
+    print(f"{args.experiment} {args.controller}: value {t_fwd:.3f} s, value+grad {t_vg:.3f} s, "
+          f"ratio {ratio:.2f}", flush=True)
+
+    import scipy.optimize as so
+
+    traces, notes = {}, {}
+
+    c = Counted(problem, train, ratio)
+    r = so.minimize(c.value_and_grad, theta0, jac=True, method="L-BFGS-B",
+                    options=dict(maxiter=200, maxfun=max(10, int(args.budget / ratio))))
+    traces["SciPy L-BFGS-B (energyjax gradient)"] = c.trace
+    notes["SciPy L-BFGS-B (energyjax gradient)"] = r.message if isinstance(r.message, str) \
+        else str(r.message)
+    print("L-BFGS-B done", r.fun, flush=True)
+
+    for name, opt, descent in (("energyjax tune, L-BFGS", tn.lbfgs(1.0), True),
+                               ("energyjax tune, Adam (CLI: lr 0.2)", tn.adam(0.2), False)):
+        steps = max(5, int(args.budget / (ratio + 1)))
+        traces[name], notes[name] = run_tune(problem, train, val, opt, descent, steps, ratio)
+        print(name, "done", traces[name][-1][2], notes[name], flush=True)
+
+    c = Counted(problem, train, ratio)
+    simplex = np.vstack([theta0] + [theta0 + np.eye(len(theta0))[i] for i in range(len(theta0))])
+    r = so.minimize(c.value, theta0, method="Nelder-Mead",
+                    options=dict(initial_simplex=simplex, maxfev=args.budget, xatol=1e-6,
+                                 fatol=1e-9))
+    traces["SciPy Nelder-Mead"], notes["SciPy Nelder-Mead"] = c.trace, str(r.message)
+    print("Nelder-Mead done", r.fun, flush=True)
+
+    try:
+        import cma
+    except ImportError:
+        cma = None
+        notes["CMA-ES"] = "skipped: cma is not installed (pip install 'energyjax[bench]')"
+    if cma is not None:
+        for seed in (0, 1):
+            c = Counted(problem, train, ratio)
+            es = cma.CMAEvolutionStrategy(theta0.tolist(), 1.0,
+                                          dict(seed=seed + 1, maxfevals=args.budget,
+                                               verbose=-9))
+            while not es.stop():
+                xs = es.ask()
+                es.tell(xs, [c.value(x) for x in xs])
+            name = f"CMA-ES (cma, sigma0 1, seed {seed})"
+            traces[name], notes[name] = c.trace, str(dict(es.stop()))
+            print(name, "done", es.result.fbest, flush=True)
+
+    c = Counted(problem, train, ratio)
+    rng = np.random.default_rng(0)
+    lo, hi = np.log(np.asarray(problem.gain_map.lower)), np.log(np.asarray(problem.gain_map.upper))
+    for _ in range(n_random):
+        # gains log-uniform inside the bounds, mapped to θ
+        g = np.exp(lo + (hi - lo) * rng.uniform(0.01, 0.99, size=len(theta0)))
+        c.value(np.asarray(problem.gain_map.to_theta(jnp.asarray(g))))
+    traces["random search (log-uniform gains)"] = c.trace
+    notes["random search (log-uniform gains)"] = f"{n_random} samples"
+
+    report(traces, notes, problem.gain_names, args,
+           dict(value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio))
+
+
+if __name__ == "__main__":
+    main()
