@@ -316,6 +316,11 @@ def paper(out, strict, **options):
 @_option(TuneConfig, "checkpoint_every", type=COUNT, help="Iterations between checkpoints.")
 @_option(TuneConfig, "smc_width", type=POSITIVE,
          help="tanh boundary layer for tuning SMC [W] (default: the cost's power scale).")
+@_option(TuneConfig, "limits", "--limits/--no-limits",
+         help="Tune under the study's rated limits (input range, state ratings).")
+@_option(TuneConfig, "limit_width", type=POSITIVE,
+         help="Smoothing of the input saturation while tuning, units of the input "
+              "(default: 1 % of its range; evaluated with the exact clip).")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):

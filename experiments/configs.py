@@ -106,7 +106,9 @@ class TuneConfig:
     (the loop stops earlier on convergence); `smc_width`: the tanh boundary layer SMC is tuned with [W]
     (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
     `bounds`: `(lower, upper)` of both gains (default: the study's, 1e-2 .. 1e4,
-    on the generator 1e-2 .. 1e6)."""
+    on the generator 1e-2 .. 1e6). `limits`: tune under the study's rated limits
+    (default `True`), with the input saturation smoothed over `limit_width` (units of
+    the input; default `None`: 1 % of its range) and evaluated with the exact clip."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -122,10 +124,14 @@ class TuneConfig:
     n_save: int = 401
     rtol: float = 1e-8
     atol: float = 1e-8
+    limits: bool = True
+    limit_width: float | None = None
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
             raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
+        if not isinstance(self.limits, bool):
+            raise ValueError(f"limits must be True or False, got {self.limits!r}")
         if self.controller not in TUNE_CONTROLLERS:
             raise ValueError(f"controller must be one of {TUNE_CONTROLLERS}, "
                              f"got {self.controller!r}")
@@ -134,9 +140,9 @@ class TuneConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
-        for name in ("smc_width", "rtol", "atol", "learning_rate"):
+        for name in ("smc_width", "rtol", "atol", "learning_rate", "limit_width"):
             v = getattr(self, name)
-            optional = name in ("smc_width", "learning_rate")
+            optional = name in ("smc_width", "learning_rate", "limit_width")
             if (v is not None or not optional) and not (_finite_number(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
         if self.optimizer not in OPTIMIZERS:

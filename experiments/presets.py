@@ -29,6 +29,9 @@ class Study:
     - `nominal_load` [W]: the cost scales' operating point; `family`, `initial`: the
       load profiles and initial states tuning and Monte Carlo draw.
     - `gain_bounds`: `(lower, upper)` of both tuned gains.
+    - `limits`: the plant's rated limits (`plant.rated_limits()`: the RLC's 0–160 V
+      DC link and 25 A, the generator's 0–4.84 cm valve travel), which tuning uses
+      unless told not to.
     """
 
     name: str
@@ -46,6 +49,7 @@ class Study:
     family: tn.LoadFamily
     initial: tn.InitialStates
     gain_bounds: tuple = (1e-2, 1e4)
+    limits: ej.Limits | None = None
 
     def paper_controller(self, law: str, switch=None):
         """The energy law `"fblc"` or `"smc"` at the paper's gains (`switch`: the SMC
@@ -82,6 +86,7 @@ def _studies():
             family=tn.LoadFamily.constant(base=(500.0, 1500.0)),
             # the paper starts at 79 V with the current of the load and u1(0) = 79 V
             initial=tn.InitialStates(output=(78.0, 80.0), consistent=False, spread=0.02),
+            limits=rlc.rated_limits(),
         ),
         Study(
             name="rlc-timevarying", title="RLC, time-varying load", plant=rlc, y_ref=80.0,
@@ -97,6 +102,7 @@ def _studies():
                 n_sines=1, sine_amplitude=(0.0, 150.0), sine_frequency=(0.1, 0.5),
             ),
             initial=tn.InitialStates(output=(78.5, 79.5), consistent=False, spread=0.02),
+            limits=rlc.rated_limits(),
         ),
         Study(
             name="generator", title="Generator, sigmoid load step", plant=gen, y_ref=377.0,
@@ -112,6 +118,7 @@ def _studies():
             initial=tn.InitialStates(output=(372.0, 375.0), consistent=True),
             # |sigma(0)| is ~1e4 W here: M0 must be free to reach that scale
             gain_bounds=(1e-2, 1e6),
+            limits=gen.rated_limits(),
         ),
     )
 

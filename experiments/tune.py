@@ -49,11 +49,16 @@ def build(cfg: TuneConfig):
         width = float(scales.p) if cfg.smc_width is None else cfg.smc_width
         controller = ej.SlidingMode(*paper, ej.TanhSwitch(width))
     lo, hi = spec["bounds"] if cfg.bounds is None else cfg.bounds
+    limits = spec["limits"] if cfg.limits else None
+    if limits is not None:
+        width = (0.01 * float(limits.u_max - limits.u_min) if cfg.limit_width is None
+                 else cfg.limit_width)
+        limits = limits.smooth(width)
     problem = tn.make_problem(
         plant, controller, horizon=spec["horizon"], y_ref=spec["y_ref"], band=spec["band"],
         nominal_load=spec["nominal_load"], scales=scales,
         bounds=(jnp.full(2, lo), jnp.full(2, hi)), rtol=cfg.rtol, atol=cfg.atol,
-        devices="all" if len(jax.devices()) > 1 else None,
+        devices="all" if len(jax.devices()) > 1 else None, limits=limits,
     )
     train, val = tn.train_validation(plant, spec["family"], spec["initial"], cfg.n_train,
                                      cfg.n_val, seed=cfg.seed)
@@ -299,12 +304,30 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
                 (f"{label} tuned", tuned_c, result.gains)]
     bench_name, bench = spec["benchmark"]
     runs.append((f"{bench_name} (benchmark)", bench, None))
+    # evaluated with the exact clip; exact-sign SMC cannot run under limits (its
+    # Filippov phase assumes the commanded input is applied): those rows run without
+    exact_limits = None if problem.limits is None else problem.limits.exact()
     for name, controller, gains in runs:
-        ev = evaluate(problem, controller, val, cfg.n_save)
+        exact_sign = (isinstance(controller, ej.SlidingMode)
+                      and isinstance(controller.switch, ej.ExactSign))
+        if exact_limits is not None and exact_sign:
+            name = f"{name} (without limits)"
+        limited = dataclasses.replace(problem, limits=None if exact_sign else exact_limits)
+        ev = evaluate(limited, controller, val, cfg.n_save)
         evs[name] = ev
         rows[name] = (_gain_str(names, gains) if gains is not None else "paper's", summarise(ev))
     title = f"{cfg.experiment}, {label}"
     table = comparison_table(title, rows, len(val))
+    on_bound = active_bounds(problem, result.gains)
+    table = (table.rstrip("\n") + f"\n\nTuning stopped: {result.stop_reason}, after "
+             f"{result.steps} iterations; "
+             + (", ".join(f"{k} on its {v} bound" for k, v in on_bound.items())
+                + " (the cost would take it further)" if on_bound
+                else "every tuned gain inside its bounds")
+             + ("" if problem.limits is None else
+                f"; tuned under limits u in [{float(problem.limits.u_min):g}, "
+                f"{float(problem.limits.u_max):g}]")
+             + ".\n")
     plot_names = [k for k in evs if "tanh" not in k] if cfg.controller == "smc" else list(evs)
     plot_before_after(spec, {k: evs[k] for k in plot_names}, out / "before_after.png")
     plot_convergence(result.history, names, out / "convergence.png")
@@ -315,6 +338,12 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         names=list(names),
         paper_gains=dict(zip(names, map(float, result.initial_gains))),
         tuned_gains=dict(zip(names, map(float, result.gains))),
+        active_bounds=on_bound,
+        limits=None if problem.limits is None else dict(
+            u_min=float(problem.limits.u_min), u_max=float(problem.limits.u_max),
+            x_max=None if problem.limits.x_max is None else [
+                float(v) if np.isfinite(v) else None for v in np.asarray(problem.limits.x_max)],
+            tuned_with_width=problem.limits.width),
         stop_reason=result.stop_reason,
         iterations=result.steps,
         accepted=sum(h["accepted"] for h in result.history) - 1,
@@ -337,6 +366,23 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
          f"{_gain_str(names, result.gains)} ({result.stop_reason}; "
          f"tuning {t_tune:.0f} s, total {payload['total_wall_s']:.0f} s)")
     return payload, table
+
+
+def active_bounds(problem, gains, rel=0.01) -> dict:
+    """`{gain: "lower" | "upper"}` for each tuned gain within `rel` (relative, in log
+    space over the bounds' span) of a bound: the optimum the cost would have lies
+    beyond it."""
+    if problem.gain_map.lower is None:
+        return {}
+    lo, hi = np.log(np.asarray(problem.gain_map.lower)), np.log(np.asarray(problem.gain_map.upper))
+    g = np.log(np.asarray(gains, float))
+    out = {}
+    for name, gi, l, h in zip(problem.gain_names, g, lo, hi):
+        if gi - l < rel * (h - l):
+            out[name] = "lower"
+        elif h - gi < rel * (h - l):
+            out[name] = "upper"
+    return out
 
 
 def failures(payload) -> dict:
@@ -366,9 +412,9 @@ def write_report(out="results/tuning"):
     summary = {}
     for r in runs:
         payload = json.loads((out / r / "gains.json").read_text())
-        summary[r] = {k: payload[k] for k in ("paper_gains", "tuned_gains", "stop_reason",
-                                              "iterations", "accepted", "tune_wall_s",
-                                              "total_wall_s")}
+        summary[r] = {k: payload.get(k) for k in ("paper_gains", "tuned_gains", "stop_reason",
+                                                  "active_bounds", "iterations", "accepted",
+                                                  "tune_wall_s", "total_wall_s")}
     write_text(out / "report.md", report)
     write_json(out / "summary.json", summary)
     return report

@@ -90,3 +90,18 @@ def test_the_help_shows_the_defaults_and_studies_lists_the_registry():
         assert f"{s.name}: {s.title}" in r.output
     assert "paper gains FBLC 10 10, SMC 5.4 2.9" in r.output
     assert "--generator-horizon 15" in r.output  # the study values `paper` defaults to
+
+
+def test_tuning_uses_the_studies_rated_limits_and_names_active_bounds():
+    cfg = tune.TuneConfig(n_train=2, n_val=2)
+    _, problem, _, _ = tune.build(cfg)
+    rated = STUDIES["rlc-constant"].limits
+    assert float(problem.limits.u_max) == float(rated.u_max) == 160.0
+    assert problem.limits.width == pytest.approx(1.6)  # 1 % of the 0..160 V range
+    _, free, _, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2, limits=False))
+    assert free.limits is None
+    assert tune.active_bounds(problem, [9999.0, 50.0]) == {"K1": "upper"}
+    assert tune.active_bounds(problem, [0.0101, 50.0]) == {"K1": "lower"}
+    assert tune.active_bounds(problem, [500.0, 50.0]) == {}
+    with pytest.raises(ValueError, match="limit_width must be a finite number > 0"):
+        tune.TuneConfig(limit_width=0.0)
