@@ -174,6 +174,51 @@ def run_tune(problem, train, val, optimizer, require_descent, budget_steps, grad
     return trace, result.stop_reason
 
 
+def lbfgsb(c, theta0, budget, maxiter):
+    """SciPy's L-BFGS-B on `c.value_and_grad` within `budget` forward equivalents."""
+    import scipy.optimize as so
+
+    r = so.minimize(c.value_and_grad, theta0, jac=True, method="L-BFGS-B",
+                    options=dict(maxiter=maxiter, maxfun=max(10, int(budget / c.grad_cost))))
+    print("L-BFGS-B done", r.fun, flush=True)
+    return c.trace, str(r.message)
+
+
+def nelder_mead(c, theta0, budget, **tolerances):
+    """SciPy's Nelder–Mead on `c.value`, simplex θ0 plus a unit step per coordinate."""
+    import scipy.optimize as so
+
+    simplex = np.vstack([theta0] + [theta0 + np.eye(theta0.size)[i] for i in range(theta0.size)])
+    r = so.minimize(c.value, theta0, method="Nelder-Mead",
+                    options=dict(initial_simplex=simplex, maxfev=budget, **tolerances))
+    print("Nelder-Mead done", r.fun, flush=True)
+    return c.trace, str(r.message)
+
+
+def cma_es(c, theta0, budget, seed):
+    """CMA-ES (`cma`, σ0 = 1) on `c.value`; `seed` 0, 1, ... (cma's seed is seed + 1)."""
+    import cma
+
+    es = cma.CMAEvolutionStrategy(theta0.tolist(), 1.0,
+                                  dict(seed=seed + 1, maxfevals=budget, verbose=-9))
+    while not es.stop():
+        xs = es.ask()
+        es.tell(xs, [c.value(x) for x in xs])
+    print(f"CMA-ES seed {seed} done", es.result.fbest, flush=True)
+    return c.trace, str(dict(es.stop()))
+
+
+def have_cma():
+    try:
+        import cma  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+CMA_MISSING = "skipped: cma is not installed (pip install 'energyjax[bench]')"
+
+
 def first_within(trace, target):
     best = math.inf
     for evals, wall, J, gains in trace:
@@ -226,8 +271,6 @@ def report(traces, notes, names, args, extra):
 
 
 def scheduled(args, problem, train):
-    import scipy.optimize as so
-
     sp = Scheduled(problem, train, args.schedule)
     theta0 = np.tile(np.asarray(problem.gain_map.to_theta(problem.gains())), args.schedule)
 
@@ -244,32 +287,15 @@ def scheduled(args, problem, train):
     print(f"schedule of {args.schedule} bands ({theta0.size} parameters): value {t_fwd:.3f} s, "
           f"value+grad {t_vg:.3f} s, ratio {ratio:.2f}", flush=True)
     traces, notes = {}, {}
-    c = Counted(sp, train, ratio)
-    r = so.minimize(c.value_and_grad, theta0, jac=True, method="L-BFGS-B",
-                    options=dict(maxiter=1000, maxfun=max(10, int(args.budget / ratio))))
-    traces["SciPy L-BFGS-B (energyjax gradient)"] = c.trace
-    notes["SciPy L-BFGS-B (energyjax gradient)"] = str(r.message)
-    print("L-BFGS-B done", r.fun, flush=True)
-    try:
-        import cma
-    except ImportError:
-        cma = None
-    if cma is not None:
-        c = Counted(sp, train, ratio)
-        es = cma.CMAEvolutionStrategy(theta0.tolist(), 1.0,
-                                      dict(seed=1, maxfevals=args.budget, verbose=-9))
-        while not es.stop():
-            xs = es.ask()
-            es.tell(xs, [c.value(x) for x in xs])
-        traces["CMA-ES (cma, sigma0 1, seed 0)"] = c.trace
-        notes["CMA-ES (cma, sigma0 1, seed 0)"] = str(dict(es.stop()))
-        print("CMA-ES done", es.result.fbest, flush=True)
-    c = Counted(sp, train, ratio)
-    simplex = np.vstack([theta0] + [theta0 + np.eye(theta0.size)[i] for i in range(theta0.size)])
-    r = so.minimize(c.value, theta0, method="Nelder-Mead",
-                    options=dict(initial_simplex=simplex, maxfev=args.budget))
-    traces["SciPy Nelder-Mead"], notes["SciPy Nelder-Mead"] = c.trace, str(r.message)
-    print("Nelder-Mead done", r.fun, flush=True)
+    name = "SciPy L-BFGS-B (energyjax gradient)"
+    traces[name], notes[name] = lbfgsb(Counted(sp, train, ratio), theta0, args.budget, 1000)
+    if have_cma():
+        name = "CMA-ES (cma, sigma0 1, seed 0)"
+        traces[name], notes[name] = cma_es(Counted(sp, train, ratio), theta0, args.budget, 0)
+    else:
+        notes["CMA-ES"] = CMA_MISSING
+    name = "SciPy Nelder-Mead"
+    traces[name], notes[name] = nelder_mead(Counted(sp, train, ratio), theta0, args.budget)
     report(traces, notes, sp.gain_names, args,
            dict(schedule=args.schedule, value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio))
 
@@ -301,17 +327,9 @@ def main():
     print(f"{args.experiment} {args.controller}: value {t_fwd:.3f} s, value+grad {t_vg:.3f} s, "
           f"ratio {ratio:.2f}", flush=True)
 
-    import scipy.optimize as so
-
     traces, notes = {}, {}
-
-    c = Counted(problem, train, ratio)
-    r = so.minimize(c.value_and_grad, theta0, jac=True, method="L-BFGS-B",
-                    options=dict(maxiter=200, maxfun=max(10, int(args.budget / ratio))))
-    traces["SciPy L-BFGS-B (energyjax gradient)"] = c.trace
-    notes["SciPy L-BFGS-B (energyjax gradient)"] = r.message if isinstance(r.message, str) \
-        else str(r.message)
-    print("L-BFGS-B done", r.fun, flush=True)
+    name = "SciPy L-BFGS-B (energyjax gradient)"
+    traces[name], notes[name] = lbfgsb(Counted(problem, train, ratio), theta0, args.budget, 200)
 
     for name, opt, descent in (("energyjax tune, L-BFGS", tn.lbfgs(1.0), True),
                                ("energyjax tune, Adam (CLI: lr 0.2)", tn.adam(0.2), False)):
@@ -319,31 +337,16 @@ def main():
         traces[name], notes[name] = run_tune(problem, train, val, opt, descent, steps, ratio)
         print(name, "done", traces[name][-1][2], notes[name], flush=True)
 
-    c = Counted(problem, train, ratio)
-    simplex = np.vstack([theta0] + [theta0 + np.eye(len(theta0))[i] for i in range(len(theta0))])
-    r = so.minimize(c.value, theta0, method="Nelder-Mead",
-                    options=dict(initial_simplex=simplex, maxfev=args.budget, xatol=1e-6,
-                                 fatol=1e-9))
-    traces["SciPy Nelder-Mead"], notes["SciPy Nelder-Mead"] = c.trace, str(r.message)
-    print("Nelder-Mead done", r.fun, flush=True)
-
-    try:
-        import cma
-    except ImportError:
-        cma = None
-        notes["CMA-ES"] = "skipped: cma is not installed (pip install 'energyjax[bench]')"
-    if cma is not None:
+    name = "SciPy Nelder-Mead"
+    traces[name], notes[name] = nelder_mead(Counted(problem, train, ratio), theta0,
+                                            args.budget, xatol=1e-6, fatol=1e-9)
+    if have_cma():
         for seed in (0, 1):
-            c = Counted(problem, train, ratio)
-            es = cma.CMAEvolutionStrategy(theta0.tolist(), 1.0,
-                                          dict(seed=seed + 1, maxfevals=args.budget,
-                                               verbose=-9))
-            while not es.stop():
-                xs = es.ask()
-                es.tell(xs, [c.value(x) for x in xs])
             name = f"CMA-ES (cma, sigma0 1, seed {seed})"
-            traces[name], notes[name] = c.trace, str(dict(es.stop()))
-            print(name, "done", es.result.fbest, flush=True)
+            traces[name], notes[name] = cma_es(Counted(problem, train, ratio), theta0,
+                                               args.budget, seed)
+    else:
+        notes["CMA-ES"] = CMA_MISSING
 
     c = Counted(problem, train, ratio)
     rng = np.random.default_rng(0)
