@@ -12,8 +12,9 @@ import math
 #: the studies of the registry, by name (`experiments.presets.STUDIES` has these keys;
 #: a test checks it)
 STUDY_NAMES = ("rlc-constant", "rlc-timevarying", "generator")
-#: the energy laws tuning tunes
-TUNE_CONTROLLERS = ("fblc", "smc")
+#: what tuning tunes: the energy laws' gains, or the study's conventional benchmark's
+#: parameters (for a fair comparison)
+TUNE_CONTROLLERS = ("fblc", "smc", "benchmark")
 #: the controllers a Monte Carlo run can use (`benchmark`: the study's conventional one)
 MONTECARLO_CONTROLLERS = ("fblc", "smc", "benchmark")
 #: Monte Carlo load families: the study's own, or a random multisine on its base load
@@ -106,7 +107,8 @@ class TuneConfig:
     (the loop stops earlier on convergence); `smc_width`: the tanh boundary layer SMC is tuned with [W]
     (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
     `bounds`: `(lower, upper)` of both gains (default: the study's, 1e-2 .. 1e4,
-    on the generator 1e-2 .. 1e6). `limits`: tune under the study's rated limits
+    on the generator 1e-2 .. 1e6; the benchmark's parameters: 1/100 to 100 times the
+    paper's, each). `limits`: tune under the study's rated limits
     (default `True`), with the input saturation smoothed over `limit_width` (units of
     the input; default `None`: 1 % of its range) and evaluated with the exact clip."""
 

@@ -37,18 +37,35 @@ from .configs import TuneConfig
 from .presets import preset
 
 
+#: the conventional benchmarks' parameters that `controller="benchmark"` tunes
+BENCHMARK_PARAMS = {
+    ej.Proportional: ("K_i", "K_v"),
+    ej.BraytonMoser: ("N1", "N2", "N3", "Pi"),
+    ej.DroopGovernor: ("r", "T_g"),
+}
+
+
 def build(cfg: TuneConfig):
     """`(spec, problem, train, validation)` for a run."""
     spec = preset(cfg.experiment)
     plant = spec["plant"]
     scales = tn.cost_scales(plant, spec["y_ref"], spec["nominal_load"], spec["band"])
-    paper = spec["paper"][cfg.controller]
-    if cfg.controller == "fblc":
-        controller = ej.FeedbackLinearization(*paper)
+    params = None
+    if cfg.controller == "benchmark":
+        controller = spec["benchmark"][1]
+        params = BENCHMARK_PARAMS[type(controller)]
+        paper = np.array([float(getattr(controller, n)) for n in params])
+        bounds = (paper / 100, paper * 100) if cfg.bounds is None else (
+            np.full(len(params), cfg.bounds[0]), np.full(len(params), cfg.bounds[1]))
     else:
-        width = float(scales.p) if cfg.smc_width is None else cfg.smc_width
-        controller = ej.SlidingMode(*paper, ej.TanhSwitch(width))
-    lo, hi = spec["bounds"] if cfg.bounds is None else cfg.bounds
+        paper = spec["paper"][cfg.controller]
+        if cfg.controller == "fblc":
+            controller = ej.FeedbackLinearization(*paper)
+        else:
+            width = float(scales.p) if cfg.smc_width is None else cfg.smc_width
+            controller = ej.SlidingMode(*paper, ej.TanhSwitch(width))
+        lo, hi = spec["bounds"] if cfg.bounds is None else cfg.bounds
+        bounds = (np.full(2, lo), np.full(2, hi))
     limits = spec["limits"] if cfg.limits else None
     if limits is not None:
         width = (0.01 * float(limits.u_max - limits.u_min) if cfg.limit_width is None
@@ -57,7 +74,8 @@ def build(cfg: TuneConfig):
     problem = tn.make_problem(
         plant, controller, horizon=spec["horizon"], y_ref=spec["y_ref"], band=spec["band"],
         nominal_load=spec["nominal_load"], scales=scales,
-        bounds=(jnp.full(2, lo), jnp.full(2, hi)), rtol=cfg.rtol, atol=cfg.atol,
+        bounds=tuple(jnp.asarray(b, float) for b in bounds), params=params,
+        rtol=cfg.rtol, atol=cfg.atol,
         devices="all" if len(jax.devices()) > 1 else None, limits=limits,
     )
     train, val = tn.train_validation(plant, spec["family"], spec["initial"], cfg.n_train,
@@ -299,11 +317,16 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
             (f"SMC tuned, tanh w={w:.3g} (as tuned)", tuned_c, result.gains),
             ("SMC tuned, exact sign", exact(tuned_c), result.gains),
         ]
+    elif cfg.controller == "benchmark":
+        label = spec["benchmark"][0]
+        runs = [(f"{label} (benchmark), paper's", paper_c, result.initial_gains),
+                (f"{label} (benchmark), tuned", tuned_c, result.gains)]
     else:
         runs = [(f"{label} paper gains", paper_c, result.initial_gains),
                 (f"{label} tuned", tuned_c, result.gains)]
     bench_name, bench = spec["benchmark"]
-    runs.append((f"{bench_name} (benchmark)", bench, None))
+    if cfg.controller != "benchmark":
+        runs.append((f"{bench_name} (benchmark)", bench, None))
     # evaluated with the exact clip; exact-sign SMC cannot run under limits (its
     # Filippov phase assumes the commanded input is applied): those rows run without
     exact_limits = None if problem.limits is None else problem.limits.exact()

@@ -105,3 +105,16 @@ def test_tuning_uses_the_studies_rated_limits_and_names_active_bounds():
     assert tune.active_bounds(problem, [500.0, 50.0]) == {}
     with pytest.raises(ValueError, match="limit_width must be a finite number > 0"):
         tune.TuneConfig(limit_width=0.0)
+
+
+@pytest.mark.parametrize("experiment, names", [
+    ("rlc-constant", ("K_i", "K_v")), ("rlc-timevarying", ("N1", "N2", "N3", "Pi")),
+    ("generator", ("r", "T_g"))])
+def test_the_benchmark_is_tuned_from_its_paper_parameters(experiment, names):
+    cfg = tune.TuneConfig(experiment=experiment, controller="benchmark", n_train=2, n_val=2)
+    _, problem, _, _ = tune.build(cfg)
+    bench = STUDIES[experiment].benchmark[1]
+    assert problem.gain_names == names and type(problem.controller) is type(bench)
+    paper = [float(getattr(bench, n)) for n in names]
+    assert [float(g) for g in problem.gains()] == paper
+    assert list(map(float, problem.gain_map.upper)) == pytest.approx([100 * g for g in paper])

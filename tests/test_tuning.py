@@ -508,3 +508,18 @@ def test_limits_enter_the_tuning_cost():
     total = sum(getattr(weights, k) * float(v) for k, v in out.terms.items())
     assert float(out.cost) == pytest.approx(total, rel=1e-12)
     assert np.all(np.isfinite(np.asarray(out.grad)))
+
+
+def test_any_positive_scalar_field_of_a_controller_can_be_tuned():
+    """A benchmark tuned like an energy law: params names its fields."""
+    bench = ej.Proportional(5.0, 0.5)
+    problem = _problem(bench, params=("K_i", "K_v"))
+    assert problem.gain_names == ("K_i", "K_v")
+    np.testing.assert_allclose(problem.gains(), [5.0, 0.5])
+    moved = problem.controller_with(jnp.array([6.0, 0.7]))
+    assert isinstance(moved, ej.Proportional)
+    assert (float(moved.K_i), float(moved.K_v)) == (6.0, 0.7)
+    with pytest.raises(TypeError, match="pass params"):
+        _problem(bench)
+    with pytest.raises(ValueError, match="params must name scalar array fields"):
+        _problem(bench, params=("K_i", "gain"))

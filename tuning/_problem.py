@@ -155,15 +155,29 @@ class TuningProblem(eqx.Module):
 
 
 def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weights=None,
-                 scales=None, bounds=None, **kw) -> TuningProblem:
+                 scales=None, bounds=None, params=None, **kw) -> TuningProblem:
     """A `TuningProblem` with scales from `cost_scales(plant, y_ref, nominal_load, band)`.
-    `bounds`: `None` or `(lower, upper)` arrays of the gains."""
-    names = GAIN_NAMES.get(type(controller))
+    `bounds`: `None` or `(lower, upper)` arrays of the gains. `params`: the names of the
+    controller's fields to tune, each a positive scalar (default: the energy laws'
+    gains, `GAIN_NAMES`; give them to tune another controller, such as a benchmark's
+    `("K_i", "K_v")` for a fair comparison)."""
+    names = GAIN_NAMES.get(type(controller)) if params is None else tuple(params)
     if names is None:
         raise TypeError(
-            f"controller must be one of {[c.__name__ for c in GAIN_NAMES]}, "
-            f"got {type(controller).__name__}"
+            f"controller {type(controller).__name__} has no default gains to tune "
+            f"(those of {[c.__name__ for c in GAIN_NAMES]}): pass params=(field names)"
         )
+    if not isinstance(controller, ej.AbstractController):
+        raise TypeError(f"controller must be an energyjax controller, got "
+                        f"{type(controller).__name__}")
+    for name in names:
+        value = getattr(controller, name, None) if isinstance(name, str) else None
+        if value is None or not eqx.is_array(value) or jnp.ndim(value) != 0:
+            raise ValueError(f"make_problem: params must name scalar array fields of "
+                             f"{type(controller).__name__}, got {name!r}")
+        if not float(value) > 0:
+            raise ValueError(f"make_problem: {type(controller).__name__}.{name} = "
+                             f"{float(value)} must be > 0 to be tuned (gains are e^theta)")
     for name, value in (("horizon", horizon), ("y_ref", y_ref), ("band", band),
                         ("nominal_load", nominal_load)):
         check_scalar(f"make_problem: {name}", value)
