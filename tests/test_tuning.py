@@ -523,3 +523,27 @@ def test_any_positive_scalar_field_of_a_controller_can_be_tuned():
         _problem(bench)
     with pytest.raises(ValueError, match="params must name scalar array fields"):
         _problem(bench, params=("K_i", "gain"))
+
+
+def test_lbfgs_restarts_where_its_direction_does_not_descend(monkeypatch):
+    """After a curvature pair of negative curvature, L-BFGS proposes an uphill step;
+    the loop restarts the optimiser and steps along -grad instead."""
+    import energyjax.tuning._optimise as opt
+
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+    calls = []
+
+    def fake_evaluate(problem, theta, train, validation):
+        calls.append(np.asarray(theta))
+        k = len(calls)
+        grad = [1.0, 0.0] if k == 1 else [3.0, 0.0]  # the slope grows along the step
+        J = {1: 1.0, 2: 0.5}.get(k, 0.4)
+        return dict(train_cost=J, grad=grad, train_failed=0, val_cost=J, val_failed=0,
+                    train_terms={}, val_terms={})
+
+    monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
+    options = tn.TuneOptions(optimizer=tn.lbfgs(1.0), require_descent=True, max_steps=2)
+    res = tn.tune(problem, _profiles(2), _profiles(2, seed=5), options=options)
+    assert [h["accepted"] for h in res.history] == [True, True, True]
+    first, second = calls[1] - calls[0], calls[2] - calls[1]
+    assert first[0] < 0 and second[0] < 0  # both steps descend along -grad

@@ -7,7 +7,9 @@ validation cost, failures) the optimiser proposes $\theta' = \theta + s\,\Delta$
 *accepted* only if the validation cost did not rise (beyond `val_tol`), the
 failure count (train + validation) did not rise and the train cost is finite;
 with `require_descent` (set it for L-BFGS) the train cost must also fall by the Armijo
-rule (`armijo`), which makes the backtracking a line search. A
+rule (`armijo`), which makes the backtracking a line search, and a proposed direction
+that does not descend (∇J·Δ ≥ 0: L-BFGS after a pair of negative curvature) restarts the
+optimiser's state at θ. A
 rejected step halves $s$ and retries from $\theta$ with the same optimiser state
 (so the same direction); an accepted one doubles $s$ back towards 1.
 
@@ -531,6 +533,12 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         step += 1
         updates, new_opt_state = opt.update(jnp.asarray(ev["grad"]), opt_state, theta,
                                             value=jnp.asarray(ev["train_cost"]))
+        if options.require_descent and float(np.dot(ev["grad"], np.asarray(updates))) >= 0:
+            # a quasi-Newton direction that does not descend (a curvature pair of
+            # negative curvature): restart the optimiser from here
+            opt_state = opt.init(theta)
+            updates, new_opt_state = opt.update(jnp.asarray(ev["grad"]), opt_state, theta,
+                                                value=jnp.asarray(ev["train_cost"]))
         trial = theta + scale * updates
         new = _evaluate(problem, trial, train, validation)
         fails_old = ev["train_failed"] + ev["val_failed"]
