@@ -570,6 +570,12 @@ def _status(sol):
     status = jnp.where(_event(sol, "map"), Status.SINGULAR_CONTROL_MAP, status)
     status = jnp.where(_event(sol, "sliding"), Status.SLIDING_LOST, status)
     status = jnp.where(finite, status, Status.NONFINITE)
+    # every quadrature but tracking_t (t err^2, negative for t < 0) integrates a
+    # nonnegative quantity: a negative end value beyond round-off is no solution
+    q = y_end["q"]
+    nonneg = jnp.array([k != "tracking_t" for k in _QUAD] + [True] * (q.shape[0] - len(_QUAD)))
+    negative = jnp.any(nonneg & (q < -1e-9 * (1.0 + jnp.sum(jnp.abs(q)))))
+    status = jnp.where((status == Status.OK) & negative, Status.INACCURATE, status)
     return status, t_end
 
 

@@ -86,6 +86,10 @@ class Limits(eqx.Module):
         if self.width == 0.0:
             return jnp.clip(u, self.u_min, self.u_max)
         w = self.width
+        # beyond 40 widths of a bound the saturation is that bound to e^-40; clipping
+        # there first keeps the sum below well conditioned for any |u| (without it a
+        # commanded input of 1e20 loses the bound to cancellation)
+        u = jnp.clip(u, self.u_min - 40 * w, self.u_max + 40 * w)
         return (u + w * jax.nn.softplus((self.u_min - u) / w)
                 - w * jax.nn.softplus((u - self.u_max) / w))
 

@@ -18,6 +18,7 @@ STATUS_NAMES = (
     "solver_failed",
     "sliding_lost",
     "left_region",
+    "inaccurate",
 )
 
 
@@ -36,6 +37,10 @@ class Status:
     #: Monte Carlo: the run ended `ok` but the output left the operating region
     #: (assigned by the study, not by `simulate`)
     LEFT_REGION = 7
+    #: a running integral of a nonnegative quantity (the cost quadratures) ended
+    #: negative: the solve did not resolve the trajectory, its numbers are not to be
+    #: trusted (tighten the tolerances, or the gains are beyond what it can integrate)
+    INACCURATE = 8
 
 
 def status_name(code) -> str:

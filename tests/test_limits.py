@@ -100,3 +100,18 @@ def test_bad_limits_are_refused():
     with pytest.raises(TypeError, match="limits must be energyjax.Limits"):
         _run(ej.FeedbackLinearization(10.0, 10.0), (0.0, 100.0))
     assert tn  # the tuning package imports with limits defined
+
+
+def test_a_negative_integral_of_a_square_is_reported_inaccurate():
+    """FBLC at gains near 1e6 on the valve-limited generator: the solve ends with a
+    negative wear integral (the step resolves nothing), which `simulate` reports as
+    `inaccurate` instead of `ok` (it was `ok`, with a negative tuning cost)."""
+    gen = ej.SynchronousGenerator()
+    load = ej.ConstantLoad(816.3894095744779) + ej.SigmoidStep(
+        699.5154439682133, 5.344492259250931, 7.891656158760237)
+    sol = ej.simulate(gen, load, ej.FeedbackLinearization(790907.8691594481, 588503.5080545963),
+                      jnp.array([374.1252562707416, 2216.086483370959]), 15.0, y_ref=377.0,
+                      u0=2.216086483370959, n_save=2, interactions=False,
+                      limits=gen.rated_limits(width=0.0484258))
+    assert float(sol.quadratures["wear"][-1]) < 0
+    assert ej.status_name(sol.status) == "inaccurate"

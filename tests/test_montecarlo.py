@@ -74,7 +74,7 @@ def test_an_injected_pathological_sample_is_reported_and_leaves_the_others_alone
 
 def test_one_status_enumeration_with_bounds_checked_names():
     assert ej.status_name(ej.Status.LEFT_REGION) == "left_region"
-    assert len(ej.STATUS_NAMES) == ej.Status.LEFT_REGION + 1
+    assert len(ej.STATUS_NAMES) == ej.Status.INACCURATE + 1
     for code in (-1, len(ej.STATUS_NAMES)):
         with pytest.raises(ValueError, match="status code"):
             ej.status_name(code)
