@@ -312,12 +312,14 @@ def main():
     ap.add_argument("--random", type=int, default=None,
                     help="random-search samples (default: --budget); on the generator, gains "
                          "near the upper bound 1e6 make stiff solves of up to max_steps each")
+    ap.add_argument("--no-limits", action="store_true",
+                    help="tune without the study's rated limits (energyjax tune --no-limits)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     n_random = args.budget if args.random is None else args.random
 
     cfg = TuneConfig(experiment=args.experiment, controller=args.controller,
-                     n_train=args.n, n_val=args.n)
+                     n_train=args.n, n_val=args.n, limits=not args.no_limits)
     _, problem, train, val = build(cfg)
     problem = dataclasses.replace(problem, devices=None)
     theta0 = np.asarray(problem.gain_map.to_theta(problem.gains()))
