@@ -92,8 +92,9 @@ def test_exact_smc_with_a_steep_sliding_surface_reaches_it():
     `solver_failed`); now every one reaches the surface at |sigma(0)|/M0."""
     from energyjax.experiments.tune import TuneConfig, build
 
+    # without limits: exact-sign SMC does not run under them
     spec, problem, _, val = build(TuneConfig(experiment="generator", controller="smc",
-                                             n_train=2, n_val=64))
+                                             n_train=2, n_val=64, limits=False))
     profiles = val[jnp.array([1, 8, 10, 22])]
     M0, M1 = 1.698e4, 1.387
     ts = jnp.linspace(0.0, 15.0, 151)

@@ -246,7 +246,7 @@ def test_gain_map_round_trip_and_errors():
         b.to_theta(jnp.array([1e5, 1.0]))
     with pytest.raises(ValueError, match="lower < upper"):
         tn.GainMap(("K1", "K2"), jnp.array([1.0, 1.0]), jnp.array([0.5, 2.0]))
-    with pytest.raises(TypeError, match="controller must be one of"):
+    with pytest.raises(TypeError, match="has no default gains to tune"):
         tn.make_problem(PLANT, ej.Proportional(), horizon=1.0, y_ref=80.0, band=0.1,
                         nominal_load=1e3)
 
