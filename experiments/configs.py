@@ -36,8 +36,16 @@ def _finite_number(v):
 
 
 def _check_int(owner, name, v, lo):
+    """An int >= `lo`; the error names `owner.name` (`name` alone where `owner` is empty)."""
     if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-        raise ValueError(f"{owner}.{name} must be an int >= {lo}, got {v!r}")
+        raise ValueError(f"{owner + '.' if owner else ''}{name} must be an int >= {lo}, "
+                         f"got {v!r}")
+
+
+def _check_positive(name, v, optional=False):
+    """A finite number > 0 (or `None` where `optional`)."""
+    if (v is not None or not optional) and not (_finite_number(v) and v > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
 
 
 def _check_choice(owner, name, v, choices):
@@ -139,14 +147,10 @@ class TuneConfig:
                              f"got {self.controller!r}")
         for name, lo in (("n_train", 2), ("n_val", 2), ("steps", 1), ("n_save", 2), ("seed", 0),
                          ("checkpoint_every", 1)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+            _check_int("", name, getattr(self, name), lo)
         for name in ("smc_width", "rtol", "atol", "learning_rate", "limit_width"):
-            v = getattr(self, name)
-            optional = name in ("smc_width", "learning_rate", "limit_width")
-            if (v is not None or not optional) and not (_finite_number(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+            _check_positive(name, getattr(self, name),
+                            optional=name in ("smc_width", "learning_rate", "limit_width"))
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.bounds is not None:
@@ -227,13 +231,9 @@ class MonteCarloConfig:
             raise ValueError(f"family must be one of {FAMILIES}, got {self.family!r}")
         for name, lo in (("samples", 1), ("seed", 0), ("chunk_size", 1), ("n_save", 2),
                          ("max_steps", 1)):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+            _check_int("", name, getattr(self, name), lo)
         for name in ("region", "spec_settling", "rtol", "atol", "smc_width"):
-            v = getattr(self, name)
-            if (v is not None or name != "smc_width") and not (_finite_number(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+            _check_positive(name, getattr(self, name), optional=name == "smc_width")
         if self.gains is not None and not (
                 len(self.gains) == 2 and all(_finite_number(g) and g > 0 for g in self.gains)):
             raise ValueError(f"gains must be two finite numbers > 0 (K1 K2 or M0 M1), "
