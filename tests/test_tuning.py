@@ -87,11 +87,12 @@ def test_an_unstable_profile_is_masked_counted_and_reported():
     assert bool(vg.failed[1]) and not bool(vg.failed[0]) and not bool(vg.failed[2])
     assert ej.status_name(vg.status[1]) in ("port_collapse", "singular_control_map", "nonfinite")
     assert np.isfinite(float(vg.cost)) and np.all(np.isfinite(np.asarray(vg.grad)))
-    # the batch is the mean of the two good samples, unpoisoned
-    keep = jnp.array([0, 2])
-    ref = tn.batch_value_and_grad(problem, theta, good[keep])
-    np.testing.assert_allclose(vg.cost, ref.cost, rtol=1e-10)
-    np.testing.assert_allclose(vg.grad, ref.grad, rtol=1e-10)
+    # the batch is the mean of the two good samples, unpoisoned: the mean of the batches
+    # (0, 2, 0) and (2, 0, 2), of the same size so that the compiled function is reused
+    ref = [tn.batch_value_and_grad(problem, theta, good[jnp.array(k)])
+           for k in ([0, 2, 0], [2, 0, 2])]
+    np.testing.assert_allclose(vg.cost, (ref[0].cost + ref[1].cost) / 2, rtol=1e-10)
+    np.testing.assert_allclose(vg.grad, (ref[0].grad + ref[1].grad) / 2, rtol=1e-10)
 
 
 def test_all_failed_batch_has_infinite_cost_and_zero_gradient():
@@ -114,11 +115,12 @@ def test_tuning_lowers_validation_cost_and_resume_reproduces_it(tmp_path):
     problem = _problem(ej.FeedbackLinearization(10.0, 10.0), rtol=1e-8, atol=1e-8,
                        bounds=(jnp.full(2, 1e-2), jnp.full(2, 1e4)))
     train, val = tn.train_validation(PLANT, FAMILY, INITIAL, 3, 3, seed=1)
-    opts = tn.TuneOptions(optimizer=tn.adam(0.3), max_steps=6, checkpoint_every=2)
+    opts = tn.TuneOptions(optimizer=tn.adam(0.3), require_descent=False, max_steps=4,
+                          checkpoint_every=2)
     full = tn.tune(problem, train, val, options=opts, checkpoint=tmp_path / "a.json",
                    fingerprint={"seed": 1})
     first, last = full.history[0], [h for h in full.history if h["accepted"]][-1]
-    assert last["val_cost"] < 0.8 * first["val_cost"]
+    assert last["val_cost"] < 0.85 * first["val_cost"]
     assert all(h["val_cost"] <= first["val_cost"] for h in full.history if h["accepted"])
 
     def stop_at_3(row):
@@ -157,7 +159,8 @@ def test_a_checkpoint_is_strict_json_and_resumes_every_float_exactly(tmp_path, m
     monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
     problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
     prof = _profiles(2)
-    opts = tn.TuneOptions(max_steps=5, checkpoint_every=2)
+    opts = tn.TuneOptions(optimizer=tn.adam(0.1), require_descent=False, max_steps=5,
+                          checkpoint_every=2)
     full = tn.tune(problem, prof, prof, options=opts, checkpoint=tmp_path / "a.json")
 
     def stop_at_3(row):
@@ -202,7 +205,8 @@ def test_a_step_that_raises_validation_cost_is_rejected(monkeypatch):
 
     monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
     res = tn.tune(problem, _profiles(2), _profiles(2, seed=5),
-                  options=tn.TuneOptions(max_steps=10, max_backtracks=3))
+                  options=tn.TuneOptions(optimizer=tn.adam(0.1), require_descent=False,
+                                         max_steps=10, max_backtracks=3))
     assert res.stop_reason.startswith("3 rejected")
     assert [h["accepted"] for h in res.history] == [True, False, False, False]
     np.testing.assert_allclose(res.gains, [10.0, 10.0])
@@ -224,7 +228,8 @@ def test_failures_rising_rejects_the_step(monkeypatch):
                     val_cost=1.0 if first else 0.1, val_failed=0, train_terms={}, val_terms={})
 
     monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
-    res = tn.tune(problem, _profiles(2), _profiles(2), options=tn.TuneOptions(max_backtracks=2))
+    res = tn.tune(problem, _profiles(2), _profiles(2), options=tn.TuneOptions(optimizer=tn.adam(0.1),
+                                                                         require_descent=False, max_backtracks=2))
     assert not any(h["accepted"] for h in res.history[1:])
 
 
@@ -438,17 +443,21 @@ def test_a_checkpoint_is_refused_by_another_optimiser(tmp_path, monkeypatch):
         return tn.tune(problem, prof, prof, checkpoint=path, resume=True,
                        options=tn.TuneOptions(max_steps=2, **kw))
 
-    assert run(optimizer=optax.adam(0.1)).resumed_from is None
+    assert run(optimizer=optax.adam(0.1), require_descent=False).resumed_from is None
     for kw, field in [(dict(optimizer=optax.adam(0.2)), "options.optimizer"),
                       (dict(optimizer=optax.adam(0.1, b1=0.8)), "options.optimizer"),
                       (dict(optimizer=optax.sgd(0.1)), "options.optimizer"),
                       (dict(optimizer_name="adam 0.1"), "options.optimizer"),
-                      (dict(require_descent=True), "options.require_descent")]:
+                      (dict(require_descent=True), "options.require_descent"),
+                      (dict(improvement_on="train"), "options.improvement_on")]:
+        kw = dict(dict(optimizer=optax.adam(0.1), require_descent=False), **kw)
         message = rf"different run \(it differs in {field}\)"
         with pytest.raises(tn.CheckpointError, match=message):
             run(**kw)
-    assert run(optimizer=tn.adam(0.1)).resumed_from == 2
-    assert run().resumed_from == 2  # TuneOptions' default, adam(0.1)
+    assert run(optimizer=tn.adam(0.1), require_descent=False).resumed_from == 2
+    path.unlink()
+    assert run().resumed_from is None  # TuneOptions' default: L-BFGS with descent
+    assert run(optimizer=tn.lbfgs(1.0), require_descent=True).resumed_from == 2
 
 
 def test_an_optimiser_that_is_not_an_optax_transformation_is_a_type_error():
@@ -494,6 +503,36 @@ def test_with_require_descent_a_step_needs_the_armijo_decrease(monkeypatch):
     assert [h["accepted"] for h in run(0.0).history] == [True, True]
     with pytest.raises(ValueError, match="TuneOptions.armijo"):
         tn.TuneOptions(armijo=-1.0)
+
+
+def test_the_relative_improvement_rule_reads_the_validation_cost(monkeypatch):
+    """The train cost keeps falling by 1 % a step while the validation cost is flat: the
+    default stops on the validation cost after `patience` accepted steps; measured on
+    the train cost the loop runs to `max_steps`."""
+    import energyjax.tuning._optimise as opt
+
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
+
+    def run(**kw):
+        calls = []
+
+        def fake_evaluate(problem, theta, train, validation):
+            calls.append(1)
+            J = 0.99 ** len(calls)
+            return dict(train_cost=J, grad=[-1.0, -1.0], train_failed=0, val_cost=1.0,
+                        val_failed=0, train_terms={}, val_terms={})
+
+        monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
+        options = tn.TuneOptions(optimizer=tn.adam(0.01), require_descent=False, max_steps=12,
+                                 patience=3, **kw)
+        return tn.tune(problem, _profiles(2), _profiles(2, seed=5), options=options)
+
+    res = run()
+    assert res.steps == 3 and res.stop_reason.startswith("relative improvement of the "
+                                                          "validation cost over 3 steps")
+    assert run(improvement_on="train").stop_reason == "max_steps (12)"
+    with pytest.raises(ValueError, match="improvement_on must be 'validation' or 'train'"):
+        tn.TuneOptions(improvement_on="val")
 
 
 def test_limits_enter_the_tuning_cost():

@@ -14,9 +14,16 @@ rejected step halves $s$ and retries from $\theta$ with the same optimiser state
 (so the same direction); an accepted one doubles $s$ back towards 1.
 
 Stops at the first of: `max_steps` iterations; $\lVert\nabla_\theta J\rVert / J$ <
-`gtol` (θ is the log-gain, so that is the relative change of J per relative change
-of the gains); a relative improvement of the train cost below `ftol` over the last
-`patience` accepted steps; `max_backtracks` rejections in a row.
+`gtol` on the train set (θ is the log-gain, so that is the relative change of J per
+relative change of the gains); a relative improvement of the *validation* cost below
+`ftol` over the last `patience` accepted steps (`improvement_on="train"` measures it on
+the train cost instead); `max_backtracks` rejections in a row.
+
+The gradient test stays on the train set: at the train optimum the validation gradient
+is not zero but the slope of the generalisation gap, of the order of the spread between
+the two sets, so a test on it would either never stop or need a tolerance as loose as
+that spread; and it would cost a second gradient per iteration. To read the gap,
+`batch_value_and_grad(problem, theta, validation)` gives it at the tuned point.
 """
 
 import dataclasses
@@ -53,7 +60,8 @@ def _check_learning_rate(learning_rate):
 
 def adam(learning_rate: float = 0.1) -> optax.GradientTransformation:
     """Adam, `optax.adam(learning_rate)`: θ is the log-gain, so the default 0.1 is
-    about a 10 % change of each gain per step. `TuneOptions`' default optimiser."""
+    about a 10 % change of each gain per step. For many noisy parameters; use it with
+    `TuneOptions(require_descent=False)` for the classic step guarded by validation only."""
     _check_learning_rate(learning_rate)
     return optax.adam(learning_rate)
 
@@ -73,16 +81,17 @@ class TuneOptions:
 
     **Arguments:**
 
-    - `optimizer`: any optax `GradientTransformation` (default `adam(0.1)`, that is
-      `optax.adam(0.1)`), e.g. `optax.sgd(0.05)`, `optax.adam(0.2)`, or L-BFGS as
-      `lbfgs(1.0)` = `optax.chain(optax.scale_by_lbfgs(), optax.scale(-1.0))`. Its
+    - `optimizer`: any optax `GradientTransformation` (default L-BFGS, `lbfgs(1.0)` =
+      `optax.chain(optax.scale_by_lbfgs(), optax.scale(-1.0))`, for a few gains), e.g.
+      `adam(0.2)` = `optax.adam(0.2)` for many noisy ones, or `optax.sgd(0.05)`. Its
       `update(grad, state, theta, value=J)` is called once per iteration (`value`,
       the train cost, reaches transformations that take it, such as
       `optax.contrib.reduce_on_plateau`); one that needs more (a line search's
       `value_fn`, as in `optax.lbfgs()`) is refused by `tune` with a `TypeError`.
-    - `require_descent`: accept a step only if it also lowers the train cost
-      (default `False`). Set it for quasi-Newton methods such as L-BFGS, whose
-      curvature pairs assume descent; it is not inferred from the transformation.
+    - `require_descent`: accept a step only if it also lowers the train cost by the
+      Armijo rule (default `True`). Quasi-Newton methods such as L-BFGS need it, as
+      their curvature pairs assume descent; set it `False` with Adam or SGD for a step
+      guarded by the validation cost only. It is not inferred from the transformation.
     - `optimizer_name`: a label of the optimiser and its hyper-parameters (e.g.
       `"adam(learning_rate=0.2)"`) for the checkpoint's fingerprint (default
       `None`). The fingerprint always holds the structure of the optimiser's state
@@ -92,15 +101,17 @@ class TuneOptions:
     - `armijo`: with `require_descent`, the sufficient decrease a step must bring,
       J(θ') ≤ J(θ) + c ∇J·(θ' − θ) with c = `armijo` (default 1e-4): the loop's
       backtracking is then an Armijo line search.
-    - `max_steps`, `gtol`, `ftol`, `patience`, `max_backtracks`: stopping.
+    - `max_steps`, `gtol`, `ftol`, `patience`, `max_backtracks`: stopping (module docs).
+    - `improvement_on`: the cost whose relative improvement `ftol` tests,
+      `"validation"` (default) or `"train"`.
     - `val_tol`: relative rise of the validation cost still accepted (default 0).
     - `checkpoint_every`: iterations between checkpoints (and one at the end).
     """
 
-    optimizer: optax.GradientTransformation = adam(0.1)
-    require_descent: bool = False
+    optimizer: optax.GradientTransformation = lbfgs(1.0)
+    require_descent: bool = True
     optimizer_name: str | None = None
-    max_steps: int = 50
+    max_steps: int = 100
     gtol: float = 1e-4
     ftol: float = 1e-5
     patience: int = 5
@@ -108,6 +119,7 @@ class TuneOptions:
     val_tol: float = 0.0
     checkpoint_every: int = 5
     armijo: float = 1e-4
+    improvement_on: str = "validation"
 
     def __post_init__(self):
         if not isinstance(self.optimizer, optax.GradientTransformation):
@@ -124,6 +136,9 @@ class TuneOptions:
         if self.optimizer_name is not None and not isinstance(self.optimizer_name, str):
             raise TypeError(f"TuneOptions.optimizer_name must be a string or None, got "
                             f"{self.optimizer_name!r}")
+        if self.improvement_on not in ("validation", "train"):
+            raise ValueError(f"TuneOptions.improvement_on must be 'validation' or 'train', "
+                             f"got {_short(self.improvement_on)}")
         for name in ("max_steps", "patience", "max_backtracks", "checkpoint_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -182,7 +197,8 @@ def _with_value(optimizer):
 class TuneResult:
     """`gains` (tuned), `initial_gains`, `names`, `history` (one dict per
     iteration, the first for the starting point), `stop_reason`, `steps`
-    (iterations run), `resumed_from` (the checkpoint's step, or `None`)."""
+    (iterations run), `resumed_from` (the checkpoint's step, or `None`), `grad`: the
+    gradient of the train cost in θ at the tuned gains."""
 
     gains: np.ndarray
     initial_gains: np.ndarray
@@ -191,6 +207,7 @@ class TuneResult:
     stop_reason: str
     steps: int
     resumed_from: int | None = None
+    grad: np.ndarray | None = None
 
 
 def _evaluate(problem, theta, train, validation):
@@ -574,6 +591,7 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         stop_reason=stop_reason,
         steps=step,
         resumed_from=resumed_from,
+        grad=np.asarray(ev["grad"]),
     )
 
 
@@ -586,9 +604,11 @@ def _should_stop(options, step, ev, history, rejections):
     gnorm = float(np.linalg.norm(ev["grad"]))
     if np.isfinite(J) and J > 0 and gnorm / J < options.gtol:
         return f"relative gradient {gnorm / J:.2e} < gtol"
-    accepted = [h["train_cost"] for h in history if h["accepted"]]
+    key = "val_cost" if options.improvement_on == "validation" else "train_cost"
+    accepted = [h[key] for h in history if h["accepted"]]
     if len(accepted) > options.patience:
         old, new = accepted[-1 - options.patience], accepted[-1]
         if (old - new) <= options.ftol * abs(old):
-            return f"relative improvement over {options.patience} steps < ftol"
+            return (f"relative improvement of the {options.improvement_on} cost over "
+                    f"{options.patience} steps < ftol")
     return None
