@@ -268,6 +268,7 @@ def report(traces, notes, names, args, extra):
                 gain_names=list(names), **extra,
                 machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
                              devices=[str(d) for d in jax.devices()])), indent=1))
+    return best, rows
 
 
 def scheduled(args, problem, train):
@@ -296,8 +297,9 @@ def scheduled(args, problem, train):
         notes["CMA-ES"] = CMA_MISSING
     name = "SciPy Nelder-Mead"
     traces[name], notes[name] = nelder_mead(Counted(sp, train, ratio), theta0, args.budget)
-    report(traces, notes, sp.gain_names, args,
-           dict(schedule=args.schedule, value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio))
+    extra = dict(schedule=args.schedule, value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio)
+    best, rows = report(traces, notes, sp.gain_names, args, extra)
+    return dict(extra, best=best, methods=rows)
 
 
 def main():

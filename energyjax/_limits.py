@@ -77,6 +77,14 @@ class Limits(eqx.Module):
         """The same limits with the exact clip."""
         return Limits(self.u_min, self.u_max, self.x_max, 0.0)
 
+    def as_dict(self) -> dict:
+        """The limits as JSON-able numbers: `u_min`, `u_max`, `x_max` (a list, `None`
+        for an unrated state, or `None`), `width`."""
+        x_max = None if self.x_max is None else [
+            float(v) if np.isfinite(v) else None for v in np.asarray(self.x_max)]
+        return dict(u_min=float(self.u_min), u_max=float(self.u_max), x_max=x_max,
+                    width=float(self.width))
+
     def smooth(self, width: float) -> "Limits":
         """The same limits with the smooth saturation of `width` (units of u)."""
         return Limits(self.u_min, self.u_max, self.x_max, width)

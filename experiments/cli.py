@@ -405,6 +405,10 @@ def _montecarlo_failures(summary) -> dict:
          help="tanh boundary layer [W] (default: the cost's power scale).")
 @click.option("--mismatch", is_flag=True,
               help="Design the controller on the nominal plant (the sampled parameters unknown to it).")
+@click.option("--limits/--no-limits", "limits", default=None,
+              help="Run under the study's rated limits (input range as the exact clip, state "
+                   "ratings). Default: under them wherever the law can run so, which is all "
+                   "but exact-sign SMC.")
 @click.option("--out", default=None, type=_OutDir(),
               help="Results folder (default results/montecarlo/<experiment>-<controller>).")
 @click.option("--resume", is_flag=True,

@@ -195,7 +195,12 @@ class MonteCarloConfig:
     `mismatch`: the controller is designed on the nominal plant while each sample's
     plant has its drawn parameters (default `False`: the controller knows them); not
     with exact-sign SMC, whose sliding phase assumes a perfect model. `chunk_size`:
-    samples per compiled chunk (`energyjax.DEFAULT_CHUNK_SIZE`, a test checks)."""
+    samples per compiled chunk (`energyjax.DEFAULT_CHUNK_SIZE`, a test checks).
+    `limits`: the study's rated limits (`Study.limits`: the input range as the exact
+    clip, the state ratings; the plants' `rated_limits()`), `None` (default) for them
+    wherever the law can run under them, which is all but exact-sign SMC (its Filippov
+    phase assumes the commanded input is applied), `True` to require them, `False` for
+    none. `applied_limits` says which."""
 
     experiment: str = "rlc-timevarying"
     controller: str = "fblc"
@@ -214,10 +219,23 @@ class MonteCarloConfig:
     smc_width: float | None = None
     family: str = "preset"
     mismatch: bool = False
+    limits: bool | None = None
+
+    @property
+    def applied_limits(self) -> bool:
+        """Whether the samples run under the study's rated limits (see `limits`)."""
+        exact_sign = self.controller == "smc" and self.smc_switch == "exact"
+        return (not exact_sign) if self.limits is None else self.limits
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
             raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
+        if self.limits not in (None, True, False):
+            raise ValueError(f"limits must be None (where the law can run under them), True "
+                             f"or False, got {self.limits!r}")
+        if self.limits is True and self.controller == "smc" and self.smc_switch == "exact":
+            raise ValueError("limits=True needs smc_switch='tanh': exact-sign SMC's Filippov "
+                             "phase assumes the commanded input is applied")
         if self.controller not in MONTECARLO_CONTROLLERS:
             raise ValueError(f"controller must be one of {MONTECARLO_CONTROLLERS}, "
                              f"got {self.controller!r}")

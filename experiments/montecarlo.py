@@ -167,13 +167,14 @@ def sample_function(cfg, spec, controller):
     ts = jnp.linspace(0.0, T, cfg.n_save)
     scales = tn.cost_scales(spec["plant"], y_ref, spec["nominal_load"], band)
     model = spec["plant"] if cfg.mismatch else None
+    limits = spec["limits"].exact() if cfg.applied_limits else None
 
     def one(s):
         sol = ej.simulate(
             s["plant"], s["load"], controller, s["x0"], T, y_ref=y_ref, u0=s["u0"],
             exogenous=s["exogenous"], ts=ts, interactions=False, max_steps=cfg.max_steps,
             stepsize_controller=ej.default_stepsize_controller(cfg.rtol, cfg.atol),
-            model=model,
+            model=model, limits=limits,
         )
         m = ej.metrics(sol, band)
         left = (sol.status == ej.Status.OK) & (
@@ -225,6 +226,7 @@ def summarise(cfg, spec, out):
     meets = meets_spec(cfg, spec, out)
     summary = dict(
         config=dataclasses.asdict(cfg),
+        limits=spec["limits"].exact().as_dict() if cfg.applied_limits else None,
         samples=n,
         fraction_ok=float(np.mean(ok)),
         fraction_meeting_spec=float(np.mean(meets)),
@@ -661,7 +663,10 @@ def write_report(out="results/montecarlo", tuning_root="results/tuning"):
                   "Quantiles over the samples that ended `ok`.\n", TABLE_HEAD,
                   "|---" * TABLE_HEAD.count(" | ") + "|---|"]
         for n in names:
-            lines.append(table_row(runs[n][0], json.loads((out / n / "summary.json").read_text())))
+            summary = json.loads((out / n / "summary.json").read_text())
+            unlimited = summary.get("limits") is None
+            lines.append(table_row(runs[n][0] + (" (without limits)" if unlimited else ""),
+                                   summary))
         lines.append("")
     text = "\n".join(lines)
     write_text(out / "report.md", text)

@@ -362,11 +362,9 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         paper_gains=dict(zip(names, map(float, result.initial_gains))),
         tuned_gains=dict(zip(names, map(float, result.gains))),
         active_bounds=on_bound,
-        limits=None if problem.limits is None else dict(
-            u_min=float(problem.limits.u_min), u_max=float(problem.limits.u_max),
-            x_max=None if problem.limits.x_max is None else [
-                float(v) if np.isfinite(v) else None for v in np.asarray(problem.limits.x_max)],
-            tuned_with_width=problem.limits.width),
+        limits=None if problem.limits is None else {
+            ("tuned_with_width" if k == "width" else k): v
+            for k, v in problem.limits.as_dict().items()},
         stop_reason=result.stop_reason,
         iterations=result.steps,
         accepted=sum(h["accepted"] for h in result.history) - 1,

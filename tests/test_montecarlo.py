@@ -25,9 +25,9 @@ def _inputs(seed=0, n=6):
     return mc.sample(CFG.experiment, mc.default_disturbances(CFG.experiment), n, seed)
 
 
-def _run(inputs, chunk, controller=None, devices=None):
-    controller = mc.controller_for(CFG, SPEC) if controller is None else controller
-    one, _ = mc.sample_function(CFG, SPEC, controller)
+def _run(inputs, chunk, controller=None, devices=None, cfg=CFG):
+    controller = mc.controller_for(cfg, SPEC) if controller is None else controller
+    one, _ = mc.sample_function(cfg, SPEC, controller)
     return ej.run_chunks(one, inputs, chunk, devices=devices)
 
 
@@ -96,7 +96,8 @@ def test_theorem_checks_on_simulated_cases():
     np.testing.assert_array_equal(out_q["fblc_condition_fraction"], 1.0)
     assert np.all(out_q["error_converged"])
     assert np.sum(out_l["fblc_condition_fraction"] < 0.9) >= 4  # violated part of the time
-    smc = _run(quiet, 6, controller=ej.SlidingMode(60.0, 37.0))
+    smc = _run(quiet, 6, controller=ej.SlidingMode(60.0, 37.0),
+               cfg=dataclasses.replace(CFG, controller="smc"))  # exact sign: no limits
     assert np.all(smc["bound_applies"]) and np.all(smc["within_bound"])
     np.testing.assert_allclose(smc["reaching_time"], smc["reaching_bound"], rtol=1e-5)
 
@@ -210,6 +211,18 @@ def test_mismatch_config_is_checked():
         mc.MonteCarloConfig(controller="smc", mismatch=True)
     cfg = mc.MonteCarloConfig(controller="smc", mismatch=True, smc_switch="tanh")
     assert cfg.mismatch
+
+
+def test_limits_apply_wherever_the_law_can_run_under_them():
+    assert mc.MonteCarloConfig().applied_limits
+    assert mc.MonteCarloConfig(controller="benchmark").applied_limits
+    assert mc.MonteCarloConfig(controller="smc", smc_switch="tanh").applied_limits
+    assert not mc.MonteCarloConfig(controller="smc").applied_limits  # exact sign
+    assert not mc.MonteCarloConfig(limits=False).applied_limits
+    with pytest.raises(ValueError, match="limits=True needs smc_switch='tanh'"):
+        mc.MonteCarloConfig(controller="smc", limits=True)
+    with pytest.raises(ValueError, match="limits must be None"):
+        mc.MonteCarloConfig(limits="yes")
 
 
 # -- chunk stores: results on disk as each chunk finishes --------------------------
@@ -337,6 +350,7 @@ def test_montecarlo_run_refuses_other_runs_and_resumes_bit_identically(tmp_path)
         mc.run(folder, cfg, resume=True, echo=quiet)
     assert not folder.exists()
     s1, o1, p1 = mc.run(folder, cfg, echo=quiet)
+    assert s1["limits"] == dict(u_min=0.0, u_max=160.0, x_max=[25.0, None], width=0.0)
     o1 = {k: np.array(v) for k, v in o1.items()}
     csv1 = (folder / "samples.csv").read_bytes()
     text = (folder / "summary.json").read_text()
