@@ -173,13 +173,40 @@ class ClosedLoop(eqx.Module):
         t = jnp.asarray(t, dtype=float)
         return jax.jvp(u_of, (t, x, c), (jnp.ones_like(t), x_dot, c_dot))[1]
 
+    @property
+    def has_actuator(self) -> bool:
+        """Whether the loop carries a rate-limited actuator state `a` (`Limits.rate`)."""
+        return self.limits is not None and self.limits.has_actuator
+
+    def initial_actuator(self, t, x, c):
+        """The actuator's initial output: the saturated command at `(t, x, c)`."""
+        return self.applied_input(t, x, c)[0]
+
+    def _rates(self, t, y, r, m):
+        """`(u, u_dot, x_dot, rates of the loop's states but the cost's)`: the input the
+        plant receives and its rate, with the actuator's state where the limits have a
+        rate limit (then u = a, u_dot = a_dot); without, the saturated command and its
+        rate by `jax.jvp` of the controller."""
+        x, c = y["x"], y["c"]
+        if not self.has_actuator:
+            u, c_dot = self.applied_input(t, x, c)
+            x_dot = self.plant.vector_field(x, u, r, m)
+            u_dot = self.input_rate(t, x, c, x_dot, c_dot)
+            return u, u_dot, x_dot, {"x": x_dot, "c": c_dot}
+        if "a" not in y:
+            raise ValueError("a loop whose limits have a rate limit needs the actuator's "
+                             "state y['a'] (ClosedLoop.initial_actuator)")
+        u_c, c_dot = self.controller.input_and_rate(t, x, c, self.controller_view)
+        u = y["a"]
+        u_dot = self.limits.actuator_rate(u_c, u)
+        x_dot = self.plant.vector_field(x, u, r, m)
+        return u, u_dot, x_dot, {"x": x_dot, "c": c_dot, "a": u_dot}
+
     def observe(self, t, y):
         """Everything `Solution` reports at one instant."""
-        x, c = y["x"], y["c"]
+        x = y["x"]
         r, r_dot, m, m_dot = self.signals(t)
-        u, c_dot = self.applied_input(t, x, c)
-        x_dot = self.plant.vector_field(x, u, r, m)
-        u_dot = self.input_rate(t, x, c, x_dot, c_dot)
+        u, u_dot, x_dot, _ = self._rates(t, y, r, m)
         st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
         E_ref, p_ref, _ = self.reference(t)
         return dict(
@@ -202,12 +229,9 @@ class ClosedLoop(eqx.Module):
         return q.error_rate + M1 * q.error
 
     def vector_field(self, t, y, args):
-        x, c = y["x"], y["c"]
+        x = y["x"]
         r, r_dot, m, m_dot = self.signals(t)
-        u, c_dot = self.applied_input(t, x, c)
-        x_dot = self.plant.vector_field(x, u, r, m)
-        out = {"x": x_dot, "c": c_dot}
-        u_dot = self.input_rate(t, x, c, x_dot, c_dot)
+        u, u_dot, x_dot, out = self._rates(t, y, r, m)
         st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
         if "z" in y:
             out["z"] = jnp.stack([getattr(st, k).as_array() for k in _PORTS])
@@ -253,7 +277,7 @@ def physical_norm(error) -> jnp.ndarray:
     9.77e6 with Kvaerno5). Pass it to `default_stepsize_controller` when only the
     physical trajectory matters (30x fewer steps on that loop: 131 against 4 006).
     """
-    return optx.rms_norm({"x": error["x"], "c": error["c"]})
+    return optx.rms_norm({k: error[k] for k in ("x", "c", "a") if k in error})
 
 
 def default_stepsize_controller(rtol=1e-8, atol=1e-8, norm=optx.rms_norm):
@@ -486,6 +510,8 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
         u0 = plant.steady_input(plant.output(x0), load.power(t0))
     c0 = controller.init_state(loop.controller_view, x0, u0)
     y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(loop.quadrature_names))}
+    if loop.has_actuator:
+        y0["a"] = loop.initial_actuator(t0, x0, c0)
     if interactions:
         y0["z"] = jnp.zeros((3, 3))
     solver = default_solver() if solver is None else solver

@@ -49,6 +49,34 @@ def test_saturation_is_respected_and_the_integrator_winds_up(fast_fblc):
     assert float(jnp.max(smooth.u)) > U_MAX - 0.5 * math.log(2) - 1e-9
 
 
+def test_a_rate_limited_actuator_slews_and_a_fast_one_is_the_free_loop(fast_fblc):
+    """A slew limit of 200 V/s: |u'| never exceeds it (nor do the differences between
+    saved inputs), u stays in range, the loop is slower than the free one; an actuator
+    100x faster than the loop's transient, with no binding rate, is the free loop to
+    the lag tau·|u'|."""
+    free = _run(fast_fblc, None)
+    limits = ej.Limits(u_min=0.0, u_max=U_MAX, rate=200.0, tau=1e-4)
+    sol = _run(fast_fblc, limits)
+    assert ej.status_name(sol.status) == "ok", sol.message
+    u, t = np.asarray(sol.u), np.asarray(sol.ts)
+    assert np.max(np.abs(np.asarray(sol.u_dot))) <= 200.0 * (1 + 1e-9)
+    assert np.max(np.abs(np.diff(u) / np.diff(t))) <= 200.0 * (1 + 1e-6)
+    assert np.isclose(np.max(np.abs(np.asarray(sol.u_dot))), 200.0)  # it binds
+    assert u.min() >= 0.0 and u.max() <= U_MAX
+    assert u[0] == pytest.approx(78.0)  # the actuator starts at the (saturated) command
+    err = lambda s: np.abs(np.asarray(s.y) - 80.0)  # noqa: E731
+    assert err(sol)[-1] > err(free)[-1] + 1.0  # slower (3.6 V against 2.2 V at 50 ms)
+    fast = _run(fast_fblc, ej.Limits(rate=1e9, tau=1e-7))
+    lag = 1e-7 * np.max(np.abs(np.asarray(free.u_dot)))
+    np.testing.assert_allclose(np.asarray(fast.u)[10:], np.asarray(free.u)[10:],
+                               atol=10 * lag + 1e-6)
+    np.testing.assert_allclose(np.asarray(fast.y), np.asarray(free.y), atol=1e-4)
+    for bad in (dict(rate=0.0), dict(rate=-1.0), dict(rate=10.0, tau=float("nan"))):
+        with pytest.raises(ValueError, match=r"Limits\.(rate|tau)"):
+            ej.Limits(**bad)
+    assert ej.Limits(rate=5.0, tau=0.1).as_dict()["rate"] == 5.0
+
+
 def test_inactive_limits_change_nothing(fast_fblc):
     free = _run(fast_fblc, None)
     wide = _run(fast_fblc, ej.Limits(u_min=-1e6, u_max=1e6))
@@ -70,8 +98,11 @@ def test_the_excess_over_a_rating_is_integrated(fast_fblc):
     assert float(rated.u_max) == 160.0 and float(rated.x_max[0]) == 25.0
 
 
-def test_the_smooth_limit_has_the_gradient_of_finite_differences():
-    limits = ej.Limits(u_min=0.0, u_max=U_MAX, x_max=jnp.array([15.0, math.inf]), width=0.5)
+@pytest.mark.parametrize("rate", [None, 300.0], ids=["saturation", "saturation+slew"])
+def test_the_smooth_limit_has_the_gradient_of_finite_differences(rate):
+    """Through the smooth saturation, and through it and a binding smooth slew limit."""
+    limits = ej.Limits(u_min=0.0, u_max=U_MAX, x_max=jnp.array([15.0, math.inf]), width=0.5,
+                       rate=rate, tau=1e-3)
     ts = jnp.array([0.0, 0.05])
 
     def cost(log_k1):

@@ -102,14 +102,15 @@ class SynchronousGenerator(AbstractPlant):
         return (load_power + self.D * y_ref**2) / self.K_t
 
     def rated_limits(self, *, travel=2.0, y_ref=377.0, load_power=1000.0,
-                     width=0.0) -> Limits:
+                     width=0.0, rate=None, tau=0.05) -> Limits:
         r"""The valve's travel range (`Limits`): $a_1 \in [0, a_{max}]$ with $a_{max}$ =
         `travel` × the steady valve at `y_ref` [rad/s] and `load_power` [W] (default
         2 × 2.42 cm = 4.84 cm at the paper's 377 rad/s and 1 kW). No state ratings.
-        `width` [cm]: the saturation's smoothing (0: the exact clip). The valve's
-        rate limit is not modelled (the valve is an algebraic input here)."""
+        `width` [cm]: the saturation's smoothing (0: the exact clip). `rate` [cm/s]:
+        the valve's rate limit, with its servo's time constant `tau` (default 50 ms);
+        default `None`, none: the valve follows its command at once."""
         a_max = travel * self.steady_input(jnp.asarray(y_ref, float), load_power)
-        return Limits(u_min=0.0, u_max=a_max, width=width)
+        return Limits(u_min=0.0, u_max=a_max, width=width, rate=rate, tau=tau)
 
     def equilibrium(self, y, load_power):
         y = jnp.asarray(y, dtype=float)

@@ -96,15 +96,19 @@ class InverterRLC(AbstractPlant):
     def steady_input(self, y_ref, load_power):
         return y_ref + self.R * load_power / y_ref
 
-    def rated_limits(self, *, v_dc=160.0, i_rated=25.0, width=0.0) -> Limits:
+    def rated_limits(self, *, v_dc=160.0, i_rated=25.0, width=0.0, slew=None,
+                     tau=1e-4) -> Limits:
         r"""The inverter's limits (`Limits`) at the paper's operating point: the
         applied voltage in $[0, v_{dc}]$ (a half bridge applies 0 to its DC-link
         voltage; default a DC link of 2 × 80 V) and the inductor current rated at
         `i_rated` [A] (default 25 A: twice the 12.5 A that 1 kW draws at 80 V; a
         rating enters a tuning cost through its `limit` term). `width` [V]: the
-        saturation's smoothing (0: the exact clip)."""
+        saturation's smoothing (0: the exact clip). `slew` [V/s]: a rate limit of the
+        applied voltage, with the actuator's time constant `tau` (default 0.1 ms, a
+        10 kHz switching period); default `None`, none: the averaged model's voltage
+        follows its command at once."""
         return Limits(u_min=0.0, u_max=v_dc, x_max=jnp.array([i_rated, jnp.inf]),
-                      width=width)
+                      width=width, rate=slew, tau=tau)
 
     def equilibrium(self, y, load_power):
         y = jnp.asarray(y, dtype=float)
