@@ -40,12 +40,13 @@ def _central_difference(problem, theta, profiles, h=1e-3):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "controller",
-    [ej.FeedbackLinearization(10.0, 10.0), ej.SlidingMode(5.4, 2.9, ej.TanhSwitch(1.0))],
-    ids=["fblc", "smc-tanh"],
+    "controller, params",
+    [(ej.FeedbackLinearization(10.0, 10.0), ("K1", "K2", "plant.C")),
+     (ej.SlidingMode(5.4, 2.9, ej.TanhSwitch(1.0)), None)],
+    ids=["fblc-and-the-capacitor", "smc-tanh"],
 )
-def test_batch_gradient_matches_central_differences(controller):
-    problem = _problem(controller)
+def test_batch_gradient_matches_central_differences(controller, params):
+    problem = _problem(controller, params=params)
     theta = problem.gain_map.to_theta(problem.gains())
     profiles = _profiles()
     vg = tn.batch_value_and_grad(problem, theta, profiles)
@@ -562,6 +563,14 @@ def test_any_positive_scalar_field_of_a_controller_can_be_tuned():
         _problem(bench)
     with pytest.raises(ValueError, match="params must name scalar array fields"):
         _problem(bench, params=("K_i", "gain"))
+    with pytest.raises(ValueError, match=r"plant\.<field> of InverterRLC\), got 'plant\.Q'"):
+        _problem(bench, params=("K_i", "plant.Q"))
+    # a plant parameter, tuned with the controller's
+    both = _problem(bench, params=("K_i", "plant.C"))
+    np.testing.assert_allclose(both.gains(), [5.0, float(PLANT.C)])
+    moved = both.with_gains(jnp.array([6.0, 1e-2]))
+    assert (float(moved.controller.K_i), float(moved.plant.C)) == (6.0, 1e-2)
+    assert float(moved.plant.L) == float(PLANT.L)
 
 
 def test_lbfgs_restarts_where_its_direction_does_not_descend(monkeypatch):

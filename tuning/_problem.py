@@ -114,16 +114,27 @@ class TuningProblem(eqx.Module):
         return self.gain_map.names
 
     def gains(self, controller=None):
+        """The tuned parameters' current values, in `gain_names` order (those named
+        `plant.<field>` from the plant, the others from `controller`, default the
+        problem's)."""
         c = self.controller if controller is None else controller
-        return jnp.stack([jnp.asarray(getattr(c, n), float) for n in self.gain_names])
+        return jnp.stack([jnp.asarray(getattr(*_owner(self.plant, c, n)), float)
+                          for n in self.gain_names])
 
     def controller_with(self, gains):
-        """The controller with its gains replaced by `gains` (in `gain_names` order)."""
-        return eqx.tree_at(
-            lambda c: tuple(getattr(c, n) for n in self.gain_names),
-            self.controller,
-            tuple(gains[i] for i in range(len(self.gain_names))),
-        )
+        """The controller with its tuned fields replaced by `gains` (in `gain_names`
+        order; the `plant.<field>` entries are left to `with_gains`)."""
+        return self.with_gains(gains).controller
+
+    def with_gains(self, gains) -> "TuningProblem":
+        """The problem with every tuned parameter, of the controller and of the plant,
+        replaced by `gains` (in `gain_names` order)."""
+        names = self.gain_names
+
+        def where(p):
+            return tuple(getattr(*_owner(p.plant, p.controller, n)) for n in names)
+
+        return eqx.tree_at(where, self, tuple(gains[i] for i in range(len(names))))
 
     def simulate(self, controller, profile, *, ts, adjoint=None):
         """One closed loop for one profile (`Profiles[i]`)."""
@@ -147,11 +158,19 @@ class TuningProblem(eqx.Module):
 
     def sample_cost(self, theta, profile):
         """`(cost, terms, status)` of one profile at parameters `theta`."""
-        controller = self.controller_with(self.gain_map.to_gains(theta))
+        problem = self.with_gains(self.gain_map.to_gains(theta))
         ts = jnp.array([0.0, self.horizon])
-        sol = self.simulate(controller, profile, ts=ts, adjoint=dfx.ForwardMode())
+        sol = problem.simulate(problem.controller, profile, ts=ts, adjoint=dfx.ForwardMode())
         cost, terms = trajectory_cost(sol, self.weights, self.scales)
         return cost, terms, sol.status
+
+
+def _owner(plant, controller, name):
+    """`(object, field)` of a tuned parameter's name: `plant.<field>` is the plant's,
+    any other name the controller's field."""
+    if name.startswith("plant."):
+        return plant, name[len("plant."):]
+    return controller, name
 
 
 def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weights=None,
@@ -160,7 +179,9 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
     `bounds`: `None` or `(lower, upper)` arrays of the gains. `params`: the names of the
     controller's fields to tune, each a positive scalar (default: the energy laws'
     gains, `GAIN_NAMES`; give them to tune another controller, such as a benchmark's
-    `("K_i", "K_v")` for a fair comparison)."""
+    `("K_i", "K_v")` for a fair comparison). A name `plant.<field>` tunes a positive
+    scalar field of the plant, e.g. `("K1", "K2", "plant.C")` sizes the capacitor with
+    the gains; the controller is built on the tuned plant (co-design: it knows it)."""
     names = GAIN_NAMES.get(type(controller)) if params is None else tuple(params)
     if names is None:
         raise TypeError(
@@ -171,12 +192,15 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
         raise TypeError(f"controller must be an energyjax controller, got "
                         f"{type(controller).__name__}")
     for name in names:
-        value = getattr(controller, name, None) if isinstance(name, str) else None
+        owner, field = _owner(plant, controller, name) if isinstance(name, str) else (
+            controller, None)
+        value = getattr(owner, field, None) if isinstance(field, str) else None
         if value is None or not eqx.is_array(value) or jnp.ndim(value) != 0:
             raise ValueError(f"make_problem: params must name scalar array fields of "
-                             f"{type(controller).__name__}, got {name!r}")
+                             f"{type(controller).__name__} (or plant.<field> of "
+                             f"{type(plant).__name__}), got {name!r}")
         if not float(value) > 0:
-            raise ValueError(f"make_problem: {type(controller).__name__}.{name} = "
+            raise ValueError(f"make_problem: {type(owner).__name__}.{field} = "
                              f"{float(value)} must be > 0 to be tuned (gains are e^theta)")
     for name, value in (("horizon", horizon), ("y_ref", y_ref), ("band", band),
                         ("nominal_load", nominal_load)):
