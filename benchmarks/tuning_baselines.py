@@ -295,8 +295,9 @@ def scheduled(args, problem, train):
         traces[name], notes[name] = cma_es(Counted(sp, train, ratio), theta0, args.budget, 0)
     else:
         notes["CMA-ES"] = CMA_MISSING
-    name = "SciPy Nelder-Mead"
-    traces[name], notes[name] = nelder_mead(Counted(sp, train, ratio), theta0, args.budget)
+    if getattr(args, "nelder_mead", True):
+        name = "SciPy Nelder-Mead"
+        traces[name], notes[name] = nelder_mead(Counted(sp, train, ratio), theta0, args.budget)
     extra = dict(schedule=args.schedule, value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio)
     best, rows = report(traces, notes, sp.gain_names, args, extra)
     return dict(extra, best=best, methods=rows)
