@@ -85,6 +85,7 @@ def main():
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for m in methods:
@@ -94,6 +95,8 @@ def main():
             ax.plot(*zip(*pts), "o-", label=m)
     ax.set_xscale("log")
     ax.set_yscale("log")
+    ax.set_xticks([2 * r["schedule"] for r in runs], [str(2 * r["schedule"]) for r in runs])
+    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     ax.set_xlabel("parameters (2 gains × load bands)")
     ax.set_ylabel("forward-equivalent evaluations to 1 %")
     ax.grid(alpha=0.3, which="both")
