@@ -360,7 +360,7 @@ def tune(out, resume, strict, **options):
          help="Learning rate (default: L-BFGS 1, Adam 0.2).")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune_report(out, strict, **overrides):
-    """Tune FBLC and SMC on all three experiments; write <out>/report.md."""
+    """Tune FBLC, SMC and the benchmark on all three experiments; write <out>/report.md."""
     import time
 
     from .tune import CONTROLLERS, EXPERIMENTS, failures, run_all

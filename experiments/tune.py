@@ -425,7 +425,7 @@ def run_all(out="results/tuning", *, echo=print, **overrides):
 
 
 def write_report(out="results/tuning"):
-    """Join the six runs' `comparison.md` into `<out>/report.md` and their gains and
+    """Join the nine runs' `comparison.md` into `<out>/report.md` and their gains and
     timings into `<out>/summary.json` (also after rerunning one of them)."""
     out = Path(out)
     runs = [f"{e}-{c}" for e in EXPERIMENTS for c in CONTROLLERS]
