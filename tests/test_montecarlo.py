@@ -167,13 +167,25 @@ import numpy as np
 import energyjax as ej
 from energyjax.experiments import montecarlo as mc
 assert jax.process_count() == 2 and len(jax.devices()) == 4 and len(jax.local_devices()) == 2
-cfg = mc.MonteCarloConfig(experiment="rlc-constant", controller="fblc", samples=10, n_save=51)
-spec = mc.preset("rlc-constant")
-inputs, _ = mc.sample(cfg.experiment, mc.default_disturbances(cfg.experiment), 10, 3)
-one, _ = mc.sample_function(cfg, spec, mc.controller_for(cfg, spec))
+import jax.numpy as jnp
+inputs, _ = mc.sample("rlc-constant", mc.default_disturbances("rlc-constant"), 10, 3)
+
+
+def one(s):
+    # cheap to compile, but of the Monte Carlo inputs (plants, loads, states as pytrees)
+    # and with a loop of its own length per sample, as a closed loop has
+    P = s["load"].power(0.0)
+    def body(c):
+        i, v = c
+        return i + 1, v * jnp.exp(-s["plant"].R)
+    steps, v = jax.lax.while_loop(lambda c: c[1] > 1e-3 * s["x0"][1], body, (0, P))
+    return dict(status=steps % 3, num_steps=steps, v=v, y=s["x0"] * s["plant"].C + s["u0"])
+
+
 a = ej.run_chunks(one, inputs, 10)                  # this process alone, one device
 b = ej.run_chunks(one, inputs, 4, devices="all")    # 4 devices over 2 processes, padded
-for k in ("status", "num_steps", "error_converged"):
+assert len(set(np.asarray(a["num_steps"]).tolist())) > 1
+for k in ("status", "num_steps"):
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 for k in a:
     np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-12, err_msg=k)
