@@ -94,8 +94,9 @@ class ClosedLoop(eqx.Module):
         return _QUAD
 
     def applied_input(self, t, x, c):
-        """`(u, c_dot)`: the input the plant receives (the controller's, saturated by
-        `limits`) and the rate of the controller's state."""
+        """`(u, c_dot)`: the controller's input saturated by `limits` (what the plant
+        receives, or with a rate limit what the actuator follows) and the rate of the
+        controller's state."""
         u, c_dot = self.controller.input_and_rate(t, x, c, self.controller_view)
         if self.limits is not None:
             u = self.limits.saturate(u)

@@ -222,10 +222,14 @@ class MonteCarloConfig:
     limits: bool | None = None
 
     @property
+    def exact_sign(self) -> bool:
+        """Whether the controller is SMC with the exact sign (the two-phase Filippov solve)."""
+        return self.controller == "smc" and self.smc_switch == "exact"
+
+    @property
     def applied_limits(self) -> bool:
         """Whether the samples run under the study's rated limits (see `limits`)."""
-        exact_sign = self.controller == "smc" and self.smc_switch == "exact"
-        return (not exact_sign) if self.limits is None else self.limits
+        return (not self.exact_sign) if self.limits is None else self.limits
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
@@ -233,7 +237,7 @@ class MonteCarloConfig:
         if self.limits not in (None, True, False):
             raise ValueError(f"limits must be None (where the law can run under them), True "
                              f"or False, got {self.limits!r}")
-        if self.limits is True and self.controller == "smc" and self.smc_switch == "exact":
+        if self.limits is True and self.exact_sign:
             raise ValueError("limits=True needs smc_switch='tanh': exact-sign SMC's Filippov "
                              "phase assumes the commanded input is applied")
         if self.controller not in MONTECARLO_CONTROLLERS:
@@ -242,7 +246,7 @@ class MonteCarloConfig:
         if self.smc_switch not in MONTECARLO_SMC_SWITCHES:
             raise ValueError(f"smc_switch must be one of {MONTECARLO_SMC_SWITCHES}, "
                              f"got {self.smc_switch!r}")
-        if self.mismatch and self.controller == "smc" and self.smc_switch == "exact":
+        if self.mismatch and self.exact_sign:
             raise ValueError("mismatch needs smc_switch='tanh': exact-sign SMC's sliding "
                              "phase assumes a perfect model")
         if self.family not in FAMILIES:

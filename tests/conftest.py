@@ -9,4 +9,3 @@ import energyjax  # noqa: E402,F401  (also enables x64)
 @pytest.fixture
 def key():
     return jax.random.PRNGKey(0)
-

@@ -229,8 +229,8 @@ def test_failures_rising_rejects_the_step(monkeypatch):
                     val_cost=1.0 if first else 0.1, val_failed=0, train_terms={}, val_terms={})
 
     monkeypatch.setattr(opt, "_evaluate", fake_evaluate)
-    res = tn.tune(problem, _profiles(2), _profiles(2), options=tn.TuneOptions(optimizer=tn.adam(0.1),
-                                                                         require_descent=False, max_backtracks=2))
+    options = tn.TuneOptions(optimizer=tn.adam(0.1), require_descent=False, max_backtracks=2)
+    res = tn.tune(problem, _profiles(2), _profiles(2), options=options)
     assert not any(h["accepted"] for h in res.history[1:])
 
 
