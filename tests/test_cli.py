@@ -129,7 +129,7 @@ def test_version():
 # -- a tuning run with stand-in evaluations -------------------------------------------
 
 
-def _fake_batch(problem, theta, train, validation):
+def _fake_batch(problem, theta, train, validation, grad=True):
     """The loop's evaluation: a quadratic cost falling along +theta; moving more than
     0.3 from the start makes a validation sample fail (Adam's steps are 0.2: step 1
     is accepted, step 2 rejected). One cost term is NaN (the checkpoint must tag it)."""
@@ -293,9 +293,9 @@ def test_tune_lbfgs_runs_and_its_checkpoint_is_refused_by_adam(fakes, monkeypatc
     fingerprint names the optimiser, and Adam cannot resume its checkpoint."""
     thetas = []
 
-    def recording(problem, theta, *args):
+    def recording(problem, theta, *args, **kw):
         thetas.append(np.asarray(theta))
-        return _fake_batch(problem, theta, *args)
+        return _fake_batch(problem, theta, *args, **kw)
 
     monkeypatch.setattr(opt, "_evaluate", recording)
     out = tmp_path / "lbfgs"

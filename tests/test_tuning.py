@@ -150,7 +150,7 @@ def test_a_checkpoint_is_strict_json_and_resumes_every_float_exactly(tmp_path, m
     import energyjax.tuning._optimise as opt
     from energyjax._io import encode_floats
 
-    def fake_evaluate(problem, theta, train, validation):
+    def fake_evaluate(problem, theta, train, validation, grad=True):
         t = np.asarray(theta)
         c = float(np.sum((t - 3.0) ** 2)) / 3.0
         return dict(train_cost=c, grad=[float(g) for g in 2 * (t - 3.0) / 3.0], train_failed=0,
@@ -198,7 +198,7 @@ def test_a_step_that_raises_validation_cost_is_rejected(monkeypatch):
     problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
     calls = []
 
-    def fake_evaluate(problem, theta, train, validation):
+    def fake_evaluate(problem, theta, train, validation, grad=True):
         calls.append(np.asarray(theta))
         first = len(calls) == 1
         return dict(train_cost=1.0 if first else 0.5, grad=[1.0, 1.0], train_failed=0,
@@ -222,7 +222,7 @@ def test_failures_rising_rejects_the_step(monkeypatch):
     problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
     n = []
 
-    def fake_evaluate(problem, theta, train, validation):
+    def fake_evaluate(problem, theta, train, validation, grad=True):
         n.append(1)
         first = len(n) == 1
         return dict(train_cost=1.0 if first else 0.1, grad=[1.0, 1.0], train_failed=0 if first else 1,
@@ -358,7 +358,7 @@ def test_lbfgs_option_takes_decreasing_steps():
 # -- the optimiser: any optax transformation; its acceptance rule an explicit option -----
 
 
-def _quadratic(problem, theta, train, validation):
+def _quadratic(problem, theta, train, validation, grad=True):
     """A stand-in evaluation: J = |θ - 3|² / 3 on train, 1.1 J on validation."""
     t = np.asarray(theta)
     c = float(np.sum((t - 3.0) ** 2)) / 3.0
@@ -383,7 +383,7 @@ def test_a_user_transformation_steps_and_require_descent_decides(monkeypatch, op
 
     calls = []
 
-    def fake_evaluate(problem, theta, train, validation):
+    def fake_evaluate(problem, theta, train, validation, grad=True):
         calls.append(np.asarray(theta))
         first = len(calls) == 1
         return dict(train_cost=1.0 if first else 2.0, grad=[1.0, -2.0], train_failed=0,
@@ -488,7 +488,7 @@ def test_with_require_descent_a_step_needs_the_armijo_decrease(monkeypatch):
     def run(armijo):
         calls = []
 
-        def fake_evaluate(problem, theta, train, validation):
+        def fake_evaluate(problem, theta, train, validation, grad=True):
             calls.append(np.asarray(theta))
             # the first trial lowers J by 1e-6 only, along a gradient of norm ~1.4
             J = 1.0 if len(calls) == 1 else 1.0 - 1e-6
@@ -517,7 +517,7 @@ def test_the_relative_improvement_rule_reads_the_validation_cost(monkeypatch):
     def run(**kw):
         calls = []
 
-        def fake_evaluate(problem, theta, train, validation):
+        def fake_evaluate(problem, theta, train, validation, grad=True):
             calls.append(1)
             J = 0.99 ** len(calls)
             return dict(train_cost=J, grad=[-1.0, -1.0], train_failed=0, val_cost=1.0,
@@ -581,7 +581,7 @@ def test_lbfgs_restarts_where_its_direction_does_not_descend(monkeypatch):
     problem = _problem(ej.FeedbackLinearization(10.0, 10.0))
     calls = []
 
-    def fake_evaluate(problem, theta, train, validation):
+    def fake_evaluate(problem, theta, train, validation, grad=True):
         calls.append(np.asarray(theta))
         k = len(calls)
         grad = [1.0, 0.0] if k == 1 else [3.0, 0.0]  # the slope grows along the step
@@ -595,3 +595,103 @@ def test_lbfgs_restarts_where_its_direction_does_not_descend(monkeypatch):
     assert [h["accepted"] for h in res.history] == [True, True, True]
     first, second = calls[1] - calls[0], calls[2] - calls[1]
     assert first[0] < 0 and second[0] < 0  # both steps descend along -grad
+
+
+def _valley(calls):
+    """A stand-in evaluation recording `(theta, grad, validation given)`: J = |θ - 3|²/3 on
+    train; on validation the same until θ has moved 0.5 from the start, beyond which it
+    rises steeply: the first L-BFGS step (0.71 in each θ) is rejected and its half
+    accepted; the steps that follow creep up to that edge until none is accepted. The
+    start is θ = 0 (gains 1)."""
+
+    def evaluate(problem, theta, train, validation, grad=True):
+        t = np.asarray(theta)
+        calls.append((t, grad, validation is not None))
+        c = float(np.sum((t - 3.0) ** 2)) / 3.0
+        moved = float(np.max(np.abs(t)))
+        val = c if moved <= 0.5 + 1e-12 else c + 100.0 * (moved - 0.5)
+        return dict(train_cost=c, grad=[float(g) for g in 2 * (t - 3.0) / 3.0],
+                    train_failed=0, val_cost=val, val_failed=0, train_terms={},
+                    val_terms={})
+
+    return evaluate
+
+
+def _valley_run(monkeypatch, **kw):
+    import energyjax.tuning._optimise as opt
+
+    calls = []
+    monkeypatch.setattr(opt, "_evaluate", _valley(calls))
+    problem = _problem(ej.FeedbackLinearization(1.0, 1.0))
+    options = dict(optimizer=tn.lbfgs(1.0), xtol=1e-2, max_steps=60, gtol=0.0, ftol=0.0)
+    options = tn.TuneOptions(**{**options, **kw.pop("options", {})})
+    res = tn.tune(problem, _profiles(2), _profiles(2, seed=5), options=options, **kw)
+    return res, calls
+
+
+def test_a_backtrack_is_evaluated_by_value_and_its_gradient_only_once_accepted(monkeypatch):
+    res, calls = _valley_run(monkeypatch, options=dict(max_steps=2))
+    # the start and the first trial: value and gradient with validation; the backtrack:
+    # value only; accepted, so its train gradient follows (without validation)
+    assert [(g, v) for _, g, v in calls] == [(True, True), (True, True), (False, True),
+                                             (True, False)]
+    np.testing.assert_array_equal(calls[3][0], calls[2][0])
+    rows = res.history
+    assert [(r["accepted"], r["value_evals"], r["grad_evals"]) for r in rows] == [
+        (True, 1, 1), (False, 1, 1), (True, 2, 1)]
+    assert rows[1]["reason"] == "the validation cost rose" and rows[2]["reason"] == ""
+    assert np.isfinite(rows[2]["grad_norm"])
+
+
+def test_a_line_search_below_xtol_restarts_the_optimiser_then_converges(monkeypatch):
+    """Where no step is accepted any more (the validation edge), the step halves until no
+    gain changes by more than xtol; an optimiser with curvature memory is then restarted
+    at θ (scale 1 again), and when a search from a fresh state also ends below xtol the
+    run stops, converged in the gains, at the last accepted point."""
+    res, _ = _valley_run(monkeypatch)
+    rows = res.history
+    restarts = [r["step"] for r in rows if r["reason"].endswith("the optimiser restarted")]
+    assert restarts and rows[restarts[-1] + 1]["scale"] == 1.0
+    for k in restarts:  # a restart follows a trial that moved less than xtol
+        moved = np.max(np.abs(np.log([rows[k]["K1"], rows[k]["K2"]])
+                              - np.log([rows[k - 1]["K1"], rows[k - 1]["K2"]])))
+        assert moved < 1e-2 or not rows[k - 1]["accepted"]
+    assert res.stop_reason.startswith("converged in the gains: no step changing a gain by "
+                                      "more than xtol = 0.01")
+    assert res.stop_reason.endswith("(the last: the validation cost rose)")
+    last_accepted = [r for r in rows if r["accepted"]][-1]
+    np.testing.assert_allclose(res.gains, [last_accepted["K1"], last_accepted["K2"]])
+    assert np.max(np.abs(np.log(res.gains))) <= 0.5 + 1e-12  # inside the edge
+    assert np.max(np.abs(np.log([rows[-1]["K1"], rows[-1]["K2"]]) - np.log(res.gains))) < 1e-2
+    # a rejected backtrack costs two forward passes and no gradient
+    for prev, r in zip(rows, rows[1:]):
+        backtrack = not prev["accepted"] and not prev["reason"].endswith("restarted")
+        if backtrack and not r["accepted"]:
+            assert (r["value_evals"], r["grad_evals"]) == (2, 0)
+
+
+def test_a_run_resumed_from_any_checkpoint_equals_the_uninterrupted_run(monkeypatch,
+                                                                        tmp_path):
+    """Checkpoints after every iteration (including the restart and the backtracks):
+    resuming from each gives the uninterrupted history, row for row."""
+    import shutil
+
+    ck = tmp_path / "ck.json"
+    saved = []
+
+    def keep(row):
+        if ck.exists():
+            shutil.copy(ck, tmp_path / f"ck{row['step']}.json")
+            saved.append(row["step"])
+
+    full, _ = _valley_run(monkeypatch, options=dict(checkpoint_every=1), checkpoint=ck,
+                          callback=keep)
+    assert len(saved) == full.steps >= 10
+    for step in saved[:-1]:
+        shutil.copy(tmp_path / f"ck{step}.json", ck)
+        res, calls = _valley_run(monkeypatch, options=dict(checkpoint_every=1),
+                                 checkpoint=ck, resume=True)
+        assert res.resumed_from == step
+        assert json.dumps(res.history) == json.dumps(full.history)
+        assert res.stop_reason == full.stop_reason
+        np.testing.assert_array_equal(res.gains, full.gains)

@@ -11,13 +11,24 @@ rule (`armijo`), which makes the backtracking a line search, and a proposed dire
 that does not descend (∇J·Δ ≥ 0: L-BFGS after a pair of negative curvature) restarts the
 optimiser's state at θ. A
 rejected step halves $s$ and retries from $\theta$ with the same optimiser state
-(so the same direction); an accepted one doubles $s$ back towards 1.
+(so the same direction); an accepted one doubles $s$ back towards 1. A retry is a
+backtrack: its train and validation costs are evaluated first (value only), and the
+gradient only if it is accepted, so a rejected backtrack costs two forward passes.
+Each history row records why a trial was rejected (`reason`) and the batch passes it
+took (`value_evals`, `grad_evals`).
+
+The line search ends when a rejected trial changes no gain by more than `xtol`
+(relative; 1e-3 by default): below that the step cannot be told from the cost's
+resolution. If the optimiser has curvature memory, its state is restarted at θ (L-BFGS
+then steps along −∇J) and the search starts again at $s = 1$; if a fresh state also
+finds no acceptable step, θ is converged in the gains.
 
 Stops at the first of: `max_steps` iterations; $\lVert\nabla_\theta J\rVert / J$ <
 `gtol` on the train set (θ is the log-gain, so that is the relative change of J per
 relative change of the gains); a relative improvement of the *validation* cost below
 `ftol` over the last `patience` accepted steps (`improvement_on="train"` measures it on
-the train cost instead); `max_backtracks` rejections in a row.
+the train cost instead); convergence in the gains (`xtol`, above); `max_backtracks`
+rejections in a row (a safety net: with the defaults `xtol` ends a line search first).
 
 The gradient test stays on the train set: at the train optimum the validation gradient
 is not zero but the slope of the generalisation gap, of the order of the spread between
@@ -41,7 +52,8 @@ from energyjax._io import decode_floats, encode_floats, write_text
 from ._costs import TERMS
 from ._problem import batch_cost, batch_value_and_grad
 
-_CHECKPOINT_VERSION = 2  # 2: strict JSON (tagged non-finite floats), the state's tree
+_CHECKPOINT_VERSION = 3  # 2: strict JSON, the state's tree; 3: rows with reason and
+#   the batch passes, the state's `fresh` flag (xtol restarts)
 
 
 def _is_int(v):
@@ -101,7 +113,8 @@ class TuneOptions:
     - `armijo`: with `require_descent`, the sufficient decrease a step must bring,
       J(θ') ≤ J(θ) + c ∇J·(θ' − θ) with c = `armijo` (default 1e-4): the loop's
       backtracking is then an Armijo line search.
-    - `max_steps`, `gtol`, `ftol`, `patience`, `max_backtracks`: stopping (module docs).
+    - `max_steps`, `gtol`, `ftol`, `patience`, `xtol`, `max_backtracks`: stopping (module
+      docs).
     - `improvement_on`: the cost whose relative improvement `ftol` tests,
       `"validation"` (default) or `"train"`.
     - `val_tol`: relative rise of the validation cost still accepted (default 0).
@@ -115,7 +128,8 @@ class TuneOptions:
     gtol: float = 1e-4
     ftol: float = 1e-5
     patience: int = 5
-    max_backtracks: int = 6
+    xtol: float = 1e-3
+    max_backtracks: int = 20
     val_tol: float = 0.0
     checkpoint_every: int = 5
     armijo: float = 1e-4
@@ -143,7 +157,7 @@ class TuneOptions:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"TuneOptions.{name} must be an int >= 1, got {v!r}")
-        for name in ("gtol", "ftol", "val_tol", "armijo"):
+        for name in ("gtol", "ftol", "xtol", "val_tol", "armijo"):
             v = getattr(self, name)
             if not (_is_number(v) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"TuneOptions.{name} must be a finite number >= 0, got {v!r}")
@@ -176,10 +190,14 @@ def _with_value(optimizer):
     """`optimizer` whose `update` takes the keyword `value` (ignored by those that do
     not use it); a `TypeError` saying so if it needs arguments the loop does not give."""
     opt = optax.with_extra_args_support(optimizer)
+    # compiled once per optimiser: optax's L-BFGS run eagerly compiles its scans on
+    # every call (about 0.25 s an iteration)
+    jitted = jax.jit(lambda grad, state, params, value: opt.update(grad, state, params,
+                                                                    value=value))
 
     def update(grad, state, params, *, value):
         try:
-            return opt.update(grad, state, params, value=value)
+            return jitted(grad, state, params, value)
         except TypeError as e:
             if "required" not in str(e) or "argument" not in str(e):
                 raise
@@ -210,23 +228,34 @@ class TuneResult:
     grad: np.ndarray | None = None
 
 
-def _evaluate(problem, theta, train, validation):
-    tr = batch_value_and_grad(problem, theta, train)
-    va = batch_cost(problem, theta, validation)
-    return dict(
-        train_cost=float(tr.cost),
-        grad=[float(g) for g in tr.grad],
-        train_failed=int(tr.n_failed),
-        val_cost=float(va.cost),
-        val_failed=int(va.n_failed),
-        train_terms={k: float(v) for k, v in tr.terms.items()},
-        val_terms={k: float(v) for k, v in va.terms.items()},
-    )
+def _evaluate(problem, theta, train, validation, grad=True):
+    """Train cost (and, with `grad`, its gradient; else NaN) and, unless `validation`
+    is `None` (then NaN), the validation cost at `theta`."""
+    nan = float("nan")
+    if grad:
+        tr = batch_value_and_grad(problem, theta, train)
+        g = [float(x) for x in tr.grad]
+    else:
+        tr = batch_cost(problem, theta, train)
+        g = [nan] * int(np.size(theta))
+    out = dict(train_cost=float(tr.cost), grad=g, train_failed=int(tr.n_failed),
+               val_cost=nan, val_failed=0,
+               train_terms={k: float(v) for k, v in tr.terms.items()}, val_terms={})
+    if validation is not None:
+        va = batch_cost(problem, theta, validation)
+        out.update(val_cost=float(va.cost), val_failed=int(va.n_failed),
+                   val_terms={k: float(v) for k, v in va.terms.items()})
+    return out
 
 
-def _row(step, problem, theta, ev, *, accepted, scale):
+_TRAIN = ("train_cost", "grad", "train_failed", "train_terms")
+_RESTART = "; the optimiser restarted"
+
+
+def _row(step, problem, theta, ev, *, accepted, scale, reason="", evals=(1, 1)):
     gains = np.asarray(problem.gain_map.to_gains(jnp.asarray(theta)))
-    row = dict(step=step, accepted=accepted, scale=scale)
+    row = dict(step=step, accepted=accepted, scale=scale, reason=reason,
+               value_evals=evals[0], grad_evals=evals[1])
     row.update({n: float(g) for n, g in zip(problem.gain_names, gains)})
     row.update(
         train_cost=ev["train_cost"],
@@ -238,6 +267,23 @@ def _row(step, problem, theta, ev, *, accepted, scale):
     row.update({f"train_{k}": ev["train_terms"].get(k, float("nan")) for k in TERMS})
     row.update({f"val_{k}": ev["val_terms"].get(k, float("nan")) for k in TERMS})
     return row
+
+
+def _rejection(options, ev, new, slope):
+    """Why the trial `new` is not accepted from `ev` (`None` if it is)."""
+    if not (np.isfinite(new["train_cost"]) and np.isfinite(new["val_cost"])):
+        return "a cost is not finite"
+    fails_old = ev["train_failed"] + ev["val_failed"]
+    fails_new = new["train_failed"] + new["val_failed"]
+    if fails_new > fails_old:
+        return f"failed samples rose ({fails_old} -> {fails_new})"
+    if options.require_descent and not (
+            new["train_cost"] < ev["train_cost"]
+            and new["train_cost"] <= ev["train_cost"] + options.armijo * slope):
+        return "the train cost did not fall by the Armijo rule"
+    if new["val_cost"] > ev["val_cost"] * (1 + options.val_tol):
+        return "the validation cost rose"
+    return None
 
 
 # -- checkpoints ---------------------------------------------------------------
@@ -326,15 +372,15 @@ def _short(v):
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-_KEYS = ("fingerprint", "theta", "opt_state", "step", "scale", "rejections", "ev", "history",
-         "stop_reason")
+_KEYS = ("fingerprint", "theta", "opt_state", "step", "scale", "rejections", "fresh", "ev",
+         "history", "stop_reason")
 _EV_KEYS = ("train_cost", "grad", "train_failed", "val_cost", "val_failed", "train_terms",
             "val_terms")
 
 
 def _row_keys(names):
-    return (["step", "accepted", "scale", *names, "train_cost", "val_cost", "train_failed",
-             "val_failed", "grad_norm"]
+    return (["step", "accepted", "scale", "reason", "value_evals", "grad_evals", *names,
+             "train_cost", "val_cost", "train_failed", "val_failed", "grad_norm"]
             + [f"train_{k}" for k in TERMS] + [f"val_{k}" for k in TERMS])
 
 
@@ -378,6 +424,8 @@ def _load(path, fingerprint, theta0, opt_template, problem):
     step = c.int(st["step"], "step")
     scale = c.number(st["scale"], "scale", finite=True, positive=True)
     c.int(st["rejections"], "rejections")
+    if not isinstance(st["fresh"], bool):
+        c.fail(f"fresh must be true or false, got {_short(st['fresh'])}")
     if st["stop_reason"] is not None and not isinstance(st["stop_reason"], str):
         c.fail(f"stop_reason must be a string or null, got {_short(st['stop_reason'])}")
 
@@ -409,10 +457,12 @@ def _load(path, fingerprint, theta0, opt_template, problem):
             c.fail(f"{name}.step must be {i}, got {_short(row['step'])}")
         if not isinstance(row["accepted"], bool):
             c.fail(f"{name}.accepted must be true or false, got {_short(row['accepted'])}")
-        for k in ("train_failed", "val_failed"):
+        if not isinstance(row["reason"], str):
+            c.fail(f"{name}.reason must be a string, got {_short(row['reason'])}")
+        for k in ("train_failed", "val_failed", "value_evals", "grad_evals"):
             c.int(row[k], f"{name}.{k}")
         for k in keys[2:]:
-            if k not in ("train_failed", "val_failed"):
+            if k not in ("reason", "train_failed", "val_failed", "value_evals", "grad_evals"):
                 c.number(row[k], f"{name}.{k}")
     if not history[0]["accepted"]:
         c.fail("history[0] (the starting point) must be accepted")
@@ -428,10 +478,18 @@ def _load(path, fingerprint, theta0, opt_template, problem):
             c.fail(f"ev.{k} ({ev[k]}) differs from history[{last}].{k} ({row[k]})")
     if not _same(float(np.linalg.norm(ev["grad"])), row["grad_norm"]):
         c.fail(f"ev.grad does not have history[{last}].grad_norm")
-    if st["rejections"] != len(history) - 1 - last:
+    since = max(i for i, row in enumerate(history)
+                if row["accepted"] or row["reason"].endswith(_RESTART))
+    if st["rejections"] != len(history) - 1 - since:
         c.fail(f"rejections is {st['rejections']}, but history ends with "
-               f"{len(history) - 1 - last} rejected steps")
-    expected = history[-1]["scale"] if last == len(history) - 1 else history[-1]["scale"] / 2
+               f"{len(history) - 1 - since} rejected steps since the last accepted one or "
+               "restart")
+    if history[-1]["accepted"]:
+        expected = history[-1]["scale"]
+    elif history[-1]["reason"].endswith(_RESTART):
+        expected = 1.0
+    else:
+        expected = history[-1]["scale"] / 2
     if scale != expected:
         c.fail(f"scale is {scale}, history gives {expected}")
     return st
@@ -530,18 +588,19 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         st = _load(checkpoint, fp, theta, opt_state, problem)
         theta, opt_state = st["theta"], st["opt_state"]
         step, scale, rejections, ev = st["step"], st["scale"], st["rejections"], st["ev"]
-        history, stop_reason = st["history"], st["stop_reason"]
+        history, stop_reason, fresh = st["history"], st["stop_reason"], st["fresh"]
         resumed_from = step
     else:
         ev = _evaluate(problem, theta, train, validation)
-        step, scale, rejections, stop_reason = 0, 1.0, 0, None
+        step, scale, rejections, stop_reason, fresh = 0, 1.0, 0, None, True
         history = [_row(0, problem, theta, ev, accepted=True, scale=scale)]
         if callback is not None:
             callback(history[-1])
 
     def state():
         return dict(theta=theta, opt_state=opt_state, step=step, scale=scale,
-                    rejections=rejections, ev=ev, history=history, stop_reason=stop_reason)
+                    rejections=rejections, fresh=fresh, ev=ev, history=history,
+                    stop_reason=stop_reason)
 
     while stop_reason is None:
         stop_reason = _should_stop(options, step, ev, history, rejections)
@@ -553,30 +612,42 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         if options.require_descent and float(np.dot(ev["grad"], np.asarray(updates))) >= 0:
             # a quasi-Newton direction that does not descend (a curvature pair of
             # negative curvature): restart the optimiser from here
-            opt_state = opt.init(theta)
+            opt_state, fresh = opt.init(theta), True
             updates, new_opt_state = opt.update(jnp.asarray(ev["grad"]), opt_state, theta,
                                                 value=jnp.asarray(ev["train_cost"]))
         trial = theta + scale * updates
-        new = _evaluate(problem, trial, train, validation)
-        fails_old = ev["train_failed"] + ev["val_failed"]
-        fails_new = new["train_failed"] + new["val_failed"]
-        accept = (
-            np.isfinite(new["train_cost"])
-            and np.isfinite(new["val_cost"])
-            and new["val_cost"] <= ev["val_cost"] * (1 + options.val_tol)
-            and fails_new <= fails_old
-        )
-        if options.require_descent:
-            slope = float(np.dot(ev["grad"], np.asarray(trial - theta)))
-            accept = accept and (new["train_cost"] < ev["train_cost"]) and (
-                new["train_cost"] <= ev["train_cost"] + options.armijo * slope)
-        if accept:
-            theta, opt_state, ev = trial, new_opt_state, new
+        slope = float(np.dot(ev["grad"], np.asarray(trial - theta)))
+        backtrack = rejections > 0
+        # a backtrack is evaluated by value first, its gradient only once accepted
+        new = _evaluate(problem, trial, train, validation, grad=not backtrack)
+        evals = (2, 0) if backtrack else (1, 1)
+        reason = _rejection(options, ev, new, slope)
+        if reason is None and backtrack:
+            full = _evaluate(problem, trial, train, None)
+            new.update({k: full[k] for k in _TRAIN})
+            evals = (2, 1)
+            reason = _rejection(options, ev, new, slope)  # the same numbers, but checked
+        if reason is None:
+            theta, opt_state, ev, fresh = trial, new_opt_state, new, False
             scale, rejections = min(1.0, 2 * scale), 0
-            history.append(_row(step, problem, theta, ev, accepted=True, scale=scale))
+            history.append(_row(step, problem, theta, ev, accepted=True, scale=scale,
+                                evals=evals))
         else:
-            history.append(_row(step, problem, trial, new, accepted=False, scale=scale))
-            scale, rejections = scale / 2, rejections + 1
+            moved = _largest_change(problem, theta, trial)
+            if moved < options.xtol and not fresh:
+                # the line search ended without a step: forget the curvature, start again
+                opt_state, fresh = opt.init(theta), True
+                history.append(_row(step, problem, trial, new, accepted=False, scale=scale,
+                                    reason=reason + _RESTART, evals=evals))
+                scale, rejections = 1.0, 0
+            else:
+                history.append(_row(step, problem, trial, new, accepted=False, scale=scale,
+                                    reason=reason, evals=evals))
+                scale, rejections = scale / 2, rejections + 1
+                if moved < options.xtol:
+                    stop_reason = (f"converged in the gains: no step changing a gain by "
+                                   f"more than xtol = {options.xtol:g} (relative) is "
+                                   f"accepted (the last: {reason})")
         if checkpoint is not None and step % options.checkpoint_every == 0:
             _save(checkpoint, state(), fp)
         if callback is not None:
@@ -593,6 +664,12 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         resumed_from=resumed_from,
         grad=np.asarray(ev["grad"]),
     )
+
+
+def _largest_change(problem, theta, trial):
+    """The largest relative change of a gain from `theta` to `trial`, |Δ log g|."""
+    to = problem.gain_map.to_gains
+    return float(jnp.max(jnp.abs(jnp.log(to(jnp.asarray(trial))) - jnp.log(to(theta)))))
 
 
 def _should_stop(options, step, ev, history, rejections):
