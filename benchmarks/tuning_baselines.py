@@ -9,7 +9,8 @@ minimises the *training* batch cost J(θ) (`tuning.batch_cost`); each is charged
 forward-equivalent evaluations: one value is 1, one value and gradient
 (`tuning.batch_value_and_grad`, forward mode, one tangent per gain) is the ratio of
 their wall times measured here. energyjax's own loop also evaluates the validation
-cost at every trial point (charged as 1 more; the others do not need it).
+cost at every trial point (charged as 1 more; the others do not need it), and a
+backtracked trial by value first (its gradient only once it is accepted).
 
 Methods: energyjax's `tune` with L-BFGS (`tuning.lbfgs`, backtracking with Armijo
 descent) and with Adam (as the CLI runs it); SciPy's L-BFGS-B with energyjax's gradient;
@@ -157,14 +158,16 @@ def wall_ratio(problem, theta, train, repeats=3):
 
 
 def run_tune(problem, train, val, optimizer, require_descent, budget_steps, grad_cost):
-    """energyjax's loop; each iteration charged value+grad on train and a value on
-    validation."""
+    """energyjax's loop, each iteration charged the batch passes its history row records:
+    a value (train or validation) 1, a value and gradient `grad_cost` (a first trial:
+    value+grad on train and a value on validation; a backtrack: two values, and the
+    value+grad once accepted)."""
     start = time.perf_counter()
     trace = []
     ev = {"n": 0.0}
 
     def cb(row):
-        ev["n"] += grad_cost + 1
+        ev["n"] += row["value_evals"] + grad_cost * row["grad_evals"]
         if row["accepted"]:
             trace.append((ev["n"], time.perf_counter() - start, row["train_cost"],
                           [row[n] for n in problem.gain_names]))

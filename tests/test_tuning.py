@@ -573,6 +573,36 @@ def test_any_positive_scalar_field_of_a_controller_can_be_tuned():
     assert float(moved.plant.L) == float(PLANT.L)
 
 
+class _Outer(eqx.Module):
+    """A controller-like module holding another: its fields are reached by dotted names."""
+
+    inner: ej.Proportional
+    K: jnp.ndarray
+
+
+def test_params_selected_as_eqx_tree_at_does_name_the_same_problem():
+    """`params=lambda plant, controller: (...)` selects fields as `eqx.tree_at`'s where
+    does: the same problem as their names; nested fields get dotted names; computing
+    with a field, or selecting one twice, is refused."""
+    from energyjax.tuning._problem import _selected_names
+
+    bench = ej.Proportional(5.0, 0.5)
+    by_name = _problem(bench, params=("K_i", "plant.C"))
+    by_where = _problem(bench, params=lambda p, c: (c.K_i, p.C))
+    assert by_where.gain_names == ("K_i", "plant.C")
+    assert bool(eqx.tree_equal(by_name, by_where))
+    assert _problem(bench, params=lambda p, c: c.K_v).gain_names == ("K_v",)
+    outer = _Outer(bench, jnp.asarray(2.0))
+    assert _selected_names(PLANT, outer, lambda p, c: (c.inner.K_i, c.K, p.R)) == (
+        "inner.K_i", "K", "plant.R")
+    with pytest.raises(ValueError, match="must select fields .* not compute with them"):
+        _problem(bench, params=lambda p, c: (2 * c.K_i,))
+    with pytest.raises(ValueError, match="selects a field twice"):
+        _problem(bench, params=lambda p, c: (c.K_i, c.K_i))
+    with pytest.raises(ValueError, match="item 0 is float"):
+        _problem(bench, params=lambda p, c: (1.0,))
+
+
 def test_lbfgs_restarts_where_its_direction_does_not_descend(monkeypatch):
     """After a curvature pair of negative curvature, L-BFGS proposes an uphill step;
     the loop restarts the optimiser and steps along -grad instead."""

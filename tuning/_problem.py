@@ -166,11 +166,56 @@ class TuningProblem(eqx.Module):
 
 
 def _owner(plant, controller, name):
-    """`(object, field)` of a tuned parameter's name: `plant.<field>` is the plant's,
-    any other name the controller's field."""
-    if name.startswith("plant."):
-        return plant, name[len("plant."):]
-    return controller, name
+    """`(object, field)` of a tuned parameter's name: `plant.<path>` is the plant's, any
+    other name a path in the controller; a path is fields joined by dots (`K1`,
+    `plant.C`, `inner.K_i` for a field of a controller's sub-module)."""
+    root, path = (plant, name[len("plant."):]) if name.startswith("plant.") else (
+        controller, name)
+    *parents, field = path.split(".")
+    for p in parents:
+        root = getattr(root, p, None)
+    return root, field
+
+
+class _Marker:
+    """A stand-in leaf that remembers where it was (see `_selected_names`)."""
+
+    def __init__(self, path):
+        self.path = path
+
+
+def _selected_names(plant, controller, where):
+    """The names (`_owner` paths) of the leaves that `where(plant, controller)` selects,
+    as `eqx.tree_at`'s `where` does: it is called on copies whose leaves are markers."""
+    def name(path):
+        keys = [getattr(k, "name", None) for k in path[1:]]
+        if None in keys:  # an item of a list or dict: not a named field
+            return None
+        return ".".join((["plant"] if path[0].idx == 0 else []) + keys)
+
+    tree = (plant, controller)
+    paths = [p for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
+    marked = jax.tree_util.tree_unflatten(jax.tree.structure(tree),
+                                          [_Marker(name(p)) for p in paths])
+    try:
+        picked = where(*marked)
+    except (TypeError, AttributeError) as e:
+        raise ValueError(
+            "make_problem: params(plant, controller) must select fields of the plant or the "
+            f"controller, as eqx.tree_at's where does, not compute with them ({e})") from None
+    picked = tuple(picked) if isinstance(picked, (tuple, list)) else (picked,)
+    names = []
+    for i, leaf in enumerate(picked):
+        if not isinstance(leaf, _Marker) or leaf.path is None:
+            raise ValueError(
+                f"make_problem: params(plant, controller) must return fields of the plant "
+                f"or the controller (array leaves, as eqx.tree_at's where does), but item {i}"
+                f" is {type(leaf).__name__}{'' if isinstance(leaf, _Marker) else ' (computed)'}"
+            )
+        names.append(leaf.path)
+    if len(set(names)) != len(names):
+        raise ValueError(f"make_problem: params selects a field twice: {names}")
+    return tuple(names)
 
 
 def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weights=None,
@@ -181,7 +226,14 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
     gains, `GAIN_NAMES`; give them to tune another controller, such as a benchmark's
     `("K_i", "K_v")` for a fair comparison). A name `plant.<field>` tunes a positive
     scalar field of the plant, e.g. `("K1", "K2", "plant.C")` sizes the capacitor with
-    the gains; the controller is built on the tuned plant (co-design: it knows it)."""
+    the gains; the controller is built on the tuned plant (co-design: it knows it). A
+    dotted name reaches a field of a sub-module (`inner.K_i`).
+
+    `params` may also select the leaves as `eqx.tree_at` does: a function of `(plant,
+    controller)` returning the fields, e.g. `params=lambda p, c: (c.K1, c.K2, p.C)`, the
+    same problem as the names above. Every selected field must be a positive scalar."""
+    if callable(params):
+        params = _selected_names(plant, controller, params)
     names = GAIN_NAMES.get(type(controller)) if params is None else tuple(params)
     if names is None:
         raise TypeError(
