@@ -725,3 +725,26 @@ def test_a_run_resumed_from_any_checkpoint_equals_the_uninterrupted_run(monkeypa
         assert json.dumps(res.history) == json.dumps(full.history)
         assert res.stop_reason == full.stop_reason
         np.testing.assert_array_equal(res.gains, full.gains)
+
+
+def test_reverse_mode_gives_the_forward_mode_gradient():
+    """`gradient="reverse"` (a backward pass through each sample's solve) gives the batch
+    cost and gradient of forward mode, plant parameter included. An explicit solver compiles
+    in about half the time of the Rosenbrock default, with which the two modes agree to
+    1e-9 (`benchmarks/tuning_gradient_mode.py`)."""
+    import dataclasses
+
+    import diffrax as dfx
+
+    problem = _problem(ej.FeedbackLinearization(10.0, 10.0), params=("K1", "K2", "plant.C"),
+                       solver=dfx.Tsit5(), rtol=1e-8, atol=1e-8)
+    theta = problem.gain_map.to_theta(problem.gains())
+    profiles = _profiles(2)
+    fwd = tn.batch_value_and_grad(problem, theta, profiles)
+    rev = tn.batch_value_and_grad(dataclasses.replace(problem, gradient="reverse"), theta,
+                                  profiles)
+    assert int(fwd.n_failed) == int(rev.n_failed) == 0
+    np.testing.assert_allclose(rev.cost, fwd.cost, rtol=1e-10)
+    np.testing.assert_allclose(rev.grad, fwd.grad, rtol=1e-7)
+    with pytest.raises(ValueError, match="gradient must be one of"):
+        dataclasses.replace(problem, gradient="backward")

@@ -72,6 +72,7 @@ class GainMap(eqx.Module):
 
 
 GAIN_NAMES = {ej.FeedbackLinearization: ("K1", "K2"), ej.SlidingMode: ("M0", "M1")}
+GRADIENT_MODES = ("forward", "reverse")
 
 
 class TuningProblem(eqx.Module):
@@ -87,6 +88,12 @@ class TuningProblem(eqx.Module):
     - `gain_map`: `GainMap` (default: exp, no bounds).
     - `rtol`, `atol`, `max_steps`, `solver` (default `simulate`'s): the solve.
     - `chunk_size`, `devices`: passed to `ej.chunked_vmap`.
+    - `gradient`: how `batch_value_and_grad` differentiates each sample: `"forward"`
+      (the default: one solve carrying one tangent per parameter, `diffrax.ForwardMode`;
+      the cost grows with the number of parameters) or `"reverse"` (a backward pass
+      through the solve, `diffrax.RecursiveCheckpointAdjoint`: a cost about independent
+      of the number of parameters, against a longer compile and memory for the
+      checkpoints). `benchmarks/tuning_gradient_mode.py` measures where they cross.
     - `limits`: actuator and state limits of the loop (`ej.Limits`, e.g.
       `plant.rated_limits(width=...)`; default `None`). Tune with a smooth saturation
       (`width > 0`: the cost is differentiable) and evaluate with `limits.exact()`;
@@ -108,6 +115,12 @@ class TuningProblem(eqx.Module):
     chunk_size: int = eqx.field(static=True, default=ej.DEFAULT_CHUNK_SIZE)
     devices: str | None = eqx.field(static=True, default=None)
     limits: ej.Limits | None = None
+    gradient: str = eqx.field(static=True, default="forward")
+
+    def __check_init__(self):
+        if self.gradient not in GRADIENT_MODES:
+            raise ValueError(f"TuningProblem.gradient must be one of {GRADIENT_MODES}, got "
+                             f"{self.gradient!r}")
 
     @property
     def gain_names(self):
@@ -156,11 +169,13 @@ class TuningProblem(eqx.Module):
             limits=self.limits,
         )
 
-    def sample_cost(self, theta, profile):
-        """`(cost, terms, status)` of one profile at parameters `theta`."""
+    def sample_cost(self, theta, profile, adjoint=None):
+        """`(cost, terms, status)` of one profile at parameters `theta` (`adjoint`: the
+        solve's, default `diffrax.ForwardMode()`, for values and forward-mode tangents)."""
         problem = self.with_gains(self.gain_map.to_gains(theta))
         ts = jnp.array([0.0, self.horizon])
-        sol = problem.simulate(problem.controller, profile, ts=ts, adjoint=dfx.ForwardMode())
+        sol = problem.simulate(problem.controller, profile, ts=ts,
+                               adjoint=dfx.ForwardMode() if adjoint is None else adjoint)
         cost, terms = trajectory_cost(sol, self.weights, self.scales)
         return cost, terms, sol.status
 
@@ -330,9 +345,12 @@ def batch_cost(problem: TuningProblem, theta, profiles) -> BatchCost:
 
 @eqx.filter_jit
 def batch_value_and_grad(problem: TuningProblem, theta, profiles) -> BatchCost:
-    """The batch cost and its gradient in `theta`, by forward mode per sample:
-    each sample's cost and Jacobian row come from one solve with `len(theta)`
-    tangents; failed samples are masked out of both."""
+    """The batch cost and its gradient in `theta`, per sample by `problem.gradient`:
+    forward mode (each sample's cost and Jacobian row from one solve with `len(theta)`
+    tangents) or reverse mode (a backward pass through each sample's solve); failed
+    samples are masked out of both."""
+    if problem.gradient == "reverse":
+        return _reverse(problem, theta, profiles)
     basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
 
     def one(profile):
@@ -345,6 +363,23 @@ def batch_value_and_grad(problem: TuningProblem, theta, profiles) -> BatchCost:
 
         c, dc, (terms, status) = jax.vmap(along)(basis)
         return c[0], dc, jax.tree.map(lambda a: a[0], terms), status[0]
+
+    costs, jac, terms, status = ej.chunked_vmap(
+        one, problem.chunk_size, devices=problem.devices
+    )(profiles)
+    return _reduce(costs, jac, terms, status)
+
+
+def _reverse(problem, theta, profiles):
+    adjoint = dfx.RecursiveCheckpointAdjoint()
+
+    def one(profile):
+        def f(th):
+            c, terms, status = problem.sample_cost(th, profile, adjoint=adjoint)
+            return c, (terms, status)
+
+        (c, (terms, status)), g = jax.value_and_grad(f, has_aux=True)(theta)
+        return c, g, terms, status
 
     costs, jac, terms, status = ej.chunked_vmap(
         one, problem.chunk_size, devices=problem.devices
