@@ -88,6 +88,7 @@ nav:
   - How-to guides:
       - Write a component: guides/write-a-component.md
       - Tune gains: guides/tune-gains.md
+      - Build a DC network: guides/networks.md
       - Run a Monte Carlo: guides/monte-carlo.md
       - Run on GPUs and several hosts: guides/gpus-and-hosts.md
       - Bad input and failures: guides/failures.md
@@ -111,6 +112,7 @@ nav:
       - Results and metrics: api/solution.md
       - Checking a component: api/check.md
       - Batches and Monte Carlo: api/batch.md
+      - Networks: api/network.md
       - Gain tuning (energyjax.tuning): api/tuning.md
   - What is not done: limitations.md
   - Tests: tests.md

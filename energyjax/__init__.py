@@ -61,6 +61,8 @@ _EXPORTS = {
         "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
+        "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "Source",
+                     "case33bw", "ring4", "simulate_network"),
     }.items()
     for name in names
 }
@@ -82,6 +84,14 @@ def __dir__():
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:
+    from ._network import Case33bwOptions as Case33bwOptions
+    from ._network import Line as Line
+    from ._network import Network as Network
+    from ._network import NetworkError as NetworkError
+    from ._network import Source as Source
+    from ._network import case33bw as case33bw
+    from ._network import ring4 as ring4
+    from ._network import simulate_network as simulate_network
     from ._energy import EnergyState as EnergyState
     from ._energy import PortPower as PortPower
     from ._energy import energy_rates as energy_rates
