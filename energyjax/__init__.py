@@ -61,8 +61,8 @@ _EXPORTS = {
         "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
-        "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "Source",
-                     "case33bw", "ring4", "simulate_network"),
+        "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "NodeDraw",
+                     "Source", "case33bw", "ring4", "simulate_network"),
     }.items()
     for name in names
 }
@@ -88,6 +88,7 @@ if TYPE_CHECKING:
     from ._network import Line as Line
     from ._network import Network as Network
     from ._network import NetworkError as NetworkError
+    from ._network import NodeDraw as NodeDraw
     from ._network import Source as Source
     from ._network import case33bw as case33bw
     from ._network import ring4 as ring4

@@ -11,13 +11,15 @@ interconnection condition $\dot z_i^r = -\sum_j \dot z_j^r$).
 A source is a plant of the single-component closed loop (`InverterRLC`, or a plant of
 one's own whose port variable is the voltage) dropped in unchanged: its port input is
 the power the rest of the network draws from its node, $r_n = v_n\,i_n^{net}$, with
-$i_n^{net}$ the currents into the lines and the load. In this version a source holds a
-constant input, its plant's steady input at its own reference (`Source.v_ref`, for the
-power `Source.nominal_load`): the network's physics and its interconnection checks. The
-energy laws at every source, from what the neighbours communicate, are not built yet.
+$i_n^{net}$ the currents into the lines and the load. A source with a controller runs the
+single loop's law with its node as its load (`NodeDraw`: $r$ and its first two rates,
+what the neighbours' port powers sum to; ideal communication); one without holds its
+plant's steady input at its reference (`Source.v_ref`, for `Source.nominal_load`).
 
-State `y = {"x": (sources, plant states), "v": (buses,), "i": (lines,)}`; the node
-voltages are gathered from the sources' port variables and the buses' states.
+State `y = {"x": (sources, plant states), "v": (buses,), "i": (lines,)}`, with
+`"c": (sources, controller states)` and `"q": (sources, cost integrals)` where the sources
+run controllers; the node voltages are gathered from the sources' port variables and the
+buses' states.
 """
 
 import dataclasses
@@ -28,7 +30,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
+from ._closed_loop import ClosedLoop, default_solver
+from ._controllers import AbstractController
+from ._controllers.energy import ExactSign, SlidingMode
 from ._energy import PortPower
 from ._loads import AbstractLoad, ConstantLoad
 from ._plants import AbstractPlant, InverterRLC
@@ -40,7 +46,7 @@ class NetworkError(ValueError):
 
 
 class Line(eqx.Module):
-    """An RL line from node `a` to node `b`: $L\\,di/dt = v_a - v_b - R\\,i$, the current
+    r"""An RL line from node `a` to node `b`: $L\,di/dt = v_a - v_b - R\,i$, the current
     $i$ flowing from `a` to `b` [Ω, H]."""
 
     a: str = eqx.field(static=True)
@@ -55,12 +61,18 @@ class Line(eqx.Module):
 
 class Source(eqx.Module):
     """A source at a node: a plant whose port variable is the node voltage (its
-    `port_shared` is `"effort"`), held at its steady input for the output `v_ref` and
-    the power `nominal_load` (a constant voltage command)."""
+    `port_shared` is `"effort"`), with its output reference `v_ref` [V].
+
+    With a `controller` (any controller of the single loop: `FeedbackLinearization`,
+    `SlidingMode` with a boundary layer, `Proportional`, ...) the source runs it from its
+    own state and its node's draw (see `Network`); without, it holds its plant's steady
+    input for `v_ref` and the power `nominal_load` (a constant voltage command).
+    `nominal_load` [W] also sets the initial state (`Network.initial_state`)."""
 
     plant: AbstractPlant
     v_ref: float = 80.0
     nominal_load: float = 1000.0
+    controller: AbstractController | None = None
 
     def __check_init__(self):
         if not isinstance(self.plant, AbstractPlant):
@@ -70,9 +82,39 @@ class Source(eqx.Module):
             raise NetworkError(
                 f"a source's plant must share its port effort (a voltage) with the node; "
                 f"{type(self.plant).__name__} shares its {self.plant.port_shared}")
+        c = self.controller
+        if c is not None:
+            if not isinstance(c, AbstractController):
+                raise TypeError(f"Source.controller must be an energyjax controller or None, "
+                                f"got {type(c).__name__}")
+            if c.plant_type is not None and not isinstance(self.plant, c.plant_type):
+                raise TypeError(f"{type(c).__name__} is written for {c.plant_type.__name__}, "
+                                f"got plant {type(self.plant).__name__}")
+            if isinstance(c, SlidingMode) and isinstance(c.switch, ExactSign):
+                raise NotImplementedError(
+                    "exact-sign SMC at a network's source: its two-phase (reaching, then "
+                    "Filippov sliding) integration is built for the single loop; use a "
+                    "boundary layer (TanhSwitch or SaturationSwitch)")
 
     def u(self, t):
         return self.plant.steady_input(self.v_ref, self.nominal_load) + 0.0 * t
+
+
+class NodeDraw(AbstractLoad):
+    r"""What a source's controller receives from its node: the power the rest of the
+    network draws, $r$, and its first two rates at the instant `t0`, as the load of a
+    single loop (`power(t)` is their Taylor polynomial about `t0`, exact with its first
+    two derivatives there). With ideal communication these are the sums of what the
+    neighbours at the node send (their port powers and rates)."""
+
+    t0: jnp.ndarray
+    r: jnp.ndarray
+    r_dot: jnp.ndarray
+    r_ddot: jnp.ndarray
+
+    def power(self, t):
+        s = t - self.t0
+        return self.r + self.r_dot * s + 0.5 * self.r_ddot * s**2
 
 
 def _stack(plants):
@@ -147,6 +189,22 @@ class Network(eqx.Module):
         """The sources' plants, stacked (one leading axis over the sources)."""
         return self.sources.plant
 
+    @property
+    def controlled(self) -> bool:
+        """Whether the sources run controllers (all of them or none)."""
+        return self.sources.controller is not None
+
+    def _loops(self, t, draw):
+        """The sources' single loops (stacked), each with its node's draw as its load."""
+        zero = jnp.zeros_like(draw.r)
+
+        def make(s, d):
+            return ClosedLoop(s.plant, d, s.controller, ConstantLoad(0.0),
+                              jnp.asarray(s.v_ref, float), jnp.zeros(()))
+
+        return jax.vmap(make, in_axes=(0, NodeDraw(None, 0, 0, 0)))(
+            self.sources, NodeDraw(t, draw.r, draw.r_dot + zero, draw.r_ddot + zero))
+
     # -- the physics ------------------------------------------------------------------
     def voltages(self, y):
         """Node voltages, in `nodes` order."""
@@ -165,19 +223,62 @@ class Network(eqx.Module):
                - jax.ops.segment_sum(y["i"], self._b, n))
         return out + self.load_powers(t) / v
 
-    def source_inputs(self, t):
-        return jax.vmap(lambda s: s.u(t))(self.sources)
+    def draws(self, t, y):
+        r"""$r$ at every source: the power its node's lines and load draw, $v\,i^{net}$."""
+        v = self.voltages(y)
+        return v[self._source_index] * self.net_currents(t, y)[self._source_index]
 
-    def vector_field(self, t, y, args=None):
+    def source_inputs(self, t, y=None):
+        """The sources' applied inputs: their controllers' (which may read the node's
+        draw, not its rates), or the constant commands."""
+        if not self.controlled:
+            return jax.vmap(lambda s: s.u(t))(self.sources)
+        r = self.draws(t, y)
+        loops = self._loops(t, NodeDraw(t, r, jnp.zeros_like(r), jnp.zeros_like(r)))
+        return jax.vmap(lambda lp, x, c: lp.applied_input(t, x, c)[0])(loops, y["x"], y["c"])
+
+    def physics(self, t, y, u):
+        """The rates of the plants, buses and lines for the sources' inputs `u`."""
         v = self.voltages(y)
         i_net = self.net_currents(t, y)
         r = v[self._source_index] * i_net[self._source_index]
-        u = self.source_inputs(t)
         x_dot = jax.vmap(lambda p, x, u, r: p.vector_field(x, u, r, jnp.zeros_like(r)))(
             self.plant, y["x"], u, r)
         v_dot = -i_net[self._bus_index] / self.bus_C
         i_dot = (v[self._a] - v[self._b] - self.line_R * y["i"]) / self.line_L
         return {"x": x_dot, "v": v_dot, "i": i_dot}
+
+    def draw_rates(self, t, y, u):
+        r"""`NodeDraw`'s $(r, \dot r, \ddot r)$ at every source, by `jax.jvp` of the draws
+        along the physics with the inputs `u` held: $\ddot r$ needs the plants' and lines'
+        rates but not $\dot u$, as long as a source's port voltage rate does not depend on
+        its input (true of the RLC: $C\dot v = i_1 - i^{net}$)."""
+        phys = {k: y[k] for k in ("x", "v", "i")}
+        t = jnp.asarray(t, float)
+
+        def first(t, yp):
+            return jax.jvp(self.draws, (t, yp), (jnp.ones_like(t), self.physics(t, yp, u)))
+
+        (r, r_dot), (_, r_ddot) = jax.jvp(first, (t, phys),
+                                          (jnp.ones_like(t), self.physics(t, phys, u)))
+        return NodeDraw(t, r, r_dot, r_ddot)
+
+    def vector_field(self, t, y, args=None):
+        u = self.source_inputs(t, y)
+        out = self.physics(t, y, u)
+        if not self.controlled:
+            return out
+        loops = self._loops(t, self.draw_rates(t, y, u))
+        rates = jax.vmap(lambda lp, x, c, q: lp.vector_field(t, {"x": x, "c": c, "q": q}, None))(
+            loops, y["x"], y["c"], y["q"])
+        return dict(out, c=rates["c"], q=rates["q"])
+
+    def control_quantities(self, t, y):
+        """Each source's `ControlQuantities` (its energy, the reference from its node's
+        draw, the neighbours' Q̇ it receives), stacked."""
+        u = self.source_inputs(t, y)
+        loops = self._loops(t, self.draw_rates(t, y, u))
+        return jax.vmap(lambda lp, x, u: lp.control_quantities(t, x, u))(loops, y["x"], u)
 
     # -- what the ports see -----------------------------------------------------------
     def port_powers(self, t, y):
@@ -206,8 +307,8 @@ class Network(eqx.Module):
                 for k, (e, f) in out.items()}
 
     def node_balance(self, t, y):
-        """Per node, the sums of the port powers $P$, of their reactive-power rates
-        $\\dot Q$ and of the tangent powers $P_t$ of every port at the node: `(3, nodes)`;
+        r"""Per node, the sums of the port powers $P$, of their reactive-power rates
+        $\dot Q$ and of the tangent powers $P_t$ of every port at the node: `(3, nodes)`;
         zero to round-off by Kirchhoff's current law and its time derivative."""
         pp = self.port_powers(t, y)
         n = len(self.nodes)
@@ -226,10 +327,10 @@ class Network(eqx.Module):
                 + 0.5 * jnp.sum(self.line_L * y["i"] ** 2))
 
     def power_terms(self, t, y):
-        """`(supplied, dissipated, consumed)`: the sources' input power $\\sum u\\,f^u$,
+        r"""`(supplied, dissipated, consumed)`: the sources' input power $\sum u\,f^u$,
         the losses in the sources and lines, and the loads' power; along the dynamics
-        $\\dot E$ = supplied − dissipated − consumed."""
-        u = self.source_inputs(t)
+        $\dot E$ = supplied − dissipated − consumed."""
+        u = self.source_inputs(t, y)
 
         def supplied(p, x, u):
             e, f = p.control_port(x, x, u)
@@ -241,16 +342,55 @@ class Network(eqx.Module):
             self.plant, y["x"])) + jnp.sum(self.line_R * y["i"] ** 2)
         return jnp.sum(sup), diss, jnp.sum(self.load_powers(t))
 
-    def initial_state(self, v0=None):
-        """All node voltages at `v0` (default each source's `v_ref`), the sources'
-        plants at their equilibrium for their share of the total load, lines at zero
-        current."""
-        v_ref = self.sources.v_ref
-        v0 = jnp.mean(jnp.asarray(v_ref, float)) if v0 is None else float(v0)
-        share = jnp.sum(self.load_powers(0.0)) / len(self.source_nodes)
-        x = jax.vmap(lambda p: p.equilibrium(v0, share))(self.plant)
-        return {"x": x, "v": jnp.full(len(self.bus_nodes), v0),
-                "i": jnp.zeros(len(self.line_ends))}
+    def equilibrium(self, t=0.0):
+        """The steady state for the loads at time `t` with every source's node at its
+        `v_ref`: the bus voltages solve Kirchhoff's current law with the constant-power
+        loads (Newton, `optimistix`), the lines carry (v_a − v_b)/R and each source's plant
+        is at its equilibrium for the power its node draws. Raises `NetworkError` where
+        no such state is found (loads beyond what the lines can carry)."""
+        v_src = jnp.asarray(self.sources.v_ref, float)
+        n, a, b = len(self.nodes), self._a, self._b
+        P = self.load_powers(t)
+
+        def volts(vb):
+            return jnp.zeros(n).at[self._source_index].set(v_src).at[self._bus_index].set(vb)
+
+        def currents(v):
+            i = (v[a] - v[b]) / self.line_R
+            i_net = jax.ops.segment_sum(i, a, n) - jax.ops.segment_sum(i, b, n) + P / v
+            return i, i_net
+
+        vb = jnp.full(len(self.bus_nodes), jnp.mean(v_src))
+        if len(self.bus_nodes):
+            sol = optx.root_find(lambda vb, _: currents(volts(vb))[1][self._bus_index],
+                                 optx.Newton(rtol=1e-12, atol=1e-9), vb, throw=False)
+            ok = bool(sol.result == optx.RESULTS.successful) and bool(
+                jnp.all(jnp.isfinite(sol.value)) and jnp.all(sol.value > 0))
+            if not ok:
+                raise NetworkError(
+                    f"no steady state at t = {float(t)}: Kirchhoff's current law at the bus "
+                    "nodes has no solution from the sources' references (the loads may be "
+                    "beyond what the lines can carry)")
+            vb = sol.value
+        v = volts(vb)
+        i, i_net = currents(v)
+        r = v[self._source_index] * i_net[self._source_index]
+        x = jax.vmap(lambda p, y, r: p.equilibrium(y, r))(self.plant, v_src, r)
+        return {"x": x, "v": vb, "i": i}, r
+
+    def initial_state(self, t=0.0):
+        """The network at its steady state for the loads at `t` (`equilibrium`), each
+        source's controller state at its plant's steady input there."""
+        y, r = self.equilibrium(t)
+        if self.controlled:
+            u0 = jax.vmap(lambda p, y, r: p.steady_input(y, r))(
+                self.plant, jnp.asarray(self.sources.v_ref, float), r)
+            zero = jnp.zeros_like(r)
+            loops = self._loops(t, NodeDraw(t, r, zero, zero))
+            y["c"] = jax.vmap(lambda lp, x, u: lp.controller.init_state(lp.controller_view, x, u))(
+                loops, y["x"], u0)
+            y["q"] = jnp.zeros((len(self.source_nodes), len(loops.quadrature_names)))
+        return y
 
 
 def _validate(nodes, sources, buses, lines, loads):
@@ -313,11 +453,13 @@ def _validate(nodes, sources, buses, lines, loads):
 
 def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
                      solver=None, max_steps=100_000):
-    """Integrate `network` from `y0` over [0, `t1`] (diffrax, Kvaerno5 by default: the
-    lines are stiff), saving at `ts` (default 201 points). Returns the diffrax solution."""
+    """Integrate `network` from `y0` over [0, `t1`] (diffrax; by default the single loop's
+    `Rodas5`, linearly implicit: diffrax's Kvaerno5, whose Newton iterations diverge on
+    these stiff lines, left a network with energy laws at rest blowing up within 0.2 s),
+    saving at `ts` (default 201 points). Returns the diffrax solution."""
     ts = jnp.linspace(0.0, t1, 201) if ts is None else jnp.asarray(ts, float)
     return dfx.diffeqsolve(
-        dfx.ODETerm(network.vector_field), dfx.Kvaerno5() if solver is None else solver,
+        dfx.ODETerm(network.vector_field), default_solver() if solver is None else solver,
         0.0, float(t1), None, y0, saveat=dfx.SaveAt(ts=ts),
         stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps, throw=False)
@@ -326,18 +468,19 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
 # -- cases --------------------------------------------------------------------------
 
 
-def ring4(*, plant=None, R=0.05, L=2.0e-6, loads=None, v_refs=(80.0, 79.6, 80.4, 80.0),
-          nominal_load=1000.0):
-    """Four sources (each the paper's RLC inverter, default) in a ring of RL lines
+def ring4(*, plant=None, controller=None, R=0.2, L=2.0e-6, loads=None,
+          v_refs=(80.0, 79.6, 80.4, 80.0), nominal_load=1000.0):
+    """Four sources (each the paper's RLC inverter by default) in a ring of RL lines
     (`R` [Ω], `L` [H] each), a load at every node (default constant 800, 1 000, 1 200 and
-    900 W), each source commanded to its steady input at its own `v_refs` [V] so that the
-    lines carry power."""
+    900 W) and each source at its own reference `v_refs` [V], so that the lines carry
+    power (2, −4, 2 and 0 A at the defaults; every source still delivers power).
+    `controller`: the law every source runs (`None`: constant voltage commands)."""
     plant = InverterRLC() if plant is None else plant
     nodes = ("n1", "n2", "n3", "n4")
     if loads is None:
         loads = {n: ConstantLoad(p) for n, p in zip(nodes, (800.0, 1000.0, 1200.0, 900.0))}
-    sources = {n: Source(plant, v_ref=float(v), nominal_load=nominal_load)
-               for n, v in zip(nodes, v_refs)}
+    sources = {n: Source(plant, v_ref=float(v), nominal_load=nominal_load,
+                         controller=controller) for n, v in zip(nodes, v_refs)}
     lines = [Line(a, b, R, L) for a, b in zip(nodes, nodes[1:] + nodes[:1])]
     return Network(nodes, sources, {}, lines, loads)
 
