@@ -62,7 +62,7 @@ _EXPORTS = {
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
         "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "NodeDraw",
-                     "Source", "case33bw", "ring4", "simulate_network"),
+                     "Source", "case33bw", "ring4", "simulate_network", "synthetic_network"),
     }.items()
     for name in names
 }
@@ -93,6 +93,7 @@ if TYPE_CHECKING:
     from ._network import case33bw as case33bw
     from ._network import ring4 as ring4
     from ._network import simulate_network as simulate_network
+    from ._network import synthetic_network as synthetic_network
     from ._energy import EnergyState as EnergyState
     from ._energy import PortPower as PortPower
     from ._energy import energy_rates as energy_rates

@@ -545,3 +545,46 @@ def case33bw(options: Case33bwOptions = Case33bwOptions(), *, plant=None):
             for s in o.sources}
     buses = {n: o.bus_capacitance for n in nodes if n not in srcs}
     return Network(nodes, srcs, buses, lines, loads)
+
+
+def synthetic_network(n, kind="radial", *, seed=0, source_every=5, plant=None, controller=None,
+                      load=(100.0, 300.0), R=(0.02, 0.1), L=(1e-6, 5e-6),
+                      bus_capacitance=2.2e-3, v_ref=80.0, chords=None):
+    """A seeded random DC network of `n` nodes, for scaling studies.
+
+    - `kind`: `"radial"` (a random recursive tree: node k joins a uniformly drawn earlier
+      node) or `"meshed"` (that tree plus `chords` extra lines between random node pairs
+      not yet joined; default `n // 5`).
+    - A source (the paper's RLC by default, with `controller`) at every `source_every`-th
+      node, node 0 included; a bus capacitor (`bus_capacitance` [F]) at the others.
+    - A constant load drawn uniformly in `load` [W] at every node, line `R` [Ω] and `L`
+      [H] uniformly in their ranges; every source at `v_ref` [V].
+    """
+    if not (isinstance(n, int) and n >= 2):
+        raise ValueError(f"synthetic_network: n must be an int >= 2, got {n!r}")
+    if kind not in ("radial", "meshed"):
+        raise ValueError(f"synthetic_network: kind must be 'radial' or 'meshed', got {kind!r}")
+    rng = np.random.default_rng(seed)
+    plant = InverterRLC() if plant is None else plant
+    nodes = tuple(f"n{k}" for k in range(n))
+    edges = [(int(rng.integers(0, k)), k) for k in range(1, n)]
+    if kind == "meshed":
+        joined = {frozenset(e) for e in edges}
+        want = n // 5 if chords is None else int(chords)
+        tries = 0
+        while want > 0 and tries < 100 * n:
+            a, b = (int(x) for x in rng.integers(0, n, 2))
+            tries += 1
+            if a != b and frozenset((a, b)) not in joined:
+                joined.add(frozenset((a, b)))
+                edges.append((a, b))
+                want -= 1
+    lines = [Line(nodes[a], nodes[b], float(rng.uniform(*R)), float(rng.uniform(*L)))
+             for a, b in edges]
+    src_nodes = nodes[::source_every]
+    share = np.mean(load) * n / len(src_nodes)
+    sources = {m: Source(plant, v_ref=v_ref, nominal_load=float(share), controller=controller)
+               for m in src_nodes}
+    buses = {m: bus_capacitance for m in nodes if m not in sources}
+    loads = {m: ConstantLoad(float(rng.uniform(*load))) for m in nodes}
+    return Network(nodes, sources, buses, lines, loads)

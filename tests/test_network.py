@@ -269,3 +269,21 @@ def test_the_map_back_is_unstable_at_a_source_that_absorbs_power():
     assert len(unstable) == 1
     predicted = -u[1] / (float(ej.InverterRLC().L) * i1[1])
     np.testing.assert_allclose(unstable[0], predicted, rtol=0.05)
+
+
+def test_synthetic_networks_are_seeded_connected_and_have_a_steady_state():
+    radial = ej.synthetic_network(30, "radial", seed=3)
+    meshed = ej.synthetic_network(30, "meshed", seed=3)
+    assert len(radial.line_ends) == 29 and len(meshed.line_ends) == 29 + 6
+    assert radial.line_ends == ej.synthetic_network(30, "radial", seed=3).line_ends
+    assert radial.line_ends != ej.synthetic_network(30, "radial", seed=4).line_ends
+    assert len(radial.source_nodes) == 6 and radial.source_nodes[0] == "n0"
+    for net in (radial, meshed):
+        y, r = net.equilibrium()
+        bal = np.asarray(net.node_balance(0.0, y))
+        assert np.max(np.abs(bal[0])) < 1e-9 * float(np.max(np.abs(r)))
+        np.testing.assert_allclose(net.vector_field(0.0, y)["v"], 0.0, atol=1e-6)
+    with pytest.raises(ValueError, match="kind must be 'radial' or 'meshed'"):
+        ej.synthetic_network(10, "ring")
+    with pytest.raises(ValueError, match="n must be an int >= 2"):
+        ej.synthetic_network(1)
