@@ -331,12 +331,13 @@ class Network(eqx.Module):
         the losses in the sources and lines, and the loads' power; along the dynamics
         $\dot E$ = supplied − dissipated − consumed."""
         u = self.source_inputs(t, y)
+        x_dot = self.physics(t, y, u)["x"]
 
-        def supplied(p, x, u):
-            e, f = p.control_port(x, x, u)
+        def supplied(p, x, xd, u):
+            e, f = p.control_port(x, xd, u)
             return jnp.sum(e * f)
 
-        sup = jax.vmap(supplied)(self.plant, y["x"], u)
+        sup = jax.vmap(supplied)(self.plant, y["x"], x_dot, u)
         # the sources' dissipation D = x^T B x / 2 (RLC: R i1^2) and the lines' R i^2
         diss = jnp.sum(jax.vmap(lambda p, x: 0.5 * x @ p.dissipation(x) @ x)(
             self.plant, y["x"])) + jnp.sum(self.line_R * y["i"] ** 2)
