@@ -195,15 +195,14 @@ class Network(eqx.Module):
         return self.sources.controller is not None
 
     def _loops(self, t, draw):
-        """The sources' single loops (stacked), each with its node's draw as its load."""
-        zero = jnp.zeros_like(draw.r)
+        """The sources' single loops (stacked), each with its node's draw as its load
+        (`draw`: a `NodeDraw` whose rates have one entry per source)."""
 
         def make(s, d):
             return ClosedLoop(s.plant, d, s.controller, ConstantLoad(0.0),
                               jnp.asarray(s.v_ref, float), jnp.zeros(()))
 
-        return jax.vmap(make, in_axes=(0, NodeDraw(None, 0, 0, 0)))(
-            self.sources, NodeDraw(t, draw.r, draw.r_dot + zero, draw.r_ddot + zero))
+        return jax.vmap(make, in_axes=(0, NodeDraw(None, 0, 0, 0)))(self.sources, draw)
 
     # -- the physics ------------------------------------------------------------------
     def voltages(self, y):
@@ -293,7 +292,7 @@ class Network(eqx.Module):
             v = self.voltages(y)
             dyn = self.vector_field(t, y)
             # the source's port as its plant defines it, at the power the node draws
-            r = v[self._source_index] * self.net_currents(t, y)[self._source_index]
+            r = self.draws(t, y)
             vs, i_src = jax.vmap(lambda p, x, xd, r: p.load_port(x, xd, r))(
                 self.plant, y["x"], dyn["x"], r)
             cap = self.bus_C * dyn["v"]
