@@ -49,7 +49,7 @@ _EXPORTS = {
             "AbstractController", "AbstractEnergyController", "AbstractSwitch",
             "BraytonMoser", "ControlQuantities", "DroopGovernor", "ExactSign",
             "FeedbackLinearization", "Proportional", "SaturationSwitch", "SlidingMode",
-            "TanhSwitch",
+            "TanhSwitch", "VoltageDroop",
         ),
         "_batch": ("DEFAULT_CHUNK_SIZE", "chunked_vmap"),
         "_montecarlo": (
@@ -61,8 +61,9 @@ _EXPORTS = {
         "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
-        "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "NodeDraw",
-                     "Source", "case33bw", "ring4", "simulate_network", "synthetic_network"),
+        "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "NetworkSolution",
+                     "NodeDraw", "Sampled", "Source", "Trip", "case33bw", "network_metrics",
+                     "ring4", "simulate_network", "synthetic_network"),
     }.items()
     for name in names
 }
@@ -88,7 +89,11 @@ if TYPE_CHECKING:
     from ._network import Line as Line
     from ._network import Network as Network
     from ._network import NetworkError as NetworkError
+    from ._network import NetworkSolution as NetworkSolution
     from ._network import NodeDraw as NodeDraw
+    from ._network import Sampled as Sampled
+    from ._network import Trip as Trip
+    from ._network import network_metrics as network_metrics
     from ._network import Source as Source
     from ._network import case33bw as case33bw
     from ._network import ring4 as ring4
@@ -132,6 +137,7 @@ if TYPE_CHECKING:
     from ._controllers import SaturationSwitch as SaturationSwitch
     from ._controllers import SlidingMode as SlidingMode
     from ._controllers import TanhSwitch as TanhSwitch
+    from ._controllers import VoltageDroop as VoltageDroop
     from ._batch import DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE
     from ._batch import chunked_vmap as chunked_vmap
     from ._montecarlo import ChunkStore as ChunkStore

@@ -32,12 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._closed_loop import ClosedLoop, default_solver
+from ._closed_loop import _QUAD, ClosedLoop, default_solver
 from ._controllers import AbstractController
 from ._controllers.energy import ExactSign, SlidingMode
 from ._energy import PortPower
 from ._loads import AbstractLoad, ConstantLoad
 from ._plants import AbstractPlant, InverterRLC
+from ._solution import Status, status_name
 from ._validation import check_positive
 
 
@@ -57,6 +58,37 @@ class Line(eqx.Module):
     def __check_init__(self):
         check_positive(f"Line {self.a}-{self.b} R (resistance, ohm)", self.R)
         check_positive(f"Line {self.a}-{self.b} L (inductance, H)", self.L)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trip:
+    """A line's resistance multiplied by `factor` from `t_start` to `t_end` [s] (a line
+    trip: the default 100×; a disconnection: 1e4× and more), reached over `ramp` [s]
+    (the breaker's opening time, default 1 ms: the energy laws feed the node draw's
+    rates forward, and an instant step of the resistance makes them unbounded). One
+    window per line."""
+
+    a: str
+    b: str
+    t_start: float
+    t_end: float = float("inf")
+    factor: float = 100.0
+    ramp: float = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class Sampled:
+    """Sampled communication: what a source's controller receives from its node (the
+    draw $r$ and its two rates, what the neighbours send) is sampled every `period` [s]
+    and held (zero-order hold) until the next sample; the source's own state is measured
+    continuously. With `extrapolate=True` the controller runs the held samples' Taylor
+    polynomial forward instead (a first-order prediction of $r$)."""
+
+    period: float
+    extrapolate: bool = False
+
+    def __post_init__(self):
+        check_positive("Sampled.period (communication period, s)", self.period)
 
 
 class Source(eqx.Module):
@@ -146,10 +178,14 @@ class Network(eqx.Module):
     bus_index: tuple[int, ...] = eqx.field(static=True)
     line_a: tuple[int, ...] = eqx.field(static=True)  # node index of each line's ends
     line_b: tuple[int, ...] = eqx.field(static=True)
+    trip_start: jnp.ndarray  # (lines,): each line's trip window and factor (`Trip`)
+    trip_end: jnp.ndarray
+    trip_factor: jnp.ndarray
+    trip_ramp: jnp.ndarray
 
     def __init__(self, nodes: Sequence[str], sources: Mapping[str, Source],
                  buses: Mapping[str, float], lines: Sequence[Line],
-                 loads: Mapping[str, AbstractLoad] | None = None):
+                 loads: Mapping[str, AbstractLoad] | None = None, trips: Sequence[Trip] = ()):
         nodes = tuple(str(n) for n in nodes)
         loads = dict(loads or {})
         _validate(nodes, sources, buses, lines, loads)
@@ -167,6 +203,10 @@ class Network(eqx.Module):
         self.bus_index = tuple(index[n] for n in self.bus_nodes)
         self.line_a = tuple(index[ln.a] for ln in lines)
         self.line_b = tuple(index[ln.b] for ln in lines)
+        windows = _trip_windows(self.line_ends, trips)
+        self.trip_start, self.trip_end, self.trip_factor, self.trip_ramp = (
+            jnp.asarray(w, float).reshape(len(lines)) for w in zip(*windows)) if lines else (
+            jnp.zeros(0), jnp.zeros(0), jnp.zeros(0), jnp.zeros(0))
 
     @property
     def _source_index(self):
@@ -204,6 +244,61 @@ class Network(eqx.Module):
 
         return jax.vmap(make, in_axes=(0, NodeDraw(None, 0, 0, 0)))(self.sources, draw)
 
+    def line_resistance(self, t):
+        r"""The lines' resistances at `t`, their trips (`Trip`) applied [Ω]: a line's
+        resistance is multiplied by $f^{w(t)}$, $w$ rising from 0 to 1 over `ramp`
+        seconds from `t_start` and falling back from `t_end` (a smoothstep: $w$ and its
+        rate are continuous)."""
+        def rise(t0):
+            s = jnp.clip((t - jnp.where(jnp.isfinite(t0), t0, 0.0)) / self.trip_ramp, 0.0, 1.0)
+            return jnp.where(jnp.isfinite(t0), s * s * (3.0 - 2.0 * s), 0.0)
+
+        w = rise(self.trip_start) - rise(self.trip_end)
+        return self.line_R * self.trip_factor**w
+
+    def line_index(self, a, b) -> int:
+        """The index of the line between nodes `a` and `b` (either way round)."""
+        for k, ends in enumerate(self.line_ends):
+            if set(ends) == {a, b}:
+                return k
+        raise NetworkError(f"no line between {a!r} and {b!r}")
+
+    def with_load(self, node, load: AbstractLoad):
+        """This network with `load` added to `node`'s load (their sum)."""
+        if node not in self.nodes:
+            raise NetworkError(f"with_load: unknown node {node!r}")
+        if not isinstance(load, AbstractLoad):
+            raise NetworkError(f"with_load: the load at {node!r} must be an AbstractLoad, got "
+                               f"{type(load).__name__}")
+        k = self.nodes.index(node)
+        loads = self.loads[:k] + (self.loads[k] + load,) + self.loads[k + 1:]
+        return eqx.tree_at(lambda n: n.loads, self, loads)
+
+    def with_trip(self, a, b, t_start, t_end=float("inf"), factor=100.0, ramp=1e-3):
+        """This network with the line `a`–`b` tripped (`Trip`); replaces its window."""
+        return self._with_windows([self.line_index(a, b)], t_start, t_end, factor, ramp)
+
+    def unplug(self, node, t_start, t_end=float("inf"), factor=1e4, ramp=1e-3):
+        """This network with `node` (its source or bus and its load) cut off from its
+        neighbours from `t_start` to `t_end` [s]: the resistance of every line at it
+        multiplied by `factor` (default 1e4: 0.2 Ω becomes 2 kΩ) over `ramp` [s], then
+        restored (the replug, over `ramp` too)."""
+        if node not in self.nodes:
+            raise NetworkError(f"unplug: unknown node {node!r}")
+        idx = [k for k, ends in enumerate(self.line_ends) if node in ends]
+        if not idx:
+            raise NetworkError(f"unplug: node {node!r} has no line")
+        return self._with_windows(idx, t_start, t_end, factor, ramp)
+
+    def _with_windows(self, idx, t_start, t_end, factor, ramp):
+        _check_window(f"trip of line(s) {[self.line_ends[k] for k in idx]}", t_start, t_end,
+                      factor, ramp)
+        idx = np.asarray(idx, int)
+        return eqx.tree_at(
+            lambda n: (n.trip_start, n.trip_end, n.trip_factor, n.trip_ramp), self,
+            (self.trip_start.at[idx].set(t_start), self.trip_end.at[idx].set(t_end),
+             self.trip_factor.at[idx].set(factor), self.trip_ramp.at[idx].set(ramp)))
+
     # -- the physics ------------------------------------------------------------------
     def voltages(self, y):
         """Node voltages, in `nodes` order."""
@@ -227,13 +322,18 @@ class Network(eqx.Module):
         v = self.voltages(y)
         return v[self._source_index] * self.net_currents(t, y)[self._source_index]
 
-    def source_inputs(self, t, y=None):
+    def source_inputs(self, t, y=None, held=None):
         """The sources' applied inputs: their controllers' (which may read the node's
-        draw, not its rates), or the constant commands."""
+        draw, not its rates; `held`: the draw as sampled, `received`), or the constant
+        commands."""
         if not self.controlled:
             return jax.vmap(lambda s: s.u(t))(self.sources)
-        r = self.draws(t, y)
-        loops = self._loops(t, NodeDraw(t, r, jnp.zeros_like(r), jnp.zeros_like(r)))
+        if held is None:
+            r = self.draws(t, y)
+            draw = NodeDraw(t, r, jnp.zeros_like(r), jnp.zeros_like(r))
+        else:
+            draw = self.received(t, held)
+        loops = self._loops(t, draw)
         return jax.vmap(lambda lp, x, c: lp.applied_input(t, x, c)[0])(loops, y["x"], y["c"])
 
     def physics(self, t, y, u):
@@ -244,7 +344,7 @@ class Network(eqx.Module):
         x_dot = jax.vmap(lambda p, x, u, r: p.vector_field(x, u, r, jnp.zeros_like(r)))(
             self.plant, y["x"], u, r)
         v_dot = -i_net[self._bus_index] / self.bus_C
-        i_dot = (v[self._a] - v[self._b] - self.line_R * y["i"]) / self.line_L
+        i_dot = (v[self._a] - v[self._b] - self.line_resistance(t) * y["i"]) / self.line_L
         return {"x": x_dot, "v": v_dot, "i": i_dot}
 
     def draw_rates(self, t, y, u):
@@ -262,22 +362,57 @@ class Network(eqx.Module):
                                           (jnp.ones_like(t), self.physics(t, phys, u)))
         return NodeDraw(t, r, r_dot, r_ddot)
 
+    @staticmethod
+    def received(t, held):
+        """What the controllers receive at `t` from a draw `held` since its sample (a
+        `NodeDraw`): under a zero-order hold the held values (`held.t0` is NaN: they are
+        read as the draw and its rates at `t`); else their Taylor polynomial from the
+        sample time."""
+        return eqx.tree_at(lambda d: d.t0, held, jnp.where(jnp.isnan(held.t0), t, held.t0))
+
     def vector_field(self, t, y, args=None):
-        u = self.source_inputs(t, y)
+        """The network's rates. `args`: `None` (ideal communication: each controller
+        receives its node's draw and rates at `t`), or the `NodeDraw` sampled and held
+        (`Sampled`; see `received`)."""
+        u = self.source_inputs(t, y, args)
         out = self.physics(t, y, u)
         if not self.controlled:
             return out
-        loops = self._loops(t, self.draw_rates(t, y, u))
+        loops = self._loops(t, self.draw_rates(t, y, u) if args is None
+                            else self.received(t, args))
         rates = jax.vmap(lambda lp, x, c, q: lp.vector_field(t, {"x": x, "c": c, "q": q}, None))(
             loops, y["x"], y["c"], y["q"])
         return dict(out, c=rates["c"], q=rates["q"])
 
-    def control_quantities(self, t, y):
+    def control_quantities(self, t, y, held=None):
         """Each source's `ControlQuantities` (its energy, the reference from its node's
-        draw, the neighbours' Q̇ it receives), stacked."""
-        u = self.source_inputs(t, y)
+        draw, the neighbours' Q̇ it receives), stacked: with its true draw and rates at
+        `t`, at the inputs the controllers apply (with `held`, from the sampled draw)."""
+        u = self.source_inputs(t, y, held)
         loops = self._loops(t, self.draw_rates(t, y, u))
         return jax.vmap(lambda lp, x, u: lp.control_quantities(t, x, u))(loops, y["x"], u)
+
+    def law_residual(self, t, y, held=None):
+        r"""Each energy-law source's $\dot Q^m$ as its node sees it: $\ddot e + $ the law's
+        feedback, with $e = E - E^{ref}$ from the true draw and $\ddot e$ by `jax.jvp`
+        along the network's dynamics (`held`: the sampled draw the controllers use). The
+        law makes $\ddot e$ = −feedback from what it receives, so this is zero to
+        round-off with ideal communication; under sampling it is the paper's estimation
+        error absorbed into $\dot z^m$, the term its FBLC condition
+        ($|\dot Q^m| \le K_2 |p - p^{ref}|$) and SMC reaching bound ($M_\circ > |\dot Q^m|$)
+        are about."""
+        if not self.controlled or not self.sources.controller.uses_energy_map:
+            raise TypeError("law_residual needs energy laws (FBLC, SMC) at the sources")
+        t = jnp.asarray(t, float)
+
+        def e_rate(t, y):
+            q = self.control_quantities(t, y, held)
+            return q.p - q.p_ref
+
+        e_dot, e_ddot = jax.jvp(e_rate, (t, y), (jnp.ones_like(t), self.vector_field(t, y, held)))
+        q = self.control_quantities(t, y, held)
+        fb = jax.vmap(lambda c, q: c.feedback(q))(self.sources.controller, q)
+        return e_ddot + fb
 
     # -- what the ports see -----------------------------------------------------------
     def port_powers(self, t, y):
@@ -339,7 +474,7 @@ class Network(eqx.Module):
         sup = jax.vmap(supplied)(self.plant, y["x"], x_dot, u)
         # the sources' dissipation D = x^T B x / 2 (RLC: R i1^2) and the lines' R i^2
         diss = jnp.sum(jax.vmap(lambda p, x: 0.5 * x @ p.dissipation(x) @ x)(
-            self.plant, y["x"])) + jnp.sum(self.line_R * y["i"] ** 2)
+            self.plant, y["x"])) + jnp.sum(self.line_resistance(t) * y["i"] ** 2)
         return jnp.sum(sup), diss, jnp.sum(self.load_powers(t))
 
     def equilibrium(self, t=0.0):
@@ -351,12 +486,13 @@ class Network(eqx.Module):
         v_src = jnp.asarray(self.sources.v_ref, float)
         n, a, b = len(self.nodes), self._a, self._b
         P = self.load_powers(t)
+        R = self.line_resistance(t)
 
         def volts(vb):
             return jnp.zeros(n).at[self._source_index].set(v_src).at[self._bus_index].set(vb)
 
         def currents(v):
-            i = (v[a] - v[b]) / self.line_R
+            i = (v[a] - v[b]) / R
             i_net = jax.ops.segment_sum(i, a, n) - jax.ops.segment_sum(i, b, n) + P / v
             return i, i_net
 
@@ -451,18 +587,269 @@ def _validate(nodes, sources, buses, lines, loads):
                            + (f" (nor {len(unreached) - 1} more)" if len(unreached) > 1 else ""))
 
 
+class NetworkSolution(eqx.Module):
+    """What `simulate_network` returns: the save times `ts`, the states `ys` (the
+    network's state dict, a leading time axis), the solver's `result` (a
+    `diffrax.RESULTS`; a sampled run reports its first failing period's, and saves NaN
+    from there on), `stats` (`num_steps`, accepted and rejected, summed), `status` (a
+    `Status` code: `PORT_COLLAPSE` where a node's voltage fell to `map_tol`,
+    `SINGULAR_CONTROL_MAP` where an energy-law source's map back reached its
+    singularity, RLC: i1 = 0; the run stops there), `t_end` and `node` (the index of
+    the node that stopped it, −1 if none; `describe` says it in words) and, for a
+    sampled run, `held`: the `NodeDraw` the controllers held at each saved instant (what
+    `Network.law_residual` and `vector_field` take as `held`/`args`)."""
+
+    ts: jnp.ndarray
+    ys: dict
+    result: dfx.RESULTS
+    stats: dict
+    status: jnp.ndarray  # a `Status` code
+    t_end: jnp.ndarray  # where the run ended (t1, or where it stopped)
+    node: jnp.ndarray  # index into `nodes` of the node that stopped it (-1: none)
+    held: NodeDraw | None = None  # sampled runs: the draw the controllers held at each ts
+
+    def describe(self, network) -> str:
+        """`"ok"`, or what stopped the run, at which node and when (one sample)."""
+        code = int(self.status)
+        if code == Status.OK:
+            return "ok"
+        where = f" at node {network.nodes[int(self.node)]}" if int(self.node) >= 0 else ""
+        return f"{status_name(code)}{where}, t = {float(self.t_end):.6g} s"
+
+
 def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
-                     solver=None, max_steps=100_000):
+                     solver=None, max_steps=100_000, communication=None,
+                     saves_per_period=1, map_tol=1e-3) -> NetworkSolution:
     """Integrate `network` from `y0` over [0, `t1`] (diffrax; by default the single loop's
     `Rodas5`, linearly implicit: diffrax's Kvaerno5, whose Newton iterations diverge on
-    these stiff lines, left a network with energy laws at rest blowing up within 0.2 s),
-    saving at `ts` (default 201 points). Returns the diffrax solution."""
+    these stiff lines, left a network with energy laws at rest blowing up within 0.2 s).
+
+    - `communication`: `None` (ideal: every controller receives its node's draw and rates
+      at every instant) or `Sampled(period)`: they are sampled every period and held,
+      the run is integrated period by period (each `max_steps`) and saved
+      `saves_per_period` times per period, evenly, the last at its end (`ts` must then be
+      `None`).
+    - `ts`: the save times (default 201 points).
+    - Line trips (`Trip`, `Network.unplug`) are steps the solver is told about.
+    - The run stops, with its `status`, at the end of the step where a node's voltage
+      or (energy laws) a source's map-back margin falls below `map_tol`."""
+    check_positive("map_tol (singular-map margin)", map_tol)
+    event = dfx.Event(_events(network, map_tol))
+    solver = default_solver() if solver is None else solver
+    starts = jnp.concatenate([network.trip_start, network.trip_end])
+    jumps = jnp.concatenate([starts, starts + jnp.concatenate([network.trip_ramp] * 2)])
+    try:  # no trips (every window at infinity): no jump times
+        tripped = bool(jnp.any(jnp.isfinite(starts)))
+    except jax.errors.ConcretizationTypeError:  # a batch of trips
+        tripped = True
+    jumps = jnp.where(jnp.isfinite(jumps), jumps, float(t1) + 1.0)
+    controller = dfx.PIDController(rtol=rtol, atol=atol, jump_ts=jumps if tripped else None)
+    term = dfx.ODETerm(network.vector_field)
+    if communication is not None:
+        if not isinstance(communication, Sampled):
+            raise TypeError(f"communication must be None (ideal) or Sampled, got "
+                            f"{type(communication).__name__}")
+        if ts is not None:
+            raise ValueError("a sampled run is saved at its sample times: leave ts=None")
+        if network.controlled is False:
+            raise ValueError("sampled communication needs sources with controllers")
+        if not (isinstance(saves_per_period, int) and saves_per_period >= 1):
+            raise ValueError(f"saves_per_period must be an int >= 1, got {saves_per_period!r}")
+        return _simulate_sampled(network, y0, solver, controller, float(t1), communication,
+                                 max_steps, saves_per_period, float(map_tol))
     ts = jnp.linspace(0.0, t1, 201) if ts is None else jnp.asarray(ts, float)
-    return dfx.diffeqsolve(
-        dfx.ODETerm(network.vector_field), default_solver() if solver is None else solver,
-        0.0, float(t1), None, y0, saveat=dfx.SaveAt(ts=ts),
-        stepsize_controller=dfx.PIDController(rtol=rtol, atol=atol),
-        max_steps=max_steps, throw=False)
+    sol = dfx.diffeqsolve(term, solver, 0.0, float(t1), None, y0,
+                          saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)]),
+                          stepsize_controller=controller, max_steps=max_steps, event=event,
+                          throw=False)
+    stats = {k: sol.stats[k] for k in _STATS}
+    status, t_end, node = _status(network, sol, map_tol)
+    return NetworkSolution(sol.ts[0], sol.ys[0], sol.result, stats, status, t_end, node)
+
+
+_STATS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
+
+
+def _margins(network, y):
+    """`(port, map)` margins per node: every node's voltage, and at the sources under
+    energy laws the plant's map-back margin (elsewhere +inf)."""
+    n = len(network.nodes)
+    port = jnp.full(n, jnp.inf).at[network._source_index].set(
+        jax.vmap(lambda p, x: p.port_margin(x))(network.plant, y["x"])).at[
+        network._bus_index].set(y["v"])
+    mapm = jnp.full(n, jnp.inf)
+    if network.controlled and network.sources.controller.uses_energy_map:
+        mapm = mapm.at[network._source_index].set(
+            jax.vmap(lambda p, x: p.map_margin(x))(network.plant, y["x"]))
+    return port, mapm
+
+
+def _events(network, map_tol):
+    def port(t, y, args, **kw):
+        return jnp.any(_margins(network, y)[0] < map_tol)
+
+    def singular(t, y, args, **kw):
+        return jnp.any(_margins(network, y)[1] < map_tol)
+
+    return {"port": port, "map": singular}
+
+
+def _status(network, sol, map_tol):
+    """`(status, t_end, node)` of a solve saved with `SubSaveAt(ts)`, `SubSaveAt(t1)`."""
+    y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
+    t_end = sol.ts[1][-1]
+    port, mapm = _margins(network, y_end)
+    status = jnp.where(sol.result == dfx.RESULTS.successful, Status.OK,
+                       jnp.where(sol.result == dfx.RESULTS.max_steps_reached,
+                                 Status.OUT_OF_STEPS, Status.SOLVER_FAILED))
+    status = jnp.where(sol.result == dfx.RESULTS.nonfinite, Status.NONFINITE, status)
+    hit = sol.result == dfx.RESULTS.event_occurred
+    status = jnp.where(hit & sol.event_mask["port"], Status.PORT_COLLAPSE, status)
+    status = jnp.where(hit & sol.event_mask["map"], Status.SINGULAR_CONTROL_MAP, status)
+    finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y_end)]))
+    status = jnp.where(finite | (status != Status.OK), status, Status.NONFINITE)
+    node = jnp.where(status == Status.PORT_COLLAPSE, jnp.argmin(port),
+                     jnp.where(status == Status.SINGULAR_CONTROL_MAP, jnp.argmin(mapm), -1))
+    return status, t_end, node
+
+
+@eqx.filter_jit
+def _simulate_sampled(network, y0, solver, controller, t1, comm, max_steps, m, map_tol):
+    # jitted as a whole (with the period count static) so that a second run of a network
+    # of the same structure reuses the compiled scan
+    term = dfx.ODETerm(network.vector_field)
+    event = dfx.Event(_events(network, map_tol))
+    n = max(1, int(np.ceil(t1 / comm.period - 1e-9)))
+    grid = jnp.minimum(jnp.arange(n + 1) * comm.period, t1)
+    frac = jnp.arange(1, m + 1) / m
+    keys = _STATS
+
+    def period(carry, k):
+        y, result, stats, status, t_stop, node = carry
+        ok = status == Status.OK
+        t0 = grid[k]
+        t_end = jnp.where(ok, grid[k + 1], t0)  # after a failure: empty periods
+        d = network.draw_rates(t0, y, network.source_inputs(t0, y))
+        held = d if comm.extrapolate else eqx.tree_at(lambda d: d.t0, d, jnp.full((), jnp.nan))
+        sol = dfx.diffeqsolve(
+            term, solver, t0, t_end, None, y, args=held,
+            saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=t0 + frac * (t_end - t0)),
+                                    dfx.SubSaveAt(t1=True)]),
+            stepsize_controller=controller, max_steps=max_steps, event=event, throw=False)
+        st, te, nd = _status(network, sol, map_tol)
+        good = ok & (st == Status.OK)
+        result = dfx.RESULTS.where(ok, sol.result, result)
+        status, t_stop, node = (jnp.where(ok, st, status), jnp.where(ok, te, t_stop),
+                                jnp.where(ok, nd, node))
+        stats = {k: stats[k] + sol.stats[k] for k in keys}
+        saved = jax.tree.map(lambda a: jnp.where(good, a, jnp.nan), sol.ys[0])
+        y1 = jax.tree.map(lambda a, b: jnp.where(good, a[-1], b), sol.ys[0], y)
+        held_m = jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), held)
+        return (y1, result, stats, status, t_stop, node), (saved, held_m)
+
+    zero = jnp.zeros((), int)
+    init = (y0, dfx.RESULTS.successful, {k: zero for k in keys}, jnp.asarray(Status.OK),
+            jnp.asarray(t1, float), jnp.asarray(-1))
+    (_, result, stats, status, t_stop, node), (ys, held) = jax.lax.scan(period, init,
+                                                                        jnp.arange(n))
+    flat = lambda a: a.reshape((n * m,) + a.shape[2:])  # noqa: E731
+    ys = jax.tree.map(lambda a0, a: jnp.concatenate([a0[None], flat(a)]), y0, ys)
+    d0 = network.draw_rates(0.0, y0, network.source_inputs(0.0, y0))
+    held = jax.tree.map(lambda a0, a: jnp.concatenate([jnp.asarray(a0, float)[None], flat(a)]),
+                        eqx.tree_at(lambda d: d.t0, d0, jnp.full((), jnp.nan)) if not comm.extrapolate else d0,
+                        held)
+    ts = jnp.concatenate([grid[:1], (grid[:-1, None] + frac * jnp.diff(grid)[:, None]).ravel()])
+    return NetworkSolution(ts, ys, result, stats, status, t_stop, node, held)
+
+
+def network_metrics(network: Network, sol: NetworkSolution, *, band=0.8,
+                    v_nominal=None) -> dict:
+    r"""Per-node and network-wide metrics of a run (computed on the host from the save
+    grid, so times have its resolution).
+
+    A node's reference is its source's `v_ref`, or for a bus `v_nominal` (default: the
+    mean of the sources' references). Per node (`"nodes"`, a list in `nodes` order):
+    `peak_error` (largest $|v - v^{ref}|$), `steady_state_error` (mean over the last 10 %
+    of the horizon), `settling_time` into `band` [V] (`inf` if it does not end inside),
+    `final_voltage`; at a source also `current` (its output current r/v at the end),
+    `current_share` (that over the mean of the sources'), and with controllers `effort`
+    ($\int (u - u_{ss})^2$) and `wear` ($\int \dot u^2$). Network-wide (`"network"`):
+    `worst_node` (the largest peak error) and its `peak_error`, the worst
+    `steady_state_error` and `settling_time`, `sharing_spread` (max − min of the
+    sources' current shares) and the run's `result`."""
+    check_positive("band (settling band, V)", band)
+    ts = np.asarray(sol.ts)
+    v = np.asarray(jax.vmap(network.voltages)(sol.ys))  # (time, nodes)
+    refs = np.full(len(network.nodes), np.mean(np.asarray(network.sources.v_ref))
+                   if v_nominal is None else float(v_nominal))
+    refs[network._source_index] = np.asarray(network.sources.v_ref)
+    err = np.abs(v - refs)
+    tail = err[int(len(ts) * 0.9):]
+    outside = ~(err <= band)
+    last = np.where(outside.any(0), len(ts) - 1 - np.argmax(outside[::-1], 0), -1)
+    settle = np.where(last < 0, ts[0], np.where(last == len(ts) - 1, np.inf,
+                                                 ts[np.clip(last + 1, 0, len(ts) - 1)]))
+    r_end = np.asarray(network.draws(sol.ts[-1], jax.tree.map(lambda a: a[-1], sol.ys)))
+    i_src = r_end / v[-1, network._source_index]
+    share = i_src / np.mean(i_src)
+    quad = {}
+    if network.controlled:
+        q_end = np.asarray(sol.ys["q"][-1])
+        quad = {k: q_end[:, _QUAD.index(k)] for k in ("effort", "wear")}
+    nodes = []
+    src_pos = {int(n): j for j, n in enumerate(network._source_index)}
+    for k, name in enumerate(network.nodes):
+        row = dict(node=name, kind="source" if k in src_pos else "bus", v_ref=float(refs[k]),
+                   peak_error=float(np.max(err[:, k])),
+                   steady_state_error=float(np.mean(tail[:, k])),
+                   settling_time=float(settle[k]), final_voltage=float(v[-1, k]))
+        if k in src_pos:
+            j = src_pos[k]
+            row.update(current=float(i_src[j]), current_share=float(share[j]))
+            row.update({q: float(vals[j]) for q, vals in quad.items()})
+        nodes.append(row)
+    peak = np.where(np.isnan(err).any(0), np.inf, err.max(0))
+    worst = int(np.argmax(peak))
+    net = dict(worst_node=network.nodes[worst], peak_error=float(peak[worst]),
+               steady_state_error=float(np.max(tail.mean(0))),
+               settling_time=float(np.max(settle)),
+               sharing_spread=float(np.max(share) - np.min(share)),
+               result=sol.describe(network))
+    return {"nodes": nodes, "network": net}
+
+
+def result_name(result) -> str:
+    """`"ok"` for a successful diffrax result, else its message's first line."""
+    if bool(result == dfx.RESULTS.successful):
+        return "ok"
+    msg = dfx.RESULTS._index_to_message[int(result._value)]
+    return msg.splitlines()[0] if msg else "failed"
+
+
+def _trip_windows(line_ends, trips):
+    windows = [(np.inf, np.inf, 1.0, 1e-3) for _ in line_ends]
+    for tr in trips:
+        if not isinstance(tr, Trip):
+            raise NetworkError(f"trips must be Trip objects, got {type(tr).__name__}")
+        hit = [k for k, ends in enumerate(line_ends) if set(ends) == {tr.a, tr.b}]
+        if not hit:
+            raise NetworkError(f"trip of line {tr.a}-{tr.b}: no such line")
+        _check_window(f"trip of line {tr.a}-{tr.b}", tr.t_start, tr.t_end, tr.factor, tr.ramp)
+        windows[hit[0]] = (float(tr.t_start), float(tr.t_end), float(tr.factor), float(tr.ramp))
+    return windows
+
+
+def _check_window(what, t_start, t_end, factor, ramp):
+    try:
+        t0, t1, f, w = float(t_start), float(t_end), float(factor), float(ramp)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        return  # traced (a batch of trips): checked by whoever drew them
+    if not (np.isfinite(t0) and t0 >= 0 and t1 > t0):
+        raise NetworkError(f"{what}: needs 0 <= t_start < t_end, got {t_start!r}, {t_end!r}")
+    if not (np.isfinite(f) and f > 0):
+        raise NetworkError(f"{what}: factor must be a finite number > 0, got {factor!r}")
+    if not (np.isfinite(w) and w > 0):
+        raise NetworkError(f"{what}: ramp must be a finite number > 0 [s], got {ramp!r}")
 
 
 # -- cases --------------------------------------------------------------------------
@@ -509,9 +896,10 @@ class Case33bwOptions:
     bus_capacitance: float = 2.2e-3
 
 
-def case33bw(options: Case33bwOptions = Case33bwOptions(), *, plant=None):
+def case33bw(options: Case33bwOptions = Case33bwOptions(), *, plant=None, controller=None):
     """The Baran–Wu 33-bus feeder read through pandapower (extra `[networks]`) and recast
-    as a DC network (`Case33bwOptions`); node names are the bus indices as strings."""
+    as a DC network (`Case33bwOptions`); node names are the bus indices as strings.
+    `controller`: the law every source runs (`None`: constant voltage commands)."""
     try:
         import pandapower.networks as pn
     except ImportError as e:  # an optional dependency
@@ -541,8 +929,8 @@ def case33bw(options: Case33bwOptions = Case33bwOptions(), *, plant=None):
         n = str(int(ld.bus))
         p = float(ld.p_mw) * 1e6 * scale
         loads[n] = ConstantLoad(p) if n not in loads else loads[n] + ConstantLoad(p)
-    srcs = {str(s): Source(plant, v_ref=o.v_dc, nominal_load=o.total_load / len(o.sources))
-            for s in o.sources}
+    srcs = {str(s): Source(plant, v_ref=o.v_dc, nominal_load=o.total_load / len(o.sources),
+                           controller=controller) for s in o.sources}
     buses = {n: o.bus_capacitance for n in nodes if n not in srcs}
     return Network(nodes, srcs, buses, lines, loads)
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import click
 
 from . import configs
-from .configs import MonteCarloConfig, PaperConfig, TuneConfig
+from .configs import MonteCarloConfig, NetworkConfig, PaperConfig, TuneConfig
 
 EXIT_USAGE = 2
 EXIT_FAILED = 3
@@ -474,6 +474,57 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
         summary = json.loads((Path(out) / name / "summary.json").read_text())
         failed.update({f"{name} {k}": v for k, v in _montecarlo_failures(summary).items()})
     _check(strict, failed, "samples")
+
+
+@main.command()
+@_option(NetworkConfig, "case", type=click.Choice(configs.NETWORK_CASES),
+         help="ring4: four RLC inverters in a ring; case33bw: the Baran-Wu feeder (pandapower).")
+@_option(NetworkConfig, "controller", type=click.Choice(configs.NETWORK_CONTROLLERS),
+         help="The law every source runs (none: constant voltage commands).")
+@click.option("--out", default=None, type=_OutDir(),
+              help="Output folder (default: results/network/<case>-<controller>).")
+@_option(NetworkConfig, "horizon", type=POSITIVE, help="Simulated time [s].")
+@_option(NetworkConfig, "period", type=NONNEGATIVE,
+         help="Sampled communication: zero-order hold at this period [ms]; 0: ideal.")
+@_option(NetworkConfig, "K1", "--k1", type=POSITIVE, help="FBLC gain K1.")
+@_option(NetworkConfig, "K2", "--k2", type=POSITIVE, help="FBLC gain K2.")
+@_option(NetworkConfig, "M0", "--m0", type=POSITIVE, help="SMC gain M0.")
+@_option(NetworkConfig, "M1", "--m1", type=POSITIVE, help="SMC gain M1.")
+@_option(NetworkConfig, "smc_width", type=POSITIVE, help="SMC tanh boundary layer [W].")
+@_option(NetworkConfig, "droop_R", "--droop-r", type=NONNEGATIVE,
+         help="Droop resistance R_d [ohm].")
+@_option(NetworkConfig, "step", type=FINITE, help="Load step [W] (0: none).")
+@_option(NetworkConfig, "step_node", help="Node of the load step (default: the case's third).")
+@_option(NetworkConfig, "step_time", type=NONNEGATIVE, help="Time of the load step [s].")
+@_option(NetworkConfig, "unplug", help="A node to cut off from its neighbours (default: none).")
+@_option(NetworkConfig, "unplug_start", type=NONNEGATIVE, help="Unplug time [s].")
+@_option(NetworkConfig, "unplug_end", type=NONNEGATIVE, help="Replug time [s].")
+@_option(NetworkConfig, "band", type=POSITIVE, help="Settling band of the metrics [V].")
+@_option(NetworkConfig, "n_save", type=click.IntRange(min=2), help="Points saved.")
+@click.option("--strict", is_flag=True, help=_STRICT_HELP)
+def network(out, strict, **options):
+    """Simulate a DC network case: node voltages and line currents (CSV), per-node
+    metrics (CSV, JSON), the voltages' plot and a drawing of the network coloured by
+    each node's worst voltage error."""
+    from .network import FILES, run, table
+
+    with _user_errors(ValueError, TypeError):
+        cfg = NetworkConfig(**options)
+    if out is None:
+        out = _default_out(click.get_current_context(),
+                           f"results/network/{cfg.case}-{cfg.controller}")
+    _info(f"energyjax network {cfg.case} ({cfg.controller}) -> {out}")
+    try:
+        import energyjax as ej
+        error_types = (ValueError, ej.NetworkError, ImportError)
+    except ImportError:  # pragma: no cover
+        error_types = (ValueError,)
+    with _output_folder(out), _user_errors(*error_types):
+        m = run(cfg, out, echo=_info)
+    click.echo(table(m))
+    _info(f"wrote {out}/{{{','.join(FILES)}}}")
+    result = m["network"]["result"]
+    _check(strict, {} if result == "ok" else {"the run": result}, "the network run")
 
 
 if __name__ == "__main__":

@@ -272,3 +272,64 @@ class MonteCarloConfig:
         if self.devices == "all" and self.chunk_size % n_devices:
             raise ValueError(f"chunk_size ({self.chunk_size}) must be a multiple of the "
                              f"number of devices ({n_devices}) with devices='all'")
+
+
+NETWORK_CASES = ("ring4", "case33bw")
+NETWORK_CONTROLLERS = ("none", "fblc", "smc", "proportional", "droop")
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """One network run (`energyjax network`).
+
+    - `case`: `ring4` (four of the paper's RLC inverters in a ring) or `case33bw` (the
+      Baran–Wu feeder through pandapower, its documented DC recast).
+    - `controller`: the law every source runs: `none` (constant voltage commands),
+      `fblc` (`K1`, `K2`), `smc` (`M0`, `M1`, tanh layer `smc_width` [W]),
+      `proportional` (the paper's 5, 0.5) or `droop` (V–I droop, `droop_R` [Ω], over a
+      proportional law with K_v = 5).
+    - `horizon` [s]; `period` [ms]: sampled communication (zero-order hold) at this
+      period, 0 for ideal.
+    - A load step of `step` W at node `step_node` (default: the case's third node) at
+      `step_time` s (a sigmoid of rate 200/s); `unplug`: a node cut off from
+      `unplug_start` to `unplug_end` s (`None`: none).
+    - `band` [V]: the settling band of the per-node metrics.
+    """
+
+    case: str = "ring4"
+    controller: str = "fblc"
+    horizon: float = 1.0
+    period: float = 0.0
+    K1: float = 10.0
+    K2: float = 10.0
+    M0: float = 5.4
+    M1: float = 2.9
+    smc_width: float = 0.01
+    droop_R: float = 0.1
+    step: float = 300.0
+    step_node: str | None = None
+    step_time: float = 0.1
+    unplug: str | None = None
+    unplug_start: float = 0.3
+    unplug_end: float = 0.6
+    band: float = 0.8
+    n_save: int = 1001
+
+    def __post_init__(self):
+        _check_choice("NetworkConfig", "case", self.case, NETWORK_CASES)
+        _check_choice("NetworkConfig", "controller", self.controller, NETWORK_CONTROLLERS)
+        for name in ("horizon", "K1", "K2", "M0", "M1", "smc_width", "band"):
+            _check_positive(f"NetworkConfig.{name}", getattr(self, name))
+        for name in ("period", "droop_R", "step_time", "unplug_start", "unplug_end"):
+            v = getattr(self, name)
+            if not (_finite_number(v) and v >= 0):
+                raise ValueError(f"NetworkConfig.{name} must be a finite number >= 0, got {v!r}")
+        if not _finite_number(self.step):
+            raise ValueError(f"NetworkConfig.step must be a finite number, got {self.step!r}")
+        if self.period > 0 and self.controller == "none":
+            raise ValueError("NetworkConfig.period: sampled communication needs a controller "
+                             "at the sources (controller is 'none')")
+        if self.unplug is not None and not self.unplug_end > self.unplug_start:
+            raise ValueError(f"NetworkConfig.unplug_end must be > unplug_start, got "
+                             f"{self.unplug_end!r} <= {self.unplug_start!r}")
+        _check_int("NetworkConfig", "n_save", self.n_save, 2)

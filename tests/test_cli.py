@@ -358,3 +358,39 @@ def test_montecarlo_strict_resume_and_streams(tmp_path):
     assert r.exit_code == 0, (r.output, r.exception)
     assert strict_json(r.stdout)["fraction_ok"] == 0.0
     assert "warning: 2 of 2 samples did not end ok" in r.stderr
+
+
+# -- energyjax network ----------------------------------------------------------------
+
+
+def test_network_writes_traces_metrics_and_the_drawing(tmp_path):
+    out = tmp_path / "ring"
+    # the sampled run of tests/test_network.py (20 periods of 1 ms, 2 saves in each): the
+    # same compiled scan where the persistent cache has it
+    result = invoke("network", "--case", "ring4", "--controller", "fblc", "--horizon", "0.02",
+                    "--period", "1", "--n-save", "41", "--step-time", "0.01", "--out", out)
+    assert result.exit_code == 0, (result.output, result.exception)
+    from energyjax.experiments.network import FILES
+
+    assert sorted(p.name for p in out.iterdir()) == sorted(FILES)
+    m = strict_json((out / "metrics.json").read_text())
+    assert m["config"]["period"] == 1.0 and m["network"]["result"] == "ok"
+    assert [r["node"] for r in m["nodes"]] == ["n1", "n2", "n3", "n4"]
+    header, *rows = (out / "voltages.csv").read_text().splitlines()
+    assert header == "t,n1,n2,n3,n4" and len(rows) == 41
+    assert (out / "currents.csv").read_text().splitlines()[0] == "t,n1-n2,n2-n3,n3-n4,n4-n1"
+    assert "| n3 | source |" in result.stdout and "worst node" in result.stdout
+    assert "wrote" in result.stderr
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("--step-node", "zz"), "step_node 'zz' is not a node of ring4"),
+    (("--controller", "none", "--period", "1"), "sampled communication needs a controller"),
+    (("--unplug", "n2", "--unplug-start", "0.5", "--unplug-end", "0.2"), "unplug_end must be >"),
+    (("--case", "ring5"), "'--case'"),
+])
+def test_network_usage_errors_are_one_line(tmp_path, args, needle):
+    out = tmp_path / "never"
+    result = invoke("network", "--horizon", "0.01", "--out", out, *args)
+    assert_usage_error(result, needle)
+    assert not out.exists()

@@ -3,6 +3,7 @@ energy balance of the whole network, the cases (ring4, the Baran-Wu feeder throu
 pandapower) and the refusal of networks that cannot be built."""
 
 import diffrax as dfx
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,8 +35,8 @@ def test_ring4_port_powers_and_their_rates_sum_to_zero_at_every_node(ring):
     its component's own effort and flow by jvp along the network's dynamics, sum to zero:
     the paper's interconnection condition ż_i^r = −Σ_j ż_j^r."""
     net, sol = ring
-    bal = np.asarray(jax.vmap(net.node_balance)(sol.ts, sol.ys))  # (time, 3, nodes)
-    pp = jax.vmap(net.port_powers)(sol.ts, sol.ys)
+    bal = np.asarray(jax.jit(jax.vmap(net.node_balance))(sol.ts, sol.ys))  # (time, 3, nodes)
+    pp = jax.jit(jax.vmap(net.port_powers))(sol.ts, sol.ys)
     scale = [float(jnp.max(jnp.abs(pp["source"].P))), float(jnp.max(jnp.abs(pp["source"].Qdot))),
              float(jnp.max(jnp.abs(pp["source"].Pt)))]
     for k in range(3):
@@ -92,7 +93,7 @@ def test_case33bw_is_read_through_pandapower_and_recast_as_documented():
     np.testing.assert_allclose(net.line_L[0], line.x_ohm_per_km * line.length_km * z
                                / (2 * np.pi * opts.frequency), rtol=1e-12)
     sol = _solve(net, 0.05)
-    bal = np.asarray(jax.vmap(net.node_balance)(sol.ts, sol.ys))
+    bal = np.asarray(jax.jit(jax.vmap(net.node_balance))(sol.ts, sol.ys))
     assert np.max(np.abs(bal[:, 0])) < 1e-9 * opts.total_load
     v = np.asarray(net.voltages(_at(sol, -1)))
     assert 75.0 < v.min() and v.max() < 85.0
@@ -173,7 +174,7 @@ def _ring_fblc_from(offset, t1=3.0):
 def _energy_errors_follow_the_closed_form(net, sol):
     import scipy.linalg
 
-    q = jax.vmap(net.control_quantities)(sol.ts, sol.ys)
+    q = jax.jit(jax.vmap(net.control_quantities))(sol.ts, sol.ys)
     e, de = np.asarray(q.E - q.E_ref), np.asarray(q.p - q.p_ref)
     A = np.array([[0.0, 1.0], [-K1, -K2]])
     for k in range(4):
@@ -183,7 +184,7 @@ def _energy_errors_follow_the_closed_form(net, sol):
         # e is a difference of energies of about 22 J, integrated at rtol 1e-8
         np.testing.assert_allclose(e[:, k], expect[:, 0], atol=1e-7 * float(np.max(q.E)))
         np.testing.assert_allclose(de[:, k], expect[:, 1], atol=1e-5 * np.max(np.abs(de[:, k])))
-    bal = np.asarray(jax.vmap(net.node_balance)(sol.ts, sol.ys))
+    bal = np.asarray(jax.jit(jax.vmap(net.node_balance))(sol.ts, sol.ys))
     assert np.max(np.abs(bal[:, 0])) < 1e-9 * float(np.max(np.abs(jax.vmap(net.draws)(sol.ts, sol.ys))))
 
 
@@ -195,25 +196,37 @@ def test_fblc_at_every_source_gives_each_node_the_designed_linear_energy_error()
     0.1 V below the references, the nodes settle at them."""
     net, sol = _ring_fblc_from(-0.1)
     _energy_errors_follow_the_closed_form(net, sol)
+    # the law's residual, ë + K1 e + K2 ė from the true draw, is round-off
+    q = jax.jit(jax.vmap(net.control_quantities))(sol.ts, sol.ys)
+    res = np.asarray(jax.jit(jax.vmap(net.law_residual))(sol.ts, sol.ys))
+    assert np.max(np.abs(res)) < 1e-9 * float(np.max(np.abs(q.p)))
     v = np.asarray(net.voltages(_at(sol, -1)))
     np.testing.assert_allclose(v, [80.0, 79.6, 80.4, 80.0], atol=0.02)
 
 
-def test_the_energy_reference_from_the_node_draw_has_a_second_steady_state():
-    """The energy law regulates E, not v. At a steady state i1 = r/v, and E = E_ref(r) =
-    L1 (r/y)²/2 + C1 y²/2 holds at v = y and also at v* = |r| sqrt(L1/C1)/y. Started 0.5 V
-    below the references, ring4 under FBLC goes there within a second: every energy error
-    still follows the designed closed form, but n2 sits at v* ≈ 59 V and absorbs more than
-    10 kW that circulates through 100 A line currents."""
-    net, sol = _ring_fblc_from(-0.5)
-    _energy_errors_follow_the_closed_form(net, sol)
-    y = _at(sol, -1)
-    v, r = np.asarray(net.voltages(y)), np.asarray(net.draws(sol.ts[-1], y))
-    plant = ej.InverterRLC()
-    v_star = abs(r[1]) * np.sqrt(float(plant.L) / float(plant.C)) / 79.6
-    np.testing.assert_allclose(v[1], v_star, rtol=5e-3)  # still settling at 1.13/s
-    assert v[1] < 60.0 and r[1] < -1e4 and np.max(np.abs(np.asarray(y["i"]))) > 100.0
-    np.testing.assert_allclose(np.delete(v, 1), [80.0, 80.4, 80.0], atol=0.05)
+def test_from_half_a_volt_below_the_map_back_of_a_source_turns_singular():
+    """The energy law regulates E, not v. Started 0.5 V below the references, ring4 under
+    FBLC keeps every energy error on the designed closed form, yet n2's inductor current
+    falls to zero, where the map back u̇ = (u di1/dt − u_z)/i1 is singular: the run stops
+    there with a status that names the node and the time. (An earlier solve without
+    this event stepped over it, as round-off decided, to the energy reference's second
+    steady state v* = |r| sqrt(L1/C1)/y_ref, n2 near 59 V absorbing 11.5 kW: E(v*) =
+    E_ref(r), checked here.)"""
+    net = _ring_fblc()
+    y0 = net.initial_state()
+    y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.5))
+    sol = ej.simulate_network(net, y0, 0.3, ts=jnp.linspace(0.0, 0.3, 31))
+    assert int(sol.status) == ej.Status.SINGULAR_CONTROL_MAP and net.nodes[int(sol.node)] == "n2"
+    assert 0.1 < float(sol.t_end) < 0.2 and sol.describe(net).startswith(
+        "singular_control_map at node n2, t = 0.1")
+    kept = np.asarray(sol.ts) < float(sol.t_end)
+    _energy_errors_follow_the_closed_form(net, eqx.tree_at(
+        lambda s: (s.ts, s.ys), sol, (sol.ts[kept], jax.tree.map(lambda a: a[kept], sol.ys))))
+    assert abs(float(sol.ys["x"][np.argmax(~kept) - 1, 1, 0])) < 0.5  # i1 at n2 near zero
+    plant, y, r = ej.InverterRLC(), 79.6, -11.5e3
+    v_star = abs(r) * np.sqrt(float(plant.L) / float(plant.C)) / y
+    np.testing.assert_allclose(ej.stored_energy(plant, jnp.array([r / v_star, v_star])),
+                               plant.energy_reference(jnp.asarray(y), jnp.asarray(r)), rtol=1e-12)
 
 
 def test_a_one_node_network_is_the_single_loop():
@@ -287,3 +300,114 @@ def test_synthetic_networks_are_seeded_connected_and_have_a_steady_state():
         ej.synthetic_network(10, "ring")
     with pytest.raises(ValueError, match="n must be an int >= 2"):
         ej.synthetic_network(1)
+
+
+# -- sampled communication, trips and unplugging, droop, metrics -------------------
+
+
+def test_sampled_communication_holds_the_draw_and_its_error_enters_the_energy_dynamics():
+    """Under a zero-order hold of period T_c each source's controller sees its node's
+    draw and rates as sampled at the period's start. At the sample instants they are the
+    true ones, so the law's residual (the paper's estimation error absorbed into Q̇^m) is
+    round-off there; inside a period it is not."""
+    net = _ring_fblc()
+    y0 = net.initial_state()
+    y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.1))
+    T = 1e-3
+    sol = ej.simulate_network(net, y0, 0.02, communication=ej.Sampled(T), saves_per_period=2)
+    assert sol.result == dfx.RESULTS.successful
+    assert sol.ts.shape == (41,) and np.all(np.isnan(np.asarray(sol.held.t0)))
+    np.testing.assert_allclose(sol.ts[::2], np.arange(21) * T, atol=1e-15)
+    res = np.abs(np.asarray(jax.jit(jax.vmap(net.law_residual))(sol.ts, sol.ys, sol.held)))
+    held = sol.held
+    # at a sample instant (even index > 0 is a period's end; the next one holds it anew)
+    for k in (2, 10, 30):
+        y = _at(sol, k)
+        true = net.draw_rates(sol.ts[k], y, net.source_inputs(sol.ts[k], y))
+        nxt = jax.tree.map(lambda a: a[k + 1], held)  # what the next period holds
+        np.testing.assert_allclose(nxt.r, true.r, rtol=1e-12)
+        np.testing.assert_allclose(nxt.r_dot, true.r_dot, rtol=1e-9, atol=1e-6)
+    assert res[0].max() < 1e-6 and res[1::2].max() > 1.0  # mid-period: the held draw is stale
+    with pytest.raises(ValueError, match="leave ts=None"):
+        ej.simulate_network(net, y0, 0.02, communication=ej.Sampled(T), ts=sol.ts)
+    with pytest.raises(ValueError, match=r"Sampled.period \(communication period, s\)"):
+        ej.Sampled(0.0)
+
+
+def test_an_unplugged_node_runs_islanded_and_is_replugged(ring):
+    """`unplug` multiplies the resistance of every line at a node by 1e4 from t_start to
+    t_end: meanwhile the node's lines carry almost nothing and its source serves its own
+    load alone; the replug restores the lines; a trip with a bad window is refused."""
+    net, _ = ring
+    cut = net.unplug("n2", 0.02, 0.04)
+    at_n2 = [k for k, ends in enumerate(cut.line_ends) if "n2" in ends]
+    np.testing.assert_allclose(cut.line_resistance(0.03)[np.asarray(at_n2)], 0.2 * 1e4)
+    np.testing.assert_allclose(cut.line_resistance(0.05), net.line_R)
+    sol = ej.simulate_network(cut, net.initial_state(), 0.06, ts=jnp.linspace(0.0, 0.06, 61))
+    assert sol.result == dfx.RESULTS.successful
+    i = np.abs(np.asarray(sol.ys["i"]))
+    assert i[25:40, at_n2].max() < 0.01 and i[5:19, at_n2].max() > 1.0
+    r = np.asarray(jax.vmap(cut.draws)(sol.ts, sol.ys))
+    np.testing.assert_allclose(r[25:40, 1], 1000.0, rtol=1e-3)  # its own 1 kW load
+    assert i[50:, at_n2].max() > 1.0  # replugged
+    bal = np.asarray(jax.jit(jax.vmap(cut.node_balance))(sol.ts, sol.ys))
+    assert np.max(np.abs(bal[:, 0])) < 1e-8
+    tripped = net.with_trip("n1", "n2", 0.01)
+    assert float(tripped.line_resistance(1.0)[0]) == pytest.approx(20.0)
+    with pytest.raises(ej.NetworkError, match="needs 0 <= t_start < t_end"):
+        net.unplug("n2", 0.04, 0.02)
+    with pytest.raises(ej.NetworkError, match="unknown node 'zz'"):
+        net.unplug("zz", 0.0)
+    with pytest.raises(ej.NetworkError, match="no line between 'n1' and 'n3'"):
+        net.with_trip("n1", "n3", 0.0)
+    with pytest.raises(ej.NetworkError, match="trip of line n1-n3: no such line"):
+        ej.Network(("n1", "n3"), {"n1": SRC, "n3": SRC}, {}, [], trips=[ej.Trip("n1", "n3", 0.1)])
+
+
+def _max_real_mode(net):
+    from jax.flatten_util import ravel_pytree
+
+    y = net.initial_state()
+    z0, unravel = ravel_pytree({k: y[k] for k in ("x", "i")})
+
+    def f(z):
+        out = net.vector_field(0.0, dict(y, **unravel(z)))
+        return ravel_pytree({k: out[k] for k in ("x", "i")})[0]
+
+    return float(np.max(np.linalg.eigvals(np.asarray(jax.jacfwd(f)(z0))).real))
+
+
+def test_voltage_droop_needs_a_tight_inner_voltage_loop():
+    """V–I droop (v* = y_ref − R_d i_o) over the paper's proportional law (K_v = 0.5)
+    adds a real unstable mode on ring4; with the default inner law (K_v = 5) it is
+    stable. The droop's reference is the inner law's, lowered by R_d i_o."""
+    assert _max_real_mode(ej.ring4(controller=ej.VoltageDroop(0.1, ej.Proportional()))) > 1.0
+    assert _max_real_mode(ej.ring4(controller=ej.VoltageDroop(0.1))) < -1.0
+    assert _max_real_mode(ej.ring4(controller=ej.VoltageDroop(0.0, ej.Proportional()))) < 0.0
+    plant, x = ej.InverterRLC(), jnp.array([12.0, 79.0])
+    loop = ej.ClosedLoop(plant, ej.ConstantLoad(790.0), ej.VoltageDroop(0.2), ej.ConstantLoad(0.0),
+                         jnp.asarray(80.0))
+    lowered = ej.ClosedLoop(plant, ej.ConstantLoad(790.0), ej.Proportional(5.0, 5.0),
+                            ej.ConstantLoad(0.0), jnp.asarray(80.0 - 0.2 * 10.0))
+    np.testing.assert_allclose(loop.applied_input(0.0, x, jnp.zeros(0))[0],
+                               lowered.applied_input(0.0, x, jnp.zeros(0))[0], rtol=1e-14)
+    with pytest.raises(TypeError, match="VoltageDroop.inner must be a conventional"):
+        ej.VoltageDroop(0.1, ej.FeedbackLinearization())
+    with pytest.raises(ValueError, match="VoltageDroop.R_d"):
+        ej.VoltageDroop(-0.1)
+
+
+def test_network_metrics_per_node_and_for_the_network(ring):
+    net, sol = ring
+    m = ej.network_metrics(net, sol, band=0.05)
+    v = np.asarray(jax.vmap(net.voltages)(sol.ys))
+    refs = np.array([80.0, 79.6, 80.4, 80.0])
+    peak = np.abs(v - refs).max(0)
+    assert [row["node"] for row in m["nodes"]] == list(net.nodes)
+    np.testing.assert_allclose([row["peak_error"] for row in m["nodes"]], peak, rtol=1e-12)
+    assert m["network"]["worst_node"] == net.nodes[int(np.argmax(peak))]
+    assert m["network"]["result"] == "ok"
+    shares = np.array([row["current_share"] for row in m["nodes"]])
+    np.testing.assert_allclose(shares.mean(), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(m["network"]["sharing_spread"], shares.max() - shares.min())
+    assert "effort" not in m["nodes"][0]  # constant commands: no controller integrals

@@ -2,6 +2,7 @@ from ._base import AbstractController as AbstractController
 from .benchmarks import BraytonMoser as BraytonMoser
 from .benchmarks import DroopGovernor as DroopGovernor
 from .benchmarks import Proportional as Proportional
+from .benchmarks import VoltageDroop as VoltageDroop
 from .energy import AbstractEnergyController as AbstractEnergyController
 from .energy import AbstractSwitch as AbstractSwitch
 from .energy import ControlQuantities as ControlQuantities

@@ -1,9 +1,10 @@
 """The paper's conventional benchmark controllers (section 6)."""
 
+import equinox as eqx
 import jax.numpy as jnp
 
 from .._plants import InverterRLC, SynchronousGenerator
-from .._validation import as_float, check_positive
+from .._validation import as_float, check_nonnegative, check_positive
 from ._base import AbstractController, no_state
 
 
@@ -105,3 +106,45 @@ class DroopGovernor(AbstractController):
         a = c[0]
         a_dot = -a / self.T_g - (x[0] - loop.y_ref) / (self.r * self.T_g)
         return a, jnp.stack([a_dot])
+
+
+class VoltageDroop(AbstractController):
+    r"""Decentralised V–I droop, the usual first choice for DC microgrids: the voltage
+    reference falls with the source's output current, $v^\star = y^{ref} - R_d\,i_o$,
+    $i_o = P/v_1$ (P the power drawn from the source's port: its node's draw in a
+    network), and an `inner` law tracks $v^\star$ with the steady power P
+    (default `Proportional(K_i=5, K_v=5)`). At steady state the sources share the
+    current in inverse proportion to their `R_d` and the voltage sits $R_d\,i_o$ below
+    the reference. For `InverterRLC`.
+
+    The inner law must hold the voltage tightly: on `ring4` with the paper's
+    proportional gains (5, 0.5) the droop adds a real unstable mode (+1.2/s at
+    R_d = 0.02 Ω, +21/s at 0.1 Ω, linearised at the steady state); with K_v = 5, or
+    Brayton–Moser inside, every mode is stable.
+
+    **Arguments:** `R_d` [Ω] ≥ 0 (0: the inner law alone), `inner` a conventional law
+    (`Proportional`, `BraytonMoser`; an energy law is refused: its reference rates
+    assume a constant $y^{ref}$).
+    """
+
+    R_d: jnp.ndarray
+    inner: AbstractController
+    plant_type = InverterRLC
+
+    def __init__(self, R_d=0.1, inner=None):
+        self.R_d = as_float(R_d)
+        self.inner = Proportional(5.0, 5.0) if inner is None else inner
+
+    def __check_init__(self):
+        check_nonnegative("VoltageDroop.R_d (droop resistance, ohm)", self.R_d)
+        if not isinstance(self.inner, AbstractController) or self.inner.uses_energy_map:
+            raise TypeError(f"VoltageDroop.inner must be a conventional controller "
+                            f"(Proportional, BraytonMoser), got {type(self.inner).__name__}")
+
+    def init_state(self, loop, x0, u0):
+        return self.inner.init_state(loop, x0, u0)
+
+    def input_and_rate(self, t, x, c, loop):
+        i_o = loop.load.power(t) / loop.plant.output(x)
+        drooped = eqx.tree_at(lambda lp: lp.y_ref, loop, loop.y_ref - self.R_d * i_o)
+        return self.inner.input_and_rate(t, x, c, drooped)
