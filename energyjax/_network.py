@@ -256,6 +256,14 @@ class Network(eqx.Module):
         w = rise(self.trip_start) - rise(self.trip_end)
         return self.line_R * self.trip_factor**w
 
+    @property
+    def incidence(self) -> np.ndarray:
+        """`(nodes, lines)` booleans: whether each line ends at each node."""
+        out = np.zeros((len(self.nodes), len(self.line_ends)), bool)
+        out[self._a, np.arange(len(self.line_ends))] = True
+        out[self._b, np.arange(len(self.line_ends))] = True
+        return out
+
     def line_index(self, a, b) -> int:
         """The index of the line between nodes `a` and `b` (either way round)."""
         for k, ends in enumerate(self.line_ends):
@@ -482,7 +490,9 @@ class Network(eqx.Module):
         `v_ref`: the bus voltages solve Kirchhoff's current law with the constant-power
         loads (Newton, `optimistix`), the lines carry (v_a − v_b)/R and each source's plant
         is at its equilibrium for the power its node draws. Raises `NetworkError` where
-        no such state is found (loads beyond what the lines can carry)."""
+        no such state is found (loads beyond what the lines can carry); traced (under
+        vmap or jit) the bus voltages are NaN instead, and a run from them ends
+        `nonfinite`."""
         v_src = jnp.asarray(self.sources.v_ref, float)
         n, a, b = len(self.nodes), self._a, self._b
         P = self.load_powers(t)
@@ -500,14 +510,19 @@ class Network(eqx.Module):
         if len(self.bus_nodes):
             sol = optx.root_find(lambda vb, _: currents(volts(vb))[1][self._bus_index],
                                  optx.Newton(rtol=1e-12, atol=1e-9), vb, throw=False)
-            ok = bool(sol.result == optx.RESULTS.successful) and bool(
-                jnp.all(jnp.isfinite(sol.value)) and jnp.all(sol.value > 0))
-            if not ok:
-                raise NetworkError(
-                    f"no steady state at t = {float(t)}: Kirchhoff's current law at the bus "
-                    "nodes has no solution from the sources' references (the loads may be "
-                    "beyond what the lines can carry)")
-            vb = sol.value
+            ok = ((sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+                  & jnp.all(sol.value > 0))
+            try:
+                concrete = bool(ok)
+            except jax.errors.ConcretizationTypeError:  # traced (a batch of networks):
+                vb = jnp.where(ok, sol.value, jnp.nan)  # NaN, and the run ends nonfinite
+            else:
+                if not concrete:
+                    raise NetworkError(
+                        f"no steady state at t = {float(t)}: Kirchhoff's current law at the "
+                        "bus nodes has no solution from the sources' references (the loads "
+                        "may be beyond what the lines can carry)")
+                vb = sol.value
         v = volts(vb)
         i, i_net = currents(v)
         r = v[self._source_index] * i_net[self._source_index]
@@ -619,7 +634,7 @@ class NetworkSolution(eqx.Module):
 
 def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
                      solver=None, max_steps=100_000, communication=None,
-                     saves_per_period=1, map_tol=1e-3) -> NetworkSolution:
+                     saves_per_period=1, map_tol=1e-3, adjoint=None) -> NetworkSolution:
     """Integrate `network` from `y0` over [0, `t1`] (diffrax; by default the single loop's
     `Rodas5`, linearly implicit: diffrax's Kvaerno5, whose Newton iterations diverge on
     these stiff lines, left a network with energy laws at rest blowing up within 0.2 s).
@@ -632,7 +647,9 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
     - `ts`: the save times (default 201 points).
     - Line trips (`Trip`, `Network.unplug`) are steps the solver is told about.
     - The run stops, with its `status`, at the end of the step where a node's voltage
-      or (energy laws) a source's map-back margin falls below `map_tol`."""
+      or (energy laws) a source's map-back margin falls below `map_tol`.
+    - `adjoint`: the solve's (each period's, when sampled), for gradients: default
+      diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp."""
     check_positive("map_tol (singular-map margin)", map_tol)
     event = dfx.Event(_events(network, map_tol))
     solver = default_solver() if solver is None else solver
@@ -656,12 +673,14 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
         if not (isinstance(saves_per_period, int) and saves_per_period >= 1):
             raise ValueError(f"saves_per_period must be an int >= 1, got {saves_per_period!r}")
         return _simulate_sampled(network, y0, solver, controller, float(t1), communication,
-                                 max_steps, saves_per_period, float(map_tol))
+                                 max_steps, saves_per_period, float(map_tol),
+                                 dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint)
     ts = jnp.linspace(0.0, t1, 201) if ts is None else jnp.asarray(ts, float)
     sol = dfx.diffeqsolve(term, solver, 0.0, float(t1), None, y0,
                           saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)]),
                           stepsize_controller=controller, max_steps=max_steps, event=event,
-                          throw=False)
+                          throw=False,
+                          adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint)
     stats = {k: sol.stats[k] for k in _STATS}
     status, t_end, node = _status(network, sol, map_tol)
     return NetworkSolution(sol.ts[0], sol.ys[0], sol.result, stats, status, t_end, node)
@@ -714,7 +733,7 @@ def _status(network, sol, map_tol):
 
 
 @eqx.filter_jit
-def _simulate_sampled(network, y0, solver, controller, t1, comm, max_steps, m, map_tol):
+def _simulate_sampled(network, y0, solver, controller, t1, comm, max_steps, m, map_tol, adjoint):
     # jitted as a whole (with the period count static) so that a second run of a network
     # of the same structure reuses the compiled scan
     term = dfx.ODETerm(network.vector_field)
@@ -735,7 +754,8 @@ def _simulate_sampled(network, y0, solver, controller, t1, comm, max_steps, m, m
             term, solver, t0, t_end, None, y, args=held,
             saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=t0 + frac * (t_end - t0)),
                                     dfx.SubSaveAt(t1=True)]),
-            stepsize_controller=controller, max_steps=max_steps, event=event, throw=False)
+            stepsize_controller=controller, max_steps=max_steps, event=event, throw=False,
+            adjoint=adjoint)
         st, te, nd = _status(network, sol, map_tol)
         good = ok & (st == Status.OK)
         result = dfx.RESULTS.where(ok, sol.result, result)

@@ -501,12 +501,24 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
 @_option(NetworkConfig, "unplug_end", type=NONNEGATIVE, help="Replug time [s].")
 @_option(NetworkConfig, "band", type=POSITIVE, help="Settling band of the metrics [V].")
 @_option(NetworkConfig, "n_save", type=click.IntRange(min=2), help="Points saved.")
+@_option(NetworkConfig, "samples", type=click.IntRange(min=0),
+         help="Monte Carlo samples (0: one run). Each: load steps at every node, the "
+              "sources' R, L, C spread, and in thirds nothing more, a line trip or an unplug.")
+@_option(NetworkConfig, "seed", type=SEED, help="Monte Carlo seed.")
+@_option(NetworkConfig, "load_spread", type=NONNEGATIVE, help="Load steps up to this "
+         "fraction of each node's load.")
+@_option(NetworkConfig, "spread", type=NONNEGATIVE, help="Sources' R, L, C within this "
+         "fraction of nominal.")
+@_option(NetworkConfig, "chunk_size", type=COUNT, help="Monte Carlo samples per compiled call.")
+@click.option("--resume", is_flag=True,
+              help="Monte Carlo: continue from the chunks an interrupted run left in --out.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
-def network(out, strict, **options):
+def network(out, resume, strict, **options):
     """Simulate a DC network case: node voltages and line currents (CSV), per-node
     metrics (CSV, JSON), the voltages' plot and a drawing of the network coloured by
-    each node's worst voltage error."""
-    from .network import FILES, run, table
+    each node's worst voltage error. With --samples N, a Monte Carlo over disturbances
+    at every node (samples.csv, nodes.csv, summary.json, network.png; resumable)."""
+    from .network import FILES, MC_FILES, montecarlo, montecarlo_table, run, table
 
     with _user_errors(ValueError, TypeError):
         cfg = NetworkConfig(**options)
@@ -514,11 +526,23 @@ def network(out, strict, **options):
         out = _default_out(click.get_current_context(),
                            f"results/network/{cfg.case}-{cfg.controller}")
     _info(f"energyjax network {cfg.case} ({cfg.controller}) -> {out}")
-    try:
-        import energyjax as ej
-        error_types = (ValueError, ej.NetworkError, ImportError)
-    except ImportError:  # pragma: no cover
-        error_types = (ValueError,)
+    import energyjax as ej
+
+    error_types = (ValueError, ej.NetworkError, ImportError)
+    if cfg.samples > 0:
+        if not resume and (Path(out) / "chunks").exists():
+            raise click.UsageError(f"{out} holds chunks of an earlier run: pass --resume to "
+                                   "continue it, or choose another --out")
+        with _output_folder(out), _user_errors(*error_types, ej.StoreError):
+            summary = montecarlo(cfg, out, echo=_info)
+        click.echo(montecarlo_table(summary))
+        _info(f"wrote {out}/{{{','.join(MC_FILES)}}}")
+        failed = {k: v["samples"] - v.get("ok", 0) for k, v in summary["by_kind"].items()
+                  if v["samples"] - v.get("ok", 0)}
+        _check(strict, failed, "network samples")
+        return
+    if resume:
+        raise click.UsageError("--resume is for a Monte Carlo run (--samples N)")
     with _output_folder(out), _user_errors(*error_types):
         m = run(cfg, out, echo=_info)
     click.echo(table(m))

@@ -294,6 +294,10 @@ class NetworkConfig:
       `step_time` s (a sigmoid of rate 200/s); `unplug`: a node cut off from
       `unplug_start` to `unplug_end` s (`None`: none).
     - `band` [V]: the settling band of the per-node metrics.
+    - `samples` > 0: a Monte Carlo run instead (`seed`, `chunk_size`): every node's load
+      steps by up to ± `load_spread` of its nominal load at a random time, the sources'
+      R, L, C spread by ± `spread`, and each sample is, in thirds, undisturbed otherwise,
+      has a random line tripped (100×) or a random source's node unplugged (then replugged).
     """
 
     case: str = "ring4"
@@ -314,8 +318,20 @@ class NetworkConfig:
     unplug_end: float = 0.6
     band: float = 0.8
     n_save: int = 1001
+    samples: int = 0
+    seed: int = 0
+    load_spread: float = 0.3
+    spread: float = 0.1
+    chunk_size: int = 16
 
     def __post_init__(self):
+        _check_int("NetworkConfig", "samples", self.samples, 0)
+        _check_int("NetworkConfig", "seed", self.seed, 0)
+        _check_int("NetworkConfig", "chunk_size", self.chunk_size, 1)
+        for name in ("load_spread", "spread"):
+            v = getattr(self, name)
+            if not (_finite_number(v) and 0 <= v < 1):
+                raise ValueError(f"NetworkConfig.{name} must be a number in [0, 1), got {v!r}")
         _check_choice("NetworkConfig", "case", self.case, NETWORK_CASES)
         _check_choice("NetworkConfig", "controller", self.controller, NETWORK_CONTROLLERS)
         for name in ("horizon", "K1", "K2", "M0", "M1", "smc_width", "band"):

@@ -170,3 +170,160 @@ def draw(net, m, path, title=""):
     ax.set_axis_off()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+
+
+# -- Monte Carlo over disturbances ----------------------------------------------------
+
+#: the files a Monte Carlo run writes (and its chunks in `chunks/`)
+MC_FILES = ("samples.csv", "nodes.csv", "summary.json", "network.png")
+#: what each sample has besides the load steps and the parameter spread
+KINDS = ("loads only", "line trip", "unplug")
+#: a node's status in one sample
+NODE_STATUSES = ("ok", "outside_band", "stopped_here", "stopped_elsewhere")
+
+
+def draw_samples(net, cfg: NetworkConfig):
+    """The samples' random inputs (NumPy, seeded by `cfg.seed`)."""
+    rng = np.random.default_rng(cfg.seed)
+    n, nodes, lines = cfg.samples, len(net.nodes), len(net.line_ends)
+    nominal = np.array([float(ld.power(0.0)) for ld in net.loads])
+    h = cfg.horizon
+    return dict(
+        amp=rng.uniform(-cfg.load_spread, cfg.load_spread, (n, nodes)) * nominal,
+        t_step=rng.uniform(0.1 * h, 0.5 * h, (n, nodes)),
+        spread=rng.uniform(1 - cfg.spread, 1 + cfg.spread, (n, 3, len(net.source_nodes))),
+        kind=rng.integers(0, len(KINDS), n),
+        line=rng.integers(0, max(lines, 1), n),
+        unplug=rng.choice(np.asarray(net.source_index), n),
+        t_event=rng.uniform(0.2 * h, 0.4 * h, n),
+    )
+
+
+def sample_network(net, s, horizon):
+    """The network of one sample `s` (one row of `draw_samples`, traced)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    import energyjax as ej
+
+    for k, node in enumerate(net.nodes):
+        net = net.with_load(node, ej.SigmoidStep(s["amp"][k], s["t_step"][k], 200.0))
+    p = net.sources.plant
+    net = eqx.tree_at(lambda n: (n.sources.plant.R, n.sources.plant.L, n.sources.plant.C), net,
+                      (p.R * s["spread"][0], p.L * s["spread"][1], p.C * s["spread"][2]))
+    lines = jnp.arange(len(net.line_ends))
+    trip = (s["kind"] == 1) & (lines == s["line"])
+    cut = (s["kind"] == 2) & jnp.asarray(net.incidence)[s["unplug"]]
+    inf = jnp.inf
+    start = jnp.where(trip | cut, s["t_event"], inf)
+    end = jnp.where(cut, s["t_event"] + 0.3 * horizon, inf)
+    factor = jnp.where(trip, 100.0, jnp.where(cut, 1e4, 1.0))
+    return eqx.tree_at(lambda n: (n.trip_start, n.trip_end, n.trip_factor), net,
+                       (start, end, factor))
+
+
+def montecarlo(cfg: NetworkConfig, out, echo=print):
+    """`cfg.samples` disturbed runs of the case (resumable from `out/chunks`); writes
+    `samples.csv`, `nodes.csv`, `summary.json` and `network.png` (each node coloured by
+    its median peak error over the samples). Returns the summary."""
+    import jax
+    import jax.numpy as jnp
+
+    import energyjax as ej
+    from energyjax._io import jsonable, provenance, write_json
+
+    base = build(dataclasses.replace(cfg, step=0.0, unplug=None))
+    draws = draw_samples(base, cfg)
+    ts = jnp.linspace(0.0, cfg.horizon, 101)
+    refs = np.full(len(base.nodes), float(np.mean(np.asarray(base.sources.v_ref))))
+    refs[np.asarray(base.source_index)] = np.asarray(base.sources.v_ref)
+    refs_j = jnp.asarray(refs)
+
+    def one(s):
+        net = sample_network(base, s, cfg.horizon)
+        y0 = net.initial_state()
+        if cfg.period > 0:
+            T = cfg.period * 1e-3
+            per = max(1, int(round(100 / np.ceil(cfg.horizon / T))))
+            sol = ej.simulate_network(net, y0, cfg.horizon, communication=ej.Sampled(T),
+                                      saves_per_period=per)
+        else:
+            sol = ej.simulate_network(net, y0, cfg.horizon, ts=ts)
+        v = jax.vmap(net.voltages)(sol.ys)
+        err = jnp.abs(v - refs_j)
+        finite = jnp.isfinite(err)
+        peak = jnp.max(jnp.where(finite, err, 0.0), axis=0)
+        last = jnp.max(jnp.where(finite.all(1), jnp.arange(err.shape[0]), 0))
+        return dict(status=sol.status, node=sol.node, t_end=sol.t_end,
+                    steps=sol.stats["num_steps"], peak=peak, final=err[last])
+
+    out = Path(out)
+    start = time.perf_counter()
+    res = ej.run_chunks(one, draws, cfg.chunk_size, store=out / "chunks",
+                        fingerprint=dataclasses.asdict(cfg),
+                        progress=lambda d, t: echo(f"  {d}/{t} samples"))
+    wall = time.perf_counter() - start
+    status, node = np.asarray(res["status"]), np.asarray(res["node"])
+    final, peak = np.asarray(res["final"]), np.asarray(res["peak"])
+    n_nodes = len(base.nodes)
+    node_status = np.where(final <= cfg.band, 0, 1)
+    stopped = status != ej.Status.OK
+    node_status = np.where(stopped[:, None], 3, node_status)
+    here = stopped[:, None] & (node[:, None] == np.arange(n_nodes))
+    node_status = np.where(here, 2, node_status)
+    with open(out / "samples.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["sample", "kind", "event", "t_event", "status", "stopped_at_node", "t_end",
+                    "steps", "worst_node", "worst_peak_error"])
+        for i in range(cfg.samples):
+            kind = int(draws["kind"][i])
+            event = ("" if kind == 0 else "-".join(base.line_ends[int(draws["line"][i])])
+                     if kind == 1 else base.nodes[int(draws["unplug"][i])])
+            w.writerow([i, KINDS[kind], event, "" if kind == 0 else float(draws["t_event"][i]),
+                        ej.status_name(int(status[i])),
+                        base.nodes[int(node[i])] if node[i] >= 0 else "",
+                        float(res["t_end"][i]), int(res["steps"][i]),
+                        base.nodes[int(np.argmax(peak[i]))], float(np.max(peak[i]))])
+    per_node = []
+    for k, name in enumerate(base.nodes):
+        counts = {s: int(np.sum(node_status[:, k] == j)) for j, s in enumerate(NODE_STATUSES)}
+        ran = ~stopped
+        per_node.append(dict(node=name, kind="source" if name in base.source_nodes else "bus",
+                             **counts, median_peak_error=float(np.median(peak[ran, k]))
+                             if ran.any() else float("nan"),
+                             max_peak_error=float(np.max(peak[ran, k])) if ran.any()
+                             else float("nan")))
+    with open(out / "nodes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(per_node[0]))
+        w.writeheader()
+        w.writerows(per_node)
+    by_kind = {}
+    for j, kind in enumerate(KINDS):
+        sel = draws["kind"] == j
+        by_kind[kind] = dict(samples=int(sel.sum()), **{
+            ej.status_name(c): int(np.sum(status[sel] == c)) for c in np.unique(status[sel])},
+            all_nodes_ok=int(np.sum((node_status[sel] == 0).all(1))))
+        by_kind[kind].setdefault("ok", 0)
+    summary = dict(config=dataclasses.asdict(cfg), samples=cfg.samples, wall_s=wall,
+                   ok=int(np.sum(~stopped)), all_nodes_ok=int(np.sum((node_status == 0).all(1))),
+                   by_kind=by_kind, nodes=per_node, provenance=provenance())
+    write_json(out / "summary.json", jsonable(summary))
+    m = {"nodes": [dict(node=r["node"], kind=r["kind"], peak_error=r["median_peak_error"])
+                   for r in per_node]}
+    draw(base, m, out / "network.png", title=f"{cfg.case}, {cfg.controller}, {cfg.samples} "
+         "samples: median peak error")
+    return summary
+
+
+def montecarlo_table(summary) -> str:
+    lines = ["| sample kind | samples | run ended ok | every node within the band |",
+             "|---|---|---|---|"]
+    for kind, row in summary["by_kind"].items():
+        lines.append(f"| {kind} | {row['samples']} | {row.get('ok', 0)} | {row['all_nodes_ok']} |")
+    lines.append("\n| node | ok | outside band | stopped here | stopped elsewhere | "
+                 "median peak error [V] |")
+    lines.append("|---|---|---|---|---|---|")
+    for r in summary["nodes"]:
+        lines.append(f"| {r['node']} | {r['ok']} | {r['outside_band']} | {r['stopped_here']} | "
+                     f"{r['stopped_elsewhere']} | {r['median_peak_error']:.3g} |")
+    return "\n".join(lines)

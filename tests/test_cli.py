@@ -394,3 +394,28 @@ def test_network_usage_errors_are_one_line(tmp_path, args, needle):
     result = invoke("network", "--horizon", "0.01", "--out", out, *args)
     assert_usage_error(result, needle)
     assert not out.exists()
+
+
+def test_network_montecarlo_reports_every_sample_and_node_and_resumes(tmp_path):
+    """Four disturbed samples of ring4 under FBLC (chunks of two): one row per sample with
+    its status, per node the four statuses summing to the samples; a second run with
+    --resume loads the chunks and writes the same files; without --resume it is refused."""
+    out = tmp_path / "mc"
+    args = ("network", "--samples", "4", "--chunk-size", "2", "--horizon", "0.05",
+            "--seed", "3", "--out", out)
+    result = invoke(*args)
+    assert result.exit_code == 0, (result.output, result.exception)
+    from energyjax.experiments.network import MC_FILES
+
+    assert set(MC_FILES) <= {p.name for p in out.iterdir()}
+    summary = strict_json((out / "summary.json").read_text())
+    assert summary["samples"] == 4 and sum(v["samples"] for v in summary["by_kind"].values()) == 4
+    for row in summary["nodes"]:
+        assert row["ok"] + row["outside_band"] + row["stopped_here"] + row["stopped_elsewhere"] == 4
+    rows = (out / "samples.csv").read_text().splitlines()
+    assert len(rows) == 5 and rows[0].startswith("sample,kind,event,t_event,status")
+    before = {name: (out / name).read_text() for name in ("samples.csv", "nodes.csv")}
+    assert_usage_error(invoke(*args), "pass --resume")
+    again = invoke(*args, "--resume")
+    assert again.exit_code == 0, (again.output, again.exception)
+    assert {name: (out / name).read_text() for name in before} == before

@@ -748,3 +748,50 @@ def test_reverse_mode_gives_the_forward_mode_gradient():
     np.testing.assert_allclose(rev.grad, fwd.grad, rtol=1e-7)
     with pytest.raises(ValueError, match="gradient must be one of"):
         dataclasses.replace(problem, gradient="backward")
+
+
+# -- networks -------------------------------------------------------------------------
+
+
+def _two_node_problem(**kw):
+    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(10.0, 10.0))
+    net = ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
+                     {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
+    return net, tn.NetworkTuningProblem(net, horizon=0.02, communication=ej.Sampled(1e-3),
+                                        chunk_size=2, rtol=1e-11, atol=1e-11, **kw)
+
+
+def test_network_gains_per_source_or_shared_round_trip():
+    net = ej.ring4(controller=ej.FeedbackLinearization(10.0, 10.0))
+    per = tn.NetworkTuningProblem(net)
+    assert per.gain_names[:3] == ("n1.K1", "n1.K2", "n2.K1") and len(per.gain_names) == 8
+    g = jnp.arange(1.0, 9.0)
+    moved = per.network_with(g)
+    np.testing.assert_array_equal(moved.sources.controller.K1, [1.0, 3.0, 5.0, 7.0])
+    np.testing.assert_array_equal(per.gains(moved), g)
+    shared = tn.NetworkTuningProblem(net, shared=True)
+    assert shared.gain_names == ("K1", "K2")
+    np.testing.assert_array_equal(shared.network_with(jnp.array([2.0, 3.0])).sources.controller.K2,
+                                  [3.0] * 4)
+    with pytest.raises(TypeError, match="FBLC or SMC at the sources"):
+        tn.NetworkTuningProblem(ej.ring4(controller=ej.Proportional()))
+    with pytest.raises(TypeError, match="sources run controllers"):
+        tn.NetworkTuningProblem(ej.ring4())
+
+
+def test_network_batch_gradient_through_a_sampled_link_matches_central_differences():
+    """The network's tuning cost through a zero-order hold (per-period solves in a scan)
+    differentiated in forward mode equals central differences of its value. The cost is
+    flat in the gains (the stale draw, not the gains, sets the error: ∂J/∂θ ~ 1e-3 J),
+    so the differences need tight tolerances and a wide step, and agree to 2e-3."""
+    net, prob = _two_node_problem(shared=True, gradient="forward")
+    prof = tn.network_profiles(net, 2, seed=0, horizon=0.02)
+    theta = prob.gain_map.to_theta(jnp.array([10.0, 10.0]))
+    bg = tn.batch_value_and_grad(prob, theta, prof)
+    assert int(bg.n_failed) == 0 and float(bg.cost) > 0
+    h = 1e-3
+    fd = [(float(tn.batch_cost(prob, theta.at[i].add(h), prof).cost)
+           - float(tn.batch_cost(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)
+          for i in range(2)]
+    np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=5e-3)
+    assert np.all(np.abs(fd) > 1e-4 * float(bg.cost))

@@ -22,6 +22,9 @@ from ._profiles import LoadFamily as LoadFamily
 from ._profiles import Profiles as Profiles
 from ._profiles import sample_profiles as sample_profiles
 from ._profiles import train_validation as train_validation
+from ._network import NetworkProfiles as NetworkProfiles
+from ._network import NetworkTuningProblem as NetworkTuningProblem
+from ._network import network_profiles as network_profiles
 from ._problem import GAIN_NAMES as GAIN_NAMES
 from ._problem import BatchCost as BatchCost
 from ._problem import GainMap as GainMap
