@@ -648,6 +648,9 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
     - Line trips (`Trip`, `Network.unplug`) are steps the solver is told about.
     - The run stops, with its `status`, at the end of the step where a node's voltage
       or (energy laws) a source's map-back margin falls below `map_tol`.
+    - A second run of a network of the same structure (other parameters, loads, initial
+      state or horizon) reuses the compiled solve; a sampled run's period count is
+      static, so another horizon or period compiles anew.
     - `adjoint`: the solve's (each period's, when sampled), for gradients: default
       diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp."""
     check_positive("map_tol (singular-map margin)", map_tol)
@@ -676,7 +679,8 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
                                  max_steps, saves_per_period, float(map_tol),
                                  dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint)
     ts = jnp.linspace(0.0, t1, 201) if ts is None else jnp.asarray(ts, float)
-    sol = dfx.diffeqsolve(term, solver, 0.0, float(t1), None, y0,
+    # t0 and t1 as arrays: traced, so that another horizon reuses the compiled solve
+    sol = dfx.diffeqsolve(term, solver, jnp.zeros(()), jnp.asarray(t1, float), None, y0,
                           saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)]),
                           stepsize_controller=controller, max_steps=max_steps, event=event,
                           throw=False,
@@ -703,14 +707,20 @@ def _margins(network, y):
     return port, mapm
 
 
+class _Margin(eqx.Module):
+    """A stop condition of `simulate_network`: a module (not a closure), so that a second
+    run of a network of the same structure reuses the compiled solve."""
+
+    network: "Network"
+    map_tol: float
+    which: int = eqx.field(static=True)  # 0: a node's voltage, 1: a source's map back
+
+    def __call__(self, t, y, args, **kwargs):
+        return jnp.any(_margins(self.network, y)[self.which] < self.map_tol)
+
+
 def _events(network, map_tol):
-    def port(t, y, args, **kw):
-        return jnp.any(_margins(network, y)[0] < map_tol)
-
-    def singular(t, y, args, **kw):
-        return jnp.any(_margins(network, y)[1] < map_tol)
-
-    return {"port": port, "map": singular}
+    return {"port": _Margin(network, map_tol, 0), "map": _Margin(network, map_tol, 1)}
 
 
 def _status(network, sol, map_tol):

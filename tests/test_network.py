@@ -25,6 +25,13 @@ def ring():
     return net, _solve(net, 0.3)
 
 
+@eqx.filter_jit
+def _over(name, net, *args):
+    """`net.<name>` vmapped over the saved points, compiled once per network structure
+    (a `jax.jit` of a fresh lambda retraces on every call)."""
+    return jax.vmap(getattr(net, name))(*args)
+
+
 def _at(sol, k):
     return jax.tree.map(lambda a: a[k], sol.ys)
 
@@ -35,8 +42,8 @@ def test_ring4_port_powers_and_their_rates_sum_to_zero_at_every_node(ring):
     its component's own effort and flow by jvp along the network's dynamics, sum to zero:
     the paper's interconnection condition ż_i^r = −Σ_j ż_j^r."""
     net, sol = ring
-    bal = np.asarray(jax.jit(jax.vmap(net.node_balance))(sol.ts, sol.ys))  # (time, 3, nodes)
-    pp = jax.jit(jax.vmap(net.port_powers))(sol.ts, sol.ys)
+    bal = np.asarray(_over("node_balance", net, sol.ts, sol.ys))  # (time, 3, nodes)
+    pp = _over("port_powers", net, sol.ts, sol.ys)
     scale = [float(jnp.max(jnp.abs(pp["source"].P))), float(jnp.max(jnp.abs(pp["source"].Qdot))),
              float(jnp.max(jnp.abs(pp["source"].Pt)))]
     for k in range(3):
@@ -93,7 +100,7 @@ def test_case33bw_is_read_through_pandapower_and_recast_as_documented():
     np.testing.assert_allclose(net.line_L[0], line.x_ohm_per_km * line.length_km * z
                                / (2 * np.pi * opts.frequency), rtol=1e-12)
     sol = _solve(net, 0.05)
-    bal = np.asarray(jax.jit(jax.vmap(net.node_balance))(sol.ts, sol.ys))
+    bal = np.asarray(_over("node_balance", net, sol.ts, sol.ys))
     assert np.max(np.abs(bal[:, 0])) < 1e-9 * opts.total_load
     v = np.asarray(net.voltages(_at(sol, -1)))
     assert 75.0 < v.min() and v.max() < 85.0
@@ -171,21 +178,26 @@ def _ring_fblc_from(offset, t1=3.0):
     return net, sol
 
 
-def _energy_errors_follow_the_closed_form(net, sol):
+def _energy_errors_follow_the_closed_form(net, sol, kept=None):
+    """On the saved points (those in `kept`, default all; the quantities are computed on
+    every point, so that runs saved on the same grid share the compiled functions)."""
     import scipy.linalg
 
-    q = jax.jit(jax.vmap(net.control_quantities))(sol.ts, sol.ys)
-    e, de = np.asarray(q.E - q.E_ref), np.asarray(q.p - q.p_ref)
+    kept = np.ones(sol.ts.shape[0], bool) if kept is None else kept
+    q = _over("control_quantities", net, sol.ts, sol.ys)
+    e, de = np.asarray(q.E - q.E_ref)[kept], np.asarray(q.p - q.p_ref)[kept]
+    E_max = float(np.max(np.asarray(q.E)[kept]))
     A = np.array([[0.0, 1.0], [-K1, -K2]])
     for k in range(4):
         assert abs(e[0, k]) > 0.01  # started off the reference
         expect = np.stack([scipy.linalg.expm(A * t) @ np.array([e[0, k], de[0, k]])
-                           for t in np.asarray(sol.ts)])
+                           for t in np.asarray(sol.ts)[kept]])
         # e is a difference of energies of about 22 J, integrated at rtol 1e-8
-        np.testing.assert_allclose(e[:, k], expect[:, 0], atol=1e-7 * float(np.max(q.E)))
+        np.testing.assert_allclose(e[:, k], expect[:, 0], atol=1e-7 * E_max)
         np.testing.assert_allclose(de[:, k], expect[:, 1], atol=1e-5 * np.max(np.abs(de[:, k])))
-    bal = np.asarray(jax.jit(jax.vmap(net.node_balance))(sol.ts, sol.ys))
-    assert np.max(np.abs(bal[:, 0])) < 1e-9 * float(np.max(np.abs(jax.vmap(net.draws)(sol.ts, sol.ys))))
+    bal = np.asarray(_over("node_balance", net, sol.ts, sol.ys))[kept]
+    r = np.asarray(jax.vmap(net.draws)(sol.ts, sol.ys))[kept]
+    assert np.max(np.abs(bal[:, 0])) < 1e-9 * float(np.max(np.abs(r)))
 
 
 def test_fblc_at_every_source_gives_each_node_the_designed_linear_energy_error():
@@ -197,8 +209,8 @@ def test_fblc_at_every_source_gives_each_node_the_designed_linear_energy_error()
     net, sol = _ring_fblc_from(-0.1)
     _energy_errors_follow_the_closed_form(net, sol)
     # the law's residual, ë + K1 e + K2 ė from the true draw, is round-off
-    q = jax.jit(jax.vmap(net.control_quantities))(sol.ts, sol.ys)
-    res = np.asarray(jax.jit(jax.vmap(net.law_residual))(sol.ts, sol.ys))
+    q = _over("control_quantities", net, sol.ts, sol.ys)
+    res = np.asarray(_over("law_residual", net, sol.ts, sol.ys))
     assert np.max(np.abs(res)) < 1e-9 * float(np.max(np.abs(q.p)))
     v = np.asarray(net.voltages(_at(sol, -1)))
     np.testing.assert_allclose(v, [80.0, 79.6, 80.4, 80.0], atol=0.02)
@@ -220,8 +232,7 @@ def test_from_half_a_volt_below_the_map_back_of_a_source_turns_singular():
     assert 0.1 < float(sol.t_end) < 0.2 and sol.describe(net).startswith(
         "singular_control_map at node n2, t = 0.1")
     kept = np.asarray(sol.ts) < float(sol.t_end)
-    _energy_errors_follow_the_closed_form(net, eqx.tree_at(
-        lambda s: (s.ts, s.ys), sol, (sol.ts[kept], jax.tree.map(lambda a: a[kept], sol.ys))))
+    _energy_errors_follow_the_closed_form(net, sol, kept)
     assert abs(float(sol.ys["x"][np.argmax(~kept) - 1, 1, 0])) < 0.5  # i1 at n2 near zero
     plant, y, r = ej.InverterRLC(), 79.6, -11.5e3
     v_star = abs(r) * np.sqrt(float(plant.L) / float(plant.C)) / y
@@ -260,7 +271,7 @@ def _jacobian_eigenvalues(net):
         out = net.vector_field(0.0, dict(y, **unravel(z)))
         return ravel_pytree({k: out[k] for k in ("x", "c", "i")})[0]
 
-    return np.linalg.eigvals(np.asarray(jax.jacfwd(f)(z0))), y
+    return np.linalg.eigvals(np.asarray(jax.jit(jax.jacfwd(f))(z0))), y
 
 
 def test_the_map_back_is_unstable_at_a_source_that_absorbs_power():
@@ -318,7 +329,7 @@ def test_sampled_communication_holds_the_draw_and_its_error_enters_the_energy_dy
     assert sol.result == dfx.RESULTS.successful
     assert sol.ts.shape == (41,) and np.all(np.isnan(np.asarray(sol.held.t0)))
     np.testing.assert_allclose(sol.ts[::2], np.arange(21) * T, atol=1e-15)
-    res = np.abs(np.asarray(jax.jit(jax.vmap(net.law_residual))(sol.ts, sol.ys, sol.held)))
+    res = np.abs(np.asarray(_over("law_residual", net, sol.ts, sol.ys, sol.held)))
     held = sol.held
     # at a sample instant (even index > 0 is a period's end; the next one holds it anew)
     for k in (2, 10, 30):
@@ -350,7 +361,7 @@ def test_an_unplugged_node_runs_islanded_and_is_replugged(ring):
     r = np.asarray(jax.vmap(cut.draws)(sol.ts, sol.ys))
     np.testing.assert_allclose(r[25:40, 1], 1000.0, rtol=1e-3)  # its own 1 kW load
     assert i[50:, at_n2].max() > 1.0  # replugged
-    bal = np.asarray(jax.jit(jax.vmap(cut.node_balance))(sol.ts, sol.ys))
+    bal = np.asarray(_over("node_balance", cut, sol.ts, sol.ys))
     assert np.max(np.abs(bal[:, 0])) < 1e-8
     tripped = net.with_trip("n1", "n2", 0.01)
     assert float(tripped.line_resistance(1.0)[0]) == pytest.approx(20.0)
@@ -374,7 +385,7 @@ def _max_real_mode(net):
         out = net.vector_field(0.0, dict(y, **unravel(z)))
         return ravel_pytree({k: out[k] for k in ("x", "i")})[0]
 
-    return float(np.max(np.linalg.eigvals(np.asarray(jax.jacfwd(f)(z0))).real))
+    return float(np.max(np.linalg.eigvals(np.asarray(jax.jit(jax.jacfwd(f))(z0))).real))
 
 
 def test_voltage_droop_needs_a_tight_inner_voltage_loop():

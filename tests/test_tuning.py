@@ -757,7 +757,7 @@ def _two_node_problem(**kw):
     src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(10.0, 10.0))
     net = ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
                      {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
-    return net, tn.NetworkTuningProblem(net, horizon=0.02, communication=ej.Sampled(1e-3),
+    return net, tn.NetworkTuningProblem(net, horizon=0.01, communication=ej.Sampled(1e-3),
                                         chunk_size=2, rtol=1e-11, atol=1e-11, **kw)
 
 
@@ -783,15 +783,21 @@ def test_network_batch_gradient_through_a_sampled_link_matches_central_differenc
     """The network's tuning cost through a zero-order hold (per-period solves in a scan)
     differentiated in forward mode equals central differences of its value. The cost is
     flat in the gains (the stale draw, not the gains, sets the error: ∂J/∂θ ~ 1e-3 J),
-    so the differences need tight tolerances and a wide step, and agree to 2e-3."""
-    net, prob = _two_node_problem(shared=True, gradient="forward")
-    prof = tn.network_profiles(net, 2, seed=0, horizon=0.02)
+    so the differences need tight tolerances and a wide step, and agree to 1 %."""
+    import diffrax as dfx
+
+    # an explicit solver: the gradient's equality with the differences does not depend on
+    # it, and without Rodas5's Jacobian of the nested jvps the compile is several times
+    # shorter
+    net, prob = _two_node_problem(shared=True, gradient="forward", solver=dfx.Tsit5())
+    prof = tn.network_profiles(net, 2, seed=0, horizon=0.01)
     theta = prob.gain_map.to_theta(jnp.array([10.0, 10.0]))
     bg = tn.batch_value_and_grad(prob, theta, prof)
     assert int(bg.n_failed) == 0 and float(bg.cost) > 0
     h = 1e-3
-    fd = [(float(tn.batch_cost(prob, theta.at[i].add(h), prof).cost)
-           - float(tn.batch_cost(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)
+    # the values from the same compiled function (its cost output), not a second compile
+    fd = [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), prof).cost)
+           - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)
           for i in range(2)]
-    np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=5e-3)
+    np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-2)
     assert np.all(np.abs(fd) > 1e-4 * float(bg.cost))

@@ -77,11 +77,12 @@ class NetworkTuningProblem(eqx.Module):
     devices: str | None = eqx.field(static=True, default=None)
     gradient: str = eqx.field(static=True, default="reverse")
     communication: ej.Sampled | None = eqx.field(static=True, default=None)
+    solver: object = None
 
     def __init__(self, network, *, horizon=1.0, band=0.8, effort_weight=0.01, shared=False,
                  bounds=(1e-2, 1e4), rtol=1e-8, atol=1e-8, max_steps=20_000,
                  chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None, gradient="reverse",
-                 communication=None):
+                 communication=None, solver=None):
         if not isinstance(network, ej.Network) or not network.controlled:
             raise TypeError("NetworkTuningProblem needs an energyjax Network whose sources run "
                             "controllers")
@@ -108,6 +109,7 @@ class NetworkTuningProblem(eqx.Module):
             raise TypeError(f"NetworkTuningProblem.communication must be None or Sampled, got "
                             f"{type(communication).__name__}")
         self.communication = communication
+        self.solver = solver
 
     @property
     def gain_names(self):
@@ -144,7 +146,7 @@ class NetworkTuningProblem(eqx.Module):
             net = net.with_load(node, ej.SigmoidStep(profile.amplitude[k], profile.t_step[k],
                                                      profile.rate))
         y0 = net.initial_state()
-        kw = dict(rtol=self.rtol, atol=self.atol, max_steps=self.max_steps,
+        kw = dict(rtol=self.rtol, atol=self.atol, max_steps=self.max_steps, solver=self.solver,
                   adjoint=dfx.ForwardMode() if adjoint is None else adjoint)
         if self.communication is None:
             sol = ej.simulate_network(net, y0, self.horizon,
