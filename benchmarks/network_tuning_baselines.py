@@ -1,0 +1,124 @@
+"""Tuning ring4's shared FBLC gains through a sampled link: energyjax's gradient search
+against derivative-free methods, counted in evaluations of the batch cost.
+
+    python benchmarks/network_tuning_baselines.py [--evals 80] [--period 1] [--train 8]
+        [--horizon 0.3] [--out benchmarks/results/network_tuning_baselines.json]
+
+The problem of `benchmarks/network_tuning.py` with one (K1, K2) pair for every source
+(`shared=True`), from the paper's (10, 10), in the optimiser's log-gain coordinates. Each
+method may spend `--evals` forward-pass equivalents: SciPy's Nelder-Mead and CMA-ES
+(`cma`, sigma0 = 1, seed 0, if installed) on the value; `tuning.tune` (L-BFGS) charged
+the batch passes its history rows count (values, train and validation, plus
+value-and-gradient passes times their measured cost ratio; its iterations are capped to
+fit the budget). Reported: the best cost each found, and the evaluations each needed to come within
+1 % of the best cost any of them found.
+"""
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import energyjax as ej  # noqa: E402
+from energyjax import tuning as tn  # noqa: E402
+from energyjax._io import dumps  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--evals", type=int, default=80)
+    ap.add_argument("--period", type=float, default=1.0)
+    ap.add_argument("--train", type=int, default=8)
+    ap.add_argument("--horizon", type=float, default=0.3)
+    ap.add_argument("--out", default="benchmarks/results/network_tuning_baselines.json")
+    args = ap.parse_args()
+    net = ej.ring4(controller=ej.FeedbackLinearization(10.0, 10.0))
+    prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=True, chunk_size=8,
+                                   communication=ej.Sampled(args.period * 1e-3))
+    train = tn.network_profiles(net, args.train, seed=0, horizon=args.horizon)
+    theta0 = np.asarray(prob.gain_map.to_theta(prob.gains()))
+    traces, points = {}, {}
+
+    def value(name):
+        trace = traces.setdefault(name, [])
+        where = points.setdefault(name, [])
+
+        def f(theta):
+            c = float(tn.batch_cost(prob, jnp.asarray(theta, float), train).cost)
+            c = c if np.isfinite(c) else 1e9
+            trace.append(c)
+            where.append(np.asarray(theta, float))
+            return c
+
+        return f
+
+    f0 = value("warm-up")
+    f0(theta0)
+    start = time.perf_counter()
+    f0(theta0)
+    t_value = time.perf_counter() - start
+    jax.block_until_ready(tn.batch_value_and_grad(prob, jnp.asarray(theta0), train).cost)
+    start = time.perf_counter()
+    jax.block_until_ready(tn.batch_value_and_grad(prob, jnp.asarray(theta0), train).cost)
+    ratio = (time.perf_counter() - start) / t_value
+    print(f"value {t_value:.2f} s, value+grad / value {ratio:.2f}", flush=True)
+
+    import scipy.optimize
+
+    scipy.optimize.minimize(value("Nelder-Mead"), theta0, method="Nelder-Mead",
+                            options=dict(maxfev=args.evals, xatol=1e-4, fatol=1e-9))
+    try:
+        import cma
+
+        es = cma.CMAEvolutionStrategy(theta0, 1.0, {"seed": 0, "maxfevals": args.evals,
+                                                    "verbose": -9})
+        f = value("CMA-ES")
+        while not es.stop():
+            xs = es.ask()
+            es.tell(xs, [f(x) for x in xs])
+    except ImportError:
+        print("cma not installed: CMA-ES skipped", flush=True)
+    # the gradient search, charged in forward-pass equivalents
+    # iterations within the budget: each costs a value and gradient and a validation value
+    val = tn.network_profiles(net, args.train, seed=1, horizon=args.horizon)
+    steps = max(1, int(args.evals / (ratio + 1.0)))
+    res = tn.tune(prob, train, val, options=tn.TuneOptions(max_steps=steps))
+    lbfgs, spent = [], 0.0
+    for row in res.history:
+        spent += row.get("value_evals", 0) + ratio * row.get("grad_evals", 0)
+        lbfgs.append((spent, row["train_cost"]))
+    best = min([min(t) for n, t in traces.items() if n != "warm-up"] + [c for _, c in lbfgs])
+    rows = []
+    for name, trace in traces.items():
+        if name == "warm-up":
+            continue
+        run_best = np.minimum.accumulate(trace)
+        hit = np.nonzero(run_best <= best * 1.01)[0]
+        at = points[name][int(np.argmin(trace))]
+        rows.append(dict(method=name, evals=len(trace), best=float(run_best[-1]),
+                         evals_to_1pct=int(hit[0]) + 1 if hit.size else None,
+                         gains=np.asarray(prob.gain_map.to_gains(jnp.asarray(at))).tolist()))
+    hit = [s for s, c in lbfgs if c <= best * 1.01]
+    rows.append(dict(method="energyjax L-BFGS", evals=round(lbfgs[-1][0], 1),
+                     best=float(min(c for _, c in lbfgs)),
+                     evals_to_1pct=round(hit[0], 1) if hit else None,
+                     gains=np.asarray(res.gains).tolist(), stop=res.stop_reason))
+    out = dict(meta=dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__,
+                         command="python " + " ".join(sys.argv)),
+               start_cost=traces["warm-up"][0], value_s=t_value, grad_ratio=ratio,
+               best=best, rows=rows)
+    with open(args.out, "w") as fh:
+        fh.write(dumps(out, indent=2))
+    print(json.dumps(out, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()
