@@ -28,7 +28,6 @@ import numpy as np  # noqa: E402
 
 import energyjax as ej  # noqa: E402
 from energyjax._io import dumps  # noqa: E402
-from energyjax._network import result_name  # noqa: E402
 
 
 def run(n, kind, t1, controller):
@@ -48,7 +47,7 @@ def run(n, kind, t1, controller):
     states = sum(int(np.size(v)) for k, v in y0.items())
     components = len(net.nodes) + len(net.line_ends)
     return dict(n=n, kind=kind, lines=len(net.line_ends), sources=len(net.source_nodes),
-                states=states, result=result_name(sol.result), first_call_s=first, wall_s=wall,
+                states=states, result=sol.describe(net), first_call_s=first, wall_s=wall,
                 steps=steps, us_per_step_per_component=1e6 * wall / max(steps, 1) / components)
 
 

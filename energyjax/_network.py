@@ -36,7 +36,7 @@ from ._closed_loop import _QUAD, ClosedLoop, default_solver
 from ._controllers import AbstractController
 from ._controllers.energy import ExactSign, SlidingMode
 from ._energy import PortPower
-from ._loads import AbstractLoad, ConstantLoad
+from ._loads import AbstractLoad, ConstantLoad, SigmoidStep
 from ._plants import AbstractPlant, InverterRLC
 from ._solution import Status, status_name
 from ._validation import check_positive
@@ -281,6 +281,22 @@ class Network(eqx.Module):
         k = self.nodes.index(node)
         loads = self.loads[:k] + (self.loads[k] + load,) + self.loads[k + 1:]
         return eqx.tree_at(lambda n: n.loads, self, loads)
+
+    def with_load_steps(self, amplitude, t_step, rate=200.0):
+        """This network with a `SigmoidStep(amplitude[k], t_step[k], rate)` added to the
+        load of every node k (`amplitude` [W], `t_step` [s]: one entry per node; traced
+        values are fine, as under vmap)."""
+        for k, node in enumerate(self.nodes):
+            self = self.with_load(node, SigmoidStep(amplitude[k], t_step[k], rate))
+        return self
+
+    def reference_voltages(self, v_nominal=None) -> np.ndarray:
+        """Each node's voltage reference: its source's `v_ref`, or at a bus `v_nominal`
+        (default: the mean of the sources' references) [V]."""
+        v_src = np.asarray(self.sources.v_ref, float)
+        refs = np.full(len(self.nodes), np.mean(v_src) if v_nominal is None else float(v_nominal))
+        refs[self._source_index] = v_src
+        return refs
 
     def with_trip(self, a, b, t_start, t_end=float("inf"), factor=100.0, ramp=1e-3):
         """This network with the line `a`–`b` tripped (`Trip`); replaces its window."""
@@ -686,7 +702,7 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
                           throw=False,
                           adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint)
     stats = {k: sol.stats[k] for k in _STATS}
-    status, t_end, node = _status(network, sol, map_tol)
+    status, t_end, node = _status(network, sol)
     return NetworkSolution(sol.ts[0], sol.ys[0], sol.result, stats, status, t_end, node)
 
 
@@ -723,7 +739,7 @@ def _events(network, map_tol):
     return {"port": _Margin(network, map_tol, 0), "map": _Margin(network, map_tol, 1)}
 
 
-def _status(network, sol, map_tol):
+def _status(network, sol):
     """`(status, t_end, node)` of a solve saved with `SubSaveAt(ts)`, `SubSaveAt(t1)`."""
     y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
     t_end = sol.ts[1][-1]
@@ -766,7 +782,7 @@ def _simulate_sampled(network, y0, solver, controller, t1, comm, max_steps, m, m
                                     dfx.SubSaveAt(t1=True)]),
             stepsize_controller=controller, max_steps=max_steps, event=event, throw=False,
             adjoint=adjoint)
-        st, te, nd = _status(network, sol, map_tol)
+        st, te, nd = _status(network, sol)
         good = ok & (st == Status.OK)
         result = dfx.RESULTS.where(ok, sol.result, result)
         status, t_stop, node = (jnp.where(ok, st, status), jnp.where(ok, te, t_stop),
@@ -810,9 +826,7 @@ def network_metrics(network: Network, sol: NetworkSolution, *, band=0.8,
     check_positive("band (settling band, V)", band)
     ts = np.asarray(sol.ts)
     v = np.asarray(jax.vmap(network.voltages)(sol.ys))  # (time, nodes)
-    refs = np.full(len(network.nodes), np.mean(np.asarray(network.sources.v_ref))
-                   if v_nominal is None else float(v_nominal))
-    refs[network._source_index] = np.asarray(network.sources.v_ref)
+    refs = network.reference_voltages(v_nominal)
     err = np.abs(v - refs)
     tail = err[int(len(ts) * 0.9):]
     outside = ~(err <= band)
@@ -846,14 +860,6 @@ def network_metrics(network: Network, sol: NetworkSolution, *, band=0.8,
                sharing_spread=float(np.max(share) - np.min(share)),
                result=sol.describe(network))
     return {"nodes": nodes, "network": net}
-
-
-def result_name(result) -> str:
-    """`"ok"` for a successful diffrax result, else its message's first line."""
-    if bool(result == dfx.RESULTS.successful):
-        return "ok"
-    msg = dfx.RESULTS._index_to_message[int(result._value)]
-    return msg.splitlines()[0] if msg else "failed"
 
 
 def _trip_windows(line_ends, trips):

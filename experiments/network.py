@@ -50,26 +50,33 @@ def build(cfg: NetworkConfig):
     return net
 
 
+def simulate(cfg: NetworkConfig, net, n_save):
+    """`net` from its steady state over `cfg.horizon`, saved at `n_save` points: evenly,
+    or with sampled communication (`cfg.period` > 0) as evenly as whole periods allow."""
+    import jax.numpy as jnp
+
+    import energyjax as ej
+
+    y0 = net.initial_state()
+    if cfg.period > 0:
+        T = cfg.period * 1e-3
+        per = max(1, int(round((n_save - 1) / np.ceil(cfg.horizon / T))))
+        return ej.simulate_network(net, y0, cfg.horizon, communication=ej.Sampled(T),
+                                   saves_per_period=per)
+    return ej.simulate_network(net, y0, cfg.horizon,
+                               ts=jnp.linspace(0.0, cfg.horizon, n_save))
+
+
 def run(cfg: NetworkConfig, out, echo=print):
     """Simulate `cfg`, write `FILES` into `out`; returns the metrics dict."""
     import jax
-    import jax.numpy as jnp
 
     import energyjax as ej
     from energyjax._io import jsonable, provenance, write_json
 
     net = build(cfg)
-    y0 = net.initial_state()
     start = time.perf_counter()
-    if cfg.period > 0:
-        T = cfg.period * 1e-3
-        periods = int(np.ceil(cfg.horizon / T))
-        per = max(1, int(round((cfg.n_save - 1) / periods)))
-        sol = ej.simulate_network(net, y0, cfg.horizon, communication=ej.Sampled(T),
-                                  saves_per_period=per)
-    else:
-        sol = ej.simulate_network(net, y0, cfg.horizon,
-                                  ts=jnp.linspace(0.0, cfg.horizon, cfg.n_save))
+    sol = simulate(cfg, net, cfg.n_save)
     jax.block_until_ready(sol.ys)
     wall = time.perf_counter() - start
     m = ej.network_metrics(net, sol, band=cfg.band)
@@ -186,7 +193,7 @@ def draw_samples(net, cfg: NetworkConfig):
     """The samples' random inputs (NumPy, seeded by `cfg.seed`)."""
     rng = np.random.default_rng(cfg.seed)
     n, nodes, lines = cfg.samples, len(net.nodes), len(net.line_ends)
-    nominal = np.array([float(ld.power(0.0)) for ld in net.loads])
+    nominal = np.asarray(net.load_powers(0.0))
     h = cfg.horizon
     return dict(
         amp=rng.uniform(-cfg.load_spread, cfg.load_spread, (n, nodes)) * nominal,
@@ -204,10 +211,7 @@ def sample_network(net, s, horizon):
     import equinox as eqx
     import jax.numpy as jnp
 
-    import energyjax as ej
-
-    for k, node in enumerate(net.nodes):
-        net = net.with_load(node, ej.SigmoidStep(s["amp"][k], s["t_step"][k], 200.0))
+    net = net.with_load_steps(s["amp"], s["t_step"])
     p = net.sources.plant
     net = eqx.tree_at(lambda n: (n.sources.plant.R, n.sources.plant.L, n.sources.plant.C), net,
                       (p.R * s["spread"][0], p.L * s["spread"][1], p.C * s["spread"][2]))
@@ -234,21 +238,11 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
 
     base = build(dataclasses.replace(cfg, step=0.0, unplug=None))
     draws = draw_samples(base, cfg)
-    ts = jnp.linspace(0.0, cfg.horizon, 101)
-    refs = np.full(len(base.nodes), float(np.mean(np.asarray(base.sources.v_ref))))
-    refs[np.asarray(base.source_index)] = np.asarray(base.sources.v_ref)
-    refs_j = jnp.asarray(refs)
+    refs_j = jnp.asarray(base.reference_voltages())
 
     def one(s):
         net = sample_network(base, s, cfg.horizon)
-        y0 = net.initial_state()
-        if cfg.period > 0:
-            T = cfg.period * 1e-3
-            per = max(1, int(round(100 / np.ceil(cfg.horizon / T))))
-            sol = ej.simulate_network(net, y0, cfg.horizon, communication=ej.Sampled(T),
-                                      saves_per_period=per)
-        else:
-            sol = ej.simulate_network(net, y0, cfg.horizon, ts=ts)
+        sol = simulate(cfg, net, 101)
         v = jax.vmap(net.voltages)(sol.ys)
         err = jnp.abs(v - refs_j)
         finite = jnp.isfinite(err)

@@ -13,11 +13,13 @@ $$J = \frac{1}{S}\sum_{s=1}^{S}\left[\frac{1}{b^2 T}\int_0^T (v_s - v_s^{ref})^2
 over the $S$ sources (their own integrals, `Network`'s `q` states).
 """
 
+import diffrax as dfx
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
+from energyjax._closed_loop import _QUAD
 
 from ._problem import GAIN_NAMES, GRADIENT_MODES, GainMap
 
@@ -42,7 +44,7 @@ def network_profiles(network: ej.Network, n, *, seed=0, spread=0.3, window=(0.1,
     """`n` seeded profiles: every node's load steps by a uniform fraction in ± `spread`
     of its load at t = 0, at a uniform time in `window` × `horizon`."""
     rng = np.random.default_rng(seed)
-    nominal = np.array([float(ld.power(0.0)) for ld in network.loads])
+    nominal = np.asarray(network.load_powers(0.0))
     k = len(network.nodes)
     return NetworkProfiles(
         jnp.asarray(rng.uniform(-spread, spread, (n, k)) * nominal),
@@ -139,12 +141,8 @@ class NetworkTuningProblem(eqx.Module):
 
     def sample_cost(self, theta, profile, adjoint=None):
         """`(cost, terms, status)` of one profile at parameters `theta`."""
-        import diffrax as dfx
-
-        net = self.network_with(self.gain_map.to_gains(theta))
-        for k, node in enumerate(net.nodes):
-            net = net.with_load(node, ej.SigmoidStep(profile.amplitude[k], profile.t_step[k],
-                                                     profile.rate))
+        net = self.network_with(self.gain_map.to_gains(theta)).with_load_steps(
+            profile.amplitude, profile.t_step, profile.rate)
         y0 = net.initial_state()
         kw = dict(rtol=self.rtol, atol=self.atol, max_steps=self.max_steps, solver=self.solver,
                   adjoint=dfx.ForwardMode() if adjoint is None else adjoint)
@@ -155,8 +153,6 @@ class NetworkTuningProblem(eqx.Module):
             sol = ej.simulate_network(net, y0, self.horizon, communication=self.communication,
                                       **kw)
         q = sol.ys["q"][-1]  # (sources, quadratures)
-        from energyjax._closed_loop import _QUAD
-
         scale = self.band**2 * self.horizon
         tracking = jnp.mean(q[:, _QUAD.index("tracking")]) / scale
         effort = jnp.mean(q[:, _QUAD.index("effort")]) / scale
