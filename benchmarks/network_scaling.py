@@ -1,78 +1,271 @@
-"""The cost of a network simulation against its size, with today's dense Rosenbrock step.
+"""The cost of a network simulation against its size: dense and sparse Rodas5 against
+SciPy's BDF with a sparse Jacobian, at matched accuracy.
 
-    python benchmarks/network_scaling.py [--sizes 10,30,100] [--t1 0.1]
+    python benchmarks/network_scaling.py [--sizes 10,100,1000] [--kinds radial,meshed]
+        [--t1 0.05] [--tols 1e-5,1e-6,1e-7,1e-8] [--dense-max 300]
         [--out benchmarks/results/network_scaling.json]
 
-Seeded synthetic networks (`energyjax.synthetic_network`, radial and meshed, seed 0): a
-source (the paper's RLC, holding its steady input; `--controller fblc` for FBLC (10, 10))
-at every fifth node, bus capacitors at the others, 100-300 W at every node. Each starts at
-its steady state with every source's voltage 0.05 V below it and runs `t1` seconds with
-`simulate_network` (Rodas5, rtol = atol = 1e-8). Reported per network: states, the first call (compile and run), the wall time of
-a second call, the steps taken (accepted and rejected) and the wall time per step per
-component (nodes + lines). `Rodas5` factorises a dense Jacobian every step, O(n^3) in the
-number of states n.
+Seeded synthetic networks (`energyjax.synthetic_network`, seed 0): a source (the paper's
+RLC, holding its steady input) at every fifth node, bus capacitors at the others,
+100-300 W at every node; meshed networks add n/5 chords. Each starts at its steady state
+with every source's voltage 0.05 V below it and runs `t1` seconds.
+
+Per network, each in its own process (so that its peak memory is its own):
+- the reference: sparse Rodas5 at rtol = atol = 1e-11;
+- energyjax: `simulate_network` with `Network.sparse_solver()` (the Jacobian's pattern
+  detected once, compressed jvps, SuperLU) and, up to `--dense-max` nodes, the default
+  dense Rodas5, at each tolerance (rtol = atol);
+- SciPy: `solve_ivp(method="BDF", jac_sparsity=...)` on the same vector field (compiled
+  with jax.jit, called from NumPy), the pattern energyjax detected, each tolerance.
+Reported: the error (max over 11 save times and all nodes of |v - v_ref|), steps (accepted
+and rejected; SciPy: its steps and its function evaluations), wall time of a second call
+(SciPy: one call), wall time per simulated second, µs per step per component (nodes +
+lines), compile time (the first call minus the second), and the process's peak RSS.
 """
 
 import argparse
 import json
 import os
-import platform
+import resource
+import subprocess
 import sys
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-import energyjax as ej  # noqa: E402
-from energyjax._io import dumps  # noqa: E402
+REF_TOL = 1e-11
 
 
-def run(n, kind, t1, controller):
-    law = ej.FeedbackLinearization(10.0, 10.0) if controller == "fblc" else None
-    net = ej.synthetic_network(n, kind, seed=0, controller=law)
+def network(n, kind):
+    import energyjax as ej
+
+    net = ej.synthetic_network(n, kind, seed=0)
     y0 = net.initial_state()
-    y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.05))
-    ts = jnp.array([0.0, t1])
-    solve = jax.jit(lambda y: ej.simulate_network(net, y, t1, ts=ts))
-    start = time.perf_counter()
-    sol = jax.block_until_ready(solve(y0))
-    first = time.perf_counter() - start
-    start = time.perf_counter()
-    sol = jax.block_until_ready(solve(y0))
-    wall = time.perf_counter() - start
-    steps = int(sol.stats["num_steps"])
-    states = sum(int(np.size(v)) for k, v in y0.items())
+    return net, dict(y0, x=y0["x"].at[:, 1].add(-0.05))
+
+
+def one(n, kind, method, tols, t1, ref_path):
+    """Run one method on one network over the tolerances; print one JSON row per run."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import energyjax as ej
+
+    net, y0 = network(n, kind)
+    ts = jnp.linspace(0.0, t1, 11)
     components = len(net.nodes) + len(net.line_ends)
-    return dict(n=n, kind=kind, lines=len(net.line_ends), sources=len(net.source_nodes),
-                states=states, result=sol.describe(net), first_call_s=first, wall_s=wall,
-                steps=steps, us_per_step_per_component=1e6 * wall / max(steps, 1) / components)
+    base = dict(n=n, kind=kind, method=method, lines=len(net.line_ends),
+                states=sum(int(np.size(v)) for v in y0.values()), components=components)
+    ref = None if method == "reference" else np.load(ref_path)
+    rows = []
+
+    def err(v):
+        return float(np.max(np.abs(np.asarray(v) - ref)))
+
+    if method in ("reference", "sparse", "dense"):
+        start = time.perf_counter()
+        solver = net.sparse_solver(y0) if method != "dense" else None
+        detect = time.perf_counter() - start
+        solve = jax.jit(lambda y, tol: ej.simulate_network(net, y, t1, ts=ts, rtol=tol, atol=tol,
+                                                           solver=solver))
+        for tol in ([REF_TOL] if method == "reference" else tols):
+            start = time.perf_counter()
+            sol = jax.block_until_ready(solve(y0, tol))
+            first = time.perf_counter() - start
+            start = time.perf_counter()
+            sol = jax.block_until_ready(solve(y0, tol))
+            wall = time.perf_counter() - start
+            v = jax.vmap(net.voltages)(sol.ys)
+            steps = int(sol.stats["num_steps"])
+            row = dict(base, tol=tol, status=sol.describe(net), steps=steps, wall_s=wall,
+                       compile_s=first - wall, detect_s=detect, wall_per_sim_s=wall / t1,
+                       us_per_step_per_component=1e6 * wall / steps / components)
+            if solver is not None:
+                row.update(nnz=solver.sparsity.nnz, colours=solver.sparsity.n_colours)
+            if method == "reference":
+                np.save(ref_path, np.asarray(v))
+            else:
+                row["error_V"] = err(v)
+            rows.append(row)
+    elif method == "scipy":
+        import scipy.integrate
+        import scipy.sparse
+        from jax.flatten_util import ravel_pytree
+
+        sparsity = net.sparse_solver(y0).sparsity
+        flat0, unravel = ravel_pytree(y0)
+        # The pattern over the whole state: the stiff block as detected, plus the cost
+        # integrals' rows (none here: the sources run no controllers).
+        n_s = sparsity.n_stiff
+        if flat0.size != n_s:
+            raise SystemExit("scipy peer: expected a state with no passive entries")
+        pattern = scipy.sparse.csr_matrix(
+            (np.ones(sparsity.nnz), (sparsity.rows, sparsity.cols)), shape=(n_s, n_s))
+        f = jax.jit(lambda t, s: ravel_pytree(net.vector_field(t, unravel(s)))[0])
+        f(0.0, flat0).block_until_ready()
+
+        def fun(t, s):
+            return np.asarray(f(t, s))
+
+        # Warm up with SciPy's own argument types (a NumPy float t): no compile is timed.
+        scipy.integrate.solve_ivp(fun, (0.0, 1e-6), np.asarray(flat0), method="BDF",
+                                  jac_sparsity=pattern)
+
+        for tol in tols:
+            start = time.perf_counter()
+            out = scipy.integrate.solve_ivp(fun, (0.0, t1), np.asarray(flat0), method="BDF",
+                                            t_eval=np.asarray(ts), rtol=tol, atol=tol,
+                                            jac_sparsity=pattern)
+            wall = time.perf_counter() - start
+            v = np.stack([np.asarray(net.voltages(unravel(jnp.asarray(y)))) for y in out.y.T])
+            steps = int(out.nfev)  # BDF does not report its step count: see `nfev`, `njev`
+            ok = out.status == 0 and v.shape[0] == ts.size
+            rows.append(dict(base, tol=tol, status="ok" if ok else out.message,
+                             nfev=int(out.nfev), njev=int(out.njev), nlu=int(out.nlu),
+                             steps=None, wall_s=wall, wall_per_sim_s=wall / t1,
+                             error_V=err(v) if ok else None, fevals=steps))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
+    for row in rows:
+        row["peak_rss_MiB_process"] = peak
+        print("ROW " + json.dumps(row), flush=True)
+
+
+def interpolate(points, error):
+    """log-log interpolation of wall time at `error` from (error, wall) points; None
+    outside their range."""
+    import numpy as np
+
+    pts = sorted((p for p in points if p[0] and p[0] > 0), key=lambda p: p[0])
+    if len(pts) < 2 or not (pts[0][0] <= error <= pts[-1][0]):
+        return None
+    e, w = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+    return float(np.exp(np.interp(np.log(error), e, w)))
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", default="10,30,100")
-    ap.add_argument("--t1", type=float, default=0.1)
-    ap.add_argument("--controller", choices=("none", "fblc"), default="none")
+    ap.add_argument("--sizes", default="10,100,1000")
+    ap.add_argument("--kinds", default="radial,meshed")
+    ap.add_argument("--t1", type=float, default=0.05)
+    ap.add_argument("--tols", default="1e-5,1e-6,1e-7,1e-8")
+    ap.add_argument("--dense-max", type=int, default=300)
     ap.add_argument("--out", default="benchmarks/results/network_scaling.json")
+    ap.add_argument("--replot", action="store_true",
+                    help="redraw the figure and tables from --out, run nothing")
+    ap.add_argument("--one", nargs=3, metavar=("N", "KIND", "METHOD"), help=argparse.SUPPRESS)
+    ap.add_argument("--ref", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    tols = [float(s) for s in args.tols.split(",")]
+    if args.one:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        n, kind, method = args.one
+        one(int(n), kind, method, tols, args.t1, args.ref)
+        return
+    from energyjax._io import dumps, provenance
+
+    if args.replot:
+        with open(args.out) as f:
+            rows = json.load(f)["rows"]
+        report(rows)
+        plot(rows, os.path.splitext(args.out)[0] + ".png")
+        return
     rows = []
+    ref_dir = os.path.join(os.path.dirname(os.path.abspath(args.out)), "network_scaling_ref")
+    os.makedirs(ref_dir, exist_ok=True)
     for n in (int(s) for s in args.sizes.split(",")):
-        for kind in ("radial", "meshed"):
-            row = run(n, kind, args.t1, args.controller)
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-    meta = dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__,
-                command="python " + " ".join(sys.argv))
+        for kind in args.kinds.split(","):
+            ref = os.path.join(ref_dir, f"{kind}-{n}.npy")
+            methods = ["reference", "sparse"] + (["dense"] if n <= args.dense_max else []) + ["scipy"]
+            for method in methods:
+                cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), kind, method,
+                       "--ref", ref, "--t1", str(args.t1), "--tols", args.tols]
+                out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+                if out.returncode != 0:
+                    print(out.stderr[-3000:], file=sys.stderr)
+                    raise SystemExit(f"{method} on {kind} N={n} failed")
+                for line in out.stdout.splitlines():
+                    if line.startswith("ROW "):
+                        row = json.loads(line[4:])
+                        rows.append(row)
+                        print(json.dumps(row), flush=True)
     with open(args.out, "w") as f:
-        f.write(dumps(dict(meta=meta, rows=rows)))
-    print("| N | kind | lines | states | steps | first call [s] | wall [s] | µs per step per component |")
-    print("|---|---|---|---|---|---|---|---|")
+        f.write(dumps(dict(meta=dict(provenance(), command="python " + " ".join(sys.argv),
+                                     t1=args.t1, reference_tol=REF_TOL), rows=rows)))
+    report(rows)
+    plot(rows, os.path.splitext(args.out)[0] + ".png")
+
+
+def plot(rows, path):
+    """Left: µs per step per component against N (energyjax dense and sparse, at the
+    tightest tolerance). Right: work-precision at the largest N (error against wall time
+    per simulated second), energyjax sparse against SciPy BDF."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    tol = min(r["tol"] for r in rows if r["method"] != "reference")
+    for method, marker in (("dense", "s"), ("sparse", "o")):
+        for kind, ls in (("radial", "-"), ("meshed", "--")):
+            pts = sorted((r["n"], r["us_per_step_per_component"]) for r in rows
+                         if r["method"] == method and r["kind"] == kind and r["tol"] == tol)
+            if pts:
+                a.plot(*zip(*pts), ls, marker=marker, label=f"energyjax {method}, {kind}")
+    a.set_xscale("log")
+    a.set_yscale("log")
+    a.set_xlabel("nodes N")
+    a.set_ylabel("µs per step per component")
+    a.set_title(f"cost of a step (rtol = atol = {tol:g})")
+    a.legend(fontsize=8)
+    n_max = max(r["n"] for r in rows)
+    for method, marker in (("sparse", "o"), ("scipy", "^")):
+        for kind, ls in (("radial", "-"), ("meshed", "--")):
+            pts = sorted((r["wall_per_sim_s"], r["error_V"]) for r in rows
+                         if r["method"] == method and r["kind"] == kind and r["n"] == n_max
+                         and r.get("error_V"))
+            if pts:
+                name = "energyjax sparse Rodas5" if method == "sparse" else "SciPy BDF, jac_sparsity"
+                b.plot(*zip(*pts), ls, marker=marker, label=f"{name}, {kind}")
+    b.set_xscale("log")
+    b.set_yscale("log")
+    b.set_xlabel("wall time per simulated second [s]")
+    b.set_ylabel("max |v - v_ref| [V]")
+    b.set_title(f"work-precision at N = {n_max}")
+    b.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}")
+
+
+def report(rows):
+    print("| N | kind | method | tol | error [V] | steps | wall per simulated s [s] | "
+          "µs per step per component | peak RSS [MiB] |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['n']} | {r['kind']} | {r['lines']} | {r['states']} | {r['steps']} | "
-              f"{r['first_call_s']:.1f} | {r['wall_s']:.3f} | {r['us_per_step_per_component']:.2f} |")
+        if r["method"] == "reference":
+            continue
+        steps = r["steps"] if r["steps"] is not None else f"{r['nfev']} f-evals"
+        per = r.get("us_per_step_per_component")
+        print(f"| {r['n']} | {r['kind']} | {r['method']} | {r['tol']:.0e} | "
+              f"{r['error_V'] if r['error_V'] is None else format(r['error_V'], '.1e')} | "
+              f"{steps} | {r['wall_per_sim_s']:.3g} | {'' if per is None else format(per, '.2f')} | "
+              f"{r['peak_rss_MiB_process']:.0f} |")
+    print("\nThroughput against SciPy BDF at its accuracy (energyjax interpolated log-log):")
+    for key in sorted({(r["n"], r["kind"]) for r in rows}):
+        for method in ("sparse", "dense"):
+            ours = [(r["error_V"], r["wall_s"]) for r in rows
+                    if (r["n"], r["kind"]) == key and r["method"] == method]
+            if not ours:
+                continue
+            for r in rows:
+                if (r["n"], r["kind"]) == key and r["method"] == "scipy" and r["error_V"]:
+                    w = interpolate(ours, r["error_V"])
+                    ratio = "outside the range" if w is None else f"{r['wall_s'] / w:.1f}x"
+                    print(f"  N={key[0]} {key[1]} {method} at {r['error_V']:.1e} V: {ratio}")
 
 
 if __name__ == "__main__":

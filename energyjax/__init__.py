@@ -58,6 +58,7 @@ _EXPORTS = {
         ),
         "_solution": ("STATUS_NAMES", "Solution", "Status", "status_name"),
         "_solvers": ("AbstractRosenbrock", "Rodas4", "Rodas5"),
+        "_sparse": ("JacobianSparsity", "jacobian_sparsity"),
         "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
@@ -155,6 +156,8 @@ if TYPE_CHECKING:
     from ._solvers import AbstractRosenbrock as AbstractRosenbrock
     from ._solvers import Rodas4 as Rodas4
     from ._solvers import Rodas5 as Rodas5
+    from ._sparse import JacobianSparsity as JacobianSparsity
+    from ._sparse import jacobian_sparsity as jacobian_sparsity
     from ._closed_loop import default_stepsize_controller as default_stepsize_controller
     from ._closed_loop import physical_norm as physical_norm
     from ._metrics import METRIC_NAMES as METRIC_NAMES

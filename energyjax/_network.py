@@ -32,13 +32,15 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._closed_loop import _QUAD, ClosedLoop, default_solver
+from ._closed_loop import _PASSIVE, _QUAD, ClosedLoop, default_solver
 from ._controllers import AbstractController
 from ._controllers.energy import ExactSign, SlidingMode
 from ._energy import PortPower
 from ._loads import AbstractLoad, ConstantLoad, SigmoidStep
 from ._plants import AbstractPlant, InverterRLC
 from ._solution import Status, status_name
+from ._solvers import Rodas5
+from ._sparse import jacobian_sparsity
 from ._validation import check_positive
 
 
@@ -544,6 +546,18 @@ class Network(eqx.Module):
         r = v[self._source_index] * i_net[self._source_index]
         x = jax.vmap(lambda p, y, r: p.equilibrium(y, r))(self.plant, v_src, r)
         return {"x": x, "v": vb, "i": i}, r
+
+    def sparse_solver(self, y=None, *, probes=3):
+        r"""`Rodas5` with this network's sparse Jacobian: its pattern detected at and around
+        `y` (default `initial_state()`, `jacobian_sparsity`), probed by `colours + 1` jvps
+        and factorised by SuperLU once per step. For large networks: a step then costs
+        about linear in the number of components instead of the dense $O(n^3)$; on small
+        ones (tens of nodes) the dense default is faster (BENCHMARKS.md). Detect once per
+        network structure and pass the solver to every run of it (`simulate_network`'s
+        `solver`): the pattern holds for other parameters, loads and states."""
+        y = self.initial_state() if y is None else y
+        return Rodas5(passive=_PASSIVE, sparsity=jacobian_sparsity(
+            self.vector_field, 0.0, y, passive=_PASSIVE, probes=probes))
 
     def initial_state(self, t=0.0):
         """The network at its steady state for the loads at `t` (`equilibrium`), each

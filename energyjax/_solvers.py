@@ -35,6 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from ._sparse import JacobianSparsity, compressed_jacobian, sparse_matvec, sparse_solve
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class RosenbrockTableau:
@@ -251,11 +253,16 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
     keys the state does not have are ignored. They are integrated with the same stages but kept out of the Jacobian. Marking
     a state passive that some rate does depend on loses the method's order.
 
+    `sparsity`: a `JacobianSparsity` (`jacobian_sparsity`) for large sparse systems
+    (networks): the Jacobian from `colours + 1` jvps instead of `n + 1` and `W`
+    factorised once per step by SuperLU instead of a dense LU; `None` (default): dense.
+
     `unroll_stages`: trace the vector field once per stage instead of once in a
     loop over the stages (longer compilation; see BENCHMARKS.md for the run time).
     """
 
     passive: tuple[str, ...] = eqx.field(static=True, default=())
+    sparsity: JacobianSparsity | None = eqx.field(static=True, default=None)
     unroll_stages: bool = eqx.field(static=True, default=False)
     tableau: ClassVar[RosenbrockTableau]
     term_structure: ClassVar = dfx.AbstractTerm
@@ -304,18 +311,42 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
             fs, fp = self._split(f)
             return ravel_pytree(fs)[0], ravel_pytree(fp)[0]
 
-        # f, df/dt and df/ds at (t0, y0): one forward pass with n_s + 1 tangents.
-        def at_start(v):
-            return jnp.concatenate(rates(v[0], v[1:], p0))
-
-        v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
-        basis = jnp.eye(n_s + 1, dtype=s0.dtype)
-        f0, jac = jax.vmap(lambda dv: jax.jvp(at_start, (v0,), (dv,)), out_axes=(None, 1))(basis)
-        f_t = jac[:, 0]
-        J_ss, J_ps = jac[:n_s, 1:], jac[n_s:, 1:]
         hg = h * tab.gamma
-        W = jnp.eye(n_s, dtype=s0.dtype) / hg - J_ss
-        factors = _factor(W)
+        if self.sparsity is None:
+            # f, df/dt and df/ds at (t0, y0): one forward pass with n_s + 1 tangents.
+            def at_start(v):
+                return jnp.concatenate(rates(v[0], v[1:], p0))
+
+            v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
+            basis = jnp.eye(n_s + 1, dtype=s0.dtype)
+            f0, jac = jax.vmap(lambda dv: jax.jvp(at_start, (v0,), (dv,)),
+                               out_axes=(None, 1))(basis)
+            f_t = jac[:, 0]
+            J_ps = jac[n_s:, 1:]
+            factors = _factor(jnp.eye(n_s, dtype=s0.dtype) / hg - jac[:n_s, 1:])
+
+            def solve(r):
+                return _solve(factors, r)
+
+            def passive_rate(ks):
+                return jnp.sum(J_ps * ks, axis=-1)
+        else:
+            sp = self.sparsity
+            if (sp.n_stiff, sp.n_passive) != (n_s, n_p):
+                raise ValueError(
+                    f"{type(self).__name__}: the sparsity pattern is for {sp.n_stiff} stiff "
+                    f"and {sp.n_passive} passive states, the state has {n_s} and {n_p}")
+            f0, f_t, entries = compressed_jacobian(
+                lambda t, s: jnp.concatenate(rates(t, s, p0)), sp, t0, s0)
+            se, pe = sp.stiff_entries, sp.passive_entries
+            on_diagonal = jnp.asarray(sp.rows[se] == sp.cols[se])
+            w_data = jnp.where(on_diagonal, 1.0 / hg, 0.0) - entries[se]
+
+            def solve(r):
+                return sparse_solve(sp, w_data, r)
+
+            def passive_rate(ks):
+                return sparse_matvec(sp.rows[pe] - n_s, sp.cols[pe], entries[pe], ks, n_p)
 
         S = len(tab.c)
         a, C = jnp.asarray(tab.a, s0.dtype), jnp.asarray(tab.C, s0.dtype)
@@ -324,8 +355,8 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
         def stage(i, fs, fp, Ks, Kp):
             rs = fs + (d[i] * h) * f_t[:n_s] + _wsum(C[i], Ks) / h
             rp = fp + (d[i] * h) * f_t[n_s:] + _wsum(C[i], Kp) / h
-            ks = _solve(factors, rs)
-            kp = hg * (rp + jnp.sum(J_ps * ks, axis=-1))
+            ks = solve(rs)
+            kp = hg * (rp + passive_rate(ks))
             return Ks.at[i].set(ks), Kp.at[i].set(kp)
 
         def body(i, carry):

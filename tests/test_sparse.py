@@ -1,0 +1,120 @@
+"""Sparse Jacobians in the Rosenbrock step: the pattern, the colouring, the SuperLU solve,
+and a run that equals the dense step's (values and gradients)."""
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import energyjax as ej
+from energyjax._sparse import colour_columns, sparse_solve
+
+N = 12  # a chain of stiff nonlinear cells
+
+
+def _chain(t, y, k):
+    """A chain: each cell relaxes fast towards its neighbours' mean, with a cubic
+    nonlinearity and a forcing; `q` integrates the squared first cell (a passive cost)."""
+    s = y["s"]
+    left = jnp.concatenate([s[:1], s[:-1]])
+    right = jnp.concatenate([s[1:], s[-1:]])
+    ds = k * (0.5 * (left + right) - s) - s**3 + jnp.sin(5.0 * t) * (jnp.arange(N) == 0)
+    return {"s": ds, "q": jnp.stack([s[0] ** 2, jnp.sum(s)])}
+
+
+Y0 = {"s": jnp.linspace(1.0, -1.0, N), "q": jnp.zeros(2)}
+SPARSITY = ej.jacobian_sparsity(_chain, 0.0, Y0, 1e3, passive=("q",))
+
+
+def _solve(k, sparse, adjoint=None):
+    solver = ej.Rodas5(passive=("q",), sparsity=SPARSITY if sparse else None)
+    sol = dfx.diffeqsolve(dfx.ODETerm(_chain), solver, 0.0, 1.0, None, Y0, args=k,
+                          saveat=dfx.SaveAt(ts=jnp.linspace(0.0, 1.0, 5)),
+                          stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-9),
+                          adjoint=adjoint or dfx.RecursiveCheckpointAdjoint())
+    return sol
+
+
+def test_pattern_and_colouring_of_a_chain():
+    sp = SPARSITY
+    assert (sp.n_stiff, sp.n_passive) == (N, 2)
+    J = np.zeros((N + 2, N), bool)
+    J[sp.rows, sp.cols] = True
+    expect = np.zeros((N + 2, N), bool)
+    for i in range(N):
+        expect[i, max(i - 1, 0):i + 2] = True
+    expect[N, 0] = True  # q0 = s0^2
+    expect[N + 1, :] = True  # q1 = sum(s): a dense passive row
+    np.testing.assert_array_equal(J, expect)
+    # The passive sum row makes every stiff column share a row with every other: the
+    # colouring is over the stiff rows and the passive ones alike.
+    assert sp.n_colours == N
+    stiff = sp.rows < N
+    col = colour_columns(sp.rows[stiff], sp.cols[stiff], N)
+    assert col.max() + 1 == 3  # a tridiagonal block needs three colours
+    for r in range(N):  # no two columns of one colour share a row
+        c = col[sp.cols[stiff][sp.rows[stiff] == r]]
+        assert len(set(c.tolist())) == c.size
+
+
+@pytest.fixture(scope="module")
+def runs():
+    dense = jax.jit(lambda k: _solve(k, False).ys)
+    sparse = jax.jit(lambda k: _solve(k, True).ys)
+    return dense, sparse
+
+
+def test_sparse_step_equals_the_dense_step(runs):
+    dense, sparse = runs
+    a, b = dense(1e3), sparse(1e3)
+    for key in a:
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-10, atol=1e-12)
+
+
+def test_gradients_through_the_sparse_solve(runs):
+    # Reverse mode (the transposed solve reuses SuperLU's factors) and forward mode equal
+    # central differences of the run.
+    def cost(k, adjoint=None):
+        return jnp.sum(_solve(k, True, adjoint).ys["q"][-1])
+
+    grad = jax.jit(jax.grad(cost))(1e3)
+    _, tangent = jax.jit(lambda k: jax.jvp(lambda k: cost(k, dfx.ForwardMode()), (k,), (1.0,)))(1e3)
+    _, sparse = runs
+    h = 1.0
+    fd = (jnp.sum(sparse(1e3 + h)["q"][-1]) - jnp.sum(sparse(1e3 - h)["q"][-1])) / (2 * h)
+    np.testing.assert_allclose(tangent, grad, rtol=1e-7)
+    np.testing.assert_allclose(grad, fd, rtol=1e-5)
+
+
+def test_singular_matrix_gives_nan():
+    sp = ej.jacobian_sparsity(lambda t, y, a: -y, 0.0, jnp.ones(3))
+    x = sparse_solve(sp, jnp.zeros(sp.stiff_entries.size), jnp.ones(3))
+    assert np.all(np.isnan(x))
+    x = sparse_solve(sp, jnp.full(sp.stiff_entries.size, 2.0), jnp.ones(3))
+    np.testing.assert_allclose(x, 0.5)
+
+
+def test_a_pattern_for_another_state_is_refused():
+    solver = ej.Rodas5(sparsity=ej.jacobian_sparsity(lambda t, y, a: -y, 0.0, jnp.ones(3)))
+    with pytest.raises(ValueError, match="sparsity pattern is for 3 stiff and 0 passive"):
+        dfx.diffeqsolve(dfx.ODETerm(lambda t, y, a: -y), solver, 0.0, 1.0, 0.1, jnp.ones(4))
+
+
+def test_detection_refuses_a_nonfinite_jacobian():
+    with pytest.raises(ValueError, match="not finite at probe 0"):
+        ej.jacobian_sparsity(lambda t, y, a: jnp.sqrt(y), 0.0, jnp.zeros(2))
+
+
+def test_network_sparse_solver_equals_dense():
+    net = ej.synthetic_network(10, "meshed", seed=1)
+    y0 = net.initial_state()
+    y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.05))
+    solver = net.sparse_solver(y0)
+    assert solver.sparsity.n_colours < solver.sparsity.n_stiff
+    a = ej.simulate_network(net, y0, 0.005, ts=jnp.linspace(0.0, 0.005, 3))
+    b = ej.simulate_network(net, y0, 0.005, ts=jnp.linspace(0.0, 0.005, 3), solver=solver)
+    assert b.describe(net) == "ok"
+    np.testing.assert_array_equal(a.stats["num_steps"], b.stats["num_steps"])
+    for key in a.ys:
+        np.testing.assert_allclose(b.ys[key], a.ys[key], rtol=1e-9, atol=1e-9)
