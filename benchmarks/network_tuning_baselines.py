@@ -2,7 +2,12 @@
 against derivative-free methods, counted in evaluations of the batch cost.
 
     python benchmarks/network_tuning_baselines.py [--evals 80] [--period 1] [--train 8]
-        [--horizon 0.3] [--out benchmarks/results/network_tuning_baselines.json]
+        [--horizon 0.3] [--sources 4] [--per-source]
+        [--out benchmarks/results/network_tuning_baselines.json]
+
+`--sources 2,4,8 --per-source`: the same comparison against the number of sources, on
+rings of that many of ring4's sources (references and loads repeating ring4's; two
+sources are joined by one line), one (K1, K2) pair per source (2 x sources parameters).
 
 The problem of `benchmarks/network_tuning.py` with one (K1, K2) pair for every source
 (`shared=True`), from the paper's (10, 10), in the optimiser's log-gain coordinates. Each
@@ -32,17 +37,46 @@ from energyjax import tuning as tn  # noqa: E402
 from energyjax._io import dumps  # noqa: E402
 
 
+def ring(k, law):
+    """`k` of ring4's sources in a ring (ring4 itself for k = 4; one line for k = 2)."""
+    if k == 4:
+        return ej.ring4(controller=law)
+    nodes = tuple(f"n{j + 1}" for j in range(k))
+    refs, loads = (80.0, 79.6, 80.4, 80.0), (800.0, 1000.0, 1200.0, 900.0)
+    sources = {n: ej.Source(ej.InverterRLC(), v_ref=refs[j % 4], nominal_load=1000.0,
+                            controller=law) for j, n in enumerate(nodes)}
+    pairs = list(zip(nodes, nodes[1:])) + ([(nodes[-1], nodes[0])] if k > 2 else [])
+    return ej.Network(nodes, sources, {}, [ej.Line(a, b, 0.2, 2.0e-6) for a, b in pairs],
+                      {n: ej.ConstantLoad(loads[j % 4]) for j, n in enumerate(nodes)})
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--evals", type=int, default=80)
     ap.add_argument("--period", type=float, default=1.0)
     ap.add_argument("--train", type=int, default=8)
     ap.add_argument("--horizon", type=float, default=0.3)
+    ap.add_argument("--sources", default="4")
+    ap.add_argument("--per-source", action="store_true")
     ap.add_argument("--out", default="benchmarks/results/network_tuning_baselines.json")
     args = ap.parse_args()
-    net = ej.ring4(controller=ej.FeedbackLinearization(10.0, 10.0))
-    prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=True, chunk_size=8,
-                                   communication=ej.Sampled(args.period * 1e-3))
+    results = [compare(int(k), args) for k in args.sources.split(",")]
+    out = results[0] if len(results) == 1 else dict(meta=results[0]["meta"], runs=results)
+    with open(args.out, "w") as fh:
+        fh.write(dumps(out, indent=2))
+    print(json.dumps(out, indent=1, default=str))
+    print("| sources | parameters | method | best cost | evaluations to 1 % of the best |")
+    print("|---|---|---|---|---|")
+    for r in results:
+        for row in r["rows"]:
+            print(f"| {r['sources']} | {r['parameters']} | {row['method']} | {row['best']:.4g} | "
+                  f"{row['evals_to_1pct']} |")
+
+
+def compare(k, args):
+    net = ring(k, ej.FeedbackLinearization(10.0, 10.0))
+    prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=not args.per_source,
+                                   chunk_size=8, communication=ej.Sampled(args.period * 1e-3))
     train = tn.network_profiles(net, args.train, seed=0, horizon=args.horizon)
     theta0 = np.asarray(prob.gain_map.to_theta(prob.gains()))
     traces, points = {}, {}
@@ -111,13 +145,10 @@ def main():
                      best=float(min(c for _, c in lbfgs)),
                      evals_to_1pct=round(hit[0], 1) if hit else None,
                      gains=np.asarray(res.gains).tolist(), stop=res.stop_reason))
-    out = dict(meta=dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__,
-                         command="python " + " ".join(sys.argv)),
-               start_cost=traces["warm-up"][0], value_s=t_value, grad_ratio=ratio,
-               best=best, rows=rows)
-    with open(args.out, "w") as fh:
-        fh.write(dumps(out, indent=2))
-    print(json.dumps(out, indent=1, default=str))
+    return dict(meta=dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__,
+                          command="python " + " ".join(sys.argv)),
+                sources=k, parameters=len(theta0), start_cost=traces["warm-up"][0],
+                value_s=t_value, grad_ratio=ratio, best=best, rows=rows)
 
 
 if __name__ == "__main__":

@@ -681,6 +681,8 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
     - A second run of a network of the same structure (other parameters, loads, initial
       state or horizon) reuses the compiled solve; a sampled run's period count is
       static, so another horizon or period compiles anew.
+    - `solver`: for networks of a few hundred nodes and more, `network.sparse_solver()`
+      (a sparse Jacobian and SuperLU; the dense default is faster below that).
     - `adjoint`: the solve's (each period's, when sampled), for gradients: default
       diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp."""
     check_positive("map_tol (singular-map margin)", map_tol)
