@@ -1,7 +1,11 @@
 """Tuning the FBLC gains of every source of ring4 jointly, through a sampled link.
 
     python benchmarks/network_tuning.py [--period 1] [--train 8] [--val 8] [--horizon 0.3]
-        [--shared] [--steps 30] [--out benchmarks/results/network_tuning.json]
+        [--shared] [--steps 30] [--case ring4|case33bw] [--gradient reverse|forward]
+        [--out benchmarks/results/network_tuning.json]
+
+`--case case33bw`: the same on the 33-bus feeder as `energyjax network` builds it (FBLC at
+its five sources; `--shared` then tunes one pair for all).
 
 ring4 (four RLC inverters, references 80, 79.6, 80.4, 80 V) with FBLC at every source,
 communication sampled every `--period` ms (zero-order hold). Profiles: every node's load
@@ -40,12 +44,15 @@ def main():
     ap.add_argument("--horizon", type=float, default=0.3)
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--shared", action="store_true")
+    ap.add_argument("--case", choices=("ring4", "case33bw"), default="ring4")
+    ap.add_argument("--gradient", choices=("reverse", "forward"), default="reverse")
     ap.add_argument("--out", default="benchmarks/results/network_tuning.json")
     args = ap.parse_args()
-    net = ej.ring4(controller=ej.FeedbackLinearization(10.0, 10.0))
+    law = ej.FeedbackLinearization(10.0, 10.0)
+    net = ej.ring4(controller=law) if args.case == "ring4" else ej.case33bw(controller=law)
     comm = ej.Sampled(args.period * 1e-3) if args.period > 0 else None
     prob = tn.NetworkTuningProblem(net, horizon=args.horizon, communication=comm,
-                                   shared=args.shared, chunk_size=8)
+                                   shared=args.shared, chunk_size=8, gradient=args.gradient)
     train = tn.network_profiles(net, args.train, seed=0, horizon=args.horizon)
     val = tn.network_profiles(net, args.val, seed=1, horizon=args.horizon)
     start = time.perf_counter()
