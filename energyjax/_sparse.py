@@ -18,8 +18,8 @@ instead of the dense $O(n^3)$:
 The pattern is found numerically (`jacobian_sparsity`): the union of the nonzeros of the
 dense Jacobian at a few random perturbations of a state. An entry that is zero at every
 probe but not always (a `where` whose other branch is never taken there) would be
-missed; the probes are spread to make that unlikely, and `check_sparsity` compares the
-compressed Jacobian with the dense one at any state.
+missed; the probes are spread to make that unlikely. A batch under `vmap` solves sample
+by sample on the host, and past 16 samples each stage factorises anew.
 """
 
 import collections
