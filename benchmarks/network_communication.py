@@ -21,7 +21,6 @@ with R_d = 0.1 ohm) run the same step with ideal communication, for comparison.
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
@@ -32,7 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import energyjax as ej  # noqa: E402
-from energyjax._io import dumps  # noqa: E402
+from energyjax._io import dumps, provenance  # noqa: E402
 
 K1 = K2 = 10.0
 M0, M1 = 5.4, 2.9
@@ -100,8 +99,7 @@ def main():
             row = run(name, law, period, args.t1)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    meta = dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__,
-                command="python " + " ".join(sys.argv))
+    meta = dict(provenance(), cpus=os.cpu_count(), command="python " + " ".join(sys.argv))
     with open(args.out, "w") as f:
         f.write(dumps(dict(meta=meta, rows=rows)))
     print("| law | T_c [ms] | result | worst node | peak error [V] | steady-state error [V] "

@@ -22,18 +22,16 @@ the iterations and the wall time.
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import energyjax as ej  # noqa: E402
 from energyjax import tuning as tn  # noqa: E402
-from energyjax._io import dumps  # noqa: E402
+from energyjax._io import dumps, provenance  # noqa: E402
 
 
 def main():
@@ -66,8 +64,7 @@ def main():
     wall = time.perf_counter() - start
     first, last = res.history[0], [r for r in res.history if r["accepted"]][-1]
     out = dict(
-        meta=dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__,
-                  command="python " + " ".join(sys.argv)),
+        meta=dict(provenance(), cpus=os.cpu_count(), command="python " + " ".join(sys.argv)),
         names=list(res.names), initial_gains=np.asarray(res.initial_gains).tolist(),
         gains=np.asarray(res.gains).tolist(), stop_reason=res.stop_reason, steps=res.steps,
         train_before=first["train_cost"], train_after=last["train_cost"],

@@ -22,7 +22,6 @@ fit the budget). Reported: the best cost each found, and the evaluations each ne
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 
@@ -34,7 +33,7 @@ import numpy as np  # noqa: E402
 
 import energyjax as ej  # noqa: E402
 from energyjax import tuning as tn  # noqa: E402
-from energyjax._io import dumps  # noqa: E402
+from energyjax._io import dumps, provenance  # noqa: E402
 
 
 def ring(k, law):
@@ -145,7 +144,7 @@ def compare(k, args):
                      best=float(min(c for _, c in lbfgs)),
                      evals_to_1pct=round(hit[0], 1) if hit else None,
                      gains=np.asarray(res.gains).tolist(), stop=res.stop_reason))
-    return dict(meta=dict(machine=platform.platform(), cpus=os.cpu_count(), jax=jax.__version__,
+    return dict(meta=dict(provenance(), cpus=os.cpu_count(),
                           command="python " + " ".join(sys.argv)),
                 sources=k, parameters=len(theta0), start_cost=traces["warm-up"][0],
                 value_s=t_value, grad_ratio=ratio, best=best, rows=rows)
