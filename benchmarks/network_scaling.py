@@ -4,6 +4,7 @@ SciPy's BDF with a sparse Jacobian, at matched accuracy.
     python benchmarks/network_scaling.py [--sizes 10,100,1000] [--kinds radial,meshed]
         [--t1 0.05] [--tols 1e-5,1e-6,1e-7,1e-8] [--dense-max 300]
         [--out benchmarks/results/network_scaling.json]
+    python benchmarks/network_scaling.py --profile 1000,radial   # where a sparse step goes
 
 Seeded synthetic networks (`energyjax.synthetic_network`, seed 0): a source (the paper's
 RLC, holding its steady input) at every fifth node, bus capacitors at the others,
@@ -119,16 +120,59 @@ def one(n, kind, method, tols, t1, ref_path):
                                             jac_sparsity=pattern)
             wall = time.perf_counter() - start
             v = np.stack([np.asarray(net.voltages(unravel(jnp.asarray(y)))) for y in out.y.T])
-            steps = int(out.nfev)  # BDF does not report its step count: see `nfev`, `njev`
             ok = out.status == 0 and v.shape[0] == ts.size
             rows.append(dict(base, tol=tol, status="ok" if ok else out.message,
                              nfev=int(out.nfev), njev=int(out.njev), nlu=int(out.nlu),
                              steps=None, wall_s=wall, wall_per_sim_s=wall / t1,
-                             error_V=err(v) if ok else None, fevals=steps))
+                             error_V=err(v) if ok else None))  # BDF reports no step count
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB
     for row in rows:
         row["peak_rss_MiB_process"] = peak
         print("ROW " + json.dumps(row), flush=True)
+
+
+def profile(n, kind, t1, tol=1e-8):
+    """Where a sparse step's time goes: the host time inside SuperLU's factorisations and
+    solves (timed in the callbacks), per step, against the step's wall time."""
+    import jax
+    import jax.numpy as jnp
+
+    import energyjax as ej
+
+    net, y0 = network(n, kind)
+    solver = net.sparse_solver(y0)
+    lu = solver.sparsity._lu
+    spent = {"factorise": 0.0, "solve": 0.0, "calls": 0}
+    factors, solve = lu.factors, lu.solve
+
+    def timed_factors(data):
+        start = time.perf_counter()
+        out = factors(data)
+        spent["factorise"] += time.perf_counter() - start
+        return out
+
+    def timed_solve(*a, **k):
+        start = time.perf_counter()
+        out = solve(*a, **k)
+        spent["solve"] += time.perf_counter() - start
+        spent["calls"] += 1
+        return out
+
+    lu.factors, lu.solve = timed_factors, timed_solve  # before the trace binds them
+    run = jax.jit(lambda y: ej.simulate_network(net, y, t1, ts=jnp.array([0.0, t1]),
+                                                rtol=tol, atol=tol, solver=solver))
+    jax.block_until_ready(run(y0))
+    spent.update(factorise=0.0, solve=0.0, calls=0)
+    start = time.perf_counter()
+    sol = jax.block_until_ready(run(y0))
+    wall = time.perf_counter() - start
+    steps = int(sol.stats["num_steps"])
+    ms = 1e3 / steps
+    row = dict(n=n, kind=kind, tol=tol, steps=steps, callbacks_per_step=spent["calls"] / steps,
+               wall_ms_per_step=wall * ms, factorise_ms_per_step=spent["factorise"] * ms,
+               solves_ms_per_step=(spent["solve"] - spent["factorise"]) * ms,
+               rest_ms_per_step=(wall - spent["solve"]) * ms)
+    print(json.dumps(row))
 
 
 def interpolate(points, error):
@@ -151,12 +195,21 @@ def main():
     ap.add_argument("--tols", default="1e-5,1e-6,1e-7,1e-8")
     ap.add_argument("--dense-max", type=int, default=300)
     ap.add_argument("--out", default="benchmarks/results/network_scaling.json")
+    ap.add_argument("--profile", metavar="N,KIND",
+                    help="time a sparse step's parts on one network (e.g. 1000,radial)")
     ap.add_argument("--replot", action="store_true",
                     help="redraw the figure and tables from --out, run nothing")
     ap.add_argument("--one", nargs=3, metavar=("N", "KIND", "METHOD"), help=argparse.SUPPRESS)
     ap.add_argument("--ref", help=argparse.SUPPRESS)
     args = ap.parse_args()
     tols = [float(s) for s in args.tols.split(",")]
+    if args.profile:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        n, kind = args.profile.split(",")
+        profile(int(n), kind, args.t1)
+        return
     if args.one:
         import jax
 

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._sparse import JacobianSparsity, compressed_jacobian, sparse_matvec, sparse_solve
+from ._sparse import JacobianSparsity, compressed_jacobian, jvps, sparse_matvec, sparse_solve
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -314,13 +314,9 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
         hg = h * tab.gamma
         if self.sparsity is None:
             # f, df/dt and df/ds at (t0, y0): one forward pass with n_s + 1 tangents.
-            def at_start(v):
-                return jnp.concatenate(rates(v[0], v[1:], p0))
-
-            v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
-            basis = jnp.eye(n_s + 1, dtype=s0.dtype)
-            f0, jac = jax.vmap(lambda dv: jax.jvp(at_start, (v0,), (dv,)),
-                               out_axes=(None, 1))(basis)
+            f0, tangents = jvps(lambda t, s: jnp.concatenate(rates(t, s, p0)), t0, s0,
+                                np.eye(n_s + 1))
+            jac = tangents.T
             f_t = jac[:, 0]
             J_ps = jac[n_s:, 1:]
             factors = _factor(jnp.eye(n_s, dtype=s0.dtype) / hg - jac[:n_s, 1:])

@@ -24,6 +24,7 @@ by sample on the host, and past 16 samples each stage factorises anew.
 
 import collections
 import dataclasses
+import functools
 import threading
 
 import jax
@@ -83,14 +84,11 @@ class JacobianSparsity:
         s[self.colours, np.arange(self.n_stiff)] = 1.0
         return s
 
+    @functools.cached_property
     def _lu(self):
-        # One SuperLU holder per pattern, made on first use.
-        lu = self.__dict__.get("_superlu")
-        if lu is None:
-            e = self.stiff_entries
-            lu = _SuperLU(self.n_stiff, self.rows[e], self.cols[e])
-            object.__setattr__(self, "_superlu", lu)
-        return lu
+        """The SuperLU holder of this pattern, made on first use."""
+        e = self.stiff_entries
+        return _SuperLU(self.n_stiff, self.rows[e], self.cols[e])
 
 
 def colour_columns(rows, cols, n_cols) -> np.ndarray:
@@ -145,15 +143,9 @@ def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, sp
     if not (isinstance(probes, int) and probes >= 1):
         raise ValueError(f"jacobian_sparsity: probes must be an int >= 1, got {probes!r}")
     passive = tuple(k for k in passive if isinstance(y, dict) and k in y)
-    stiff, _ = _split(y, passive)
-    s0, _ = ravel_pytree(stiff)
+    f, s0, _ = _flat_field(vector_field, t, y, args, passive)
+    jac = jax.jit(jax.jacfwd(f))
     s0 = np.asarray(s0, float)
-
-    def jac(s):
-        f, _, _ = _flat_field(vector_field, t, y, args, passive)
-        return jax.jacfwd(f)(s)
-
-    jac = jax.jit(jac)
     rng = np.random.default_rng(seed)
     scale = spread * (np.mean(np.abs(s0)) + 1.0)
     pattern = None
@@ -172,20 +164,22 @@ def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, sp
                             cols.astype(np.int32), colour_columns(rows, cols, n_s))
 
 
+def jvps(f_t, t0, s0, seeds):
+    """`f(t0, s0)` and the jvps of `f_t(t, s)` (flat rates) at `(t0, s0)` along the rows of
+    `seeds` (`(k, 1 + n_stiff)`: the time's tangent, then the state's), as `(k, n_rates)`."""
+    v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
+    return jax.vmap(lambda dv: jax.jvp(lambda v: f_t(v[0], v[1:]), (v0,), (dv,)),
+                    out_axes=(None, 0))(jnp.asarray(seeds, s0.dtype))
+
+
 def compressed_jacobian(f_t, sparsity: JacobianSparsity, t0, s0):
     """`f(t0)`, `∂f/∂t` and the pattern's entries of `∂f/∂s` of `f_t(t, s)` (flat rates,
     stiff then passive) from `colours + 1` jvps."""
     sp = sparsity
-    v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
     seeds = np.zeros((sp.n_colours + 1, sp.n_stiff + 1))
     seeds[0, 0] = 1.0
     seeds[1:, 1:] = sp.seeds()
-
-    def at(v):
-        return f_t(v[0], v[1:])
-
-    f0, out = jax.vmap(lambda dv: jax.jvp(at, (v0,), (dv,)), out_axes=(None, 0))(
-        jnp.asarray(seeds, s0.dtype))
+    f0, out = jvps(f_t, t0, s0, seeds)
     return f0, out[0], out[1 + sp.colours[sp.cols], sp.rows]
 
 
@@ -200,7 +194,7 @@ def sparse_solve(sparsity: JacobianSparsity, data, b):
     e = sparsity.stiff_entries
     rows, cols = sparsity.rows[e], sparsity.cols[e]
     n = sparsity.n_stiff
-    lu = sparsity._lu()
+    lu = sparsity._lu
     shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
 
     def matvec(x):
