@@ -4,7 +4,7 @@ SciPy's BDF with a sparse Jacobian, at matched accuracy.
     python benchmarks/network_scaling.py [--sizes 10,100,1000] [--kinds radial,meshed]
         [--t1 0.05] [--tols 1e-5,1e-6,1e-7,1e-8] [--dense-max 300]
         [--out benchmarks/results/network_scaling.json]
-    python benchmarks/network_scaling.py --profile 1000,radial   # where a sparse step goes
+    python benchmarks/network_scaling.py --profile 1000,radial   # where a SuperLU step goes
 
 Seeded synthetic networks (`energyjax.synthetic_network`, seed 0): a source (the paper's
 RLC, holding its steady input) at every fifth node, bus capacitors at the others,
@@ -14,8 +14,9 @@ with every source's voltage 0.05 V below it and runs `t1` seconds.
 Per network, each in its own process (so that its peak memory is its own):
 - the reference: sparse Rodas5 at rtol = atol = 1e-11;
 - energyjax: `simulate_network` with `Network.sparse_solver()` (the Jacobian's pattern
-  detected once, compressed jvps, SuperLU) and, up to `--dense-max` nodes, the default
-  dense Rodas5, at each tolerance (rtol = atol);
+  detected once, compressed jvps, the LU in XLA: `sparse`), from 100 nodes the same
+  with SciPy's SuperLU through a host callback (`superlu`) and, up to `--dense-max`
+  nodes, the default dense Rodas5, at each tolerance (rtol = atol);
 - SciPy: `solve_ivp(method="BDF", jac_sparsity=...)` on the same vector field (compiled
   with jax.jit, called from NumPy), the pattern energyjax detected, each tolerance.
 Reported: the error (max over 11 save times and all nodes of |v - v_ref|), steps (accepted
@@ -64,9 +65,10 @@ def one(n, kind, method, tols, t1, ref_path):
     def err(v):
         return float(np.max(np.abs(np.asarray(v) - ref)))
 
-    if method in ("reference", "sparse", "dense"):
+    if method in ("reference", "sparse", "superlu", "dense"):
         start = time.perf_counter()
-        solver = net.sparse_solver(y0) if method != "dense" else None
+        solver = (None if method == "dense" else
+                  net.sparse_solver(y0, lu="superlu" if method == "superlu" else "xla"))
         detect = time.perf_counter() - start
         solve = jax.jit(lambda y, tol: ej.simulate_network(net, y, t1, ts=ts, rtol=tol, atol=tol,
                                                            solver=solver))
@@ -140,7 +142,7 @@ def profile(n, kind, t1, tol=1e-8):
     import energyjax as ej
 
     net, y0 = network(n, kind)
-    solver = net.sparse_solver(y0)
+    solver = net.sparse_solver(y0, lu="superlu")
     lu = solver.sparsity._lu
     spent = {"factorise": 0.0, "solve": 0.0, "calls": 0}
     factors, solve = lu.factors, lu.solve
@@ -231,7 +233,8 @@ def main():
     for n in (int(s) for s in args.sizes.split(",")):
         for kind in args.kinds.split(","):
             ref = os.path.join(ref_dir, f"{kind}-{n}.npy")
-            methods = ["reference", "sparse"] + (["dense"] if n <= args.dense_max else []) + ["scipy"]
+            methods = (["reference", "sparse"] + (["superlu"] if n >= 100 else [])
+                       + (["dense"] if n <= args.dense_max else []) + ["scipy"])
             for method in methods:
                 cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), kind, method,
                        "--ref", ref, "--t1", str(args.t1), "--tols", args.tols]
@@ -252,7 +255,7 @@ def main():
 
 
 def plot(rows, path):
-    """Left: µs per step per component against N (energyjax dense and sparse, at the
+    """Left: µs per step per component against N (energyjax dense, sparse and SuperLU, at the
     tightest tolerance). Right: work-precision at the largest N (error against wall time
     per simulated second), energyjax sparse against SciPy BDF."""
     import matplotlib
@@ -262,7 +265,7 @@ def plot(rows, path):
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     tol = min(r["tol"] for r in rows if r["method"] != "reference")
-    for method, marker in (("dense", "s"), ("sparse", "o")):
+    for method, marker in (("dense", "s"), ("sparse", "o"), ("superlu", "x")):
         for kind, ls in (("radial", "-"), ("meshed", "--")):
             pts = sorted((r["n"], r["us_per_step_per_component"]) for r in rows
                          if r["method"] == method and r["kind"] == kind and r["tol"] == tol)
@@ -275,13 +278,15 @@ def plot(rows, path):
     a.set_title(f"cost of a step (rtol = atol = {tol:g})")
     a.legend(fontsize=8)
     n_max = max(r["n"] for r in rows)
-    for method, marker in (("sparse", "o"), ("scipy", "^")):
+    names = {"sparse": "energyjax sparse Rodas5", "superlu": "energyjax sparse, SuperLU",
+             "scipy": "SciPy BDF, jac_sparsity"}
+    for method, marker in (("sparse", "o"), ("superlu", "x"), ("scipy", "^")):
         for kind, ls in (("radial", "-"), ("meshed", "--")):
             pts = sorted((r["wall_per_sim_s"], r["error_V"]) for r in rows
                          if r["method"] == method and r["kind"] == kind and r["n"] == n_max
                          and r.get("error_V"))
             if pts:
-                name = "energyjax sparse Rodas5" if method == "sparse" else "SciPy BDF, jac_sparsity"
+                name = names[method]
                 b.plot(*zip(*pts), ls, marker=marker, label=f"{name}, {kind}")
     b.set_xscale("log")
     b.set_yscale("log")
@@ -309,7 +314,7 @@ def report(rows):
               f"{r['peak_rss_MiB_process']:.0f} |")
     print("\nThroughput against SciPy BDF at its accuracy (energyjax interpolated log-log):")
     for key in sorted({(r["n"], r["kind"]) for r in rows}):
-        for method in ("sparse", "dense"):
+        for method in ("sparse", "superlu", "dense"):
             ours = [(r["error_V"], r["wall_s"]) for r in rows
                     if (r["n"], r["kind"]) == key and r["method"] == method]
             if not ours:

@@ -155,6 +155,54 @@ def _stack(plants):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *plants)
 
 
+class NodeLoads(eqx.Module):
+    """The nodes' loads, stacked by kind: the loads of one structure (class, fields and
+    leaf shapes) are stacked into one and their powers evaluated by one `vmap`, instead
+    of one trace per node. On a 1 000-node network this makes the vector field about 4×
+    faster and its trace about N times smaller. Loads whose leaves are not all arrays
+    are kept one by one. `loads` gives them back in node order."""
+
+    groups: tuple  # a stacked load per kind, or a tuple of loads (kept one by one)
+    stacked: tuple[bool, ...] = eqx.field(static=True)
+    index: tuple[tuple[int, ...], ...] = eqx.field(static=True)  # node indices per group
+    order: tuple[int, ...] = eqx.field(static=True)  # node k's position in the groups
+
+    def __init__(self, loads: Sequence[AbstractLoad]):
+        kinds: dict = {}
+        for k, ld in enumerate(loads):
+            leaves, treedef = jax.tree.flatten(ld)
+            stackable = all(eqx.is_array_like(x) for x in leaves)
+            key = (treedef, tuple(np.shape(x) for x in leaves)) if stackable else ("one", k)
+            kinds.setdefault(key, []).append(k)
+        groups, stacked, index = [], [], []
+        for key, idx in kinds.items():
+            members = [loads[k] for k in idx]
+            one_by_one = key[0] == "one"
+            groups.append(tuple(members) if one_by_one else _stack(members))
+            stacked.append(not one_by_one)
+            index.append(tuple(idx))
+        self.groups, self.stacked, self.index = tuple(groups), tuple(stacked), tuple(index)
+        position = np.empty(len(loads), int)
+        position[np.concatenate([np.asarray(i, int) for i in index]) if index else []] = (
+            np.arange(len(loads)))
+        self.order = tuple(int(p) for p in position)
+
+    @property
+    def loads(self) -> tuple[AbstractLoad, ...]:
+        out = [None] * len(self.order)
+        for g, st, idx in zip(self.groups, self.stacked, self.index):
+            for j, k in enumerate(idx):
+                out[k] = jax.tree.map(lambda x, j=j: x[j], g) if st else g[j]
+        return tuple(out)
+
+    def power(self, t):
+        """Every node's load power at `t`, in node order."""
+        parts = [jax.vmap(lambda ld: ld.power(t))(g) if st
+                 else jnp.stack([ld.power(t) for ld in g])
+                 for g, st in zip(self.groups, self.stacked)]
+        return jnp.concatenate([jnp.reshape(p, (-1,)) for p in parts])[np.asarray(self.order)]
+
+
 class Network(eqx.Module):
     r"""A DC network: `nodes` (names), `sources` and `buses` (node → `Source` or bus
     capacitance [F]), `lines` (`Line`s between nodes) and `loads` (node → `AbstractLoad`,
@@ -175,7 +223,7 @@ class Network(eqx.Module):
     bus_C: jnp.ndarray
     line_R: jnp.ndarray
     line_L: jnp.ndarray
-    loads: tuple  # one AbstractLoad per node, in `nodes` order
+    node_loads: NodeLoads  # the nodes' loads, stacked by kind (`loads`: one per node)
     source_index: tuple[int, ...] = eqx.field(static=True)  # node index of each source
     bus_index: tuple[int, ...] = eqx.field(static=True)
     line_a: tuple[int, ...] = eqx.field(static=True)  # node index of each line's ends
@@ -200,7 +248,7 @@ class Network(eqx.Module):
         self.bus_C = jnp.asarray([float(buses[n]) for n in self.bus_nodes], float)
         self.line_R = jnp.asarray([ln.R for ln in lines], float)
         self.line_L = jnp.asarray([ln.L for ln in lines], float)
-        self.loads = tuple(loads.get(n, ConstantLoad(0.0)) for n in nodes)
+        self.node_loads = NodeLoads([loads.get(n, ConstantLoad(0.0)) for n in nodes])
         self.source_index = tuple(index[n] for n in self.source_nodes)
         self.bus_index = tuple(index[n] for n in self.bus_nodes)
         self.line_a = tuple(index[ln.a] for ln in lines)
@@ -225,6 +273,11 @@ class Network(eqx.Module):
     @property
     def _b(self):
         return np.asarray(self.line_b, int)
+
+    @property
+    def loads(self) -> tuple[AbstractLoad, ...]:
+        """Each node's load, in `nodes` order."""
+        return self.node_loads.loads
 
     @property
     def plant(self):
@@ -281,16 +334,17 @@ class Network(eqx.Module):
             raise NetworkError(f"with_load: the load at {node!r} must be an AbstractLoad, got "
                                f"{type(load).__name__}")
         k = self.nodes.index(node)
-        loads = self.loads[:k] + (self.loads[k] + load,) + self.loads[k + 1:]
-        return eqx.tree_at(lambda n: n.loads, self, loads)
+        return self._with_loads(self.loads[:k] + (self.loads[k] + load,) + self.loads[k + 1:])
+
+    def _with_loads(self, loads):
+        return eqx.tree_at(lambda n: n.node_loads, self, NodeLoads(loads))
 
     def with_load_steps(self, amplitude, t_step, rate=200.0):
         """This network with a `SigmoidStep(amplitude[k], t_step[k], rate)` added to the
         load of every node k (`amplitude` [W], `t_step` [s]: one entry per node; traced
         values are fine, as under vmap)."""
-        for k, node in enumerate(self.nodes):
-            self = self.with_load(node, SigmoidStep(amplitude[k], t_step[k], rate))
-        return self
+        return self._with_loads(tuple(ld + SigmoidStep(amplitude[k], t_step[k], rate)
+                                      for k, ld in enumerate(self.loads)))
 
     def reference_voltages(self, v_nominal=None) -> np.ndarray:
         """Each node's voltage reference: its source's `v_ref`, or at a bus `v_nominal`
@@ -333,7 +387,8 @@ class Network(eqx.Module):
         return v.at[self._source_index].set(v_src).at[self._bus_index].set(y["v"])
 
     def load_powers(self, t):
-        return jnp.stack([ld.power(t) for ld in self.loads])
+        """Every node's load power at `t` [W], in `nodes` order."""
+        return self.node_loads.power(t)
 
     def net_currents(self, t, y):
         """$i_n^{net}$: the current the lines and the load draw from each node."""
@@ -547,17 +602,18 @@ class Network(eqx.Module):
         x = jax.vmap(lambda p, y, r: p.equilibrium(y, r))(self.plant, v_src, r)
         return {"x": x, "v": vb, "i": i}, r
 
-    def sparse_solver(self, y=None, *, probes=3):
+    def sparse_solver(self, y=None, *, probes=3, lu="xla"):
         r"""`Rodas5` with this network's sparse Jacobian: its pattern detected at and around
         `y` (default `initial_state()`, `jacobian_sparsity`), probed by `colours + 1` jvps
-        and factorised by SuperLU once per step. For large networks: a step then costs
+        and factorised once per step (`lu`: `"xla"`, inside the compiled step, or
+        `"superlu"`, SciPy's, with pivoting, on the host). For large networks: a step then costs
         about linear in the number of components instead of the dense $O(n^3)$; on small
         ones (tens of nodes) the dense default is faster (BENCHMARKS.md). Detect once per
         network structure and pass the solver to every run of it (`simulate_network`'s
         `solver`): the pattern holds for other parameters, loads and states."""
         y = self.initial_state() if y is None else y
         return Rodas5(passive=_PASSIVE, sparsity=jacobian_sparsity(
-            self.vector_field, 0.0, y, passive=_PASSIVE, probes=probes))
+            self.vector_field, 0.0, y, passive=_PASSIVE, probes=probes, lu=lu))
 
     def initial_state(self, t=0.0):
         """The network at its steady state for the loads at `t` (`equilibrium`), each

@@ -35,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._sparse import JacobianSparsity, compressed_jacobian, jvps, sparse_matvec, sparse_solve
+from ._sparse import (JacobianSparsity, compressed_jacobian, jvps, sparse_factor, sparse_matvec,
+                      sparse_solve)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -337,9 +338,10 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
             se, pe = sp.stiff_entries, sp.passive_entries
             on_diagonal = jnp.asarray(sp.rows[se] == sp.cols[se])
             w_data = jnp.where(on_diagonal, 1.0 / hg, 0.0) - entries[se]
+            w_factors = sparse_factor(sp, w_data)  # once per step, for every stage
 
             def solve(r):
-                return sparse_solve(sp, w_data, r)
+                return sparse_solve(sp, w_data, r, w_factors)
 
             def passive_rate(ks):
                 return sparse_matvec(sp.rows[pe] - n_s, sp.cols[pe], entries[pe], ks, n_p)

@@ -50,8 +50,11 @@ class JacobianSparsity:
     rows: np.ndarray
     cols: np.ndarray
     colours: np.ndarray
+    lu: str = "xla"
 
     def __post_init__(self):
+        if self.lu not in ("xla", "superlu"):
+            raise ValueError(f"JacobianSparsity: lu must be 'xla' or 'superlu', got {self.lu!r}")
         rows, cols = np.asarray(self.rows), np.asarray(self.cols)
         if rows.shape != cols.shape or rows.ndim != 1:
             raise ValueError("JacobianSparsity: rows and cols must be 1-d and of one length")
@@ -86,9 +89,11 @@ class JacobianSparsity:
 
     @functools.cached_property
     def _lu(self):
-        """The SuperLU holder of this pattern, made on first use."""
+        """The factorisation of this pattern (`_LevelLU` or the `_SuperLU` holder), made
+        on first use."""
         e = self.stiff_entries
-        return _SuperLU(self.n_stiff, self.rows[e], self.cols[e])
+        kind = _LevelLU if self.lu == "xla" else _SuperLU
+        return kind(self.n_stiff, self.rows[e], self.cols[e])
 
 
 def colour_columns(rows, cols, n_cols) -> np.ndarray:
@@ -132,14 +137,17 @@ def _flat_field(vector_field, t, y, args, passive):
 
 
 def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, spread=0.1,
-                      seed=0) -> JacobianSparsity:
+                      seed=0, lu="xla") -> JacobianSparsity:
     """Detect the pattern of `vector_field`'s Jacobian at and around the state `y`.
 
     The union of the nonzeros of the dense Jacobian (`jax.jacfwd`, once, compiled) at `y`
     and at `probes - 1` random perturbations of it (each state scaled by a factor in
     1 ± `spread`, plus `spread` × its mean magnitude). `passive`: the keys kept out of
-    the Jacobian's columns, as the solver's. Costs one dense Jacobian per probe: meant
-    for once per network structure, not per step."""
+    the Jacobian's columns, as the solver's. `lu`: how a step factorises
+    `I/(hγ) - J`: `"xla"` (the default: LU without pivoting in a fixed order, inside the
+    compiled step, vectorised under vmap) or `"superlu"` (SciPy's SuperLU with threshold
+    pivoting, through a host callback). Costs one dense Jacobian per probe: meant for
+    once per network structure, not per step."""
     if not (isinstance(probes, int) and probes >= 1):
         raise ValueError(f"jacobian_sparsity: probes must be an int >= 1, got {probes!r}")
     passive = tuple(k for k in passive if isinstance(y, dict) and k in y)
@@ -161,7 +169,7 @@ def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, sp
     pattern[np.arange(n_s), np.arange(n_s)] = True
     rows, cols = np.nonzero(pattern)
     return JacobianSparsity(n_s, pattern.shape[0] - n_s, rows.astype(np.int32),
-                            cols.astype(np.int32), colour_columns(rows, cols, n_s))
+                            cols.astype(np.int32), colour_columns(rows, cols, n_s), lu)
 
 
 def jvps(f_t, t0, s0, seeds):
@@ -187,18 +195,32 @@ def sparse_matvec(rows, cols, data, x, n_rows):
     return jax.ops.segment_sum(data * x[cols], rows, n_rows, indices_are_sorted=False)
 
 
-def sparse_solve(sparsity: JacobianSparsity, data, b):
+def sparse_factor(sparsity: JacobianSparsity, data):
+    """The factors of the stiff block with entries `data`, for `sparse_solve`: the
+    slots of L + U (`lu="xla"`), or `data` itself (SuperLU factorises on the host, once
+    per matrix, on its first solve)."""
+    return sparsity._lu.factor(data) if sparsity.lu == "xla" else data
+
+
+def sparse_solve(sparsity: JacobianSparsity, data, b, factors=None):
     """Solve `A x = b`, `A` the stiff block with entries `data` (at the pattern's stiff
-    entries), by SuperLU; differentiable in `data` and `b`. A singular matrix gives NaN
-    (the Rosenbrock step is then rejected and shrunk)."""
+    entries), with `factors` (`sparse_factor`; made here if not given), by the pattern's
+    `lu`: differentiable in `data` and `b` either way. A singular matrix gives inf or
+    NaN (the Rosenbrock step is then rejected and shrunk)."""
     e = sparsity.stiff_entries
     rows, cols = sparsity.rows[e], sparsity.cols[e]
     n = sparsity.n_stiff
     lu = sparsity._lu
-    shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
 
     def matvec(x):
         return sparse_matvec(rows, cols, data, x, n)
+
+    if sparsity.lu == "xla":
+        V = lu.factor(data) if factors is None else factors
+        return jax.lax.custom_linear_solve(
+            matvec, b, lambda _, rhs: lu.solve(V, rhs),
+            lambda _, rhs: lu.solve(V, rhs, transpose=True))
+    shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
 
     # One operand per callback: each operand costs a transfer (about 30 µs on a CPU).
     def solve(_, rhs):
@@ -214,12 +236,23 @@ def sparse_solve(sparsity: JacobianSparsity, data, b):
 
 class _SuperLU:
     """SuperLU factorisations of matrices of one pattern, the last few kept: the stages
-    of a step solve with the same matrix, so each step factorises once."""
+    of a step solve with the same matrix, so each step factorises once.
+
+    The fill-reducing order (SuperLU's minimum degree on AᵀA + A) is found once, on a
+    matrix of the pattern with a dominant diagonal, and every later matrix is factorised
+    in that order (`permc_spec="NATURAL"` on the permuted matrix): recomputing the order
+    at each factorisation took half its time on a 1 000-node network."""
 
     keep = 16
 
     def __init__(self, n, rows, cols):
         self.n = n
+        rows, cols = np.asarray(rows, int), np.asarray(cols, int)
+        probe = np.where(rows == cols, 1.0 + n, np.random.default_rng(0).uniform(-1, 1, rows.size))
+        A = scipy.sparse.csc_matrix((probe, (rows, cols)), shape=(n, n))
+        position = scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A").perm_c
+        self.inverse = np.argsort(position)  # the permuted matrix is A[inverse][:, inverse]
+        rows, cols = position[rows], position[cols]
         order = np.lexsort((rows, cols))  # column-major: CSC
         self.order = order
         self.indices = np.asarray(rows[order], np.int32)
@@ -238,7 +271,7 @@ class _SuperLU:
         A = scipy.sparse.csc_matrix((data[self.order], self.indices, self.indptr),
                                     shape=(self.n, self.n))
         try:
-            lu = scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.1)
+            lu = scipy.sparse.linalg.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.1)
         except RuntimeError:  # exactly singular
             lu = None
         with self.lock:
@@ -253,7 +286,143 @@ class _SuperLU:
         lu = self.factors(data)
         if lu is None or not np.all(np.isfinite(b)):
             return np.full(b.shape, np.nan, b.dtype)
-        return lu.solve(b, trans="T" if transpose else "N").astype(b.dtype)
+        x = np.empty_like(b)
+        x[self.inverse] = lu.solve(b[self.inverse], trans="T" if transpose else "N")
+        return x
 
     def solve_transpose(self, data_rhs):
         return self.solve(data_rhs, transpose=True)
+
+
+class _LevelLU:
+    r"""LU without pivoting of matrices of one pattern, in XLA: a schedule found once.
+
+    The order is SuperLU's minimum degree (found once, on a matrix of the pattern with a
+    dominant diagonal), then renumbered by the level of each state in the elimination
+    tree (the same fill). Every entry of the factors at one level depends only on
+    entries at lower levels, so a level's entries are computed together: one gather,
+    multiply and sum over their (padded) lists of products, per level. The triangular
+    solves go level by level too, up and down the tree. A step's factorisation and its
+    stages' solves then stay inside the compiled loop (no host callback) and vectorise
+    under `vmap`. Without pivoting, a zero pivot gives inf or NaN: the Rosenbrock step is
+    rejected and shrunk, and a smaller step makes `I/(hγ) - J` diagonally dominant."""
+
+    def __init__(self, n, rows, cols):
+        rows, cols = np.asarray(rows, int), np.asarray(cols, int)
+        probe = np.where(rows == cols, 1.0 + n, np.random.default_rng(0).uniform(-1, 1, rows.size))
+        A = scipy.sparse.csc_matrix((probe, (rows, cols)), shape=(n, n))
+        mmd = scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A").perm_c
+        r, c = mmd[rows], mmd[cols]
+        # Symbolic factorisation on the structure of A + Aᵀ: the elimination tree, the fill.
+        higher = [set() for _ in range(n)]
+        for a, b in zip(r, c):
+            if a != b:
+                higher[min(a, b)].add(max(a, b))
+        parent = np.full(n, -1)
+        for k in range(n):
+            if higher[k]:
+                parent[k] = p = min(higher[k])
+                higher[p] |= higher[k] - {p}
+        level = np.zeros(n, int)
+        for k in range(n):  # children come before their parents
+            if parent[k] >= 0:
+                level[parent[k]] = max(level[parent[k]], level[k] + 1)
+        # Renumber by level (a topological order of the tree: the same fill).
+        by_level = np.lexsort((np.arange(n), level))
+        new = np.empty(n, int)
+        new[by_level] = np.arange(n)
+        self.position = new[mmd]  # state -> position in the factorised order
+        upper = [sorted(new[j] for j in higher[k]) for k in by_level]  # per new position
+        lev = level[by_level]
+        self.n, self.levels = n, int(lev.max()) + 1 if n else 0
+        self.bounds = np.searchsorted(lev, np.arange(self.levels + 1))  # positions per level
+        lower = [[] for _ in range(n)]
+        for i in range(n):
+            for j in upper[i]:
+                lower[j].append(i)
+        # The entries of L + U, ordered level by level: a level's U rows (diagonal first),
+        # then its L columns.
+        slot = {}
+        u_blocks, l_blocks = [], []
+        for ell in range(self.levels):
+            lo, hi = self.bounds[ell], self.bounds[ell + 1]
+            u = [(k, k) for k in range(lo, hi)] + [(k, j) for k in range(lo, hi) for j in upper[k]]
+            l_ = [(i, k) for k in range(lo, hi) for i in upper[k]]
+            for blk, out in ((u, u_blocks), (l_, l_blocks)):
+                start = len(slot)
+                for e in blk:
+                    slot[e] = len(slot)
+                out.append((start, len(slot)))
+        self.nnz = len(slot)
+        zero = self.nnz  # a slot that stays 0: the padding's
+        low = [set(x) for x in lower]
+
+        def products(i, j):
+            ms = sorted(low[i] & low[j])
+            return [slot[(i, m)] for m in ms], [slot[(m, j)] for m in ms]
+
+        def padded(entries):
+            pa, pb = zip(*(products(i, j) for i, j in entries)) if entries else ((), ())
+            width = max((len(p) for p in pa), default=0)
+            A_ = np.full((len(entries), width), zero, np.int32)
+            B_ = np.full((len(entries), width), zero, np.int32)
+            for k, (x, y) in enumerate(zip(pa, pb)):
+                A_[k, :len(x)], B_[k, :len(y)] = x, y
+            return A_, B_
+
+        entries = sorted(slot, key=slot.get)
+        self.u_steps, self.l_steps = [], []
+        for ell in range(self.levels):
+            u0, u1 = u_blocks[ell]
+            l0, l1 = l_blocks[ell]
+            self.u_steps.append((u0, u1, *padded(entries[u0:u1])))
+            diag = np.asarray([slot[(j, j)] for (_, j) in entries[l0:l1]], np.int32)
+            self.l_steps.append((l0, l1, *padded(entries[l0:l1]), diag))
+        # The matrix's entries into the slots of L + U.
+        pr, pc = self.position[rows], self.position[cols]
+        self.data_slot = np.asarray([slot[(a, b)] for a, b in zip(pr, pc)], np.int32)
+        # Triangular solves, pull form, one level at a time: for each position, the slots
+        # and positions of its row of L (left of the diagonal) and of U (right of it).
+        def ell_rows(lists):
+            out = []
+            for ell in range(self.levels):
+                lo, hi = self.bounds[ell], self.bounds[ell + 1]
+                w = max((len(lists[k]) for k in range(lo, hi)), default=0)
+                S = np.full((hi - lo, w), zero, np.int32)
+                P = np.full((hi - lo, w), n, np.int32)
+                for k in range(lo, hi):
+                    for q, (s_, p_) in enumerate(lists[k]):
+                        S[k - lo, q], P[k - lo, q] = s_, p_
+                out.append((lo, hi, S, P))
+            return out
+
+        self.fwd = ell_rows([[(slot[(i, m)], m) for m in lower[i]] for i in range(n)])  # L y = b
+        self.bwd = ell_rows([[(slot[(i, j)], j) for j in upper[i]] for i in range(n)])  # U x = y
+        self.fwd_t = ell_rows([[(slot[(m, i)], m) for m in lower[i]] for i in range(n)])  # Uᵀ z = b
+        self.bwd_t = ell_rows([[(slot[(j, i)], j) for j in upper[i]] for i in range(n)])  # Lᵀ x = z
+        self.diag = np.asarray([slot[(k, k)] for k in range(n)], np.int32)
+
+    def factor(self, data):
+        """The slots of L + U (then a zero) for the matrix's entries `data`."""
+        V = jnp.zeros(self.nnz + 1, data.dtype).at[self.data_slot].set(data)
+        for (u0, u1, ua, ub), (l0, l1, la, lb, diag) in zip(self.u_steps, self.l_steps):
+            V = V.at[u0:u1].set(V[u0:u1] - jnp.sum(V[ua] * V[ub], axis=1))
+            V = V.at[l0:l1].set((V[l0:l1] - jnp.sum(V[la] * V[lb], axis=1)) / V[diag])
+        return V
+
+    def _sweep(self, V, b, steps, diag):
+        x = jnp.concatenate([b, jnp.zeros(1, b.dtype)])
+        for lo, hi, S, P in steps:
+            xl = x[lo:hi] - jnp.sum(V[S] * x[P], axis=1)
+            x = x.at[lo:hi].set(xl if diag is None else xl / V[diag[lo:hi]])
+        return x[:-1]
+
+    def solve(self, V, b, transpose=False):
+        bp = jnp.zeros_like(b).at[self.position].set(b)
+        if transpose:
+            z = self._sweep(V, bp, self.fwd_t, self.diag)
+            x = self._sweep(V, z, self.bwd_t[::-1], None)
+        else:
+            y = self._sweep(V, bp, self.fwd, None)
+            x = self._sweep(V, y, self.bwd[::-1], self.diag)
+        return x[self.position]

@@ -1,5 +1,7 @@
-"""Sparse Jacobians in the Rosenbrock step: the pattern, the colouring, the SuperLU solve,
-and a run that equals the dense step's (values and gradients)."""
+"""Sparse Jacobians in the Rosenbrock step: the pattern, the colouring, the XLA and SuperLU
+factorisations, and a run that equals the dense step's (values and gradients)."""
+
+import dataclasses
 
 import diffrax as dfx
 import jax
@@ -87,12 +89,37 @@ def test_gradients_through_the_sparse_solve(runs):
     np.testing.assert_allclose(grad, fd, rtol=1e-5)
 
 
-def test_singular_matrix_gives_nan():
-    sp = ej.jacobian_sparsity(lambda t, y, a: -y, 0.0, jnp.ones(3))
+@pytest.mark.parametrize("lu", ["xla", "superlu"])
+def test_singular_matrix_gives_a_nonfinite_solution(lu):
+    sp = ej.jacobian_sparsity(lambda t, y, a: -y, 0.0, jnp.ones(3), lu=lu)
     x = sparse_solve(sp, jnp.zeros(sp.stiff_entries.size), jnp.ones(3))
-    assert np.all(np.isnan(x))
+    assert not np.any(np.isfinite(x))
     x = sparse_solve(sp, jnp.full(sp.stiff_entries.size, 2.0), jnp.ones(3))
     np.testing.assert_allclose(x, 0.5)
+
+
+def test_the_xla_and_superlu_factorisations_solve_alike():
+    # A meshed network's pattern (fill-in, several levels of the elimination tree), a
+    # random matrix on it with a dominant diagonal: both solves, plain and transposed
+    # (the reverse-mode path), against the dense solve.
+    net = ej.synthetic_network(30, "meshed", seed=2)
+    y0 = net.initial_state()
+    sp = ej.jacobian_sparsity(net.vector_field, 0.0, y0, passive=("c", "q"), probes=1)
+    sps = {"xla": sp, "superlu": dataclasses.replace(sp, lu="superlu")}
+    e = sp.stiff_entries
+    rows, cols, n = sp.rows[e], sp.cols[e], sp.n_stiff
+    assert sp._lu.levels > 3 and sp._lu.nnz > e.size  # a tree of levels, and fill
+    rng = np.random.default_rng(0)
+    data = np.where(rows == cols, 20.0, 0.0) + rng.normal(size=rows.size)
+    A = np.zeros((n, n))
+    A[rows, cols] = data
+    b = rng.normal(size=n)
+    for lu, s in sps.items():
+        x = jax.jit(lambda d, bb, s=s: sparse_solve(s, d, bb))(data, b)
+        np.testing.assert_allclose(A @ x, b, atol=1e-12, err_msg=lu)
+        g = jax.jit(jax.grad(lambda bb, s=s: jnp.sum(sparse_solve(s, jnp.asarray(data), bb) ** 2)))(b)
+        np.testing.assert_allclose(g, 2 * np.linalg.solve(A.T, np.linalg.solve(A, b)),
+                                   rtol=1e-9, err_msg=lu)
 
 
 def test_a_pattern_for_another_state_is_refused():
