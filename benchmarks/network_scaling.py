@@ -247,9 +247,12 @@ def main():
                         row = json.loads(line[4:])
                         rows.append(row)
                         print(json.dumps(row), flush=True)
+    # The provenance before the output is opened: truncating a tracked file would make
+    # the tree read as dirty.
+    meta = dict(provenance(), command="python " + " ".join(sys.argv), t1=args.t1,
+                reference_tol=REF_TOL)
     with open(args.out, "w") as f:
-        f.write(dumps(dict(meta=dict(provenance(), command="python " + " ".join(sys.argv),
-                                     t1=args.t1, reference_tol=REF_TOL), rows=rows)))
+        f.write(dumps(dict(meta=meta, rows=rows)))
     report(rows)
     plot(rows, os.path.splitext(args.out)[0] + ".png")
 

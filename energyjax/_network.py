@@ -606,11 +606,12 @@ class Network(eqx.Module):
         r"""`Rodas5` with this network's sparse Jacobian: its pattern detected at and around
         `y` (default `initial_state()`, `jacobian_sparsity`), probed by `colours + 1` jvps
         and factorised once per step (`lu`: `"xla"`, inside the compiled step, or
-        `"superlu"`, SciPy's, with pivoting, on the host). For large networks: a step then costs
-        about linear in the number of components instead of the dense $O(n^3)$; on small
-        ones (tens of nodes) the dense default is faster (BENCHMARKS.md). Detect once per
-        network structure and pass the solver to every run of it (`simulate_network`'s
-        `solver`): the pattern holds for other parameters, loads and states."""
+        `"superlu"`, SciPy's, with pivoting, on the host). A step then costs about linear
+        in the number of components instead of the dense $O(n^3)$, and with `"xla"` it was
+        faster than the dense default from 10 nodes on, at a longer compile
+        (BENCHMARKS.md). Detect once per network structure and pass the solver to every
+        run of it (`simulate_network`'s `solver`): the pattern holds for other
+        parameters, loads and states."""
         y = self.initial_state() if y is None else y
         return Rodas5(passive=_PASSIVE, sparsity=jacobian_sparsity(
             self.vector_field, 0.0, y, passive=_PASSIVE, probes=probes, lu=lu))
@@ -737,8 +738,8 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
     - A second run of a network of the same structure (other parameters, loads, initial
       state or horizon) reuses the compiled solve; a sampled run's period count is
       static, so another horizon or period compiles anew.
-    - `solver`: for networks of a few hundred nodes and more, `network.sparse_solver()`
-      (a sparse Jacobian and SuperLU; the dense default is faster below that).
+    - `solver`: `network.sparse_solver()` for a sparse Jacobian and LU (faster per step
+      from 10 nodes on, compiles longer; the dense Rodas5 by default).
     - `adjoint`: the solve's (each period's, when sampled), for gradients: default
       diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp."""
     check_positive("map_tol (singular-map margin)", map_tol)

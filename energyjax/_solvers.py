@@ -256,7 +256,8 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
 
     `sparsity`: a `JacobianSparsity` (`jacobian_sparsity`) for large sparse systems
     (networks): the Jacobian from `colours + 1` jvps instead of `n + 1` and `W`
-    factorised once per step by SuperLU instead of a dense LU; `None` (default): dense.
+    factorised once per step by a sparse LU (its `lu`: in XLA, or SciPy's SuperLU)
+    instead of a dense one; `None` (default): dense.
 
     `unroll_stages`: trace the vector field once per stage instead of once in a
     loop over the stages (longer compilation; see BENCHMARKS.md for the run time).

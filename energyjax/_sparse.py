@@ -9,17 +9,20 @@ instead of the dense $O(n^3)$:
   distance-2 colouring, Curtis–Powell–Reid) and probed with one Jacobian-vector
   product each: the step takes `colours + 1` jvps (the time derivative too) instead of
   $n + 1$, and reads the entries back from the pattern.
-- **Sparse LU.** $W = I/(h\gamma) - J$ is factorised once per step by SuperLU
-  (`scipy.sparse.linalg.splu`, through `jax.pure_callback`) and the factors serve every
-  stage: a solve is keyed by the matrix's entries, and the last factorisations are kept.
-  `jax.lax.custom_linear_solve` makes the solve differentiable (forward and reverse
-  mode: the transposed solve reuses the factors).
+- **Sparse LU**, once per step, its factors serving every stage; `lu` chooses how.
+  `"xla"` (the default, `_LevelLU`): LU without pivoting in a fill-reducing order found
+  once, computed level by level of the elimination tree inside the compiled step, so
+  that it needs no host round trip and vectorises under `vmap`. `"superlu"`
+  (`_SuperLU`): SciPy's SuperLU with threshold pivoting, through `jax.pure_callback`,
+  a solve keyed by the matrix's entries and the last factorisations kept; a vmapped
+  batch is solved sample by sample on the host, and past 16 samples each stage
+  factorises anew. Either way `jax.lax.custom_linear_solve` makes the solve
+  differentiable (forward and reverse mode: the transposed solve reuses the factors).
 
 The pattern is found numerically (`jacobian_sparsity`): the union of the nonzeros of the
 dense Jacobian at a few random perturbations of a state. An entry that is zero at every
 probe but not always (a `where` whose other branch is never taken there) would be
-missed; the probes are spread to make that unlikely. A batch under `vmap` solves sample
-by sample on the host, and past 16 samples each stage factorises anew.
+missed; the probes are spread to make that unlikely.
 """
 
 import collections

@@ -120,6 +120,11 @@ def test_the_xla_and_superlu_factorisations_solve_alike():
         g = jax.jit(jax.grad(lambda bb, s=s: jnp.sum(sparse_solve(s, jnp.asarray(data), bb) ** 2)))(b)
         np.testing.assert_allclose(g, 2 * np.linalg.solve(A.T, np.linalg.solve(A, b)),
                                    rtol=1e-9, err_msg=lu)
+    # A batch under vmap: one matrix per sample, each solved as alone.
+    scale = np.array([1.0, 2.0, 0.5])
+    xs = jax.jit(jax.vmap(lambda c: sparse_solve(sp, c * jnp.asarray(data), jnp.asarray(b))))(scale)
+    for c, x in zip(scale, xs):
+        np.testing.assert_allclose(c * (A @ x), b, atol=1e-12)
 
 
 def test_a_pattern_for_another_state_is_refused():
