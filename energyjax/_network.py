@@ -160,7 +160,8 @@ class NodeLoads(eqx.Module):
     leaf shapes) are stacked into one and their powers evaluated by one `vmap`, instead
     of one trace per node. On a 1 000-node network this makes the vector field about 4×
     faster and its trace about N times smaller. Loads whose leaves are not all arrays
-    are kept one by one. `loads` gives them back in node order."""
+    (a Python number may be used as a static value) are kept one by one. `loads` gives
+    them back in node order."""
 
     groups: tuple  # a stacked load per kind, or a tuple of loads (kept one by one)
     stacked: tuple[bool, ...] = eqx.field(static=True)
@@ -171,8 +172,13 @@ class NodeLoads(eqx.Module):
         kinds: dict = {}
         for k, ld in enumerate(loads):
             leaves, treedef = jax.tree.flatten(ld)
-            stackable = all(eqx.is_array_like(x) for x in leaves)
-            key = (treedef, tuple(np.shape(x) for x in leaves)) if stackable else ("one", k)
+            key = ("one", k)
+            if all(eqx.is_array(x) for x in leaves):  # not Python numbers: they may be static
+                try:
+                    key = (treedef, tuple(np.shape(x) for x in leaves))
+                    hash(key)
+                except TypeError:  # an unhashable static field: kept on its own
+                    key = ("one", k)
             kinds.setdefault(key, []).append(k)
         groups, stacked, index = [], [], []
         for key, idx in kinds.items():
@@ -200,7 +206,11 @@ class NodeLoads(eqx.Module):
         parts = [jax.vmap(lambda ld: ld.power(t))(g) if st
                  else jnp.stack([ld.power(t) for ld in g])
                  for g, st in zip(self.groups, self.stacked)]
-        return jnp.concatenate([jnp.reshape(p, (-1,)) for p in parts])[np.asarray(self.order)]
+        for p, idx in zip(parts, self.index):
+            if p.shape != (len(idx),):
+                raise NetworkError(f"the loads at node indices {list(idx[:5])} have powers "
+                                   f"of shape {p.shape[1:]}; a load's power must be a scalar")
+        return jnp.concatenate(parts)[np.asarray(self.order)]
 
 
 class Network(eqx.Module):

@@ -323,7 +323,7 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
             J_ps = jac[n_s:, 1:]
             factors = _factor(jnp.eye(n_s, dtype=s0.dtype) / hg - jac[:n_s, 1:])
 
-            def solve(r):
+            def solve(r, check=False):  # a dense LU pivots: nothing to check
                 return _solve(factors, r)
 
             def passive_rate(ks):
@@ -340,9 +340,22 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
             on_diagonal = jnp.asarray(sp.rows[se] == sp.cols[se])
             w_data = jnp.where(on_diagonal, 1.0 / hg, 0.0) - entries[se]
             w_factors = sparse_factor(sp, w_data)  # once per step, for every stage
+            w_rows, w_cols = sp.rows[se], sp.cols[se]
+            w_norm = jnp.max(jax.ops.segment_sum(jnp.abs(w_data), w_rows, n_s))
 
-            def solve(r):
-                return sparse_solve(sp, w_data, r, w_factors)
+            def solve(r, check=False):
+                x = sparse_solve(sp, w_data, r, w_factors)
+                if sp.lu != "xla" or not check:
+                    return x
+                # LU without pivoting: a small pivot gives a finite but inaccurate solve,
+                # which the error estimate (from the same solves) would not see. The
+                # first stage's solve is checked (the factors are the same for all):
+                # past √eps of its scale it is made NaN, and the step is rejected.
+                res = r - sparse_matvec(w_rows, w_cols, w_data, x, n_s)
+                scale = jnp.max(jnp.abs(r)) + w_norm * jnp.max(jnp.abs(x))
+                tol = jnp.sqrt(jnp.finfo(x.dtype).eps)
+                bad = jax.lax.stop_gradient(jnp.max(jnp.abs(res)) > tol * scale)
+                return jnp.where(bad, jnp.nan, x)
 
             def passive_rate(ks):
                 return sparse_matvec(sp.rows[pe] - n_s, sp.cols[pe], entries[pe], ks, n_p)
@@ -351,10 +364,10 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
         a, C = jnp.asarray(tab.a, s0.dtype), jnp.asarray(tab.C, s0.dtype)
         c, d = jnp.asarray(tab.c, s0.dtype), jnp.asarray(tab.d, s0.dtype)
 
-        def stage(i, fs, fp, Ks, Kp):
+        def stage(i, fs, fp, Ks, Kp, check=False):
             rs = fs + (d[i] * h) * f_t[:n_s] + _wsum(C[i], Ks) / h
             rp = fp + (d[i] * h) * f_t[n_s:] + _wsum(C[i], Kp) / h
-            ks = solve(rs)
+            ks = solve(rs, check)
             kp = hg * (rp + passive_rate(ks))
             return Ks.at[i].set(ks), Kp.at[i].set(kp)
 
@@ -365,7 +378,7 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
 
         Ks = jnp.zeros((S, n_s), s0.dtype)
         Kp = jnp.zeros((S, n_p), s0.dtype)
-        Ks, Kp = stage(0, f0[:n_s], f0[n_s:], Ks, Kp)
+        Ks, Kp = stage(0, f0[:n_s], f0[n_s:], Ks, Kp, check=True)
         if self.unroll_stages:
             for i in range(1, S):
                 Ks, Kp = body(i, (Ks, Kp))

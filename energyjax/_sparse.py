@@ -66,6 +66,14 @@ class JacobianSparsity:
                              f"state ({self.n_stiff}), got shape {self.colours.shape}")
         if rows.size and (rows.max() >= self.n_stiff + self.n_passive or cols.max() >= self.n_stiff):
             raise ValueError("JacobianSparsity: an entry lies outside the Jacobian")
+        if rows.size and np.unique(rows.astype(np.int64) * self.n_stiff + cols).size != rows.size:
+            raise ValueError("JacobianSparsity: an entry (row, col) appears more than once")
+        diagonal = np.zeros(self.n_stiff, bool)
+        diagonal[cols[rows == cols]] = True
+        if not diagonal.all():
+            raise ValueError(f"JacobianSparsity: the stiff diagonal entries "
+                             f"{np.flatnonzero(~diagonal)[:5].tolist()} are missing: W = "
+                             f"I/(hγ) - J needs every one")
 
     @property
     def n_colours(self) -> int:
@@ -241,7 +249,7 @@ class _SuperLU:
     """SuperLU factorisations of matrices of one pattern, the last few kept: the stages
     of a step solve with the same matrix, so each step factorises once.
 
-    The fill-reducing order (SuperLU's minimum degree on AᵀA + A) is found once, on a
+    The fill-reducing order (SuperLU's minimum degree on Aᵀ + A) is found once, on a
     matrix of the pattern with a dominant diagonal, and every later matrix is factorised
     in that order (`permc_spec="NATURAL"` on the permuted matrix): recomputing the order
     at each factorisation took half its time on a 1 000-node network."""
@@ -302,13 +310,15 @@ class _LevelLU:
 
     The order is SuperLU's minimum degree (found once, on a matrix of the pattern with a
     dominant diagonal), then renumbered by the level of each state in the elimination
-    tree (the same fill). Every entry of the factors at one level depends only on
-    entries at lower levels, so a level's entries are computed together: one gather,
-    multiply and sum over their (padded) lists of products, per level. The triangular
+    tree (the same fill). A level's rows of U depend only on entries at lower levels, and
+    its columns of L on those and on the level's own pivots, so each is computed at once:
+    one gather, multiply and sum over their (padded) lists of products. The triangular
     solves go level by level too, up and down the tree. A step's factorisation and its
     stages' solves then stay inside the compiled loop (no host callback) and vectorise
-    under `vmap`. Without pivoting, a zero pivot gives inf or NaN: the Rosenbrock step is
-    rejected and shrunk, and a smaller step makes `I/(hγ) - J` diagonally dominant."""
+    under `vmap`. Without pivoting, a zero pivot gives inf or NaN, and the Rosenbrock step
+    makes a solve whose residual exceeds √eps of its scale NaN too (a small pivot): the
+    step is then rejected and shrunk, and a smaller step makes `I/(hγ) - J` diagonally
+    dominant."""
 
     def __init__(self, n, rows, cols):
         rows, cols = np.asarray(rows, int), np.asarray(cols, int)

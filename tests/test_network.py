@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import energyjax as ej
+from energyjax._network import NodeLoads
 
 
 def _solve(net, t1):
@@ -148,6 +149,21 @@ def test_a_component_that_cannot_sit_at_a_dc_node_is_refused():
     node's voltage."""
     with pytest.raises(ej.NetworkError, match="SynchronousGenerator shares its flow"):
         ej.Source(ej.SynchronousGenerator())
+
+
+def test_loads_are_stacked_by_kind_and_come_back_in_node_order():
+    # Constant loads, sums and a sinusoid among six nodes: three kinds, each evaluated by
+    # one vmap; the powers and the loads come back in node order.
+    loads = [ej.ConstantLoad(100.0), ej.ConstantLoad(50.0) + ej.SigmoidStep(10.0, 0.1, 200.0),
+             ej.Sinusoid(5.0, 50.0), ej.ConstantLoad(300.0),
+             ej.ConstantLoad(20.0) + ej.SigmoidStep(30.0, 0.2, 100.0), ej.ConstantLoad(0.0)]
+    table = NodeLoads(loads)
+    assert len(table.groups) == 3 and all(table.stacked)
+    t = 0.123
+    np.testing.assert_allclose(table.power(t), [float(ld.power(t)) for ld in loads], rtol=1e-14)
+    assert [type(ld) for ld in table.loads] == [type(ld) for ld in loads]
+    with pytest.raises(ej.NetworkError, match="must be a scalar"):
+        NodeLoads([ej.ConstantLoad(jnp.ones(2)), ej.ConstantLoad(1.0)]).power(0.0)
 
 
 def test_a_line_with_a_bad_impedance_is_refused():
