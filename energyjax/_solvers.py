@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._sparse import (JacobianSparsity, compressed_jacobian, jvps, sparse_factor, sparse_matvec,
-                      sparse_solve)
+from ._sparse import (JacobianSparsity, accurate_or_nan, compressed_jacobian, jvps, sparse_factor,
+                      sparse_matvec, sparse_solve)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -340,22 +340,13 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
             on_diagonal = jnp.asarray(sp.rows[se] == sp.cols[se])
             w_data = jnp.where(on_diagonal, 1.0 / hg, 0.0) - entries[se]
             w_factors = sparse_factor(sp, w_data)  # once per step, for every stage
-            w_rows, w_cols = sp.rows[se], sp.cols[se]
-            w_norm = jnp.max(jax.ops.segment_sum(jnp.abs(w_data), w_rows, n_s))
 
             def solve(r, check=False):
                 x = sparse_solve(sp, w_data, r, w_factors)
-                if sp.lu != "xla" or not check:
-                    return x
                 # LU without pivoting: a small pivot gives a finite but inaccurate solve,
                 # which the error estimate (from the same solves) would not see. The
-                # first stage's solve is checked (the factors are the same for all):
-                # past √eps of its scale it is made NaN, and the step is rejected.
-                res = r - sparse_matvec(w_rows, w_cols, w_data, x, n_s)
-                scale = jnp.max(jnp.abs(r)) + w_norm * jnp.max(jnp.abs(x))
-                tol = jnp.sqrt(jnp.finfo(x.dtype).eps)
-                bad = jax.lax.stop_gradient(jnp.max(jnp.abs(res)) > tol * scale)
-                return jnp.where(bad, jnp.nan, x)
+                # first stage's solve is checked (the factors are the same for all).
+                return accurate_or_nan(sp, w_data, r, x) if check and sp.lu == "xla" else x
 
             def passive_rate(ks):
                 return sparse_matvec(sp.rows[pe] - n_s, sp.cols[pe], entries[pe], ks, n_p)

@@ -213,6 +213,19 @@ def sparse_factor(sparsity: JacobianSparsity, data):
     return sparsity._lu.factor(data) if sparsity.lu == "xla" else data
 
 
+def accurate_or_nan(sparsity: JacobianSparsity, data, b, x):
+    """`x`, or NaN if it does not solve `A x = b` (`A` the stiff block with entries
+    `data`) to √eps of the scale `|b| + |A| |x|` (max norms): what an unpivoted LU's small
+    pivot gives. Not differentiated (the test is on the values)."""
+    e = sparsity.stiff_entries
+    rows, cols, n = sparsity.rows[e], sparsity.cols[e], sparsity.n_stiff
+    res = b - sparse_matvec(rows, cols, data, x, n)
+    norm = jnp.max(jax.ops.segment_sum(jnp.abs(data), rows, n))
+    scale = jnp.max(jnp.abs(b)) + norm * jnp.max(jnp.abs(x))
+    bad = jax.lax.stop_gradient(jnp.max(jnp.abs(res)) > jnp.sqrt(jnp.finfo(x.dtype).eps) * scale)
+    return jnp.where(bad, jnp.nan, x)
+
+
 def sparse_solve(sparsity: JacobianSparsity, data, b, factors=None):
     """Solve `A x = b`, `A` the stiff block with entries `data` (at the pattern's stiff
     entries), with `factors` (`sparse_factor`; made here if not given), by the pattern's

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import energyjax as ej
-from energyjax._sparse import colour_columns, sparse_solve
+from energyjax._sparse import accurate_or_nan, colour_columns, sparse_solve
 
 N = 12  # a chain of stiff nonlinear cells
 
@@ -96,6 +96,22 @@ def test_singular_matrix_gives_a_nonfinite_solution(lu):
     assert not np.any(np.isfinite(x))
     x = sparse_solve(sp, jnp.full(sp.stiff_entries.size, 2.0), jnp.ones(3))
     np.testing.assert_allclose(x, 0.5)
+
+
+def test_an_inaccurate_unpivoted_solve_is_made_nan():
+    # [[d, 1], [1, d]] with a tiny d: in either order the first pivot is d, LU without
+    # pivoting loses the solution (its growth is 1/d), and the step's check turns it
+    # into NaN so that the step is rejected; with d = 3 the same solve passes.
+    sp = ej.jacobian_sparsity(lambda t, y, a: a @ y, 0.0, jnp.ones(2), jnp.ones((2, 2)))
+    e = sp.stiff_entries
+    b = jnp.array([1.0, 2.0])
+    for d, ok in ((1e-17, False), (3.0, True)):
+        A = jnp.array([[d, 1.0], [1.0, d]])
+        data = A[sp.rows[e], sp.cols[e]]
+        x = accurate_or_nan(sp, data, b, sparse_solve(sp, data, b))
+        assert bool(jnp.all(jnp.isfinite(x))) == ok, d
+        if ok:
+            np.testing.assert_allclose(A @ x, b, atol=1e-14)
 
 
 def test_the_xla_and_superlu_factorisations_solve_alike():
