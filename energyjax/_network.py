@@ -158,8 +158,8 @@ def _stack(plants):
 class NodeLoads(eqx.Module):
     """The nodes' loads, stacked by kind: the loads of one structure (class, fields and
     leaf shapes) are stacked into one and their powers evaluated by one `vmap`, instead
-    of one trace per node. On a 1 000-node network this makes the vector field about 4×
-    faster and its trace about N times smaller. Loads whose leaves are not all arrays
+    of one trace per node, so that the traced vector field does not grow with the number
+    of nodes. Loads whose leaves are not all arrays
     (a Python number may be used as a static value) are kept one by one. `loads` gives
     them back in node order."""
 

@@ -258,6 +258,14 @@ def sparse_solve(sparsity: JacobianSparsity, data, b, factors=None):
     return jax.lax.custom_linear_solve(matvec, b, solve, transpose_solve)
 
 
+def _fill_reducing_order(n, rows, cols):
+    """SuperLU's minimum-degree order on Aᵀ + A for the pattern (`rows`, `cols`), found on
+    a matrix of it with a dominant diagonal: `position[state]` in the factorised order."""
+    probe = np.where(rows == cols, 1.0 + n, np.random.default_rng(0).uniform(-1, 1, rows.size))
+    A = scipy.sparse.csc_matrix((probe, (rows, cols)), shape=(n, n))
+    return scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A").perm_c
+
+
 class _SuperLU:
     """SuperLU factorisations of matrices of one pattern, the last few kept: the stages
     of a step solve with the same matrix, so each step factorises once.
@@ -272,9 +280,7 @@ class _SuperLU:
     def __init__(self, n, rows, cols):
         self.n = n
         rows, cols = np.asarray(rows, int), np.asarray(cols, int)
-        probe = np.where(rows == cols, 1.0 + n, np.random.default_rng(0).uniform(-1, 1, rows.size))
-        A = scipy.sparse.csc_matrix((probe, (rows, cols)), shape=(n, n))
-        position = scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A").perm_c
+        position = _fill_reducing_order(n, rows, cols)
         self.inverse = np.argsort(position)  # the permuted matrix is A[inverse][:, inverse]
         rows, cols = position[rows], position[cols]
         order = np.lexsort((rows, cols))  # column-major: CSC
@@ -335,9 +341,7 @@ class _LevelLU:
 
     def __init__(self, n, rows, cols):
         rows, cols = np.asarray(rows, int), np.asarray(cols, int)
-        probe = np.where(rows == cols, 1.0 + n, np.random.default_rng(0).uniform(-1, 1, rows.size))
-        A = scipy.sparse.csc_matrix((probe, (rows, cols)), shape=(n, n))
-        mmd = scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A").perm_c
+        mmd = _fill_reducing_order(n, rows, cols)
         r, c = mmd[rows], mmd[cols]
         # Symbolic factorisation on the structure of A + Aᵀ: the elimination tree, the fill.
         higher = [set() for _ in range(n)]
@@ -396,7 +400,7 @@ class _LevelLU:
                 A_[k, :len(x)], B_[k, :len(y)] = x, y
             return A_, B_
 
-        entries = sorted(slot, key=slot.get)
+        entries = list(slot)  # in slot order (insertion order)
         self.u_steps, self.l_steps = [], []
         for ell in range(self.levels):
             u0, u1 = u_blocks[ell]
