@@ -150,11 +150,10 @@ def test_a_pattern_for_another_state_is_refused():
 
 
 def test_a_pattern_with_a_duplicate_or_without_a_diagonal_entry_is_refused():
-    one = np.zeros(3, np.int32)
     with pytest.raises(ValueError, match="more than once"):
         ej.JacobianSparsity(2, 0, np.array([0, 0, 1]), np.array([0, 0, 1]), np.array([0, 1]))
     with pytest.raises(ValueError, match=r"diagonal entries \[1\] are missing"):
-        ej.JacobianSparsity(2, 0, one[:2], np.array([0, 1]), np.array([0, 1]))
+        ej.JacobianSparsity(2, 0, np.zeros(2, np.int32), np.array([0, 1]), np.array([0, 1]))
 
 
 def test_detection_refuses_a_nonfinite_jacobian():
