@@ -12,7 +12,10 @@ instead of the dense $O(n^3)$:
 - **Sparse LU**, once per step, its factors serving every stage; `lu` chooses how.
   `"xla"` (the default, `_LevelLU`): LU without pivoting in a fill-reducing order found
   once, computed level by level of the elimination tree inside the compiled step, so
-  that it needs no host round trip and vectorises under `vmap`. `"superlu"`
+  that it needs no host round trip and vectorises under `vmap`; the narrow top of the
+  tree (up to `dense_root` states) is one dense block, factorised with partial
+  pivoting by LAPACK, where level by level it would be a kernel launch per state.
+  `"superlu"`
   (`_SuperLU`): SciPy's SuperLU with threshold pivoting, through `jax.pure_callback`,
   a solve keyed by the matrix's entries and the last factorisations kept; a vmapped
   batch is solved sample by sample on the host, and past 16 samples each stage
@@ -45,7 +48,10 @@ class JacobianSparsity:
     `rows`, `cols`: the entries, rows over the stiff states then the passive ones
     (`n_stiff + n_passive`), columns over the stiff states; every stiff diagonal entry is
     in the pattern. `colours`: a colour per stiff column, no two columns of one colour
-    sharing a row. Build it with `jacobian_sparsity`.
+    sharing a row. `lu`: the factorisation, `"xla"` or `"superlu"` (module docstring).
+    `dense_root`: with `"xla"`, the top levels of the elimination tree, as many as hold
+    at most this many states, are factorised as one dense block with partial pivoting
+    (0: none). Build it with `jacobian_sparsity`.
     """
 
     n_stiff: int
@@ -54,10 +60,14 @@ class JacobianSparsity:
     cols: np.ndarray
     colours: np.ndarray
     lu: str = "xla"
+    dense_root: int = 64
 
     def __post_init__(self):
         if self.lu not in ("xla", "superlu"):
             raise ValueError(f"JacobianSparsity: lu must be 'xla' or 'superlu', got {self.lu!r}")
+        if not (isinstance(self.dense_root, (int, np.integer)) and self.dense_root >= 0):
+            raise ValueError(f"JacobianSparsity: dense_root must be an int >= 0, got "
+                             f"{self.dense_root!r}")
         rows, cols = np.asarray(self.rows), np.asarray(self.cols)
         if rows.shape != cols.shape or rows.ndim != 1:
             raise ValueError("JacobianSparsity: rows and cols must be 1-d and of one length")
@@ -103,8 +113,9 @@ class JacobianSparsity:
         """The factorisation of this pattern (`_LevelLU` or the `_SuperLU` holder), made
         on first use."""
         e = self.stiff_entries
-        kind = _LevelLU if self.lu == "xla" else _SuperLU
-        return kind(self.n_stiff, self.rows[e], self.cols[e])
+        if self.lu == "xla":
+            return _LevelLU(self.n_stiff, self.rows[e], self.cols[e], self.dense_root)
+        return _SuperLU(self.n_stiff, self.rows[e], self.cols[e])
 
 
 def colour_columns(rows, cols, n_cols) -> np.ndarray:
@@ -148,7 +159,7 @@ def _flat_field(vector_field, t, y, args, passive):
 
 
 def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, spread=0.1,
-                      seed=0, lu="xla") -> JacobianSparsity:
+                      seed=0, lu="xla", dense_root=64) -> JacobianSparsity:
     """Detect the pattern of `vector_field`'s Jacobian at and around the state `y`.
 
     The union of the nonzeros of the dense Jacobian (`jax.jacfwd`, once, compiled) at `y`
@@ -157,7 +168,9 @@ def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, sp
     the Jacobian's columns, as the solver's. `lu`: how a step factorises
     `I/(hγ) - J`: `"xla"` (the default: LU without pivoting in a fixed order, inside the
     compiled step, vectorised under vmap) or `"superlu"` (SciPy's SuperLU with threshold
-    pivoting, through a host callback). Costs one dense Jacobian per probe: meant for
+    pivoting, through a host callback). `dense_root`: with `"xla"`, the top levels of
+    the elimination tree holding at most this many states are factorised as one dense
+    block with partial pivoting (0: none; `JacobianSparsity`). Costs one dense Jacobian per probe: meant for
     once per network structure, not per step."""
     if not (isinstance(probes, int) and probes >= 1):
         raise ValueError(f"jacobian_sparsity: probes must be an int >= 1, got {probes!r}")
@@ -180,7 +193,8 @@ def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, sp
     pattern[np.arange(n_s), np.arange(n_s)] = True
     rows, cols = np.nonzero(pattern)
     return JacobianSparsity(n_s, pattern.shape[0] - n_s, rows.astype(np.int32),
-                            cols.astype(np.int32), colour_columns(rows, cols, n_s), lu)
+                            cols.astype(np.int32), colour_columns(rows, cols, n_s), lu,
+                            dense_root)
 
 
 def jvps(f_t, t0, s0, seeds):
@@ -324,6 +338,35 @@ class _SuperLU:
         return self.solve(data_rhs, transpose=True)
 
 
+def _lu_permutation(pivots):
+    """LAPACK's row interchanges (row k swapped with `pivots[k]`, in turn) as the
+    permutation `perm` with `A[perm] = L U`: the product of the transpositions, taken
+    pairwise in log2(m) batched gathers. (`jax.scipy.linalg.lu_solve` and `jax.lax.linalg.lu`
+    compute it in a loop of m iterations, on a CPU most of a step at m = 100.)"""
+    m = pivots.shape[-1]
+    eye = jnp.arange(m, dtype=pivots.dtype)
+    k = jnp.arange(m)
+    T = jnp.broadcast_to(eye, (m, m))
+    T = T.at[k, pivots].set(k.astype(pivots.dtype)).at[k, k].set(pivots)  # T[k] swaps k, piv[k]
+    while T.shape[0] > 1:
+        if T.shape[0] % 2:
+            T = jnp.concatenate([T, eye[None]])
+        T = jnp.take_along_axis(T[0::2], T[1::2], axis=1)  # (a ∘ b)[i] = a[b[i]]
+    return T[0]
+
+
+def _dense_lu_solve(root, b, transpose=False):
+    """Solve `A x = b` (or `Aᵀ x = b`) with `A[perm] = L U` (`root = (lu, perm)`)."""
+    lu, perm = root
+    tri = jax.lax.linalg.triangular_solve
+    if transpose:  # Aᵀ = Uᵀ Lᵀ P: Uᵀ z = b, Lᵀ w = z, x[perm] = w
+        z = tri(lu, b[:, None], left_side=True, lower=False, transpose_a=True)
+        w = tri(lu, z, left_side=True, lower=True, unit_diagonal=True, transpose_a=True)
+        return jnp.zeros_like(b).at[perm].set(w[:, 0])
+    y = tri(lu, b[perm][:, None], left_side=True, lower=True, unit_diagonal=True)
+    return tri(lu, y, left_side=True, lower=False)[:, 0]
+
+
 class _LevelLU:
     r"""LU without pivoting of matrices of one pattern, in XLA: a schedule found once.
 
@@ -337,9 +380,15 @@ class _LevelLU:
     under `vmap`. Without pivoting, a zero pivot gives inf or NaN, and the Rosenbrock step
     makes a solve whose residual exceeds √eps of its scale NaN too (a small pivot): the
     step is then rejected and shrunk, and a smaller step makes `I/(hγ) - J` diagonally
-    dominant."""
+    dominant.
 
-    def __init__(self, n, rows, cols):
+    The top of the tree is narrow (a meshed network's separators: a chain of one state
+    per level), and each level is a few kernels whose cost is their launch, not their
+    arithmetic. So the top levels holding at most `dense_root` states are one block:
+    its Schur complement (from the lower levels' factors, in one padded step) is
+    factorised dense, with partial pivoting, and solved with by LAPACK."""
+
+    def __init__(self, n, rows, cols, dense_root=0):
         rows, cols = np.asarray(rows, int), np.asarray(cols, int)
         mmd = _fill_reducing_order(n, rows, cols)
         r, c = mmd[rows], mmd[cols]
@@ -366,6 +415,11 @@ class _LevelLU:
         lev = level[by_level]
         self.n, self.levels = n, int(lev.max()) + 1 if n else 0
         self.bounds = np.searchsorted(lev, np.arange(self.levels + 1))  # positions per level
+        # The dense root: the top levels, from `self.top` on, positions from `self.r0`.
+        self.top = self.levels
+        while self.top > 0 and n - self.bounds[self.top - 1] <= dense_root:
+            self.top -= 1
+        self.r0 = int(self.bounds[self.top])
         lower = [[] for _ in range(n)]
         for i in range(n):
             for j in upper[i]:
@@ -387,12 +441,12 @@ class _LevelLU:
         zero = self.nnz  # a slot that stays 0: the padding's
         low = [set(x) for x in lower]
 
-        def products(i, j):
-            ms = sorted(low[i] & low[j])
+        def products(i, j, below=n):
+            ms = sorted(m for m in low[i] & low[j] if m < below)
             return [slot[(i, m)] for m in ms], [slot[(m, j)] for m in ms]
 
-        def padded(entries):
-            pa, pb = zip(*(products(i, j) for i, j in entries)) if entries else ((), ())
+        def padded(entries, below=n):
+            pa, pb = zip(*(products(i, j, below) for i, j in entries)) if entries else ((), ())
             width = max((len(p) for p in pa), default=0)
             A_ = np.full((len(entries), width), zero, np.int32)
             B_ = np.full((len(entries), width), zero, np.int32)
@@ -402,21 +456,28 @@ class _LevelLU:
 
         entries = list(slot)  # in slot order (insertion order)
         self.u_steps, self.l_steps = [], []
-        for ell in range(self.levels):
+        for ell in range(self.top):
             u0, u1 = u_blocks[ell]
             l0, l1 = l_blocks[ell]
             self.u_steps.append((u0, u1, *padded(entries[u0:u1])))
             diag = np.asarray([slot[(j, j)] for (_, j) in entries[l0:l1]], np.int32)
             self.l_steps.append((l0, l1, *padded(entries[l0:l1]), diag))
+        # The root's Schur complement: its entries less the products over lower levels.
+        root = [(i, j) for (i, j) in entries if i >= self.r0 and j >= self.r0]
+        self.root_slots = np.asarray([slot[e] for e in root], np.int32)
+        self.root_index = tuple(np.asarray([e[k] - self.r0 for e in root], np.int32)
+                                for k in (0, 1))
+        self.root_products = padded(root, below=self.r0)
         # The matrix's entries into the slots of L + U.
         pr, pc = self.position[rows], self.position[cols]
         self.data_slot = np.asarray([slot[(a, b)] for a, b in zip(pr, pc)], np.int32)
         # Triangular solves, pull form, one level at a time: for each position, the slots
         # and positions of its row of L (left of the diagonal) and of U (right of it).
-        def ell_rows(lists):
+        def ell_rows(lists, ranges=None):
             out = []
-            for ell in range(self.levels):
-                lo, hi = self.bounds[ell], self.bounds[ell + 1]
+            if ranges is None:
+                ranges = [self.bounds[ell:ell + 2] for ell in range(self.top)]
+            for lo, hi in ranges:
                 w = max((len(lists[k]) for k in range(lo, hi)), default=0)
                 S = np.full((hi - lo, w), zero, np.int32)
                 P = np.full((hi - lo, w), n, np.int32)
@@ -431,28 +492,45 @@ class _LevelLU:
         self.fwd_t = ell_rows([[(slot[(m, i)], m) for m in lower[i]] for i in range(n)])  # Uᵀ z = b
         self.bwd_t = ell_rows([[(slot[(j, i)], j) for j in upper[i]] for i in range(n)])  # Lᵀ x = z
         self.diag = np.asarray([slot[(k, k)] for k in range(n)], np.int32)
+        # The root's right-hand side less the lower levels' part: L's rows (plain), U's
+        # columns (transposed) at the root, over the positions below it.
+        at_root = [(self.r0, n)] if self.r0 < n else []
+        self.root_fwd = ell_rows([[(slot[(i, m)], m) for m in lower[i] if m < self.r0]
+                                  for i in range(n)], at_root)
+        self.root_fwd_t = ell_rows([[(slot[(m, i)], m) for m in lower[i] if m < self.r0]
+                                    for i in range(n)], at_root)
 
     def factor(self, data):
-        """The slots of L + U (then a zero) for the matrix's entries `data`."""
+        """The slots of L + U (then a zero) for the matrix's entries `data`, and the dense
+        root's LU and pivots (`jax.scipy.linalg.lu_factor`; `None` without a root)."""
         V = jnp.zeros(self.nnz + 1, data.dtype).at[self.data_slot].set(data)
         for (u0, u1, ua, ub), (l0, l1, la, lb, diag) in zip(self.u_steps, self.l_steps):
             V = V.at[u0:u1].set(V[u0:u1] - jnp.sum(V[ua] * V[ub], axis=1))
             V = V.at[l0:l1].set((V[l0:l1] - jnp.sum(V[la] * V[lb], axis=1)) / V[diag])
-        return V
+        if self.r0 == self.n:
+            return V, None
+        pa, pb = self.root_products
+        schur = V[self.root_slots] - jnp.sum(V[pa] * V[pb], axis=1)
+        m = self.n - self.r0
+        S = jnp.zeros((m, m), data.dtype).at[self.root_index].set(schur)
+        lu, pivots = jax.scipy.linalg.lu_factor(S)
+        return V, (lu, _lu_permutation(pivots))
 
-    def _sweep(self, V, b, steps, diag):
-        x = jnp.concatenate([b, jnp.zeros(1, b.dtype)])
+    def _sweep(self, V, x, steps, diag):
+        # x: a state vector with a trailing 0 (the padding's position).
         for lo, hi, S, P in steps:
             xl = x[lo:hi] - jnp.sum(V[S] * x[P], axis=1)
             x = x.at[lo:hi].set(xl if diag is None else xl / V[diag[lo:hi]])
-        return x[:-1]
+        return x
 
-    def solve(self, V, b, transpose=False):
-        bp = jnp.zeros_like(b).at[self.position].set(b)
-        if transpose:
-            z = self._sweep(V, bp, self.fwd_t, self.diag)
-            x = self._sweep(V, z, self.bwd_t[::-1], None)
-        else:
-            y = self._sweep(V, bp, self.fwd, None)
-            x = self._sweep(V, y, self.bwd[::-1], self.diag)
+    def solve(self, factors, b, transpose=False):
+        V, root = factors
+        x = jnp.zeros(self.n + 1, b.dtype).at[self.position].set(b)
+        fwd, bwd, root_fwd = ((self.fwd_t, self.bwd_t, self.root_fwd_t) if transpose else
+                              (self.fwd, self.bwd, self.root_fwd))
+        x = self._sweep(V, x, fwd, self.diag if transpose else None)
+        if root is not None:
+            x = self._sweep(V, x, root_fwd, None)
+            x = x.at[self.r0:self.n].set(_dense_lu_solve(root, x[self.r0:self.n], transpose))
+        x = self._sweep(V, x, bwd[::-1], None if transpose else self.diag)
         return x[self.position]

@@ -89,9 +89,10 @@ def test_gradients_through_the_sparse_solve(runs):
     np.testing.assert_allclose(grad, fd, rtol=1e-5)
 
 
-@pytest.mark.parametrize("lu", ["xla", "superlu"])
-def test_singular_matrix_gives_a_nonfinite_solution(lu):
+@pytest.mark.parametrize("lu, dense_root", [("xla", 64), ("xla", 0), ("superlu", 64)])
+def test_singular_matrix_gives_a_nonfinite_solution(lu, dense_root):
     sp = ej.jacobian_sparsity(lambda t, y, a: -y, 0.0, jnp.ones(3), lu=lu)
+    sp = dataclasses.replace(sp, dense_root=dense_root)
     x = sparse_solve(sp, jnp.zeros(sp.stiff_entries.size), jnp.ones(3))
     assert not np.any(np.isfinite(x))
     x = sparse_solve(sp, jnp.full(sp.stiff_entries.size, 2.0), jnp.ones(3))
@@ -101,8 +102,11 @@ def test_singular_matrix_gives_a_nonfinite_solution(lu):
 def test_an_inaccurate_unpivoted_solve_is_made_nan():
     # [[d, 1], [1, d]] with a tiny d: in either order the first pivot is d, LU without
     # pivoting loses the solution (its growth is 1/d), and the step's check turns it
-    # into NaN so that the step is rejected; with d = 3 the same solve passes.
-    sp = ej.jacobian_sparsity(lambda t, y, a: a @ y, 0.0, jnp.ones(2), jnp.ones((2, 2)))
+    # into NaN so that the step is rejected; with d = 3 the same solve passes. As a
+    # dense root (partial pivoting) the matrix solves accurately at either d.
+    pivoted = ej.jacobian_sparsity(lambda t, y, a: a @ y, 0.0, jnp.ones(2), jnp.ones((2, 2)))
+    assert pivoted._lu.r0 == 0  # all of it the root
+    sp = dataclasses.replace(pivoted, dense_root=0)
     e = sp.stiff_entries
     b = jnp.array([1.0, 2.0])
     for d, ok in ((1e-17, False), (3.0, True)):
@@ -112,19 +116,27 @@ def test_an_inaccurate_unpivoted_solve_is_made_nan():
         assert bool(jnp.all(jnp.isfinite(x))) == ok, d
         if ok:
             np.testing.assert_allclose(A @ x, b, atol=1e-14)
+        x = accurate_or_nan(pivoted, data, b, sparse_solve(pivoted, data, b))
+        np.testing.assert_allclose(A @ x, b, atol=1e-14)
 
 
 def test_the_xla_and_superlu_factorisations_solve_alike():
     # A meshed network's pattern (fill-in, several levels of the elimination tree), a
-    # random matrix on it with a dominant diagonal: both solves, plain and transposed
-    # (the reverse-mode path), against the dense solve.
+    # random matrix on it with a dominant diagonal: the solves, plain and transposed
+    # (the reverse-mode path), against the dense solve. The XLA LU all in levels, with
+    # its top levels as a dense root, and all of it dense; SuperLU.
     net = ej.synthetic_network(30, "meshed", seed=2)
     y0 = net.initial_state()
     sp = ej.jacobian_sparsity(net.vector_field, 0.0, y0, passive=("c", "q"), probes=1)
-    sps = {"xla": sp, "superlu": dataclasses.replace(sp, lu="superlu")}
     e = sp.stiff_entries
     rows, cols, n = sp.rows[e], sp.cols[e], sp.n_stiff
-    assert sp._lu.levels > 3 and sp._lu.nnz > e.size  # a tree of levels, and fill
+    sps = {f"xla, dense root {k}": dataclasses.replace(sp, dense_root=k) for k in (0, 16, n)}
+    sps["superlu"] = dataclasses.replace(sp, lu="superlu")
+    levels = sps["xla, dense root 0"]._lu
+    assert levels.levels > 3 and levels.nnz > e.size and levels.r0 == n  # levels, fill
+    part = sps["xla, dense root 16"]._lu
+    assert 0 < part.top < part.levels and 0 < n - part.r0 <= 16
+    assert sps[f"xla, dense root {n}"]._lu.r0 == 0
     rng = np.random.default_rng(0)
     data = np.where(rows == cols, 20.0, 0.0) + rng.normal(size=rows.size)
     A = np.zeros((n, n))
@@ -138,9 +150,11 @@ def test_the_xla_and_superlu_factorisations_solve_alike():
                                    rtol=1e-9, err_msg=lu)
     # A batch under vmap: one matrix per sample, each solved as alone.
     scale = np.array([1.0, 2.0, 0.5])
-    xs = jax.jit(jax.vmap(lambda c: sparse_solve(sp, c * jnp.asarray(data), jnp.asarray(b))))(scale)
-    for c, x in zip(scale, xs):
-        np.testing.assert_allclose(c * (A @ x), b, atol=1e-12)
+    for s in (sp, sps["xla, dense root 16"]):
+        xs = jax.jit(jax.vmap(lambda c, s=s: sparse_solve(s, c * jnp.asarray(data),
+                                                          jnp.asarray(b))))(scale)
+        for c, x in zip(scale, xs):
+            np.testing.assert_allclose(c * (A @ x), b, atol=1e-12)
 
 
 def test_a_pattern_for_another_state_is_refused():
