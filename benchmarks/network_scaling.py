@@ -5,6 +5,8 @@ SciPy's BDF with a sparse Jacobian, at matched accuracy.
         [--t1 0.05] [--tols 1e-5,1e-6,1e-7,1e-8] [--dense-max 300]
         [--out benchmarks/results/network_scaling.json]
     python benchmarks/network_scaling.py --profile 1000,radial   # where a SuperLU step goes
+    python benchmarks/network_scaling.py --step 1000,meshed [--roots 0,32,64,128]
+        # one XLA-LU step alone, per dense root size (best of 7 runs of 50 steps)
 
 Seeded synthetic networks (`energyjax.synthetic_network`, seed 0): a source (the paper's
 RLC, holding its steady input) at every fifth node, bus capacitors at the others,
@@ -177,6 +179,44 @@ def profile(n, kind, t1, tol=1e-8):
     print(json.dumps(row))
 
 
+def step_cost(n, kind, roots, repeats=7, steps=50):
+    """One sparse (XLA LU) Rodas5 step alone, `steps` of them in a compiled loop, per
+    `dense_root`: the best of `repeats` runs, interleaved, and the compile time."""
+    import dataclasses
+
+    import diffrax as dfx
+    import jax
+
+    import energyjax as ej
+
+    net, y0 = network(n, kind)
+    base = net.sparse_solver(y0)
+    term = dfx.ODETerm(lambda t, y, a: net.vector_field(t, y))
+    runs = {}
+    for root in roots:
+        solver = ej.Rodas5(passive=base.passive,
+                           sparsity=dataclasses.replace(base.sparsity, dense_root=root))
+
+        def loop(y, solver=solver):
+            return jax.lax.fori_loop(
+                0, steps, lambda i, y: solver.step(term, 0.0, 1e-5, y, None, None, False)[0], y)
+
+        run = jax.jit(loop)
+        start = time.perf_counter()
+        jax.block_until_ready(run(y0))
+        runs[root] = (run, solver.sparsity._lu, time.perf_counter() - start)
+    best = {root: float("inf") for root in roots}
+    for _ in range(repeats):
+        for root, (run, _, _) in runs.items():
+            start = time.perf_counter()
+            jax.block_until_ready(run(y0))
+            best[root] = min(best[root], (time.perf_counter() - start) / steps)
+    for root, (run, lu, compile_s) in runs.items():
+        print(json.dumps(dict(n=n, kind=kind, dense_root=root, states=lu.n,
+                              levels=lu.top, root_states=lu.n - lu.r0,
+                              step_ms=best[root] * 1e3, compile_s=compile_s)))
+
+
 def interpolate(points, error):
     """log-log interpolation of wall time at `error` from (error, wall) points; None
     outside their range."""
@@ -199,6 +239,10 @@ def main():
     ap.add_argument("--out", default="benchmarks/results/network_scaling.json")
     ap.add_argument("--profile", metavar="N,KIND",
                     help="time a sparse step's parts on one network (e.g. 1000,radial)")
+    ap.add_argument("--step", metavar="N,KIND",
+                    help="time one XLA-LU step alone per --roots (e.g. 1000,meshed)")
+    ap.add_argument("--roots", default="0,32,64,128",
+                    help="with --step: the dense_root sizes to time")
     ap.add_argument("--replot", action="store_true",
                     help="redraw the figure and tables from --out, run nothing")
     ap.add_argument("--one", nargs=3, metavar=("N", "KIND", "METHOD"), help=argparse.SUPPRESS)
@@ -211,6 +255,13 @@ def main():
         jax.config.update("jax_enable_x64", True)
         n, kind = args.profile.split(",")
         profile(int(n), kind, args.t1)
+        return
+    if args.step:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        n, kind = args.step.split(",")
+        step_cost(int(n), kind, [int(r) for r in args.roots.split(",")])
         return
     if args.one:
         import jax
