@@ -612,13 +612,13 @@ class Network(eqx.Module):
         x = jax.vmap(lambda p, y, r: p.equilibrium(y, r))(self.plant, v_src, r)
         return {"x": x, "v": vb, "i": i}, r
 
-    def sparse_solver(self, y=None, *, probes=3, lu="xla", dense_root=64):
+    def sparse_solver(self, y=None, *, probes=3, lu="xla", dense_root=None):
         r"""`Rodas5` with this network's sparse Jacobian: its pattern detected at and around
         `y` (default `initial_state()`, `jacobian_sparsity`), probed by `colours + 1` jvps
         and factorised once per step (`lu`: `"xla"`, inside the compiled step, or
         `"superlu"`, SciPy's, with pivoting, on the host; `dense_root`: with `"xla"`, the
         top of the elimination tree, up to this many states, factorised as one dense block
-        with partial pivoting, 0 for none). A step then costs about linear
+        with partial pivoting, 0 for none, by default by size: `JacobianSparsity`). A step then costs about linear
         in the number of components instead of the dense $O(n^3)$, and with `"xla"` it was
         faster than the dense default from 10 nodes on, at a longer compile
         (BENCHMARKS.md). Detect once per network structure and pass the solver to every

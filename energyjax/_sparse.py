@@ -13,7 +13,7 @@ instead of the dense $O(n^3)$:
   `"xla"` (the default, `_LevelLU`): LU without pivoting in a fill-reducing order found
   once, computed level by level of the elimination tree inside the compiled step, so
   that it needs no host round trip and vectorises under `vmap`; the narrow top of the
-  tree (up to `dense_root` states) is one dense block, factorised with partial
+  tree (`dense_root`) is one dense block, factorised with partial
   pivoting by LAPACK, where level by level it would be a kernel launch per state.
   `"superlu"`
   (`_SuperLU`): SciPy's SuperLU with threshold pivoting, through `jax.pure_callback`,
@@ -51,7 +51,9 @@ class JacobianSparsity:
     sharing a row. `lu`: the factorisation, `"xla"` or `"superlu"` (module docstring).
     `dense_root`: with `"xla"`, the top levels of the elimination tree, as many as hold
     at most this many states, are factorised as one dense block with partial pivoting
-    (0: none). Build it with `jacobian_sparsity`.
+    (0: none); `None` (default): at most 96 states, and only where that replaces 8
+    levels or more (on 10 nodes, where it would replace 5, it made a step 1.9× slower;
+    `benchmarks/network_scaling.py --step`). Build it with `jacobian_sparsity`.
     """
 
     n_stiff: int
@@ -60,13 +62,14 @@ class JacobianSparsity:
     cols: np.ndarray
     colours: np.ndarray
     lu: str = "xla"
-    dense_root: int = 64
+    dense_root: int | None = None
 
     def __post_init__(self):
         if self.lu not in ("xla", "superlu"):
             raise ValueError(f"JacobianSparsity: lu must be 'xla' or 'superlu', got {self.lu!r}")
-        if not (isinstance(self.dense_root, (int, np.integer)) and self.dense_root >= 0):
-            raise ValueError(f"JacobianSparsity: dense_root must be an int >= 0, got "
+        if not (self.dense_root is None or (isinstance(self.dense_root, (int, np.integer))
+                                            and self.dense_root >= 0)):
+            raise ValueError(f"JacobianSparsity: dense_root must be None or an int >= 0, got "
                              f"{self.dense_root!r}")
         rows, cols = np.asarray(self.rows), np.asarray(self.cols)
         if rows.shape != cols.shape or rows.ndim != 1:
@@ -159,7 +162,7 @@ def _flat_field(vector_field, t, y, args, passive):
 
 
 def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, spread=0.1,
-                      seed=0, lu="xla", dense_root=64) -> JacobianSparsity:
+                      seed=0, lu="xla", dense_root=None) -> JacobianSparsity:
     """Detect the pattern of `vector_field`'s Jacobian at and around the state `y`.
 
     The union of the nonzeros of the dense Jacobian (`jax.jacfwd`, once, compiled) at `y`
@@ -170,7 +173,7 @@ def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, sp
     compiled step, vectorised under vmap) or `"superlu"` (SciPy's SuperLU with threshold
     pivoting, through a host callback). `dense_root`: with `"xla"`, the top levels of
     the elimination tree holding at most this many states are factorised as one dense
-    block with partial pivoting (0: none; `JacobianSparsity`). Costs one dense Jacobian per probe: meant for
+    block with partial pivoting (0: none; default: by size, `JacobianSparsity`). Costs one dense Jacobian per probe: meant for
     once per network structure, not per step."""
     if not (isinstance(probes, int) and probes >= 1):
         raise ValueError(f"jacobian_sparsity: probes must be an int >= 1, got {probes!r}")
@@ -384,9 +387,12 @@ class _LevelLU:
 
     The top of the tree is narrow (a meshed network's separators: a chain of one state
     per level), and each level is a few kernels whose cost is their launch, not their
-    arithmetic. So the top levels holding at most `dense_root` states are one block:
+    arithmetic. So the top levels holding at most `dense_root` states are one block
+    (`None`: `AUTO_ROOT` states, if that replaces `AUTO_ROOT_LEVELS` levels or more):
     its Schur complement (from the lower levels' factors, in one padded step) is
     factorised dense, with partial pivoting, and solved with by LAPACK."""
+
+    AUTO_ROOT, AUTO_ROOT_LEVELS = 96, 8
 
     def __init__(self, n, rows, cols, dense_root=0):
         rows, cols = np.asarray(rows, int), np.asarray(cols, int)
@@ -417,8 +423,11 @@ class _LevelLU:
         self.bounds = np.searchsorted(lev, np.arange(self.levels + 1))  # positions per level
         # The dense root: the top levels, from `self.top` on, positions from `self.r0`.
         self.top = self.levels
-        while self.top > 0 and n - self.bounds[self.top - 1] <= dense_root:
+        limit = self.AUTO_ROOT if dense_root is None else dense_root
+        while self.top > 0 and n - self.bounds[self.top - 1] <= limit:
             self.top -= 1
+        if dense_root is None and self.levels - self.top < self.AUTO_ROOT_LEVELS:
+            self.top = self.levels
         self.r0 = int(self.bounds[self.top])
         lower = [[] for _ in range(n)]
         for i in range(n):

@@ -89,7 +89,7 @@ def test_gradients_through_the_sparse_solve(runs):
     np.testing.assert_allclose(grad, fd, rtol=1e-5)
 
 
-@pytest.mark.parametrize("lu, dense_root", [("xla", 64), ("xla", 0), ("superlu", 64)])
+@pytest.mark.parametrize("lu, dense_root", [("xla", 3), ("xla", 0), ("superlu", None)])
 def test_singular_matrix_gives_a_nonfinite_solution(lu, dense_root):
     sp = ej.jacobian_sparsity(lambda t, y, a: -y, 0.0, jnp.ones(3), lu=lu)
     sp = dataclasses.replace(sp, dense_root=dense_root)
@@ -104,7 +104,8 @@ def test_an_inaccurate_unpivoted_solve_is_made_nan():
     # pivoting loses the solution (its growth is 1/d), and the step's check turns it
     # into NaN so that the step is rejected; with d = 3 the same solve passes. As a
     # dense root (partial pivoting) the matrix solves accurately at either d.
-    pivoted = ej.jacobian_sparsity(lambda t, y, a: a @ y, 0.0, jnp.ones(2), jnp.ones((2, 2)))
+    pivoted = ej.jacobian_sparsity(lambda t, y, a: a @ y, 0.0, jnp.ones(2), jnp.ones((2, 2)),
+                                   dense_root=2)
     assert pivoted._lu.r0 == 0  # all of it the root
     sp = dataclasses.replace(pivoted, dense_root=0)
     e = sp.stiff_entries
@@ -137,6 +138,10 @@ def test_the_xla_and_superlu_factorisations_solve_alike():
     part = sps["xla, dense root 16"]._lu
     assert 0 < part.top < part.levels and 0 < n - part.r0 <= 16
     assert sps[f"xla, dense root {n}"]._lu.r0 == 0
+    # By default, by size: all 71 states here (11 levels); none on 10 radial nodes (5).
+    assert sp._lu.r0 == 0
+    small = ej.synthetic_network(10, "radial", seed=0).sparse_solver().sparsity._lu
+    assert small.levels < 8 and small.r0 == small.n
     rng = np.random.default_rng(0)
     data = np.where(rows == cols, 20.0, 0.0) + rng.normal(size=rows.size)
     A = np.zeros((n, n))
