@@ -2,7 +2,7 @@
 SciPy's BDF with a sparse Jacobian, at matched accuracy.
 
     python benchmarks/network_scaling.py [--sizes 10,100,1000] [--kinds radial,meshed]
-        [--t1 0.05] [--tols 1e-5,1e-6,1e-7,1e-8] [--dense-max 300]
+        [--t1 0.05] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8] [--dense-max 300]
         [--out benchmarks/results/network_scaling.json]
     python benchmarks/network_scaling.py --profile 1000,radial   # where a SuperLU step goes
     python benchmarks/network_scaling.py --step 1000,meshed [--roots 0,32,64,128]
@@ -234,7 +234,7 @@ def main():
     ap.add_argument("--sizes", default="10,100,1000")
     ap.add_argument("--kinds", default="radial,meshed")
     ap.add_argument("--t1", type=float, default=0.05)
-    ap.add_argument("--tols", default="1e-5,1e-6,1e-7,1e-8")
+    ap.add_argument("--tols", default="1e-4,1e-5,1e-6,1e-7,1e-8")
     ap.add_argument("--dense-max", type=int, default=300)
     ap.add_argument("--out", default="benchmarks/results/network_scaling.json")
     ap.add_argument("--profile", metavar="N,KIND",
