@@ -275,9 +275,76 @@ def sparse_solve(sparsity: JacobianSparsity, data, b, factors=None):
     return jax.lax.custom_linear_solve(matvec, b, solve, transpose_solve)
 
 
+def _forest_order(n, rows, cols):
+    """Nested dissection by centroids where the graph of Aᵀ + A is a forest (a radial
+    network's): each component's centroid, the state whose removal leaves no part of more
+    than half of it, is eliminated after the parts, recursively. The elimination tree is
+    then O(log n) deep: 10 levels on a 1 000-node radial network, where minimum degree
+    gave 29 (at 35 % more fill). `position[state]`, or `None` if the graph has a cycle."""
+    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+    off = rows != cols
+    lo, hi = np.minimum(rows[off], cols[off]), np.maximum(rows[off], cols[off])
+    edges = np.unique(lo * n + hi)
+    adj = [[] for _ in range(n)]
+    for u, v in zip((edges // n).tolist(), (edges % n).tolist()):
+        adj[u].append(v)
+        adj[v].append(u)
+    removed = np.zeros(n, bool)
+
+    def component(start):  # the states reachable from `start` past the removed ones
+        seen, out, k = {start}, [start], 0
+        while k < len(out):
+            for w in adj[out[k]]:
+                if not removed[w] and w not in seen:
+                    seen.add(w)
+                    out.append(w)
+            k += 1
+        return out
+
+    components, covered = [], np.zeros(n, bool)
+    for s in range(n):
+        if not covered[s]:
+            components.append(component(s))
+            covered[components[-1]] = True
+    if edges.size != n - len(components):
+        return None
+    order, tasks = [], [("split", c) for c in components]
+    while tasks:  # post-order: a centroid after the parts it separates
+        kind, item = tasks.pop()
+        if kind == "emit":
+            order.append(item)
+            continue
+        parent, bfs = {item[0]: -1}, item  # `item` is in breadth-first order from item[0]
+        for u in bfs:
+            for w in adj[u]:
+                if not removed[w] and w not in parent:
+                    parent[w] = u
+        size = dict.fromkeys(bfs, 1)
+        for u in reversed(bfs[1:]):
+            size[parent[u]] += size[u]
+        c = bfs[0]
+        while True:  # down to the heavy child while one holds more than half
+            heavy = [w for w in adj[c] if not removed[w] and parent[w] == c
+                     and size[w] > len(bfs) // 2]
+            if not heavy:
+                break
+            c = heavy[0]
+        removed[c] = True
+        tasks.append(("emit", c))
+        tasks.extend(("split", component(w)) for w in adj[c] if not removed[w])
+    position = np.empty(n, int)
+    position[np.asarray(order, int)] = np.arange(n)
+    return position
+
+
 def _fill_reducing_order(n, rows, cols):
-    """SuperLU's minimum-degree order on Aᵀ + A for the pattern (`rows`, `cols`), found on
-    a matrix of it with a dominant diagonal: `position[state]` in the factorised order."""
+    """The order in which to factorise the pattern (`rows`, `cols`): `position[state]`.
+    Nested dissection by centroids where its graph is a forest (`_forest_order`), else
+    SuperLU's minimum-degree order on Aᵀ + A, found on a matrix of the pattern with a
+    dominant diagonal."""
+    tree = _forest_order(n, np.asarray(rows), np.asarray(cols))
+    if tree is not None:
+        return tree
     probe = np.where(rows == cols, 1.0 + n, np.random.default_rng(0).uniform(-1, 1, rows.size))
     A = scipy.sparse.csc_matrix((probe, (rows, cols)), shape=(n, n))
     return scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A").perm_c

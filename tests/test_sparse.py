@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import energyjax as ej
-from energyjax._sparse import accurate_or_nan, colour_columns, sparse_solve
+from energyjax._sparse import _forest_order, accurate_or_nan, colour_columns, sparse_solve
 
 N = 12  # a chain of stiff nonlinear cells
 
@@ -192,3 +192,24 @@ def test_network_sparse_solver_equals_dense():
     np.testing.assert_array_equal(a.stats["num_steps"], b.stats["num_steps"])
     for key in a.ys:
         np.testing.assert_allclose(b.ys[key], a.ys[key], rtol=1e-9, atol=1e-9)
+
+
+def test_a_radial_pattern_is_ordered_by_centroids():
+    # A radial network's graph is a tree: nested dissection by centroids keeps its
+    # elimination tree O(log n) deep (minimum degree gave 17 levels here), and the
+    # factorisation in that order solves as the dense solve. A cycle: no tree order.
+    sp = ej.synthetic_network(100, "radial", seed=0).sparse_solver().sparsity
+    e = sp.stiff_entries
+    rows, cols, n = sp.rows[e], sp.cols[e], sp.n_stiff
+    position = _forest_order(n, rows, cols)
+    assert sorted(position) == list(range(n))
+    assert sp._lu.levels <= np.log2(n)  # 7 levels for 219 states
+    rng = np.random.default_rng(1)
+    data = np.where(rows == cols, 20.0, 0.0) + rng.normal(size=rows.size)
+    A = np.zeros((n, n))
+    A[rows, cols] = data
+    b = rng.normal(size=n)
+    x = jax.jit(lambda d, bb: sparse_solve(sp, d, bb))(data, b)
+    np.testing.assert_allclose(A @ x, b, atol=1e-12)
+    ring = np.array([0, 1, 2, 0, 1, 2, 1, 2, 0]), np.array([0, 1, 2, 1, 2, 0, 0, 1, 2])
+    assert _forest_order(3, *ring) is None
