@@ -214,7 +214,35 @@ def step_cost(n, kind, roots, repeats=7, steps=50):
     for root, (run, lu, compile_s) in runs.items():
         print(json.dumps(dict(n=n, kind=kind, dense_root=root, states=lu.n,
                               levels=lu.top, root_states=lu.n - lu.r0,
-                              step_ms=best[root] * 1e3, compile_s=compile_s)))
+                              step_ms=best[root] * 1e3, compile_s=compile_s,
+                              **kernels(run, y0, steps))))
+
+
+def kernels(run, y0, steps):
+    """The XLA kernels (thunks) a step launches and their time, from a `jax.profiler`
+    trace of one run: how much of a step is launch overhead rather than arithmetic."""
+    import glob
+    import gzip
+    import tempfile
+
+    import jax
+
+    with tempfile.TemporaryDirectory() as d:
+        jax.block_until_ready(run(y0))
+        jax.profiler.start_trace(d)
+        jax.block_until_ready(run(y0))
+        jax.profiler.stop_trace()
+        (path,) = glob.glob(os.path.join(d, "**", "*.trace.json.gz"), recursive=True)
+        with gzip.open(path) as f:
+            events = json.load(f)["traceEvents"]
+    # The kernels: complete events named by XLA (fusions, custom calls, loops), not the
+    # runtime's own spans (ThunkExecutor, PjRt, Python).
+    own = ("ThunkExecutor", "PjitFunction", "PjRt", "Pjrt", "$", "Slinky", "end:", "Execute")
+    ks = [e for e in events if e.get("ph") == "X" and not e["name"].startswith(own)
+          and "Executable" not in e["name"]]
+    n_kernels = len(ks) / steps
+    median = sorted(e["dur"] for e in ks)[len(ks) // 2] if ks else 0.0
+    return dict(kernels_per_step=n_kernels, median_kernel_us=median)
 
 
 def interpolate(points, error):
