@@ -51,9 +51,11 @@ class JacobianSparsity:
     sharing a row. `lu`: the factorisation, `"xla"` or `"superlu"` (module docstring).
     `dense_root`: with `"xla"`, the top levels of the elimination tree, as many as hold
     at most this many states, are factorised as one dense block with partial pivoting
-    (0: none); `None` (default): at most 96 states, and only where that replaces 8
-    levels or more (on 10 nodes, where it would replace 5, it made a step 1.9× slower;
-    `benchmarks/network_scaling.py --step`). Build it with `jacobian_sparsity`.
+    (0: none); `None` (default): at most 96 states and half of them, and only where
+    that replaces 8 levels or more. A root of every state made a step slower (on 30
+    meshed nodes 0.12 ms against 0.075 ms with none), a root of 30 of their 71 states
+    faster (0.062 ms), and 96 states did best at 1 000 nodes
+    (`benchmarks/network_scaling.py --step`). Build it with `jacobian_sparsity`.
     """
 
     n_stiff: int
@@ -455,7 +457,8 @@ class _LevelLU:
     The top of the tree is narrow (a meshed network's separators: a chain of one state
     per level), and each level is a few kernels whose cost is their launch, not their
     arithmetic. So the top levels holding at most `dense_root` states are one block
-    (`None`: `AUTO_ROOT` states, if that replaces `AUTO_ROOT_LEVELS` levels or more):
+    (`None`: up to `AUTO_ROOT` states and half of them, if that replaces
+    `AUTO_ROOT_LEVELS` levels or more):
     its Schur complement (from the lower levels' factors, in one padded step) is
     factorised dense, with partial pivoting, and solved with by LAPACK."""
 
@@ -490,7 +493,7 @@ class _LevelLU:
         self.bounds = np.searchsorted(lev, np.arange(self.levels + 1))  # positions per level
         # The dense root: the top levels, from `self.top` on, positions from `self.r0`.
         self.top = self.levels
-        limit = self.AUTO_ROOT if dense_root is None else dense_root
+        limit = min(self.AUTO_ROOT, n // 2) if dense_root is None else dense_root
         while self.top > 0 and n - self.bounds[self.top - 1] <= limit:
             self.top -= 1
         if dense_root is None and self.levels - self.top < self.AUTO_ROOT_LEVELS:

@@ -138,8 +138,8 @@ def test_the_xla_and_superlu_factorisations_solve_alike():
     part = sps["xla, dense root 16"]._lu
     assert 0 < part.top < part.levels and 0 < n - part.r0 <= 16
     assert sps[f"xla, dense root {n}"]._lu.r0 == 0
-    # By default, by size: all 71 states here (11 levels); none on 10 radial nodes (5).
-    assert sp._lu.r0 == 0
+    # By default, by size: up to half of the 71 states here; none on 10 radial nodes.
+    assert 0 < n - sp._lu.r0 <= n // 2 and sp._lu.levels - sp._lu.top >= 8
     small = ej.synthetic_network(10, "radial", seed=0).sparse_solver().sparsity._lu
     assert small.levels < 8 and small.r0 == small.n
     rng = np.random.default_rng(0)
