@@ -618,10 +618,10 @@ class Network(eqx.Module):
         and factorised once per step (`lu`: `"xla"`, inside the compiled step, or
         `"superlu"`, SciPy's, with pivoting, on the host; `dense_root`: with `"xla"`, the
         top of the elimination tree, up to this many states, factorised as one dense block
-        with partial pivoting, 0 for none, by default by size: `JacobianSparsity`). A step then costs about linear
-        in the number of components instead of the dense $O(n^3)$, and with `"xla"` it was
-        faster than the dense default from 10 nodes on, at a longer compile
-        (BENCHMARKS.md). Detect once per network structure and pass the solver to every
+        with partial pivoting, 0 for none, by default by size: `JacobianSparsity`). A step
+        then costs about linear in the number of components instead of the dense
+        $O(n^3)$: with `"xla"` it cost about the dense default's at 10 nodes and 4-10x
+        less from 100 on, at a slightly longer compile (BENCHMARKS.md). Detect once per network structure and pass the solver to every
         run of it (`simulate_network`'s `solver`): the pattern holds for other
         parameters, loads and states."""
         y = self.initial_state() if y is None else y
@@ -752,7 +752,7 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
       state or horizon) reuses the compiled solve; a sampled run's period count is
       static, so another horizon or period compiles anew.
     - `solver`: `network.sparse_solver()` for a sparse Jacobian and LU (faster per step
-      from 10 nodes on, compiles longer; the dense Rodas5 by default).
+      from 100 nodes on, compiles a little longer; the dense Rodas5 by default).
     - `adjoint`: the solve's (each period's, when sampled), for gradients: default
       diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp."""
     check_positive("map_tol (singular-map margin)", map_tol)

@@ -356,8 +356,8 @@ class _SuperLU:
     """SuperLU factorisations of matrices of one pattern, the last few kept: the stages
     of a step solve with the same matrix, so each step factorises once.
 
-    The fill-reducing order (SuperLU's minimum degree on Aᵀ + A) is found once, on a
-    matrix of the pattern with a dominant diagonal, and every later matrix is factorised
+    The fill-reducing order (`_fill_reducing_order`) is found once, and every later
+    matrix is factorised
     in that order (`permc_spec="NATURAL"` on the permuted matrix): recomputing the order
     at each factorisation took half its time on a 1 000-node network."""
 
@@ -442,8 +442,8 @@ def _dense_lu_solve(root, b, transpose=False):
 class _LevelLU:
     r"""LU without pivoting of matrices of one pattern, in XLA: a schedule found once.
 
-    The order is SuperLU's minimum degree (found once, on a matrix of the pattern with a
-    dominant diagonal), then renumbered by the level of each state in the elimination
+    The order is `_fill_reducing_order`'s (centroids on a forest, else minimum degree),
+    found once, then renumbered by the level of each state in the elimination
     tree (the same fill). A level's rows of U depend only on entries at lower levels, and
     its columns of L on those and on the level's own pivots, so each is computed at once:
     one gather, multiply and sum over their (padded) lists of products. The triangular
