@@ -70,6 +70,7 @@ class JacobianSparsity:
         if self.lu not in ("xla", "superlu"):
             raise ValueError(f"JacobianSparsity: lu must be 'xla' or 'superlu', got {self.lu!r}")
         if not (self.dense_root is None or (isinstance(self.dense_root, (int, np.integer))
+                                            and not isinstance(self.dense_root, bool)
                                             and self.dense_root >= 0)):
             raise ValueError(f"JacobianSparsity: dense_root must be None or an int >= 0, got "
                              f"{self.dense_root!r}")
@@ -226,8 +227,9 @@ def sparse_matvec(rows, cols, data, x, n_rows):
 
 
 def sparse_factor(sparsity: JacobianSparsity, data):
-    """The factors of the stiff block with entries `data`, for `sparse_solve`: the
-    slots of L + U (`lu="xla"`), or `data` itself (SuperLU factorises on the host, once
+    """The factors of the stiff block with entries `data`, for `sparse_solve`: with
+    `lu="xla"`, `(V, root)`, the slots of L + U and the dense root's `(lu, perm)` (or
+    `None` without a root); with `"superlu"`, `data` itself (SuperLU factorises on the host, once
     per matrix, on its first solve)."""
     return sparsity._lu.factor(data) if sparsity.lu == "xla" else data
 
@@ -440,7 +442,8 @@ def _dense_lu_solve(root, b, transpose=False):
 
 
 class _LevelLU:
-    r"""LU without pivoting of matrices of one pattern, in XLA: a schedule found once.
+    r"""LU of matrices of one pattern, in XLA, without pivoting below its dense root: a
+    schedule found once.
 
     The order is `_fill_reducing_order`'s (centroids on a forest, else minimum degree),
     found once, then renumbered by the level of each state in the elimination
@@ -581,7 +584,8 @@ class _LevelLU:
 
     def factor(self, data):
         """The slots of L + U (then a zero) for the matrix's entries `data`, and the dense
-        root's LU and pivots (`jax.scipy.linalg.lu_factor`; `None` without a root)."""
+        root's LU (`jax.scipy.linalg.lu_factor`) and row permutation (`_lu_permutation`),
+        or `None` without a root."""
         V = jnp.zeros(self.nnz + 1, data.dtype).at[self.data_slot].set(data)
         for (u0, u1, ua, ub), (l0, l1, la, lb, diag) in zip(self.u_steps, self.l_steps):
             V = V.at[u0:u1].set(V[u0:u1] - jnp.sum(V[ua] * V[ub], axis=1))
