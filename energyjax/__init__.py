@@ -63,7 +63,7 @@ _EXPORTS = {
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
         "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "NetworkSolution",
-                     "NodeDraw", "Sampled", "Source", "Trip", "case33bw", "network_metrics",
+                     "Ideal", "NodeDraw", "Sampled", "Source", "Trip", "case33bw", "network_metrics",
                      "ring4", "simulate_network", "synthetic_network"),
     }.items()
     for name in names
@@ -91,6 +91,7 @@ if TYPE_CHECKING:
     from ._network import Network as Network
     from ._network import NetworkError as NetworkError
     from ._network import NetworkSolution as NetworkSolution
+    from ._network import Ideal as Ideal
     from ._network import NodeDraw as NodeDraw
     from ._network import Sampled as Sampled
     from ._network import Trip as Trip

@@ -93,6 +93,34 @@ class Sampled:
         check_positive("Sampled.period (communication period, s)", self.period)
 
 
+@dataclasses.dataclass(frozen=True)
+class Ideal:
+    r"""Ideal communication (the default, `communication=None`): every controller receives
+    its node's draw $r$ at every instant and, with `rates=True`, its two rates, which the
+    energy reference feeds forward (the reference's rates are built from $\dot r$ and
+    $\ddot r$).
+    `rates=False`: the draw alone, its rates taken as zero, as if it were constant; what
+    that leaves out shows in `Network.law_residual(..., rates=False)`. On a network whose
+    lines are stiff the rates are large at a disturbance and, fed forward, can drive the
+    loop away (the networks guide)."""
+
+    rates: bool = True
+
+    def __post_init__(self):
+        if not isinstance(self.rates, bool):
+            raise TypeError(f"Ideal.rates must be a bool, got {self.rates!r}")
+
+
+class _PowerOnly(eqx.Module):
+    """The network's vector field with `Ideal(rates=False)`: a module, not a closure, so
+    that another run of a network of the same structure reuses the compiled solve."""
+
+    network: "Network"
+
+    def __call__(self, t, y, args):
+        return self.network.vector_field(t, y, args, rates=False)
+
+
 class Source(eqx.Module):
     """A source at a node: a plant whose port variable is the node voltage (its
     `port_shared` is `"effort"`), with its output reference `v_ref` [V].
@@ -461,16 +489,22 @@ class Network(eqx.Module):
         sample time."""
         return eqx.tree_at(lambda d: d.t0, held, jnp.where(jnp.isnan(held.t0), t, held.t0))
 
-    def vector_field(self, t, y, args=None):
+    def vector_field(self, t, y, args=None, *, rates=True):
         """The network's rates. `args`: `None` (ideal communication: each controller
-        receives its node's draw and rates at `t`), or the `NodeDraw` sampled and held
-        (`Sampled`; see `received`)."""
+        receives its node's draw and, with `rates`, its rates at `t`; `Ideal`), or the
+        `NodeDraw` sampled and held (`Sampled`; see `received`)."""
         u = self.source_inputs(t, y, args)
         out = self.physics(t, y, u)
         if not self.controlled:
             return out
-        loops = self._loops(t, self.draw_rates(t, y, u) if args is None
-                            else self.received(t, args))
+        if args is not None:
+            draw = self.received(t, args)
+        elif rates:
+            draw = self.draw_rates(t, y, u)
+        else:
+            r = self.draws(t, y)
+            draw = NodeDraw(jnp.asarray(t, float), r, jnp.zeros_like(r), jnp.zeros_like(r))
+        loops = self._loops(t, draw)
         rates = jax.vmap(lambda lp, x, c, q: lp.vector_field(t, {"x": x, "c": c, "q": q}, None))(
             loops, y["x"], y["c"], y["q"])
         return dict(out, c=rates["c"], q=rates["q"])
@@ -483,7 +517,7 @@ class Network(eqx.Module):
         loops = self._loops(t, self.draw_rates(t, y, u))
         return jax.vmap(lambda lp, x, u: lp.control_quantities(t, x, u))(loops, y["x"], u)
 
-    def law_residual(self, t, y, held=None):
+    def law_residual(self, t, y, held=None, *, rates=True):
         r"""Each energy-law source's $\dot Q^m$ as its node sees it: $\ddot e + $ the law's
         feedback, with $e = E - E^{ref}$ from the true draw and $\ddot e$ by `jax.jvp`
         along the network's dynamics (`held`: the sampled draw the controllers use). The
@@ -491,7 +525,8 @@ class Network(eqx.Module):
         round-off with ideal communication; under sampling it is the paper's estimation
         error absorbed into $\dot z^m$, the term its FBLC condition
         ($|\dot Q^m| \le K_2 |p - p^{ref}|$) and SMC reaching bound ($M_\circ > |\dot Q^m|$)
-        are about."""
+        are about. `rates=False`: the controllers received the draw without its rates
+        (`Ideal(rates=False)`)."""
         if not self.controlled or not self.sources.controller.uses_energy_map:
             raise TypeError("law_residual needs energy laws (FBLC, SMC) at the sources")
         t = jnp.asarray(t, float)
@@ -500,7 +535,8 @@ class Network(eqx.Module):
             q = self.control_quantities(t, y, held)
             return q.p - q.p_ref
 
-        e_dot, e_ddot = jax.jvp(e_rate, (t, y), (jnp.ones_like(t), self.vector_field(t, y, held)))
+        e_dot, e_ddot = jax.jvp(e_rate, (t, y),
+                                (jnp.ones_like(t), self.vector_field(t, y, held, rates=rates)))
         q = self.control_quantities(t, y, held)
         fb = jax.vmap(lambda c, q: c.feedback(q))(self.sources.controller, q)
         return e_ddot + fb
@@ -740,7 +776,8 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
     these stiff lines, left a network with energy laws at rest blowing up within 0.2 s).
 
     - `communication`: `None` (ideal: every controller receives its node's draw and rates
-      at every instant) or `Sampled(period)`: they are sampled every period and held,
+      at every instant), `Ideal(rates=False)` (the draw without its rates), or
+      `Sampled(period)`: they are sampled every period and held,
       the run is integrated period by period (each `max_steps`) and saved
       `saves_per_period` times per period, evenly, the last at its end (`ts` must then be
       `None`).
@@ -767,9 +804,13 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
     jumps = jnp.where(jnp.isfinite(jumps), jumps, float(t1) + 1.0)
     controller = dfx.PIDController(rtol=rtol, atol=atol, jump_ts=jumps if tripped else None)
     term = dfx.ODETerm(network.vector_field)
+    if isinstance(communication, Ideal):
+        if not communication.rates:
+            term = dfx.ODETerm(_PowerOnly(network))
+        communication = None
     if communication is not None:
         if not isinstance(communication, Sampled):
-            raise TypeError(f"communication must be None (ideal) or Sampled, got "
+            raise TypeError(f"communication must be None or Ideal (ideal) or Sampled, got "
                             f"{type(communication).__name__}")
         if ts is not None:
             raise ValueError("a sampled run is saved at its sample times: leave ts=None")

@@ -361,6 +361,30 @@ def test_sampled_communication_holds_the_draw_and_its_error_enters_the_energy_dy
         ej.Sampled(0.0)
 
 
+def test_fed_the_draws_rates_fblc_loses_a_synthetic_network_that_it_holds_without_them():
+    # A 10-node radial network, FBLC at its two sources, 0.05 V below the steady state:
+    # with the draw's rates fed forward (ideal communication) the run diverges within
+    # 10 ms; with the draw alone (Ideal(rates=False)) the source nodes stay within their
+    # initial 0.05 V. What the controllers then leave out is the law residual.
+    net = ej.synthetic_network(10, "radial", seed=0,
+                               controller=ej.FeedbackLinearization(10.0, 10.0))
+    y0 = net.initial_state()
+    y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.05))
+    ts = jnp.linspace(0.0, 0.02, 5)
+    src = [net.nodes.index(n) for n in net.source_nodes]
+    full = ej.simulate_network(net, y0, 0.02, ts=ts, max_steps=2000)
+    assert full.describe(net) != "ok"
+    power = ej.simulate_network(net, y0, 0.02, ts=ts, communication=ej.Ideal(rates=False))
+    assert power.describe(net) == "ok"
+    err = np.abs(np.asarray(jax.vmap(net.voltages)(power.ys))[:, src] - 80.0)
+    assert err.max() <= 0.05 + 1e-9 and err[-1].max() < 0.03
+    y = jax.tree.map(lambda a: a[2], power.ys)
+    assert float(jnp.max(jnp.abs(net.law_residual(0.01, y, rates=False)))) > 1e-2
+    np.testing.assert_allclose(net.law_residual(0.01, y), 0.0, atol=1e-9)
+    with pytest.raises(TypeError, match="Ideal.rates must be a bool"):
+        ej.Ideal(rates=1)
+
+
 def test_an_unplugged_node_runs_islanded_and_is_replugged(ring):
     """`unplug` multiplies the resistance of every line at a node by 1e4 from t_start to
     t_end: meanwhile the node's lines carry almost nothing and its source serves its own
