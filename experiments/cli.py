@@ -486,6 +486,9 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
 @_option(NetworkConfig, "horizon", type=POSITIVE, help="Simulated time [s].")
 @_option(NetworkConfig, "period", type=NONNEGATIVE,
          help="Sampled communication: zero-order hold at this period [ms]; 0: ideal.")
+@_option(NetworkConfig, "rates", "--rates/--no-rates",
+         help="Ideal communication: the controllers receive the draw's rates too "
+              "(--no-rates: the draw alone).")
 @_option(NetworkConfig, "K1", "--k1", type=POSITIVE, help="FBLC gain K1.")
 @_option(NetworkConfig, "K2", "--k2", type=POSITIVE, help="FBLC gain K2.")
 @_option(NetworkConfig, "M0", "--m0", type=POSITIVE, help="SMC gain M0.")

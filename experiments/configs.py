@@ -289,7 +289,8 @@ class NetworkConfig:
       `proportional` (the paper's 5, 0.5) or `droop` (V–I droop, `droop_R` [Ω], over a
       proportional law with K_v = 5).
     - `horizon` [s]; `period` [ms]: sampled communication (zero-order hold) at this
-      period, 0 for ideal.
+      period, 0 for ideal; `rates`: with ideal communication, whether the controllers
+      receive the draw's rates too (`False`: the draw alone, `ej.Ideal(rates=False)`).
     - A load step of `step` W at node `step_node` (default: the case's third node) at
       `step_time` s (a sigmoid of rate 200/s); `unplug`: a node cut off from
       `unplug_start` to `unplug_end` s (`None`: none).
@@ -304,6 +305,7 @@ class NetworkConfig:
     controller: str = "fblc"
     horizon: float = 1.0
     period: float = 0.0
+    rates: bool = True
     K1: float = 10.0
     K2: float = 10.0
     M0: float = 5.4
@@ -342,6 +344,11 @@ class NetworkConfig:
                 raise ValueError(f"NetworkConfig.{name} must be a finite number >= 0, got {v!r}")
         if not _finite_number(self.step):
             raise ValueError(f"NetworkConfig.step must be a finite number, got {self.step!r}")
+        if not isinstance(self.rates, bool):
+            raise ValueError(f"NetworkConfig.rates must be true or false, got {self.rates!r}")
+        if not self.rates and self.period > 0:
+            raise ValueError("NetworkConfig.rates: false is for ideal communication (period "
+                             "0); a sampled link holds the draw and its rates")
         if self.period > 0 and self.controller == "none":
             raise ValueError("NetworkConfig.period: sampled communication needs a controller "
                              "at the sources (controller is 'none')")

@@ -50,6 +50,12 @@ def build(cfg: NetworkConfig):
     return net
 
 
+def _communication(cfg):
+    if cfg.period > 0:
+        return f"T_c = {cfg.period:g} ms"
+    return "ideal communication" + ("" if cfg.rates else ", the draw without its rates")
+
+
 def simulate(cfg: NetworkConfig, net, n_save):
     """`net` from its steady state over `cfg.horizon`, saved at `n_save` points: evenly,
     or with sampled communication (`cfg.period` > 0) as evenly as whole periods allow."""
@@ -63,8 +69,8 @@ def simulate(cfg: NetworkConfig, net, n_save):
         per = max(1, int(round((n_save - 1) / np.ceil(cfg.horizon / T))))
         return ej.simulate_network(net, y0, cfg.horizon, communication=ej.Sampled(T),
                                    saves_per_period=per)
-    return ej.simulate_network(net, y0, cfg.horizon,
-                               ts=jnp.linspace(0.0, cfg.horizon, n_save))
+    return ej.simulate_network(net, y0, cfg.horizon, ts=jnp.linspace(0.0, cfg.horizon, n_save),
+                               communication=ej.Ideal(rates=cfg.rates))
 
 
 def run(cfg: NetworkConfig, out, echo=print):
@@ -99,7 +105,7 @@ def run(cfg: NetworkConfig, out, echo=print):
         provenance=provenance())))
     plot_voltages(net, cfg, ts, v, out / "voltages.png")
     draw(net, m, out / "network.png", title=f"{cfg.case}, {cfg.controller}"
-         + (f", T_c = {cfg.period:g} ms" if cfg.period > 0 else ", ideal communication"))
+         + ", " + _communication(cfg))
     echo(f"simulated {cfg.horizon:g} s in {wall:.1f} s ({m['network']['steps']} steps): "
          f"{m['network']['result']}")
     return m
@@ -137,7 +143,7 @@ def plot_voltages(net, cfg, ts, v, path):
     if cfg.unplug is not None:
         ax.axvspan(cfg.unplug_start, min(cfg.unplug_end, cfg.horizon), color="0.9",
                    label=f"{cfg.unplug} unplugged")
-    comm = f"T_c = {cfg.period:g} ms" if cfg.period > 0 else "ideal communication"
+    comm = _communication(cfg)
     ax.set(xlabel="t [s]", ylabel="node voltage [V]",
            title=f"{cfg.case}, {cfg.controller}, {comm}" + (" (sources labelled)" if many else ""))
     ax.legend(fontsize=8, ncol=2)

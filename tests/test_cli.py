@@ -66,9 +66,10 @@ def assert_usage_error(result, *needles):
         (("tune", "--lr", "-inf"), "'--lr'"),
         (("paper", "--rlc-band", "0"), "'--rlc-band'"),
         (("montecarlo", "--gains", "1", "inf"), "'--gains'"),
+        (("network", "--no-rates", "--period", "1"), "'--rates'"),
     ],
     ids=["steps-0", "samples-0", "out-is-a-file", "out-under-a-file", "tuning-missing",
-         "lr-nan", "lr-inf", "band-0", "gains-inf"],
+         "lr-nan", "lr-inf", "band-0", "gains-inf", "no-rates-sampled"],
 )
 def test_a_bad_option_is_one_line_and_exit_2(tmp_path, args, option):
     (tmp_path / "file").write_text("")
