@@ -63,8 +63,8 @@ _EXPORTS = {
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
         "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "NetworkSolution",
-                     "Ideal", "NodeDraw", "Sampled", "Source", "Trip", "case33bw", "network_metrics",
-                     "ring4", "simulate_network", "synthetic_network"),
+                     "Ideal", "NodeDraw", "Sampled", "Source", "Trip", "case33bw",
+                     "network_metrics", "ring4", "simulate_network", "synthetic_network"),
     }.items()
     for name in names
 }

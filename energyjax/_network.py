@@ -187,9 +187,8 @@ class NodeLoads(eqx.Module):
     """The nodes' loads, stacked by kind: the loads of one structure (class, fields and
     leaf shapes) are stacked into one and their powers evaluated by one `vmap`, instead
     of one trace per node, so that the traced vector field does not grow with the number
-    of nodes. Loads whose leaves are not all arrays
-    (a Python number may be used as a static value) are kept one by one. `loads` gives
-    them back in node order."""
+    of nodes. Loads whose leaves are not all arrays (a Python number may be used as a
+    static value) are kept one by one. `loads` gives them back in node order."""
 
     groups: tuple  # a stacked load per kind, or a tuple of loads (kept one by one)
     stacked: tuple[bool, ...] = eqx.field(static=True)
@@ -657,9 +656,9 @@ class Network(eqx.Module):
         with partial pivoting, 0 for none, by default by size: `JacobianSparsity`). A step
         then costs about linear in the number of components instead of the dense
         $O(n^3)$: with `"xla"` it cost about the dense default's at 10 nodes and 4-10x
-        less from 100 on, at a slightly longer compile (BENCHMARKS.md). Detect once per network structure and pass the solver to every
-        run of it (`simulate_network`'s `solver`): the pattern holds for other
-        parameters, loads and states."""
+        less from 100 on, at a slightly longer compile (BENCHMARKS.md). Detect once per
+        network structure and pass the solver to every run of it (`simulate_network`'s
+        `solver`): the pattern holds for other parameters, loads and states."""
         y = self.initial_state() if y is None else y
         return Rodas5(passive=_PASSIVE, sparsity=jacobian_sparsity(
             self.vector_field, 0.0, y, passive=_PASSIVE, probes=probes, lu=lu,

@@ -215,8 +215,8 @@ def _wsum(w, K):
     """`w @ K` over the stages as a written-out sum of elementwise products: under
     `vmap`, vector arithmetic over the batch instead of many tiny matrix products, and
     one loop fusion. (`jnp.sum(w[:, None] * K, axis=0)` was handed by XLA's CPU backend
-    to a library reduction costing 40-65 µs for 8 x 2 199 entries, most of a network
-    step: `benchmarks/network_scaling.py --profile`.)"""
+    to a library reduction costing 40-65 µs for 8 x 2 199 entries, most of a 1 000-node
+    network's step, in a one-off `jax.profiler` trace.)"""
     out = w[0] * K[0]
     for j in range(1, K.shape[0]):
         out = out + w[j] * K[j]

@@ -13,9 +13,8 @@ instead of the dense $O(n^3)$:
   `"xla"` (the default, `_LevelLU`): LU without pivoting in a fill-reducing order found
   once, computed level by level of the elimination tree inside the compiled step, so
   that it needs no host round trip and vectorises under `vmap`; the narrow top of the
-  tree (`dense_root`) is one dense block, factorised with partial
-  pivoting by LAPACK, where level by level it would be a kernel launch per state.
-  `"superlu"`
+  tree (`dense_root`) is one dense block, factorised with partial pivoting by LAPACK,
+  where level by level it would be a few kernel launches per state. `"superlu"`
   (`_SuperLU`): SciPy's SuperLU with threshold pivoting, through `jax.pure_callback`,
   a solve keyed by the matrix's entries and the last factorisations kept; a vmapped
   batch is solved sample by sample on the host, and past 16 samples each stage
@@ -176,8 +175,8 @@ def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, sp
     compiled step, vectorised under vmap) or `"superlu"` (SciPy's SuperLU with threshold
     pivoting, through a host callback). `dense_root`: with `"xla"`, the top levels of
     the elimination tree holding at most this many states are factorised as one dense
-    block with partial pivoting (0: none; default: by size, `JacobianSparsity`). Costs one dense Jacobian per probe: meant for
-    once per network structure, not per step."""
+    block with partial pivoting (0: none; default: by size, `JacobianSparsity`). Costs
+    one dense Jacobian per probe: meant for once per network structure, not per step."""
     if not (isinstance(probes, int) and probes >= 1):
         raise ValueError(f"jacobian_sparsity: probes must be an int >= 1, got {probes!r}")
     passive = tuple(k for k in passive if isinstance(y, dict) and k in y)
@@ -229,8 +228,8 @@ def sparse_matvec(rows, cols, data, x, n_rows):
 def sparse_factor(sparsity: JacobianSparsity, data):
     """The factors of the stiff block with entries `data`, for `sparse_solve`: with
     `lu="xla"`, `(V, root)`, the slots of L + U and the dense root's `(lu, perm)` (or
-    `None` without a root); with `"superlu"`, `data` itself (SuperLU factorises on the host, once
-    per matrix, on its first solve)."""
+    `None` without a root); with `"superlu"`, `data` itself (SuperLU factorises on the
+    host, once per matrix, on its first solve)."""
     return sparsity._lu.factor(data) if sparsity.lu == "xla" else data
 
 
@@ -359,9 +358,9 @@ class _SuperLU:
     of a step solve with the same matrix, so each step factorises once.
 
     The fill-reducing order (`_fill_reducing_order`) is found once, and every later
-    matrix is factorised
-    in that order (`permc_spec="NATURAL"` on the permuted matrix): recomputing the order
-    at each factorisation took half its time on a 1 000-node network."""
+    matrix is factorised in that order (`permc_spec="NATURAL"` on the permuted matrix):
+    recomputing the order at each factorisation took half its time on a 1 000-node
+    network."""
 
     keep = 16
 
@@ -415,8 +414,10 @@ class _SuperLU:
 def _lu_permutation(pivots):
     """LAPACK's row interchanges (row k swapped with `pivots[k]`, in turn) as the
     permutation `perm` with `A[perm] = L U`: the product of the transpositions, taken
-    pairwise in log2(m) batched gathers. (`jax.scipy.linalg.lu_solve` and `jax.lax.linalg.lu`
-    compute it in a loop of m iterations, on a CPU most of a step at m = 100.)"""
+    pairwise in log2(m) batched gathers. (`jax.scipy.linalg.lu_solve` and
+    `jax.lax.linalg.lu` compute it in a loop of m iterations: in a one-off profile of a
+    1 000-node network's step with a 113-state root, more time than the rest of the
+    step.)"""
     m = pivots.shape[-1]
     eye = jnp.arange(m, dtype=pivots.dtype)
     k = jnp.arange(m)
@@ -459,11 +460,11 @@ class _LevelLU:
 
     The top of the tree is narrow (a meshed network's separators: a chain of one state
     per level), and each level is a few kernels whose cost is their launch, not their
-    arithmetic. So the top levels holding at most `dense_root` states are one block
-    (`None`: up to `AUTO_ROOT` states and half of them, if that replaces
-    `AUTO_ROOT_LEVELS` levels or more):
-    its Schur complement (from the lower levels' factors, in one padded step) is
-    factorised dense, with partial pivoting, and solved with by LAPACK."""
+    arithmetic (`benchmarks/network_scaling.py --step` counts them). So the top levels
+    holding at most `dense_root` states are one block (`None`: up to `AUTO_ROOT` states
+    and half of them, if that replaces `AUTO_ROOT_LEVELS` levels or more): its Schur
+    complement (from the lower levels' factors, in one padded step) is factorised dense,
+    with partial pivoting, and solved with by LAPACK."""
 
     AUTO_ROOT, AUTO_ROOT_LEVELS = 96, 8
 
