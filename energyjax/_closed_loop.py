@@ -25,6 +25,7 @@ from ._loads import AbstractLoad, ConstantLoad
 from ._plants import AbstractPlant
 from ._solution import Solution, Status
 from ._solvers import Rodas5
+from ._tracing import trace_once
 from ._validation import _concrete, check_finite, check_positive, check_scalar
 
 _PORTS = ("port", "control", "exogenous")
@@ -144,6 +145,7 @@ class ClosedLoop(eqx.Module):
             return jnp.full_like(t, jnp.nan)
         return 0.5 * x_ref_dot @ self.plant.inertia(x_ref) @ x_ref_dot
 
+    @trace_once
     def control_quantities(self, t, x, u) -> ControlQuantities:
         """Lift for the controller: local energy state and the load's message."""
         r, r_dot, m, m_dot = self.signals(t)
@@ -215,6 +217,7 @@ class ClosedLoop(eqx.Module):
             Et_ref=self.tangent_reference(t),
         )
 
+    @trace_once
     def controller_quantities(self, t, x, c) -> ControlQuantities:
         """What the controller computes at `(t, x, c)` (with its model, if any)."""
         view = self.controller_view
@@ -229,6 +232,7 @@ class ClosedLoop(eqx.Module):
         q = self.controller_quantities(t, x, c)
         return q.error_rate + M1 * q.error
 
+    @trace_once  # traced once per solve, not at every place a step needs it
     def vector_field(self, t, y, args):
         x = y["x"]
         r, r_dot, m, m_dot = self.signals(t)

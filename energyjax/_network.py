@@ -41,6 +41,7 @@ from ._plants import AbstractPlant, InverterRLC
 from ._solution import Status, status_name
 from ._solvers import Rodas5
 from ._sparse import jacobian_sparsity
+from ._tracing import trace_once
 from ._validation import check_positive
 
 
@@ -488,6 +489,7 @@ class Network(eqx.Module):
         sample time."""
         return eqx.tree_at(lambda d: d.t0, held, jnp.where(jnp.isnan(held.t0), t, held.t0))
 
+    @trace_once  # traced once per solve, not at every place a step needs it
     def vector_field(self, t, y, args=None, *, rates=True):
         """The network's rates. `args`: `None` (ideal communication: each controller
         receives its node's draw and, with `rates`, its rates at `t`; `Ideal`), or the

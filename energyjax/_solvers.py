@@ -35,8 +35,16 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ._sparse import (JacobianSparsity, accurate_or_nan, compressed_jacobian, jvps, sparse_factor,
-                      sparse_matvec, sparse_solve)
+from ._sparse import (
+    JacobianSparsity,
+    accurate_or_nan,
+    compressed_jacobian,
+    jvps,
+    sparse_factor,
+    sparse_matvec,
+    sparse_solve,
+)
+from ._tracing import trace_once
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -300,6 +308,10 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
+        return self._step(terms, t0, t1, y0, args)
+
+    @trace_once  # diffrax traces a step several times per solve
+    def _step(self, terms, t0, t1, y0, args):
         tab = self.tableau
         # Under vmap, samples that have finished take steps of length zero (then
         # discarded). 1/h must stay finite there, or reverse mode multiplies the
