@@ -442,6 +442,15 @@ def _dense_lu_solve(root, b, transpose=False):
     return tri(lu, y, left_side=True, lower=False)[:, 0]
 
 
+def _products(V, products):
+    """Per entry, the sum of its products `V[a] V[b]` (`products`: `_LevelLU`'s flat
+    lists `(a, b, entry, n_entries)`, sorted by entry)."""
+    a, b, seg, n = products
+    if a.size == 0:
+        return jnp.zeros(n, V.dtype)
+    return jax.ops.segment_sum(V[a] * V[b], seg, n, indices_are_sorted=True)
+
+
 class _LevelLU:
     r"""LU of matrices of one pattern, in XLA, without pivoting below its dense root: a
     schedule found once.
@@ -450,8 +459,11 @@ class _LevelLU:
     found once, then renumbered by the level of each state in the elimination
     tree (the same fill). A level's rows of U depend only on entries at lower levels, and
     its columns of L on those and on the level's own pivots, so each is computed at once:
-    one gather, multiply and sum over their (padded) lists of products. The triangular
-    solves go level by level too, up and down the tree. A step's factorisation and its
+    one gather, multiply and sum over their lists of products, listed one after another
+    (a padded layout, every entry as long as the longest, was 96 % padding on a meshed
+    network's root and 80 % on its levels, most of the factorisation's time). The
+    triangular solves go level by level too (padded: there a flat sum's scatter costs more
+    than the padding), up and down the tree. A step's factorisation and its
     stages' solves then stay inside the compiled loop (no host callback) and vectorise
     under `vmap`. Without pivoting, a zero pivot gives inf or NaN, and the Rosenbrock step
     makes a solve whose residual exceeds √eps of its scale NaN too (a small pivot): the
@@ -463,7 +475,7 @@ class _LevelLU:
     arithmetic (`benchmarks/network_scaling.py --step` counts them). So the top levels
     holding at most `dense_root` states are one block (`None`: up to `AUTO_ROOT` states
     and half of them, if that replaces `AUTO_ROOT_LEVELS` levels or more): its Schur
-    complement (from the lower levels' factors, in one padded step) is factorised dense,
+    complement (from the lower levels' factors, in one step) is factorised dense,
     with partial pivoting, and solved with by LAPACK."""
 
     AUTO_ROOT, AUTO_ROOT_LEVELS = 96, 8
@@ -528,29 +540,31 @@ class _LevelLU:
             ms = sorted(m for m in low[i] & low[j] if m < below)
             return [slot[(i, m)] for m in ms], [slot[(m, j)] for m in ms]
 
-        def padded(entries, below=n):
-            pa, pb = zip(*(products(i, j, below) for i, j in entries)) if entries else ((), ())
-            width = max((len(p) for p in pa), default=0)
-            A_ = np.full((len(entries), width), zero, np.int32)
-            B_ = np.full((len(entries), width), zero, np.int32)
-            for k, (x, y) in enumerate(zip(pa, pb)):
-                A_[k, :len(x)], B_[k, :len(y)] = x, y
-            return A_, B_
+        def flat(entries, below=n):
+            # Each entry's products, one after another, with the entry each belongs to.
+            pa, pb, seg = [], [], []
+            for k, (i, j) in enumerate(entries):
+                x, y = products(i, j, below)
+                pa += x
+                pb += y
+                seg += [k] * len(x)
+            return (np.asarray(pa, np.int32), np.asarray(pb, np.int32),
+                    np.asarray(seg, np.int32), len(entries))
 
         entries = list(slot)  # in slot order (insertion order)
         self.u_steps, self.l_steps = [], []
         for ell in range(self.top):
             u0, u1 = u_blocks[ell]
             l0, l1 = l_blocks[ell]
-            self.u_steps.append((u0, u1, *padded(entries[u0:u1])))
+            self.u_steps.append((u0, u1, flat(entries[u0:u1])))
             diag = np.asarray([slot[(j, j)] for (_, j) in entries[l0:l1]], np.int32)
-            self.l_steps.append((l0, l1, *padded(entries[l0:l1]), diag))
+            self.l_steps.append((l0, l1, flat(entries[l0:l1]), diag))
         # The root's Schur complement: its entries less the products over lower levels.
         root = [(i, j) for (i, j) in entries if i >= self.r0 and j >= self.r0]
         self.root_slots = np.asarray([slot[e] for e in root], np.int32)
         self.root_index = tuple(np.asarray([e[k] - self.r0 for e in root], np.int32)
                                 for k in (0, 1))
-        self.root_products = padded(root, below=self.r0)
+        self.root_products = flat(root, below=self.r0)
         # The matrix's entries into the slots of L + U.
         pr, pc = self.position[rows], self.position[cols]
         self.data_slot = np.asarray([slot[(a, b)] for a, b in zip(pr, pc)], np.int32)
@@ -588,13 +602,12 @@ class _LevelLU:
         root's LU (`jax.scipy.linalg.lu_factor`) and row permutation (`_lu_permutation`),
         or `None` without a root."""
         V = jnp.zeros(self.nnz + 1, data.dtype).at[self.data_slot].set(data)
-        for (u0, u1, ua, ub), (l0, l1, la, lb, diag) in zip(self.u_steps, self.l_steps):
-            V = V.at[u0:u1].set(V[u0:u1] - jnp.sum(V[ua] * V[ub], axis=1))
-            V = V.at[l0:l1].set((V[l0:l1] - jnp.sum(V[la] * V[lb], axis=1)) / V[diag])
+        for (u0, u1, up), (l0, l1, lp, diag) in zip(self.u_steps, self.l_steps):
+            V = V.at[u0:u1].set(V[u0:u1] - _products(V, up))
+            V = V.at[l0:l1].set((V[l0:l1] - _products(V, lp)) / V[diag])
         if self.r0 == self.n:
             return V, None
-        pa, pb = self.root_products
-        schur = V[self.root_slots] - jnp.sum(V[pa] * V[pb], axis=1)
+        schur = V[self.root_slots] - _products(V, self.root_products)
         m = self.n - self.r0
         S = jnp.zeros((m, m), data.dtype).at[self.root_index].set(schur)
         lu, pivots = jax.scipy.linalg.lu_factor(S)
