@@ -2,11 +2,12 @@
 SciPy's BDF with a sparse Jacobian, at matched accuracy.
 
     python benchmarks/network_scaling.py [--sizes 10,100,1000] [--kinds radial,meshed]
-        [--t1 0.05] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8] [--dense-max 300]
+        [--t1 0.05] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8] [--dense-max 300] [--repeats 3]
         [--out benchmarks/results/network_scaling.json]
     python benchmarks/network_scaling.py --profile 1000,radial   # where a SuperLU step goes
     python benchmarks/network_scaling.py --step 1000,meshed [--roots 0,32,64,128]
-        # one XLA-LU step alone, per dense root size (best of 7 runs of 50 steps)
+        # one XLA-LU step alone, per dense root size (best of 7 runs of 50 steps);
+        # --parts: also its vector field, Jacobian, factorisation and one solve alone
 
 Seeded synthetic networks (`energyjax.synthetic_network`, seed 0): a source (the paper's
 RLC, holding its steady input) at every fifth node, bus capacitors at the others,
@@ -22,8 +23,8 @@ Per network, each in its own process (so that its peak memory is its own):
 - SciPy: `solve_ivp(method="BDF", jac_sparsity=...)` on the same vector field (compiled
   with jax.jit, called from NumPy), the pattern energyjax detected, each tolerance.
 Reported: the error (max over 11 save times and all nodes of |v - v_ref|), steps (accepted
-and rejected; SciPy: its steps and its function evaluations), wall time of a second call
-(SciPy: one call), wall time per simulated second, µs per step per component (nodes +
+and rejected; SciPy: its steps and its function evaluations), wall time: the best of
+`--repeats` calls after the first (SciPy: the best of as many calls), wall time per simulated second, µs per step per component (nodes +
 lines), compile time (the first call minus the second), and the process's peak RSS.
 """
 
@@ -48,7 +49,7 @@ def network(n, kind):
     return net, dict(y0, x=y0["x"].at[:, 1].add(-0.05))
 
 
-def one(n, kind, method, tols, t1, ref_path):
+def one(n, kind, method, tols, t1, ref_path, repeats=1):
     """Run one method on one network over the tolerances; print one JSON row per run."""
     import jax
     import jax.numpy as jnp
@@ -78,9 +79,11 @@ def one(n, kind, method, tols, t1, ref_path):
             start = time.perf_counter()
             sol = jax.block_until_ready(solve(y0, tol))
             first = time.perf_counter() - start
-            start = time.perf_counter()
-            sol = jax.block_until_ready(solve(y0, tol))
-            wall = time.perf_counter() - start
+            wall = float("inf")
+            for _ in range(repeats):
+                start = time.perf_counter()
+                sol = jax.block_until_ready(solve(y0, tol))
+                wall = min(wall, time.perf_counter() - start)
             v = jax.vmap(net.voltages)(sol.ys)
             steps = int(sol.stats["num_steps"])
             row = dict(base, tol=tol, status=sol.describe(net), steps=steps, wall_s=wall,
@@ -118,11 +121,13 @@ def one(n, kind, method, tols, t1, ref_path):
                                   jac_sparsity=pattern)
 
         for tol in tols:
-            start = time.perf_counter()
-            out = scipy.integrate.solve_ivp(fun, (0.0, t1), np.asarray(flat0), method="BDF",
-                                            t_eval=np.asarray(ts), rtol=tol, atol=tol,
-                                            jac_sparsity=pattern)
-            wall = time.perf_counter() - start
+            wall = float("inf")
+            for _ in range(repeats):
+                start = time.perf_counter()
+                out = scipy.integrate.solve_ivp(fun, (0.0, t1), np.asarray(flat0),
+                                                method="BDF", t_eval=np.asarray(ts), rtol=tol,
+                                                atol=tol, jac_sparsity=pattern)
+                wall = min(wall, time.perf_counter() - start)
             v = np.stack([np.asarray(net.voltages(unravel(jnp.asarray(y)))) for y in out.y.T])
             ok = out.status == 0 and v.shape[0] == ts.size
             rows.append(dict(base, tol=tol, status="ok" if ok else out.message,
@@ -218,6 +223,52 @@ def step_cost(n, kind, roots, repeats=7, steps=50):
                               **kernels(run, y0, steps))))
 
 
+def step_parts(n, kind, repeats=7, steps=50):
+    """A sparse step's parts alone, each `steps` times in a compiled loop (best of
+    `repeats`), with the default dense root: one vector-field evaluation, the Jacobian
+    (`colours + 1` jvps), the factorisation of W and one solve with it. A Rodas5 step
+    takes one Jacobian, one factorisation, 8 evaluations and 8 solves (and a residual
+    check of the first solve)."""
+    import jax
+    import jax.numpy as jnp
+    from jax.flatten_util import ravel_pytree
+
+    from energyjax._sparse import compressed_jacobian, sparse_factor, sparse_solve
+
+    net, y0 = network(n, kind)
+    sp = net.sparse_solver(y0).sparsity
+    s0, unravel = ravel_pytree(y0)
+
+    def f(t, s):
+        return ravel_pytree(net.vector_field(t, unravel(s)))[0]
+
+    _, _, entries = compressed_jacobian(f, sp, 0.0, s0)
+    se = sp.stiff_entries
+    w = jnp.where(jnp.asarray(sp.rows[se] == sp.cols[se]), 1.0 / 1e-5, 0.0) - entries[se]
+    factors = sparse_factor(sp, w)
+    # Each part feeds a vanishing multiple of its result back into its argument, so
+    # that XLA cannot hoist it out of the loop.
+    parts = {
+        "vector_field": (lambda s: s + 1e-30 * f(0.0, s), s0),
+        "jacobian": (lambda s: s + 1e-30 * jnp.sum(compressed_jacobian(f, sp, 0.0, s)[2]), s0),
+        "factor": (lambda d: d + 1e-30 * sum(jnp.sum(a) for a in jax.tree.leaves(
+            sparse_factor(sp, d))), w),
+        "solve": (lambda r: r + 1e-30 * sparse_solve(sp, w, r, factors), s0[:sp.n_stiff]),
+    }
+    out = {}
+    for name, (body, x) in parts.items():
+        run = jax.jit(lambda x, body=body: jax.lax.fori_loop(0, steps, lambda i, x: body(x), x))
+        jax.block_until_ready(run(x))
+        best = float("inf")
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(run(x))
+            best = min(best, (time.perf_counter() - start) / steps)
+        out[name + "_us"] = best * 1e6
+        out[name + "_kernels"] = kernels(run, x, steps)["kernels_per_step"]
+    print(json.dumps(dict(n=n, kind=kind, dense_root_states=sp._lu.n - sp._lu.r0, **out)))
+
+
 def kernels(run, y0, steps):
     """The XLA kernels (thunks) a step launches and their time, from a `jax.profiler`
     trace of one run: how much of a step is launch overhead rather than arithmetic."""
@@ -264,6 +315,8 @@ def main():
     ap.add_argument("--t1", type=float, default=0.05)
     ap.add_argument("--tols", default="1e-4,1e-5,1e-6,1e-7,1e-8")
     ap.add_argument("--dense-max", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed calls per run, energyjax and SciPy alike: the best is kept")
     ap.add_argument("--out", default="benchmarks/results/network_scaling.json")
     ap.add_argument("--profile", metavar="N,KIND",
                     help="time a sparse step's parts on one network (e.g. 1000,radial)")
@@ -271,6 +324,9 @@ def main():
                     help="time one XLA-LU step alone per --roots (e.g. 1000,meshed)")
     ap.add_argument("--roots", default="0,32,64,128",
                     help="with --step: the dense_root sizes to time")
+    ap.add_argument("--parts", action="store_true",
+                    help="with --step: also time the step's parts alone (vector field, "
+                         "Jacobian, factorisation, one solve) at the default dense root")
     ap.add_argument("--replot", action="store_true",
                     help="redraw the figure and tables from --out, run nothing")
     ap.add_argument("--one", nargs=3, metavar=("N", "KIND", "METHOD"), help=argparse.SUPPRESS)
@@ -290,13 +346,15 @@ def main():
         jax.config.update("jax_enable_x64", True)
         n, kind = args.step.split(",")
         step_cost(int(n), kind, [int(r) for r in args.roots.split(",")])
+        if args.parts:
+            step_parts(int(n), kind)
         return
     if args.one:
         import jax
 
         jax.config.update("jax_enable_x64", True)
         n, kind, method = args.one
-        one(int(n), kind, method, tols, args.t1, args.ref)
+        one(int(n), kind, method, tols, args.t1, args.ref, args.repeats)
         return
     from energyjax._io import dumps, provenance
 
@@ -316,7 +374,8 @@ def main():
                        + (["dense"] if n <= args.dense_max else []) + ["scipy"])
             for method in methods:
                 cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), kind, method,
-                       "--ref", ref, "--t1", str(args.t1), "--tols", args.tols]
+                       "--ref", ref, "--t1", str(args.t1), "--tols", args.tols,
+                       "--repeats", str(args.repeats)]
                 out = subprocess.run(cmd, capture_output=True, text=True, check=False)
                 if out.returncode != 0:
                     print(out.stderr[-3000:], file=sys.stderr)

@@ -338,3 +338,22 @@ def test_exact_smc_reports_sliding_lost_where_the_input_exceeds_M0():
         interactions=False, stepsize_controller=ej.default_stepsize_controller(1e-8, 1e-8),
     )
     assert ej.status_name(short.status) == "ok" and np.isnan(float(short.reaching_time))
+
+
+def test_a_solve_traces_the_plant_a_handful_of_times():
+    """The closed loop's vector field, the Rodas5 step and the controller's quantities are
+    each traced once per argument structure (`trace_once`): diffrax traces a step several
+    times per solve and a step needs the field in several places. One FBLC solve traced
+    the plant's vector field 70 times before, 8 after (the rest: the initial input, the
+    saved outputs, the events)."""
+    calls = []
+
+    class Counting(ej.InverterRLC):
+        def vector_field(self, x, u, r, m):
+            calls.append(None)
+            return super().vector_field(x, u, r, m)
+
+    jax.eval_shape(lambda: ej.simulate(
+        Counting(), ej.ConstantLoad(1000.0), ej.FeedbackLinearization(10.0, 10.0),
+        RLC_X0, 0.1, y_ref=80.0).y)
+    assert 0 < len(calls) <= 10
