@@ -518,6 +518,7 @@ class Network(eqx.Module):
         loops = self._loops(t, self.draw_rates(t, y, u))
         return jax.vmap(lambda lp, x, u: lp.control_quantities(t, x, u))(loops, y["x"], u)
 
+    @trace_once  # one compile for eager calls too (op by op, its jvps took seconds)
     def law_residual(self, t, y, held=None, *, rates=True):
         r"""Each energy-law source's $\dot Q^m$ as its node sees it: $\ddot e + $ the law's
         feedback, with $e = E - E^{ref}$ from the true draw and $\ddot e$ by `jax.jvp`
