@@ -23,9 +23,10 @@ Per network, each in its own process (so that its peak memory is its own):
 - SciPy: `solve_ivp(method="BDF", jac_sparsity=...)` on the same vector field (compiled
   with jax.jit, called from NumPy), the pattern energyjax detected, each tolerance.
 Reported: the error (max over 11 save times and all nodes of |v - v_ref|), steps (accepted
-and rejected; SciPy: its steps and its function evaluations), wall time: the best of
-`--repeats` calls after the first (SciPy: the best of as many calls), wall time per simulated second, µs per step per component (nodes +
-lines), compile time (the first call minus the second), and the process's peak RSS.
+and rejected; SciPy: its steps and its function evaluations), wall time (the best of
+`--repeats` calls after the first; SciPy: the best of as many calls), wall time per
+simulated second, µs per step per component (nodes + lines), compile time (the first call
+less the best), and the process's peak RSS.
 """
 
 import argparse
