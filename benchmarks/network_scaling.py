@@ -3,7 +3,7 @@ SciPy's BDF with a sparse Jacobian, at matched accuracy.
 
     python benchmarks/network_scaling.py [--sizes 10,100,1000] [--kinds radial,meshed]
         [--t1 0.05] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8] [--dense-max 300] [--repeats 3]
-        [--out benchmarks/results/network_scaling.json]
+        [--out benchmarks/results/network_scaling.json] [--solver rodas5|rodas4] [--unroll-stages]
     python benchmarks/network_scaling.py --profile 1000,radial   # where a SuperLU step goes
     python benchmarks/network_scaling.py --step 1000,meshed [--roots 0,32,64,128]
         # one XLA-LU step alone, per dense root size (best of 7 runs of 50 steps);
@@ -22,6 +22,9 @@ Per network, each in its own process (so that its peak memory is its own):
   nodes, the default dense Rodas5, at each tolerance (rtol = atol);
 - SciPy: `solve_ivp(method="BDF", jac_sparsity=...)` on the same vector field (compiled
   with jax.jit, called from NumPy), the pattern energyjax detected, each tolerance.
+`--solver rodas4` (6 stages, order 4) and `--unroll-stages` replace energyjax's sparse
+Rodas5 (8 stages, order 5, its stages in a loop) in the `sparse` runs and in `--step`;
+the reference stays Rodas5.
 Reported: the error (max over 11 save times and all nodes of |v - v_ref|), steps (accepted
 and rejected; SciPy: its steps and its function evaluations), wall time (the best of
 `--repeats` calls after the first; SciPy: the best of as many calls), wall time per
@@ -40,6 +43,18 @@ import time
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 REF_TOL = 1e-11
+
+
+SOLVER = dict(name="rodas5", unroll_stages=False)  # set from the command line
+
+
+def with_solver(base):
+    """`base` (a sparse `Rodas5`) as the `--solver` and `--unroll-stages` chosen."""
+    import energyjax as ej
+
+    cls = {"rodas5": ej.Rodas5, "rodas4": ej.Rodas4}[SOLVER["name"]]
+    return cls(passive=base.passive, sparsity=base.sparsity,
+               unroll_stages=SOLVER["unroll_stages"])
 
 
 def network(n, kind):
@@ -63,6 +78,8 @@ def one(n, kind, method, tols, t1, ref_path, repeats=1):
     components = len(net.nodes) + len(net.line_ends)
     base = dict(n=n, kind=kind, method=method, lines=len(net.line_ends),
                 states=sum(int(np.size(v)) for v in y0.values()), components=components)
+    if method == "sparse":
+        base.update(solver=SOLVER["name"], unroll_stages=SOLVER["unroll_stages"])
     ref = None if method == "reference" else np.load(ref_path)
     rows = []
 
@@ -73,6 +90,8 @@ def one(n, kind, method, tols, t1, ref_path, repeats=1):
         start = time.perf_counter()
         solver = (None if method == "dense" else
                   net.sparse_solver(y0, lu="superlu" if method == "superlu" else "xla"))
+        if method == "sparse":
+            solver = with_solver(solver)
         detect = time.perf_counter() - start
         solve = jax.jit(lambda y, tol: ej.simulate_network(net, y, t1, ts=ts, rtol=tol, atol=tol,
                                                            solver=solver))
@@ -200,8 +219,8 @@ def step_cost(n, kind, roots, repeats=7, steps=50):
     term = dfx.ODETerm(lambda t, y, a: net.vector_field(t, y))
     runs = {}
     for root in roots:
-        solver = ej.Rodas5(passive=base.passive,
-                           sparsity=dataclasses.replace(base.sparsity, dense_root=root))
+        solver = with_solver(ej.Rodas5(
+            passive=base.passive, sparsity=dataclasses.replace(base.sparsity, dense_root=root)))
 
         def loop(y, solver=solver):
             return jax.lax.fori_loop(
@@ -218,7 +237,8 @@ def step_cost(n, kind, roots, repeats=7, steps=50):
             jax.block_until_ready(run(y0))
             best[root] = min(best[root], (time.perf_counter() - start) / steps)
     for root, (run, lu, compile_s) in runs.items():
-        print(json.dumps(dict(n=n, kind=kind, dense_root=root, states=lu.n,
+        print(json.dumps(dict(n=n, kind=kind, solver=SOLVER["name"],
+                              unroll_stages=SOLVER["unroll_stages"], dense_root=root, states=lu.n,
                               levels=lu.top, root_states=lu.n - lu.r0,
                               step_ms=best[root] * 1e3, compile_s=compile_s,
                               **kernels(run, y0, steps))))
@@ -328,12 +348,17 @@ def main():
     ap.add_argument("--parts", action="store_true",
                     help="with --step: also time the step's parts alone (vector field, "
                          "Jacobian, factorisation, one solve) at the default dense root")
+    ap.add_argument("--solver", choices=("rodas5", "rodas4"), default="rodas5",
+                    help="energyjax's sparse method (the reference stays Rodas5)")
+    ap.add_argument("--unroll-stages", action="store_true",
+                    help="energyjax's sparse method with its stages unrolled")
     ap.add_argument("--replot", action="store_true",
                     help="redraw the figure and tables from --out, run nothing")
     ap.add_argument("--one", nargs=3, metavar=("N", "KIND", "METHOD"), help=argparse.SUPPRESS)
     ap.add_argument("--ref", help=argparse.SUPPRESS)
     args = ap.parse_args()
     tols = [float(s) for s in args.tols.split(",")]
+    SOLVER.update(name=args.solver, unroll_stages=args.unroll_stages)
     if args.profile:
         import jax
 
@@ -376,7 +401,8 @@ def main():
             for method in methods:
                 cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), kind, method,
                        "--ref", ref, "--t1", str(args.t1), "--tols", args.tols,
-                       "--repeats", str(args.repeats)]
+                       "--repeats", str(args.repeats), "--solver", args.solver]
+                cmd += ["--unroll-stages"] if args.unroll_stages else []
                 out = subprocess.run(cmd, capture_output=True, text=True, check=False)
                 if out.returncode != 0:
                     print(out.stderr[-3000:], file=sys.stderr)
