@@ -540,7 +540,8 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
     exact_smc = isinstance(controller, SlidingMode) and isinstance(controller.switch, ExactSign)
     if not exact_smc:
         sol = _solve(loop, y0, t0, t1, ts, events=events, **kw)
-        return _package(loop, ts, [sol], y0, t0, reaching=jnp.nan)
+        return _package(loop, ts, [sol], y0, t0, reaching=jnp.nan,
+                        rtol=_rtol(stepsize_controller))
 
     # Exact sign: reaching phase, then Filippov sliding.
     sigma0 = loop.sigma(t0, x0, c0, controller.M1)
@@ -576,6 +577,7 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
         reaching=jnp.where(reached, t_switch, jnp.nan),
         switch_time=t_switch,
         reached=reached,
+        rtol=_rtol(stepsize_controller),
     )
 
 
@@ -585,7 +587,15 @@ def _event(sol, name):
     return jnp.asarray(sol.event_mask[name]) & (sol.result == dfx.RESULTS.event_occurred)
 
 
-def _status(sol):
+def _rtol(controller):
+    """The relative tolerance of an adaptive step-size controller (through `FailFast`),
+    0 for a constant step."""
+    while hasattr(controller, "inner"):
+        controller = controller.inner
+    return jnp.asarray(getattr(controller, "rtol", 0.0), dtype=float)
+
+
+def _status(sol, rtol=0.0):
     y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
     t_end = sol.ts[1][-1]
     finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(y_end)]))
@@ -601,20 +611,25 @@ def _status(sol):
     status = jnp.where(_event(sol, "map"), Status.SINGULAR_CONTROL_MAP, status)
     status = jnp.where(_event(sol, "sliding"), Status.SLIDING_LOST, status)
     status = jnp.where(finite, status, Status.NONFINITE)
-    # every quadrature but tracking_t (t err^2, negative for t < 0) integrates a
-    # nonnegative quantity: a negative end value beyond round-off is no solution
+    # Every quadrature but tracking_t (t err^2, negative for t < 0) integrates a
+    # nonnegative quantity: a negative end value beyond what the solve's tolerance
+    # allows (`rtol` of the integrals' scale, the error control being on all states at
+    # once; at least 1e-9 of it) is no solution. (At 1e-9 alone, Rodas5 at rtol 1e-4 and
+    # looser flagged every sample of the benchmark scenario: its overshoot integral, zero
+    # but for kinks, ended at -7e-5 among integrals summing to 3.6e3.)
     q = y_end["q"]
     nonneg = jnp.array([k != "tracking_t" for k in _QUAD] + [True] * (q.shape[0] - len(_QUAD)))
-    negative = jnp.any(nonneg & (q < -1e-9 * (1.0 + jnp.sum(jnp.abs(q)))))
+    slack = jnp.maximum(rtol, 1e-9) * (1.0 + jnp.sum(jnp.abs(q)))
+    negative = jnp.any(nonneg & (q < -slack))
     status = jnp.where((status == Status.OK) & negative, Status.INACCURATE, status)
     return status, t_end
 
 
-def _package(loop, ts, sols, y0, t0, *, reaching, switch_time=None, reached=None):
+def _package(loop, ts, sols, y0, t0, *, reaching, switch_time=None, reached=None, rtol=0.0):
     """Join the phases' saved states, observe them, and fill a `Solution`."""
     if len(sols) == 1:
         ys = sols[0].ys[0]
-        status, t_final = _status(sols[0])
+        status, t_final = _status(sols[0], rtol)
         second = jnp.zeros_like(ts, dtype=bool)
     else:
         sol1, sol2 = sols
@@ -624,10 +639,10 @@ def _package(loop, ts, sols, y0, t0, *, reaching, switch_time=None, reached=None
             sol1.ys[0],
             sol2.ys[0],
         )
-        s1, t1_end = _status(sol1)
+        s1, t1_end = _status(sol1, rtol)
         # A successful reaching phase ends in the sigma event: that is not a failure.
         s1 = jnp.where(reached & (s1 == Status.SOLVER_FAILED), Status.OK, s1)
-        s2, t2_end = _status(sol2)
+        s2, t2_end = _status(sol2, rtol)
         status = jnp.where(s1 != Status.OK, s1, s2)
         t_final = jnp.where(s1 != Status.OK, t1_end, t2_end)
 

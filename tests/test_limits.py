@@ -148,3 +148,21 @@ def test_a_negative_integral_of_a_square_is_reported_inaccurate():
                       limits=gen.rated_limits(width=0.0484258))
     assert float(sol.quadratures["wear"][-1]) < 0
     assert ej.status_name(sol.status) == "inaccurate"
+
+
+def test_a_loose_tolerance_is_not_reported_inaccurate():
+    """At rtol 1e-3 the RLC under FBLC (a profile of the benchmark scenario) ends its
+    overshoot integral, zero but for kinks, at about -7e-5 among integrals summing to
+    3.6e3: within what the tolerance allows, so `ok` (it was `inaccurate`, for every
+    sample of the scenario at rtol 1e-4 and looser). The check scales with the solve's
+    rtol."""
+    load = (ej.ConstantLoad(807.3608882052617) + ej.SigmoidStep(83.94789942909273, 2.111501581324144, 10.0)
+            + ej.SigmoidStep(-19.638959313908913, 6.0647520029289534, 10.0)
+            + ej.Sinusoid(79.0518245853265, 0.5, 0.0))
+    sol = ej.simulate(ej.InverterRLC(), load, ej.FeedbackLinearization(10.0, 10.0),
+                      jnp.array([807.3608882052617 / 79.0, 79.0]), 10.0, y_ref=80.0, u0=79.0,
+                      n_save=2, interactions=False,
+                      stepsize_controller=ej.default_stepsize_controller(1e-3, 1e-5))
+    q = float(sol.quadratures["overshoot"][-1])
+    assert -1e-2 < q < -1e-9 * sum(abs(float(v[-1])) for v in sol.quadratures.values())
+    assert ej.status_name(sol.status) == "ok"
