@@ -38,7 +38,8 @@ class Status:
     #: (assigned by the study, not by `simulate`)
     LEFT_REGION = 7
     #: a running integral of a nonnegative quantity (the cost quadratures) ended
-    #: negative: the solve did not resolve the trajectory, its numbers are not to be
+    #: negative, by more than the solve's rtol (at least 1e-9) of the integrals' scale:
+    #: the solve did not resolve the trajectory, its numbers are not to be
     #: trusted (tighten the tolerances, or the gains are beyond what it can integrate)
     INACCURATE = 8
 
