@@ -4,7 +4,7 @@ solvers and the peers over a sweep of tolerances, in one run, on held-out profil
     python benchmarks/work_precision.py [--n 10000] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8]
         [--ej-tols 1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8]
         [--solvers rodas5,rodas4] [--peers casadi,LSODA,BDF,Radau] [--peer-n 100]
-        [--ref-n 32] [--seed 2026] [--threads 2]
+        [--ref-n 32] [--seed 2026] [--threads 2] [--controller i|pi]
         [--out benchmarks/results/work_precision.json]
 
 The scenario is `scenario.py`'s (the RLC under FBLC, 10 s, 201 saved points), with
@@ -14,7 +14,10 @@ profiles drawn from `--seed` (default 2026; the scenario's development runs use 
 peers, so its points must go looser to meet theirs), all with `atol = rtol / 100`.
 
 - energyjax: `simulate` per profile, `chunked_vmap` over one XLA device per core, the
-  `--solvers` (Rodas5, Rodas4) in turn, `--n` profiles;
+  `--solvers` (Rodas5, Rodas4) in turn, `--n` profiles; its step-size control
+  `--controller`: `i` (default, `default_stepsize_controller`: diffrax's
+  `PIDController`, integral only) or `pi` (`pcoeff=0.4, icoeff=0.3`, Hairer's PI
+  constants in diffrax's form);
 - CasADi CVODES (`rlc_fblc.casadi_functions`: the hand-derived closed loop, mapped over
   `--threads` threads), `--n` profiles;
 - SciPy `solve_ivp` (LSODA, BDF, Radau; one process, one core) on the first `--peer-n`
@@ -40,9 +43,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 # One XLA CPU device per core, before JAX starts (as rlc_fblc.py sets it).
 os.environ.setdefault(
     "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import rlc_fblc as rf
 import scenario as sc
 
@@ -54,7 +59,13 @@ SOLVERS = {"rodas5": ej.Rodas5, "rodas4": ej.Rodas4}
 TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at
 
 
-def ej_batch(solver_cls, chunk):
+def controller(kind, rtol, atol):
+    if kind == "i":
+        return ej.default_stepsize_controller(rtol, atol)
+    return dfx.PIDController(rtol=rtol, atol=atol, norm=optx.rms_norm, pcoeff=0.4, icoeff=0.3)
+
+
+def ej_batch(solver_cls, chunk, kind="i"):
     """The jitted batch solve of `solver_cls`, tolerances traced (one compile)."""
 
     def one(prof, rtol, atol):
@@ -62,7 +73,7 @@ def ej_batch(solver_cls, chunk):
             ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof),
             ej.FeedbackLinearization(sc.K1, sc.K2), jnp.stack([prof[0] / 79.0, 79.0]),
             sc.T1, y_ref=sc.V_REF, u0=79.0, n_save=sc.N_SAVE, interactions=False,
-            stepsize_controller=ej.default_stepsize_controller(rtol, atol),
+            stepsize_controller=controller(kind, rtol, atol),
             solver=solver_cls(passive=("q", "z")))
         return dict(v=sol.y, status=sol.status, steps=sol.num_steps)
 
@@ -94,6 +105,7 @@ def main():
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--chunk", type=int, default=128)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--controller", choices=("i", "pi"), default="i")
     ap.add_argument("--out", default="benchmarks/results/work_precision.json")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
@@ -115,13 +127,13 @@ def main():
     for name in args.solvers.split(","):
         p = jnp.asarray(profs)
         start = time.perf_counter()
-        fn = ej_batch(SOLVERS[name], args.chunk).lower(p, ej_tols[0], ej_tols[0] / 100).compile()
+        fn = ej_batch(SOLVERS[name], args.chunk, args.controller).lower(p, ej_tols[0], ej_tols[0] / 100).compile()
         compile_s = time.perf_counter() - start
         jax.block_until_ready(fn(p, ej_tols[0], ej_tols[0] / 100))  # the first run is slower
         for tol in ej_tols:
             out, wall = rf.timed(fn, p, tol, tol / 100)
             steps = np.asarray(out["steps"])
-            add(tool=f"energyjax {name}", n=args.n, rtol=tol, atol=tol / 100, wall_s=wall,
+            add(tool=f"energyjax {name}" + (", PI" if args.controller == "pi" else ""), n=args.n, rtol=tol, atol=tol / 100, wall_s=wall,
                 traj_per_s=args.n / wall, error_V=rf.max_error(out["v"][: args.ref_n], ref),
                 ok=int(np.sum(np.asarray(out["status"]) == 0)), steps_total=int(steps.sum()),
                 steps_mean=float(steps.mean()), steps_max=int(steps.max()),
