@@ -615,7 +615,7 @@ def _status(sol, rtol=0.0):
     # nonnegative quantity: a negative end value beyond what the solve's tolerance
     # allows (`rtol` of the integrals' scale, the error control being on all states at
     # once; at least 1e-9 of it) is no solution. (At 1e-9 alone, Rodas5 at rtol 1e-4 and
-    # looser flagged every sample of the benchmark scenario: its overshoot integral, zero
+    # looser flagged nearly every sample of the benchmark scenario: its overshoot integral, zero
     # but for kinks, ended at -7e-5 among integrals summing to 3.6e3.)
     q = y_end["q"]
     nonneg = jnp.array([k != "tracking_t" for k in _QUAD] + [True] * (q.shape[0] - len(_QUAD)))

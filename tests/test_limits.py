@@ -153,10 +153,11 @@ def test_a_negative_integral_of_a_square_is_reported_inaccurate():
 def test_a_loose_tolerance_is_not_reported_inaccurate():
     """At rtol 1e-3 the RLC under FBLC (a profile of the benchmark scenario) ends its
     overshoot integral, zero but for kinks, at about -7e-5 among integrals summing to
-    3.6e3: within what the tolerance allows, so `ok` (it was `inaccurate`, for every
-    sample of the scenario at rtol 1e-4 and looser). The check scales with the solve's
+    3.6e3: within what the tolerance allows, so `ok` (it was `inaccurate`, for nearly
+    every sample of the scenario at rtol 1e-4 and looser). The check scales with the solve's
     rtol."""
-    load = (ej.ConstantLoad(807.3608882052617) + ej.SigmoidStep(83.94789942909273, 2.111501581324144, 10.0)
+    load = (ej.ConstantLoad(807.3608882052617)
+            + ej.SigmoidStep(83.94789942909273, 2.111501581324144, 10.0)
             + ej.SigmoidStep(-19.638959313908913, 6.0647520029289534, 10.0)
             + ej.Sinusoid(79.0518245853265, 0.5, 0.0))
     sol = ej.simulate(ej.InverterRLC(), load, ej.FeedbackLinearization(10.0, 10.0),
