@@ -290,9 +290,10 @@ def step_parts(n, kind, repeats=7, steps=50):
     print(json.dumps(dict(n=n, kind=kind, dense_root_states=sp._lu.n - sp._lu.r0, **out)))
 
 
-def kernels(run, y0, steps):
-    """The XLA kernels (thunks) a step launches and their time, from a `jax.profiler`
-    trace of one run: how much of a step is launch overhead rather than arithmetic."""
+def trace_kernels(run, *args):
+    """The XLA kernels (thunks) one call of `run(*args)` launches, as the complete events
+    of a `jax.profiler` trace named by XLA (fusions, custom calls, loops), not the
+    runtime's own spans (ThunkExecutor, PjRt, Python)."""
     import glob
     import gzip
     import tempfile
@@ -300,18 +301,22 @@ def kernels(run, y0, steps):
     import jax
 
     with tempfile.TemporaryDirectory() as d:
-        jax.block_until_ready(run(y0))
+        jax.block_until_ready(run(*args))
         jax.profiler.start_trace(d)
-        jax.block_until_ready(run(y0))
+        jax.block_until_ready(run(*args))
         jax.profiler.stop_trace()
         (path,) = glob.glob(os.path.join(d, "**", "*.trace.json.gz"), recursive=True)
         with gzip.open(path) as f:
             events = json.load(f)["traceEvents"]
-    # The kernels: complete events named by XLA (fusions, custom calls, loops), not the
-    # runtime's own spans (ThunkExecutor, PjRt, Python).
     own = ("ThunkExecutor", "PjitFunction", "PjRt", "Pjrt", "$", "Slinky", "end:", "Execute")
-    ks = [e for e in events if e.get("ph") == "X" and not e["name"].startswith(own)
-          and "Executable" not in e["name"]]
+    return [e for e in events if e.get("ph") == "X" and not e["name"].startswith(own)
+            and "Executable" not in e["name"]]
+
+
+def kernels(run, y0, steps):
+    """The XLA kernels a step launches and their median time, from a trace of one run:
+    how much of a step is launch overhead rather than arithmetic."""
+    ks = trace_kernels(run, y0)
     n_kernels = len(ks) / steps
     median = sorted(e["dur"] for e in ks)[len(ks) // 2] if ks else 0.0
     return dict(kernels_per_step=n_kernels, median_kernel_us=median)

@@ -17,12 +17,9 @@ loop's cost.
 
 import argparse
 import collections
-import glob
-import gzip
 import json
 import os
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -31,10 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scenario as sc
+from network_scaling import trace_kernels
 
 import energyjax as ej
-
-OWN = ("ThunkExecutor", "PjitFunction", "PjRt", "Pjrt", "$", "Slinky", "end:", "Execute")
 
 
 def batch(n_save):
@@ -47,18 +43,6 @@ def batch(n_save):
         return sol.y, sol.num_steps
 
     return jax.jit(jax.vmap(one))
-
-
-def trace_kernels(fn, x):
-    with tempfile.TemporaryDirectory() as d:
-        jax.profiler.start_trace(d)
-        jax.block_until_ready(fn(x))
-        jax.profiler.stop_trace()
-        (path,) = glob.glob(os.path.join(d, "**", "*.trace.json.gz"), recursive=True)
-        with gzip.open(path) as f:
-            events = json.load(f)["traceEvents"]
-    return [e for e in events if e.get("ph") == "X" and not e["name"].startswith(OWN)
-            and "Executable" not in e["name"]]
 
 
 def group(calls, stages, n_steps, n_save):
