@@ -55,7 +55,7 @@ import energyjax as ej
 from energyjax._io import dumps, provenance
 
 REF_TOL = 1e-10
-SOLVERS = {"rodas5": ej.Rodas5, "rodas4": ej.Rodas4}
+SOLVERS = {"rodas5": ej.Rodas5, "rodas4": ej.Rodas4, "rodas3p": ej.Rodas3P}
 TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at
 
 

@@ -57,7 +57,7 @@ _EXPORTS = {
             "run_chunks", "smc_reaching_bound",
         ),
         "_solution": ("STATUS_NAMES", "Solution", "Status", "status_name"),
-        "_solvers": ("AbstractRosenbrock", "Rodas4", "Rodas5"),
+        "_solvers": ("AbstractRosenbrock", "Rodas3P", "Rodas4", "Rodas5"),
         "_sparse": ("JacobianSparsity", "jacobian_sparsity"),
         "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
@@ -155,6 +155,7 @@ if TYPE_CHECKING:
     from ._solution import status_name as status_name
     from ._closed_loop import default_solver as default_solver
     from ._solvers import AbstractRosenbrock as AbstractRosenbrock
+    from ._solvers import Rodas3P as Rodas3P
     from ._solvers import Rodas4 as Rodas4
     from ._solvers import Rodas5 as Rodas5
     from ._sparse import JacobianSparsity as JacobianSparsity

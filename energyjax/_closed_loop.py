@@ -18,7 +18,7 @@ from ._controllers.energy import (
     PhasedSign,
     SlidingMode,
 )
-from ._energy import lift
+from ._energy import lift, quadratic_form
 from ._fail_fast import fail_fast
 from ._limits import Limits
 from ._loads import AbstractLoad, ConstantLoad
@@ -143,7 +143,7 @@ class ClosedLoop(eqx.Module):
                 (jnp.ones_like(t),))
         except NotImplementedError:
             return jnp.full_like(t, jnp.nan)
-        return 0.5 * x_ref_dot @ self.plant.inertia(x_ref) @ x_ref_dot
+        return 0.5 * quadratic_form(x_ref_dot, self.plant.inertia(x_ref), x_ref_dot)
 
     @trace_once
     def control_quantities(self, t, x, u) -> ControlQuantities:

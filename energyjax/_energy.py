@@ -10,6 +10,41 @@ import jax.numpy as jnp
 
 from ._custom_types import RealScalar, Scalar, State
 
+# Components have a handful of states. Their quadratic forms and port sums are written
+# out as elementwise multiply-adds: under `vmap`, XLA's CPU backend hands a batched
+# `x @ H @ x` of 2 x 2 blocks to a library kernel (a "ynn_fusion") that cost a quarter
+# of a step's time in the batched scenario (`benchmarks/step_profile.py --chunk 2048`);
+# elementwise, it fuses with the arithmetic around it.
+_WRITE_OUT_MAX = 8
+
+
+def _total(v):
+    """`jnp.sum(v)`, written out for small arrays."""
+    v = jnp.asarray(v)
+    if v.ndim == 0:
+        return v
+    if v.size == 0 or v.size > _WRITE_OUT_MAX:
+        return jnp.sum(v)
+    flat = jnp.ravel(v)
+    out = flat[0]
+    for k in range(1, flat.shape[0]):
+        out = out + flat[k]
+    return out
+
+
+def quadratic_form(a, M, b):
+    """$a^\top M b$ for state vectors `a`, `b` and a square matrix `M`, written out
+    for small sizes."""
+    n = a.shape[0]
+    if n == 0 or n > _WRITE_OUT_MAX:
+        return a @ M @ b
+    out = None
+    for i in range(n):
+        for j in range(n):
+            term = a[i] * M[i, j] * b[j]
+            out = term if out is None else out + term
+    return out
+
 
 class PortPower(eqx.Module):
     r"""Instantaneous power $P = e f$, reactive-power rate
@@ -35,7 +70,7 @@ def port_power(port, x, xdot, xddot, value, value_dot) -> PortPower:
     """
     (e, f), (e_dot, f_dot) = jax.jvp(port, (x, xdot, value), (xdot, xddot, value_dot))
     return PortPower(
-        P=jnp.sum(e * f), Qdot=jnp.sum(e * f_dot - f * e_dot), Pt=jnp.sum(e_dot * f_dot)
+        P=_total(e * f), Qdot=_total(e * f_dot - f * e_dot), Pt=_total(e_dot * f_dot)
     )
 
 
@@ -70,7 +105,7 @@ class EnergyState(eqx.Module):
 
 def stored_energy(plant, x: State) -> RealScalar:
     """$E(x) = \\tfrac12 x^\\top H(x) x$."""
-    return 0.5 * x @ plant.inertia(x) @ x
+    return 0.5 * quadratic_form(x, plant.inertia(x), x)
 
 
 def _safe_ratio(num, den):
@@ -108,11 +143,11 @@ def lift(
     )
     H = plant.inertia(x)
     B = plant.dissipation(x)
-    E = 0.5 * x @ H @ x
+    E = 0.5 * quadratic_form(x, H, x)
     _, p = jax.jvp(lambda y: stored_energy(plant, y), (x,), (xdot,))
-    Et = 0.5 * xdot @ H @ xdot
-    D = 0.5 * x @ B @ x
-    Dt = 0.5 * xdot @ B @ xdot
+    Et = 0.5 * quadratic_form(xdot, H, xdot)
+    D = 0.5 * quadratic_form(x, B, x)
+    Dt = 0.5 * quadratic_form(xdot, B, xdot)
     qc = port_power(lambda y, yd, _: plant.capacitor_ports(y, yd), x, xdot, xddot, 0.0, 0.0)
     return EnergyState(
         E=E,
@@ -145,7 +180,7 @@ def energy_rates(plant, x, u, r, m, u_dot, r_dot, m_dot):
         xdot = plant.vector_field(x, u, r, m)
         E = stored_energy(plant, x)
         _, p = jax.jvp(lambda y: stored_energy(plant, y), (x,), (xdot,))
-        Et = 0.5 * xdot @ plant.inertia(x) @ xdot
+        Et = 0.5 * quadratic_form(xdot, plant.inertia(x), xdot)
         return E, p, Et
 
     _, (E_dot, p_dot, Et_dot) = jax.jvp(quantities, args, tangents)

@@ -64,12 +64,14 @@ class RosenbrockTableau:
     order: int
 
 
-def _stiffly_accurate(a, C, c, d, gamma, H, order):
+def _stiffly_accurate(a, C, c, d, gamma, H, order, b_error=None):
     a, C, H = (np.asarray(m, dtype=float) for m in (a, C, H))
     s = a.shape[0]
     b = np.append(a[-1, : s - 1], 1.0)
-    b_error = np.zeros(s)
-    b_error[-1] = 1.0
+    if b_error is None:  # the last stage's increment: y1 less the embedded solution
+        b_error = np.zeros(s)
+        b_error[-1] = 1.0
+    b_error = np.asarray(b_error, dtype=float)
     Cfull = np.zeros((s, s))
     Cfull[:, : s - 1] = C
     return RosenbrockTableau(
@@ -150,6 +152,39 @@ _RODAS5 = _stiffly_accurate(
          183.21182741427398, -7.480257918273637, -5.792426076169686, -5.32503859794143],
     ],
     order=5,
+)
+
+# Steinebach's Rodas3P (2024, "Rosenbrock methods within OrdinaryDiffEq.jl", JuliaCon
+# proceedings), with the constants of OrdinaryDiffEq.jl's `Rodas3PRodasTableau`. Its
+# third stage is taken at (t0, y0) and its fifth at the fourth's point, so a step
+# evaluates the vector field at two new points only; the embedded second-order
+# solution is the fourth stage's, and the error k5 - k4. Dense output: the first two
+# rows of that tableau's H (its third row serves OrdinaryDiffEq.jl's estimate of the
+# interpolation error, which is not used here).
+_RODAS3P = _stiffly_accurate(
+    a=[
+        [0, 0, 0, 0, 0],
+        [4 / 3, 0, 0, 0, 0],
+        [0, 0, 0, 0, 0],
+        [2.90625, 3.375, 0.40625, 0, 0],
+        [2.90625, 3.375, 0.40625, 0, 0],
+    ],
+    C=[
+        [0, 0, 0, 0],
+        [-4.0, 0, 0, 0],
+        [8.25, 6.75, 0, 0],
+        [1.21875, -5.0625, -1.96875, 0],
+        [4.03125, -15.1875, -4.03125, 6.0],
+    ],
+    c=[0, 4 / 9, 0, 1, 1],
+    d=[1 / 3, -1 / 9, 1.0, 0, 0],
+    gamma=1 / 3,
+    H=[
+        [1.78125, 6.75, 0.15625, -6.0, -1.0],
+        [4.21875, -15.1875, -3.09375, 9.0, 0],
+    ],
+    order=3,
+    b_error=[0, 0, 0, -1, 1],
 )
 
 
@@ -345,7 +380,10 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
                 return _solve(factors, r)
 
             def passive_rate(ks):
-                return jnp.sum(J_ps * ks, axis=-1)
+                # J_ps @ ks written out over the stiff states (see `_wsum`): as a
+                # reduction, XLA's CPU backend gave it to a library kernel that took a
+                # quarter of a batched step (`benchmarks/step_profile.py --chunk 2048`).
+                return _wsum(ks, J_ps.T) if n_s <= _UNROLL_MAX else J_ps @ ks
         else:
             sp = self.sparsity
             if (sp.n_stiff, sp.n_passive) != (n_s, n_p):
@@ -385,20 +423,45 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
             fs, fp = rates(t0 + c[i] * h, s0 + _wsum(a[i], Ks), p0 + _wsum(a[i], Kp))
             return stage(i, fs, fp, Ks, Kp)
 
-        Ks = jnp.zeros((S, n_s), s0.dtype)
-        Kp = jnp.zeros((S, n_p), s0.dtype)
-        Ks, Kp = stage(0, f0[:n_s], f0[n_s:], Ks, Kp, check=True)
         if self.unroll_stages:
-            for i in range(1, S):
-                Ks, Kp = body(i, (Ks, Kp))
+            # Stages as a list of arrays with the tableau's weights as constants: no
+            # stage array to write into and slice out of, and zero weights skipped.
+            def lsum(w, K, like):
+                terms = [float(wj) * kj for wj, kj in zip(w, K) if wj != 0]
+                out = terms[0] if terms else jnp.zeros_like(like)
+                for term in terms[1:]:
+                    out = out + term
+                return out
+
+            Ks, Kp = [], []
+            for i in range(S):
+                if i == 0 or (tab.c[i] == 0 and not np.any(tab.a[i])):
+                    fs, fp = f0[:n_s], f0[n_s:]  # at (t0, y0) again
+                elif tab.c[i] == tab.c[i - 1] and np.array_equal(tab.a[i], tab.a[i - 1]):
+                    pass  # at the previous stage's point again: its rates
+                else:
+                    fs, fp = rates(t0 + float(tab.c[i]) * h, s0 + lsum(tab.a[i], Ks, s0),
+                                   p0 + lsum(tab.a[i], Kp, p0))
+                rs = fs + (float(tab.d[i]) * h) * f_t[:n_s] + lsum(tab.C[i], Ks, s0) / h
+                rp = fp + (float(tab.d[i]) * h) * f_t[n_s:] + lsum(tab.C[i], Kp, p0) / h
+                ks = solve(rs, i == 0)
+                Ks.append(ks)
+                Kp.append(hg * (rp + passive_rate(ks)))
+
+            def combine(weights, base=None):
+                s, p = lsum(weights, Ks, s0), lsum(weights, Kp, p0)
+                return (s, p) if base is None else (base[0] + s, base[1] + p)
         else:
+            Ks = jnp.zeros((S, n_s), s0.dtype)
+            Kp = jnp.zeros((S, n_p), s0.dtype)
+            Ks, Kp = stage(0, f0[:n_s], f0[n_s:], Ks, Kp, check=True)
             # One trace of the vector field for all stages: compile time drops ~S-fold.
             Ks, Kp = jax.lax.fori_loop(1, S, body, (Ks, Kp))
 
-        def combine(weights, base=None):
-            w = jnp.asarray(weights, s0.dtype)
-            s, p = _wsum(w, Ks), _wsum(w, Kp)
-            return (s, p) if base is None else (base[0] + s, base[1] + p)
+            def combine(weights, base=None):
+                w = jnp.asarray(weights, s0.dtype)
+                s, p = _wsum(w, Ks), _wsum(w, Kp)
+                return (s, p) if base is None else (base[0] + s, base[1] + p)
 
         def tree(s, p):
             y = unravel_s(s)
@@ -415,6 +478,17 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
         y_error = tree(err_s, jnp.where(ok, err_p, jnp.inf))
         dense = dict(y0=y0, y1=y1, k=tuple(tree(*combine(row)) for row in tab.H))
         return y1, y_error, dense, None, dfx.RESULTS.successful
+
+
+class Rodas3P(AbstractRosenbrock):
+    """Rodas3P: 5 stages, order 3(2), stiffly accurate, with a third-order dense output
+    (Steinebach 2024). Two new evaluations of the vector field per step (its stages
+    reuse the start point's and each other's), so its steps are the cheapest here: the
+    method for loose tolerances. Its stages are unrolled by default (the loop over
+    stages cannot skip the repeated evaluations)."""
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS3P
+    unroll_stages: bool = eqx.field(static=True, default=True)
 
 
 class Rodas4(AbstractRosenbrock):

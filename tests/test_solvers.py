@@ -51,7 +51,7 @@ def _fixed_step_error(solver, n):
     return max(np.max(np.abs(sol.ys["s"] - s)), np.max(np.abs(sol.ys["q"] - q)))
 
 
-@pytest.mark.parametrize("cls", [ej.Rodas4, ej.Rodas5])
+@pytest.mark.parametrize("cls", [ej.Rodas3P, ej.Rodas4, ej.Rodas5])
 def test_order_of_convergence(cls):
     solver = cls(passive=("q",))
     errors = [_fixed_step_error(solver, n) for n in (32, 64, 128)]
@@ -60,7 +60,7 @@ def test_order_of_convergence(cls):
     assert abs(observed - solver.order(None)) < 0.5, (errors, observed)
 
 
-@pytest.mark.parametrize("cls", [ej.Rodas4, ej.Rodas5])
+@pytest.mark.parametrize("cls", [ej.Rodas3P, ej.Rodas4, ej.Rodas5])
 def test_passive_states_change_nothing_but_the_cost(cls):
     full = dfx.diffeqsolve(dfx.ODETerm(_problem), cls(), 0.0, 2.0, 0.05, Y0, saveat=dfx.SaveAt(ts=TS))
     part = dfx.diffeqsolve(
@@ -70,16 +70,34 @@ def test_passive_states_change_nothing_but_the_cost(cls):
         np.testing.assert_allclose(part.ys[k], full.ys[k], rtol=1e-12, atol=1e-14)
 
 
-@pytest.mark.parametrize("cls", [ej.Rodas4, ej.Rodas5])
-def test_dense_output_between_steps(cls):
-    # Steps of 0.25 s and saves in between: the interpolant is third order.
+@pytest.mark.parametrize("cls, bound", [(ej.Rodas3P, 1e-3), (ej.Rodas4, 2e-4), (ej.Rodas5, 2e-4)])
+def test_dense_output_between_steps(cls, bound):
+    # Steps of 0.25 s and saves in between: the interpolant is third order (Rodas3P's
+    # steps are too, and its error at the step ends is already 8e-4 here).
     ts = jnp.linspace(0.0, 2.0, 41)
     sol = dfx.diffeqsolve(
         dfx.ODETerm(_problem), cls(passive=("q",)), 0.0, 2.0, 0.25, Y0, saveat=dfx.SaveAt(ts=ts)
     )
     s, q = _exact(ts)
-    assert np.max(np.abs(sol.ys["s"] - s)) < 2e-4
-    assert np.max(np.abs(sol.ys["q"] - q)) < 2e-4
+    assert np.max(np.abs(sol.ys["s"] - s)) < bound
+    assert np.max(np.abs(sol.ys["q"] - q)) < bound
+
+
+@pytest.mark.parametrize("cls", [ej.Rodas3P, ej.Rodas4, ej.Rodas5])
+def test_stability_function(cls):
+    # One step of y' = [[a, -b], [b, a]] y is multiplication by R(z), z = h (a + ib):
+    # |R| <= 1 over the left half-plane (A-stability) and R -> 0 at infinity (L).
+    def step(a, b):
+        def f(t, y, args):
+            return jnp.stack([a * y[0] - b * y[1], b * y[0] + a * y[1]])
+
+        y1, *_ = cls().step(dfx.ODETerm(f), 0.0, 1.0, jnp.array([1.0, 0.0]), None, None, False)
+        return jnp.hypot(y1[0], y1[1])
+
+    re, im = np.meshgrid(-np.logspace(-3, 4, 15), np.concatenate([[0.0], np.logspace(-3, 4, 15)]))
+    gain = jax.vmap(step)(jnp.asarray(re.ravel()), jnp.asarray(im.ravel()))
+    assert np.max(gain) <= 1 + 1e-12
+    assert step(-1e10, 0.0) < 1e-6
 
 
 def test_stiff_problem_takes_large_steps():

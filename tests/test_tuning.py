@@ -54,7 +54,9 @@ def test_batch_gradient_matches_central_differences(controller, params):
     fd = _central_difference(problem, theta, profiles)
     np.testing.assert_allclose(vg.grad, fd, rtol=1e-4)
     # the forward-mode value is the value-only batch cost
-    np.testing.assert_allclose(vg.cost, tn.batch_cost(problem, theta, profiles).cost, rtol=1e-10)
+    # Two separately compiled programs: the same cost to round-off, as far as the adaptive
+    # steps (rtol 1e-10) let it through (4e-10 and 9e-10 of it seen).
+    np.testing.assert_allclose(vg.cost, tn.batch_cost(problem, theta, profiles).cost, rtol=1e-8)
     assert np.all(np.abs(np.asarray(vg.grad)) > 1e-3 * float(vg.cost))  # not a trivial zero
 
 
@@ -794,7 +796,10 @@ def test_network_batch_gradient_through_a_sampled_link_matches_central_differenc
     theta = prob.gain_map.to_theta(jnp.array([10.0, 10.0]))
     bg = tn.batch_value_and_grad(prob, theta, prof)
     assert int(bg.n_failed) == 0 and float(bg.cost) > 0
-    h = 1e-3
+    # A step of 1e-2 in log-gain: at 1e-3 the differences of the cost (about 1e-9 of
+    # it) are within reach of round-off in the adaptive solve (1.5 % off after a change
+    # that moved the cost by 2e-9 of itself; 0.05 % at 1e-2).
+    h = 1e-2
     # the values from the same compiled function (its cost output), not a second compile
     fd = [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), prof).cost)
            - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)
