@@ -483,9 +483,10 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
 class Rodas3P(AbstractRosenbrock):
     """Rodas3P: 5 stages, order 3(2), stiffly accurate, with a third-order dense output
     (Steinebach 2024). Two new evaluations of the vector field per step (its stages
-    reuse the start point's and each other's), so its steps are the cheapest here: the
-    method for loose tolerances. Its stages are unrolled by default (the loop over
-    stages cannot skip the repeated evaluations)."""
+    reuse the start point's and each other's), so its steps are the cheapest here; it is
+    meant for loose tolerances, but on the benchmark scenario it takes so many more
+    steps that Rodas5 is faster at every accuracy measured (BENCHMARKS.md). Its stages
+    are unrolled by default (the loop over stages cannot skip the repeated evaluations)."""
 
     tableau: ClassVar[RosenbrockTableau] = _RODAS3P
     unroll_stages: bool = eqx.field(static=True, default=True)
