@@ -12,7 +12,8 @@ variant: wall time (best of 3, no profiler), steps (the chunk runs to its slowes
 sample), µs per step per trajectory, kernels per step, and each group's share of the
 kernels' time (the profiler's own overhead inflates the kernels' times, so the shares,
 not the sums, are what to read). The wall times of the two variants give the save
-loop's cost.
+loop's cost. Also XLA's count of floating-point operations in one step (its cost
+analysis of the step compiled alone) and the rate the batched solve reaches with it.
 """
 
 import argparse
@@ -45,6 +46,29 @@ def batch(n_save):
     return jax.jit(jax.vmap(one))
 
 
+def flops_per_step(profs):
+    """XLA's count of floating-point operations (its cost analysis, elementwise
+    operations and transcendentals included) in one Rodas5 step of the scenario's closed
+    loop, per trajectory: the step alone, under `vmap`, compiled on its own."""
+    import diffrax as dfx
+
+    from energyjax._closed_loop import ClosedLoop, exogenous_input
+
+    def one(prof):
+        loop = ClosedLoop(ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof),
+                          ej.FeedbackLinearization(sc.K1, sc.K2), exogenous_input(None),
+                          jnp.asarray(sc.V_REF), jnp.asarray(0.0))
+        y0 = {"x": jnp.stack([prof[0] / 79.0, 79.0]), "c": jnp.array([79.0]),
+              "q": jnp.zeros(len(loop.quadrature_names))}
+        y1, err, *_ = ej.default_solver().step(dfx.ODETerm(loop.vector_field), 1.0, 1.01,
+                                               y0, None, None, False)
+        return y1, err
+
+    cost = jax.jit(jax.vmap(one)).lower(profs).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return (cost.get("flops", 0.0) + cost.get("transcendentals", 0.0)) / len(profs)
+
+
 def group(calls, stages, n_steps, n_save):
     """Which loop a kernel that ran `calls` times belongs to."""
     if calls >= stages * n_steps * 0.9:
@@ -65,6 +89,8 @@ def main():
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     profs = jnp.asarray(sc.profiles(args.chunk, seed=args.seed))
+    flops = flops_per_step(profs)
+    print(json.dumps(dict(flops_per_step_per_trajectory=flops)), flush=True)
     for n_save in (int(s) for s in args.n_save.split(",")):
         fn = batch(n_save)
         _, steps = jax.block_until_ready(fn(profs))
@@ -94,6 +120,7 @@ def main():
             n_save=n_save, chunk=args.chunk, wall_s=wall, steps_max=n_steps,
             steps_mean=float(np.mean(steps)),
             us_per_step_per_trajectory=1e6 * wall / (n_steps * args.chunk),
+            gflop_per_s=flops * n_steps * args.chunk / wall / 1e9,
             kernels_per_step=sum(count[k] for k in leaves) / n_steps,
             share={g: round(s, 3) for g, s in sorted(share.items())},
             distinct_kernels=dict(kinds))), flush=True)

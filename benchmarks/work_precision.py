@@ -3,8 +3,8 @@ solvers and the peers over a sweep of tolerances, in one run, on held-out profil
 
     python benchmarks/work_precision.py [--n 10000] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8]
         [--ej-tols 1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8]
-        [--solvers rodas5,rodas4] [--peers casadi,LSODA,BDF,Radau] [--peer-n 100]
-        [--ref-n 32] [--seed 2026] [--threads 2] [--controller i|pi]
+        [--solvers rodas5,rodas5-looped,rodas4,rodas3p] [--peers casadi,LSODA,BDF,Radau]
+        [--peer-n 100] [--ref-n 32] [--seed 2026] [--threads 2] [--controller default|i|pi]
         [--out benchmarks/results/work_precision.json]
 
 The scenario is `scenario.py`'s (the RLC under FBLC, 10 s, 201 saved points), with
@@ -14,10 +14,12 @@ profiles drawn from `--seed` (default 2026; the scenario's development runs use 
 peers, so its points must go looser to meet theirs), all with `atol = rtol / 100`.
 
 - energyjax: `simulate` per profile, `chunked_vmap` over one XLA device per core, the
-  `--solvers` (Rodas5, Rodas4) in turn, `--n` profiles; its step-size control
-  `--controller`: `i` (default, `default_stepsize_controller`: diffrax's
-  `PIDController`, integral only) or `pi` (`pcoeff=0.4, icoeff=0.3`, Hairer's PI
-  constants in diffrax's form);
+  `--solvers` in turn (`rodas5`: the default solver, its stages unrolled;
+  `rodas5-looped`: a loop over the stages; `rodas4`, unrolled; `rodas3p`), `--n`
+  profiles; its step-size control `--controller`: `default`
+  (`default_stepsize_controller`: diffrax's `PIDController`, integral only), `i` (the
+  same, spelt out) or `pi` (`pcoeff=0.4, icoeff=0.3`, Hairer's PI constants in
+  diffrax's form);
 - CasADi CVODES (`rlc_fblc.casadi_functions`: the hand-derived closed loop, mapped over
   `--threads` threads), `--n` profiles;
 - SciPy `solve_ivp` (LSODA, BDF, Radau; one process, one core) on the first `--peer-n`
@@ -33,6 +35,7 @@ range).
 """
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -55,17 +58,23 @@ import energyjax as ej
 from energyjax._io import dumps, provenance
 
 REF_TOL = 1e-10
-SOLVERS = {"rodas5": ej.Rodas5, "rodas4": ej.Rodas4, "rodas3p": ej.Rodas3P}
+# rodas5 is `default_solver()`'s: its stages unrolled; rodas5-looped, the loop over stages
+SOLVERS = {"rodas5": functools.partial(ej.Rodas5, unroll_stages=True),
+           "rodas5-looped": ej.Rodas5,
+           "rodas4": functools.partial(ej.Rodas4, unroll_stages=True),
+           "rodas3p": ej.Rodas3P}
 TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at
 
 
 def controller(kind, rtol, atol):
-    if kind == "i":
+    if kind == "default":
         return ej.default_stepsize_controller(rtol, atol)
+    if kind == "i":  # integral-only control, diffrax's default (and energyjax's)
+        return dfx.PIDController(rtol=rtol, atol=atol, norm=optx.rms_norm)
     return dfx.PIDController(rtol=rtol, atol=atol, norm=optx.rms_norm, pcoeff=0.4, icoeff=0.3)
 
 
-def ej_batch(solver_cls, chunk, kind="i"):
+def ej_batch(solver_cls, chunk, kind="default"):
     """The jitted batch solve of `solver_cls`, tolerances traced (one compile)."""
 
     def one(prof, rtol, atol):
@@ -98,14 +107,14 @@ def main():
     ap.add_argument("--n", type=int, default=10_000)
     ap.add_argument("--tols", default="1e-4,1e-5,1e-6,1e-7,1e-8")
     ap.add_argument("--ej-tols", default="1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8")
-    ap.add_argument("--solvers", default="rodas5,rodas4")
+    ap.add_argument("--solvers", default="rodas5,rodas5-looped,rodas4,rodas3p")
     ap.add_argument("--peers", default="casadi,LSODA,BDF,Radau")
     ap.add_argument("--peer-n", type=int, default=100)
     ap.add_argument("--ref-n", type=int, default=32)
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--chunk", type=int, default=128)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--controller", choices=("i", "pi"), default="i")
+    ap.add_argument("--controller", choices=("default", "i", "pi"), default="default")
     ap.add_argument("--out", default="benchmarks/results/work_precision.json")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
@@ -133,7 +142,7 @@ def main():
         for tol in ej_tols:
             out, wall = rf.timed(fn, p, tol, tol / 100)
             steps = np.asarray(out["steps"])
-            add(tool=f"energyjax {name}" + (", PI" if args.controller == "pi" else ""), n=args.n, rtol=tol, atol=tol / 100, wall_s=wall,
+            add(tool=f"energyjax {name}" + {"default": "", "i": ", I", "pi": ", PI"}[args.controller], n=args.n, rtol=tol, atol=tol / 100, wall_s=wall,
                 traj_per_s=args.n / wall, error_V=rf.max_error(out["v"][: args.ref_n], ref),
                 ok=int(np.sum(np.asarray(out["status"]) == 0)), steps_total=int(steps.sum()),
                 steps_mean=float(steps.mean()), steps_max=int(steps.max()),

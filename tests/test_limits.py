@@ -61,8 +61,9 @@ def test_a_rate_limited_actuator_slews_and_a_fast_one_is_the_free_loop(fast_fblc
     u, t = np.asarray(sol.u), np.asarray(sol.ts)
     assert np.max(np.abs(np.asarray(sol.u_dot))) <= 200.0 * (1 + 1e-9)
     # The saved inputs are the solver's dense output: across a kink in u (the slew
-    # letting go for a moment) its interpolant is off by ~1e-7 V, 1e-5 of a difference.
-    assert np.max(np.abs(np.diff(u) / np.diff(t))) <= 200.0 * (1 + 1e-4)
+    # letting go for a moment) its interpolant is off by 1e-7 to 1e-6 V (as the step
+    # sequence falls), up to 1e-4 of a difference between saves.
+    assert np.max(np.abs(np.diff(u) / np.diff(t))) <= 200.0 * (1 + 1e-3)
     assert np.isclose(np.max(np.abs(np.asarray(sol.u_dot))), 200.0)  # it binds
     assert u.min() >= 0.0 and u.max() <= U_MAX
     assert u[0] == pytest.approx(78.0)  # the actuator starts at the (saturated) command
