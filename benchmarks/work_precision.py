@@ -3,7 +3,7 @@ solvers and the peers over a sweep of tolerances, in one run, on held-out profil
 
     python benchmarks/work_precision.py [--n 10000] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8]
         [--ej-tols 1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8]
-        [--solvers rodas5,rodas5-looped,rodas4,rodas3p] [--peers casadi,LSODA,BDF,Radau]
+        [--solvers rodas5,rodas5-unrolled,rodas4,rodas3p] [--peers casadi,LSODA,BDF,Radau]
         [--peer-n 100] [--ref-n 32] [--seed 2026] [--threads 2] [--controller default|i|pi]
         [--out benchmarks/results/work_precision.json]
 
@@ -14,8 +14,8 @@ profiles drawn from `--seed` (default 2026; the scenario's development runs use 
 peers, so its points must go looser to meet theirs), all with `atol = rtol / 100`.
 
 - energyjax: `simulate` per profile, `chunked_vmap` over one XLA device per core, the
-  `--solvers` in turn (`rodas5`: the default solver, its stages unrolled;
-  `rodas5-looped`: a loop over the stages; `rodas4`, unrolled; `rodas3p`), `--n`
+  `--solvers` in turn (`rodas5`: the default solver, a loop over its stages;
+  `rodas5-unrolled`: its stages unrolled; `rodas4`, unrolled; `rodas3p`), `--n`
   profiles; its step-size control `--controller`: `default`
   (`default_stepsize_controller`: diffrax's `PIDController`, integral only), `i` (the
   same, spelt out) or `pi` (`pcoeff=0.4, icoeff=0.3`, Hairer's PI constants in
@@ -58,9 +58,10 @@ import energyjax as ej
 from energyjax._io import dumps, provenance
 
 REF_TOL = 1e-10
-# rodas5 is `default_solver()`'s: its stages unrolled; rodas5-looped, the loop over stages
-SOLVERS = {"rodas5": functools.partial(ej.Rodas5, unroll_stages=True),
-           "rodas5-looped": ej.Rodas5,
+# rodas5 is `default_solver()`'s, its stages in a loop; rodas5-unrolled unrolls them (the
+# run at 4f01a22, when the default unrolled them, called these rodas5 and rodas5-looped)
+SOLVERS = {"rodas5": ej.Rodas5,
+           "rodas5-unrolled": functools.partial(ej.Rodas5, unroll_stages=True),
            "rodas4": functools.partial(ej.Rodas4, unroll_stages=True),
            "rodas3p": ej.Rodas3P}
 TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at
@@ -107,7 +108,7 @@ def main():
     ap.add_argument("--n", type=int, default=10_000)
     ap.add_argument("--tols", default="1e-4,1e-5,1e-6,1e-7,1e-8")
     ap.add_argument("--ej-tols", default="1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8")
-    ap.add_argument("--solvers", default="rodas5,rodas5-looped,rodas4,rodas3p")
+    ap.add_argument("--solvers", default="rodas5,rodas5-unrolled,rodas4,rodas3p")
     ap.add_argument("--peers", default="casadi,LSODA,BDF,Radau")
     ap.add_argument("--peer-n", type=int, default=100)
     ap.add_argument("--ref-n", type=int, default=32)

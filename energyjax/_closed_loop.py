@@ -265,15 +265,15 @@ _PASSIVE = ("q", "z")
 
 
 def default_solver():
-    """`Rodas5` with the cost quadratures and interaction variables passive and its
-    stages unrolled.
+    """`Rodas5` with the cost quadratures and interaction variables passive.
 
     L-stable and linearly implicit: no Newton iteration to fail on these stiff,
-    nonlinear loops (see `energyjax._solvers` and BENCHMARKS.md). Unrolled, the
-    batched benchmark loop runs 10-16 % faster than with the loop over stages, and
-    compiles no slower.
+    nonlinear loops (see `energyjax._solvers` and BENCHMARKS.md). Its stages run in a
+    loop: `Rodas5(passive=("q", "z"), unroll_stages=True)` runs the batched benchmark
+    loop 1.07-1.33x faster but compiles 15-17 % longer, and its forward-mode gradient
+    about 50 % longer (BENCHMARKS.md).
     """
-    return Rodas5(passive=_PASSIVE, unroll_stages=True)
+    return Rodas5(passive=_PASSIVE)
 
 
 def physical_norm(error) -> jnp.ndarray:
@@ -385,8 +385,8 @@ def simulate(
       applied voltage under the energy laws). Default: `plant.steady_input(y(x0), P(t0))`.
     - `exogenous`: the exogenous input $m(t)$ as a load-like signal (default zero).
     - `ts` (or `n_save` evenly spaced points): the save grid.
-    - `solver`: default `default_solver()`, `Rodas5(passive=("q", "z"),
-      unroll_stages=True)`; `stepsize_controller`: default
+    - `solver`: default `default_solver()`, `Rodas5(passive=("q", "z"))`;
+      `stepsize_controller`: default
       `default_stepsize_controller()`, `PIDController(rtol=1e-8, atol=1e-8)` over
       every state; `dt0`, `max_steps`, `adjoint`: passed on.
     - `interactions`: integrate the interaction variables $z$ as extra states.

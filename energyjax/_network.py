@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._closed_loop import _PASSIVE, _QUAD, ClosedLoop
+from ._closed_loop import _PASSIVE, _QUAD, ClosedLoop, default_solver
 from ._controllers import AbstractController
 from ._controllers.energy import ExactSign, SlidingMode
 from ._energy import PortPower
@@ -796,9 +796,7 @@ def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
       diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp."""
     check_positive("map_tol (singular-map margin)", map_tol)
     event = dfx.Event(_events(network, map_tol))
-    # The stages in a loop: a network's vector field is large, and unrolled its trace
-    # and compile would grow with the number of stages.
-    solver = Rodas5(passive=_PASSIVE) if solver is None else solver
+    solver = default_solver() if solver is None else solver
     starts = jnp.concatenate([network.trip_start, network.trip_end])
     jumps = jnp.concatenate([starts, starts + jnp.concatenate([network.trip_ramp] * 2)])
     try:  # no trips (every window at infinity): no jump times

@@ -1,0 +1,58 @@
+"""Compile time of the batched scenario solve and of a tuning gradient, for one solver,
+in a fresh process (run it once per solver: a process's first compile pays one-off
+costs that its later ones do not).
+
+    python benchmarks/compile_time.py rodas5            # the default: a loop over stages
+    python benchmarks/compile_time.py rodas5-unrolled
+
+Reported: the compile of `work_precision.py`'s batched solve (10 000 held-out profiles,
+chunks of 128 over one XLA device per core), and the first calls (compile included) of
+`tuning.batch_cost` and `tuning.batch_value_and_grad` on the `rlc-constant` preset of
+`experiments/tune.py` (FBLC, 64 training profiles) with that solver.
+"""
+
+import os
+import sys
+
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import scenario as sc  # noqa: E402
+import work_precision as wp  # noqa: E402
+
+from energyjax import tuning as tn  # noqa: E402
+from energyjax.experiments.tune import TuneConfig, build  # noqa: E402
+
+
+def main():
+    name = sys.argv[1] if len(sys.argv) > 1 else "rodas5"
+    jax.config.update("jax_enable_x64", True)
+    p = jnp.asarray(sc.profiles(10_000, seed=2026))
+    start = time.perf_counter()
+    wp.ej_batch(wp.SOLVERS[name], 128).lower(p, 1e-6, 1e-8).compile()
+    solve_s = time.perf_counter() - start
+
+    _, problem, train, _ = build(TuneConfig(experiment="rlc-constant", controller="fblc",
+                                            n_train=64, n_val=2))
+    problem = dataclasses.replace(problem, solver=wp.SOLVERS[name](passive=("q", "z")))
+    theta = problem.gain_map.to_theta(problem.gains())
+    start = time.perf_counter()
+    jax.block_until_ready(tn.batch_cost(problem, theta, train))
+    forward_s = time.perf_counter() - start
+    start = time.perf_counter()
+    jax.block_until_ready(tn.batch_value_and_grad(problem, theta, train))
+    grad_s = time.perf_counter() - start
+    print(json.dumps(dict(solver=name, batched_solve_compile_s=round(solve_s, 1),
+                          tuning_first_forward_s=round(forward_s, 1),
+                          tuning_first_value_and_grad_s=round(grad_s, 1))), flush=True)
+
+
+if __name__ == "__main__":
+    main()
