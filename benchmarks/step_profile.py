@@ -49,7 +49,8 @@ def batch(n_save):
 def flops_per_step(profs):
     """XLA's count of floating-point operations (its cost analysis, elementwise
     operations and transcendentals included) in one Rodas5 step of the scenario's closed
-    loop, per trajectory: the step alone, under `vmap`, compiled on its own."""
+    loop, per trajectory: the step alone, under `vmap`, compiled on its own, its stages
+    unrolled so that each is counted."""
     import diffrax as dfx
 
     from energyjax._closed_loop import ClosedLoop, exogenous_input
@@ -60,8 +61,10 @@ def flops_per_step(profs):
                           jnp.asarray(sc.V_REF), jnp.asarray(0.0))
         y0 = {"x": jnp.stack([prof[0] / 79.0, 79.0]), "c": jnp.array([79.0]),
               "q": jnp.zeros(len(loop.quadrature_names))}
-        y1, err, *_ = ej.default_solver().step(dfx.ODETerm(loop.vector_field), 1.0, 1.01,
-                                               y0, None, None, False)
+        # unrolled: XLA's cost analysis counts a loop's body once, not once per stage
+        solver = ej.Rodas5(passive=("q", "z"), unroll_stages=True)
+        y1, err, *_ = solver.step(dfx.ODETerm(loop.vector_field), 1.0, 1.01, y0, None, None,
+                                  False)
         return y1, err
 
     cost = jax.jit(jax.vmap(one)).lower(profs).compile().cost_analysis()
