@@ -33,7 +33,7 @@ def _total(v):
 
 
 def quadratic_form(a, M, b):
-    """$a^\top M b$ for state vectors `a`, `b` and a square matrix `M`, written out
+    r"""$a^\top M b$ for state vectors `a`, `b` and a square matrix `M`, written out
     for small sizes."""
     n = a.shape[0]
     if n == 0 or n > _WRITE_OUT_MAX:
