@@ -187,3 +187,16 @@ def test_chunks_over_several_devices_equal_one_device():
 def test_devices_argument_is_checked():
     with pytest.raises(ValueError, match="devices must be None, 'all' or a list"):
         ej.chunked_vmap(_cheap, 2, devices="gpu")(jnp.ones((3, 2)), jnp.ones(3))
+
+
+@pytest.mark.parametrize("cls", [ej.Rodas4, ej.Rodas5])
+def test_unrolled_stages_are_the_same_method(cls):
+    # The unrolled stages (a list, zero weights skipped) against the loop over a stage
+    # array: the same steps, to round-off.
+    kw = dict(saveat=dfx.SaveAt(ts=TS), stepsize_controller=dfx.PIDController(rtol=1e-8, atol=1e-8))
+    loop = dfx.diffeqsolve(dfx.ODETerm(_problem), cls(passive=("q",)), 0.0, 2.0, 0.05, Y0, **kw)
+    unrolled = dfx.diffeqsolve(dfx.ODETerm(_problem), cls(passive=("q",), unroll_stages=True),
+                               0.0, 2.0, 0.05, Y0, **kw)
+    assert int(unrolled.stats["num_steps"]) == int(loop.stats["num_steps"])
+    for k in ("s", "q"):
+        np.testing.assert_allclose(unrolled.ys[k], loop.ys[k], rtol=1e-12, atol=1e-14)
