@@ -270,7 +270,7 @@ def default_solver():
     L-stable and linearly implicit: no Newton iteration to fail on these stiff,
     nonlinear loops (see `energyjax._solvers` and BENCHMARKS.md). Its stages run in a
     loop: `Rodas5(passive=("q", "z"), unroll_stages=True)` runs the batched benchmark
-    loop 1.07-1.33x faster but compiles 15-17 % longer, and its forward-mode gradient
+    loop 1.05-1.41x faster but compiles 15-17 % longer, and its forward-mode gradient
     about 50 % longer (BENCHMARKS.md).
     """
     return Rodas5(passive=_PASSIVE)
