@@ -288,10 +288,23 @@ def physical_norm(error) -> jnp.ndarray:
     return optx.rms_norm({k: error[k] for k in ("x", "c", "a") if k in error})
 
 
+_PI = dict(pcoeff=0.2, icoeff=0.4)
+
+
 def default_stepsize_controller(rtol=1e-8, atol=1e-8, norm=optx.rms_norm):
-    """`PIDController(rtol, atol)` with error control on every state, the cost
-    integrals and interaction variables included (see `physical_norm`)."""
-    return dfx.PIDController(rtol=rtol, atol=atol, norm=norm)
+    """`PIDController(rtol, atol, pcoeff=0.2, icoeff=0.4)`: PI step-size control with
+    error control on every state, the cost integrals and interaction variables
+    included (see `physical_norm`).
+
+    PI rather than diffrax's integral-only default: on the benchmark scenario's
+    disturbance profiles (sigmoid load steps, sinusoids) it takes 16-23 % fewer steps
+    per chunk at the same accuracy and does not let the error run away at loose
+    tolerances (rtol 1e-2: 0.02 V against 0.10 V). On smooth constant-load loops it takes
+    up to about 10 % more steps at the same accuracy (BENCHMARKS.md). For the
+    integral-only controller pass `diffrax.PIDController(rtol=..., atol=...,
+    norm=optimistix.rms_norm)`.
+    """
+    return dfx.PIDController(rtol=rtol, atol=atol, norm=norm, **_PI)
 
 
 class _EventNewton(optx.Newton):
@@ -387,8 +400,8 @@ def simulate(
     - `ts` (or `n_save` evenly spaced points): the save grid.
     - `solver`: default `default_solver()`, `Rodas5(passive=("q", "z"))`;
       `stepsize_controller`: default
-      `default_stepsize_controller()`, `PIDController(rtol=1e-8, atol=1e-8)` over
-      every state; `dt0`, `max_steps`, `adjoint`: passed on.
+      `default_stepsize_controller()`, `PIDController(rtol=1e-8, atol=1e-8, pcoeff=0.2,
+      icoeff=0.4)` over every state; `dt0`, `max_steps`, `adjoint`: passed on.
     - `interactions`: integrate the interaction variables $z$ as extra states.
     - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` at the end of the step
       on which `plant.map_margin(x)` falls below this (RLC: $|i_1| < 1$ mA by

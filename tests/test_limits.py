@@ -9,6 +9,7 @@ import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 import energyjax as ej
@@ -139,14 +140,18 @@ def test_bad_limits_are_refused():
 def test_a_negative_integral_of_a_square_is_reported_inaccurate():
     """FBLC at gains near 1e6 on the valve-limited generator: the solve ends with a
     negative wear integral (the step resolves nothing), which `simulate` reports as
-    `inaccurate` instead of `ok` (it was `ok`, with a negative tuning cost)."""
+    `inaccurate` instead of `ok` (it was `ok`, with a negative tuning cost). The case was
+    found under integral-only step-size control, which it keeps: under the default PI
+    control the same solve resolves the wear (1.8e7, `ok`)."""
     gen = ej.SynchronousGenerator()
     load = ej.ConstantLoad(816.3894095744779) + ej.SigmoidStep(
         699.5154439682133, 5.344492259250931, 7.891656158760237)
     sol = ej.simulate(gen, load, ej.FeedbackLinearization(790907.8691594481, 588503.5080545963),
                       jnp.array([374.1252562707416, 2216.086483370959]), 15.0, y_ref=377.0,
                       u0=2.216086483370959, n_save=2, interactions=False,
-                      limits=gen.rated_limits(width=0.0484258))
+                      limits=gen.rated_limits(width=0.0484258),
+                      stepsize_controller=dfx.PIDController(rtol=1e-8, atol=1e-8,
+                                                            norm=optx.rms_norm))
     assert float(sol.quadratures["wear"][-1]) < 0
     assert ej.status_name(sol.status) == "inaccurate"
 

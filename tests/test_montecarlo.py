@@ -138,12 +138,16 @@ inputs, _ = mc.sample(cfg.experiment, mc.default_disturbances(cfg.experiment), 8
 one, _ = mc.sample_function(cfg, spec, mc.controller_for(cfg, spec))
 a = ej.run_chunks(one, inputs, 8)
 b = ej.run_chunks(one, inputs, 4, devices="all")
-# the sharded program is compiled separately: equal to round-off (measured 7e-11
-# relative, benchmarks/chunk_roundoff.py), the same steps and statuses
+# The sharded program is compiled separately: the same steps and statuses, and values
+# equal to round-off as the adaptive steps amplify it, measured against the largest
+# value of each output over the batch: at most 2e-8 (undershoot, a small difference of
+# voltages) and 1.5e-9 (y) under the default PI step-size control, 7e-11 under
+# integral-only control (benchmarks/chunk_roundoff.py); the solve's rtol is 1e-6.
 for k in ("status", "num_steps", "error_converged"):
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 for k in a:
-    np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    scale = np.nanmax(np.abs(np.asarray(a[k], float)))
+    np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-7 * scale, err_msg=k)
 print("SHARDED_OK")
 """
 
