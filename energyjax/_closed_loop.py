@@ -283,7 +283,8 @@ def physical_norm(error) -> jnp.ndarray:
     error-controlled, and where a fast transient is left unresolved their values
     are wrong (RLC + Brayton-Moser: wear -3.0e9 instead of 8.93e6 with Rodas5,
     9.77e6 with Kvaerno5). Pass it to `default_stepsize_controller` when only the
-    physical trajectory matters (30x fewer steps on that loop: 131 against 4 006).
+    physical trajectory matters (30x fewer steps on that loop under integral-only
+    step-size control: 131 against 4 006).
     """
     return optx.rms_norm({k: error[k] for k in ("x", "c", "a") if k in error})
 
@@ -296,13 +297,12 @@ def default_stepsize_controller(rtol=1e-8, atol=1e-8, norm=optx.rms_norm):
     error control on every state, the cost integrals and interaction variables
     included (see `physical_norm`).
 
-    PI rather than diffrax's integral-only default: on the benchmark scenario's
-    disturbance profiles (sigmoid load steps, sinusoids) it takes 16-23 % fewer steps
-    per chunk at the same accuracy and does not let the error run away at loose
-    tolerances (rtol 1e-2: 0.02 V against 0.10 V). On smooth constant-load loops it takes
-    up to about 10 % more steps at the same accuracy (BENCHMARKS.md). For the
-    integral-only controller pass `diffrax.PIDController(rtol=..., atol=...,
-    norm=optimistix.rms_norm)`.
+    PI rather than diffrax's integral-only default (`benchmarks/step_control.py`, steps
+    at the same error): on the benchmark scenario's disturbance profiles under `vmap` it
+    takes 13-20 % fewer steps, on RLC + Brayton-Moser 28-44 % fewer, and at loose
+    tolerances it does not let the error run (rtol 1e-2: 0.021 V against 0.10 V); on the
+    other paper loops, smooth single runs, it takes up to 18 % more. For integral
+    control pass `diffrax.PIDController(rtol=..., atol=..., norm=optimistix.rms_norm)`.
     """
     return dfx.PIDController(rtol=rtol, atol=atol, norm=norm, **_PI)
 
