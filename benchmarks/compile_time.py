@@ -6,7 +6,8 @@ costs that its later ones do not).
     python benchmarks/compile_time.py rodas5-unrolled
 
 Reported: the compile of `work_precision.py`'s batched solve (10 000 held-out profiles,
-chunks of 128 over one XLA device per core), and the first calls (compile included) of
+chunks of 128 over one XLA device per core; in all, and its tracing to a jaxpr, lowering
+and XLA's compile), and the first calls (compile included) of
 `tuning.batch_cost` and `tuning.batch_value_and_grad` on the `rlc-constant` preset of
 `experiments/tune.py` (FBLC, 64 training profiles) with that solver.
 """
@@ -36,7 +37,11 @@ def main():
     jax.config.update("jax_enable_x64", True)
     p = jnp.asarray(sc.profiles(10_000, seed=2026))
     start = time.perf_counter()
-    wp.ej_batch(wp.SOLVERS[name], 128).lower(p, 1e-6, 1e-8).compile()
+    traced = wp.ej_batch(wp.SOLVERS[name], 128).trace(p, 1e-6, 1e-8)
+    trace_s = time.perf_counter() - start
+    lowered = traced.lower()
+    lower_s = time.perf_counter() - start - trace_s
+    lowered.compile()
     solve_s = time.perf_counter() - start
 
     _, problem, train, _ = build(TuneConfig(experiment="rlc-constant", controller="fblc",
@@ -50,6 +55,8 @@ def main():
     jax.block_until_ready(tn.batch_value_and_grad(problem, theta, train))
     grad_s = time.perf_counter() - start
     print(json.dumps(dict(solver=name, batched_solve_compile_s=round(solve_s, 1),
+                          of_which_trace_s=round(trace_s, 1), lower_s=round(lower_s, 1),
+                          xla_compile_s=round(solve_s - trace_s - lower_s, 1),
                           tuning_first_forward_s=round(forward_s, 1),
                           tuning_first_value_and_grad_s=round(grad_s, 1))), flush=True)
 

@@ -450,11 +450,16 @@ def simulate(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
         jnp.asarray(overshoot_band, dtype=float), model, limits,
     )
-    return _simulate(
-        loop, x0, t1, u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
-        stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
-        interactions=interactions, adjoint=adjoint, map_tol=map_tol,
-    )
+    args = (loop, x0, t1)
+    kwargs = dict(u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
+                  stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
+                  interactions=interactions, adjoint=adjoint, map_tol=map_tol)
+    # Called inside a trace (vmap, jit, a gradient) the body is traced in place: through its
+    # own jit, vmap would trace it and then batch the traced program a second time (the
+    # results are the same bits). Called on concrete values, the compiled program is cached.
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((args, kwargs))):
+        return _simulate_body(*args, **kwargs)
+    return _simulate(*args, **kwargs)
 
 
 def exogenous_input(exogenous) -> AbstractLoad:
@@ -520,9 +525,8 @@ def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_s
                     f"{jnp.shape(leaf)} (for a batch, vmap simulate over the leading axis)")
 
 
-@eqx.filter_jit
-def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, dt0,
-              max_steps, interactions, adjoint, map_tol):
+def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, dt0,
+                   max_steps, interactions, adjoint, map_tol):
     plant, load, controller = loop.plant, loop.load, loop.controller
     t0 = jnp.asarray(t0, dtype=float)
     t1 = jnp.asarray(t1, dtype=float)
@@ -597,6 +601,9 @@ def _simulate(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, 
         reached=reached,
         rtol=_rtol(stepsize_controller),
     )
+
+
+_simulate = eqx.filter_jit(_simulate_body)
 
 
 def _event(sol, name):
