@@ -20,10 +20,12 @@ FBLC, SMC and the benchmark controller): every chunk size measured from 1 to 32
 too but for one value at 2e-16; chunk size 128 differed by at most 1e-11 (FBLC),
 3e-7 (SMC) and 4e-6 (benchmark controller, `wear`) of the largest value of an
 output over the batch, and four devices by 5e-12 (FBLC); statuses and step counts
-were always the same. Those runs were under integral-only step-size control; under the
-PI default, four devices differed from one by up to 2e-8 of an output's largest value
-(RLC + FBLC, constant load, `undershoot`; `tests/test_montecarlo.py`), with the same
-statuses and steps.
+were always the same. Those runs were under integral-only step-size control. Under the
+PI default (`benchmarks/results/chunk_roundoff_pi.log`: FBLC, `--devices 4`) chunk sizes
+1 to 128 on one device gave the same bits, unpadded batches of one differed by 1.9e-8 and
+four devices by 1.2e-7 of the largest value of an output (`overshoot`, a small
+difference of voltages), with the same statuses and step counts; in the sharded test's
+case (RLC + FBLC, constant load, `tests/test_montecarlo.py`) by up to 2e-8.
 
 Across hosts: after `jax.distributed.initialize(...)` on every process,
 `devices="all"` is the global device list. Every process runs the same host loop
