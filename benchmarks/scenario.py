@@ -13,6 +13,7 @@ an `ops` namespace, so SciPy (numpy) and CasADi (SX) integrate the same equation
 import os
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
@@ -50,6 +51,15 @@ def load(prof):
         + ej.SigmoidStep(a2, t2, 10.0)
         + ej.Sinusoid(A, 0.5, 0.0)
     )
+
+
+def simulate(prof, stepsize_controller, solver=None):
+    """energyjax's solve of one profile: the RLC under FBLC from `initial_state`, 201
+    saves, interaction variables off; `solver` defaults to `simulate`'s."""
+    return ej.simulate(
+        ej.InverterRLC(R, L, C), load(prof), ej.FeedbackLinearization(K1, K2),
+        jnp.stack([prof[0] / 79.0, 79.0]), T1, y_ref=V_REF, u0=79.0, n_save=N_SAVE,
+        interactions=False, stepsize_controller=stepsize_controller, solver=solver)
 
 
 def load_by_hand(t, prof, ops):

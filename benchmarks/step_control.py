@@ -31,7 +31,6 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import diffrax as dfx
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import rlc_fblc as rf
@@ -55,11 +54,7 @@ def pid(coeffs, rtol, atol):
 
 def scenario_solve(coeffs):
     def one(prof, rtol, atol):
-        sol = ej.simulate(
-            ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof),
-            ej.FeedbackLinearization(sc.K1, sc.K2), jnp.stack([prof[0] / 79.0, 79.0]),
-            sc.T1, y_ref=sc.V_REF, u0=79.0, n_save=sc.N_SAVE, interactions=False,
-            stepsize_controller=pid(coeffs, rtol, atol))
+        sol = sc.simulate(prof, pid(coeffs, rtol, atol))
         return sol.y, sol.num_steps, sol.status
 
     return jax.jit(jax.vmap(one, in_axes=(0, None, None)))

@@ -17,9 +17,9 @@ peers, so its points must go looser to meet theirs), all with `atol = rtol / 100
   `--solvers` in turn (`rodas5`: the default solver, a loop over its stages;
   `rodas5-unrolled`: its stages unrolled; `rodas4`, unrolled; `rodas3p`), `--n`
   profiles; its step-size control `--controller`: `default`
-  (`default_stepsize_controller`: diffrax's `PIDController`, integral only), `i` (the
-  same, spelt out) or `pi` (`pcoeff=0.4, icoeff=0.3`, Hairer's PI constants in
-  diffrax's form);
+  (`default_stepsize_controller`: diffrax's `PIDController` with `pcoeff=0.2,
+  icoeff=0.4`), `i` (integral only, diffrax's default) or `pi` (`pcoeff=0.4,
+  icoeff=0.3`, Hairer's PI constants in diffrax's form);
 - CasADi CVODES (`rlc_fblc.casadi_functions`: the hand-derived closed loop, mapped over
   `--threads` threads), `--n` profiles;
 - SciPy `solve_ivp` (LSODA, BDF, Radau; one process, one core) on the first `--peer-n`
@@ -70,7 +70,7 @@ TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at
 def controller(kind, rtol, atol):
     if kind == "default":
         return ej.default_stepsize_controller(rtol, atol)
-    if kind == "i":  # integral-only control, diffrax's default (and energyjax's)
+    if kind == "i":  # integral-only control, diffrax's default (energyjax's before PI)
         return dfx.PIDController(rtol=rtol, atol=atol, norm=optx.rms_norm)
     return dfx.PIDController(rtol=rtol, atol=atol, norm=optx.rms_norm, pcoeff=0.4, icoeff=0.3)
 
@@ -79,12 +79,7 @@ def ej_batch(solver_cls, chunk, kind="default"):
     """The jitted batch solve of `solver_cls`, tolerances traced (one compile)."""
 
     def one(prof, rtol, atol):
-        sol = ej.simulate(
-            ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof),
-            ej.FeedbackLinearization(sc.K1, sc.K2), jnp.stack([prof[0] / 79.0, 79.0]),
-            sc.T1, y_ref=sc.V_REF, u0=79.0, n_save=sc.N_SAVE, interactions=False,
-            stepsize_controller=controller(kind, rtol, atol),
-            solver=solver_cls(passive=("q", "z")))
+        sol = sc.simulate(prof, controller(kind, rtol, atol), solver_cls(passive=("q", "z")))
         return dict(v=sol.y, status=sol.status, steps=sol.num_steps)
 
     def batch(profs, rtol, atol):
