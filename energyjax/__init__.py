@@ -42,8 +42,8 @@ _EXPORTS = {
             "check_finite", "check_nonnegative", "check_positive", "check_scalar",
         ),
         "_closed_loop": (
-            "ClosedLoop", "simulate", "default_solver", "default_stepsize_controller",
-            "physical_norm",
+            "ClosedLoop", "simulate", "simulate_batch", "default_solver",
+            "default_stepsize_controller", "physical_norm",
         ),
         "_controllers": (
             "AbstractController", "AbstractEnergyController", "AbstractSwitch",
@@ -127,6 +127,7 @@ if TYPE_CHECKING:
     from ._validation import check_scalar as check_scalar
     from ._closed_loop import ClosedLoop as ClosedLoop
     from ._closed_loop import simulate as simulate
+    from ._closed_loop import simulate_batch as simulate_batch
     from ._controllers import AbstractController as AbstractController
     from ._controllers import AbstractEnergyController as AbstractEnergyController
     from ._controllers import AbstractSwitch as AbstractSwitch

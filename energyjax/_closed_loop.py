@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._batch import chunked_vmap, resolve_devices, shard_over
 from ._controllers import AbstractController
 from ._controllers.energy import (
     ControlQuantities,
@@ -23,6 +24,7 @@ from ._fail_fast import fail_fast
 from ._limits import Limits
 from ._loads import AbstractLoad, ConstantLoad
 from ._plants import AbstractPlant
+from ._pool import pooled_solve
 from ._solution import Solution, Status
 from ._solvers import Rodas5
 from ._tracing import trace_once
@@ -462,6 +464,138 @@ def simulate(
     return _simulate(*args, **kwargs)
 
 
+def simulate_batch(
+    plant: AbstractPlant,
+    load: AbstractLoad,
+    controller: AbstractController,
+    x0,
+    t1,
+    *,
+    y_ref,
+    u0=None,
+    exogenous: AbstractLoad | None = None,
+    t0=0.0,
+    ts=None,
+    n_save: int = 1001,
+    solver: dfx.AbstractSolver | None = None,
+    stepsize_controller: dfx.AbstractStepSizeController | None = None,
+    dt0=1e-6,
+    max_steps: int = 100_000,
+    interactions: bool = True,
+    map_tol=1e-3,
+    overshoot_band=0.0,
+    model: AbstractPlant | None = None,
+    limits: Limits | None = None,
+    lanes: int = 64,
+    devices=None,
+) -> Solution:
+    r"""`simulate` over a batch of samples, with no lane left idle.
+
+    `x0` has shape `(n, n_x)`: `n` samples. An array leaf of `plant`, `load`,
+    `controller`, `exogenous`, `model` or `limits` whose leading axis has length `n`
+    is per sample (a load parameter drawn for each, say); every other leaf is shared.
+    `u0` is `None`, a scalar or one value per sample. The other arguments are
+    `simulate`'s, shared by the batch.
+
+    Under `vmap(simulate)` every chunk of samples runs until its slowest sample ends.
+    Here `lanes` samples are integrated at once and a lane whose sample has ended
+    takes the next one (`energyjax._pool`), so only the batch's tail runs with idle
+    lanes. The steps, statuses and values are those of `simulate` on each sample, to
+    round-off. `devices` (`None`, `"all"` or a list, as for `chunked_vmap`) splits the
+    samples over several devices, each with its own lanes.
+
+    Exact-sign SMC (two phases and a root find per sample) is not pooled: it runs
+    through `chunked_vmap(simulate)` in chunks of `lanes`. Forward-mode derivatives
+    pass through the pooled loop, reverse mode does not.
+
+    **Returns:** a `Solution` with a leading batch axis on every array.
+    """
+    x0 = jnp.asarray(x0, dtype=float)
+    if x0.ndim != 2 or x0.shape[0] < 1:
+        raise ValueError(f"simulate_batch: x0 must have shape (n_samples, n_x), got shape "
+                         f"{x0.shape}")
+    n = x0.shape[0]
+    if not isinstance(lanes, int) or isinstance(lanes, bool) or lanes < 1:
+        raise ValueError(f"lanes must be an int >= 1, got {lanes!r}")
+    if u0 is not None:
+        u0 = jnp.asarray(u0, dtype=float)
+        if u0.shape not in ((), (n,)):
+            raise ValueError(f"simulate_batch: u0 must be None, a scalar or one value per "
+                             f"sample (shape ({n},)), got shape {u0.shape}")
+        u0 = jnp.broadcast_to(u0, (n,))
+    exogenous = exogenous_input(exogenous)
+    loop = ClosedLoop(
+        plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
+        jnp.asarray(overshoot_band, dtype=float), model, limits,
+    )
+
+    def per_sample(a):
+        return eqx.is_array(a) and a.ndim >= 1 and a.shape[0] == n
+
+    batched, shared = eqx.partition(loop, per_sample)
+    first = eqx.combine(jax.tree.map(lambda a: a[0], batched), shared)
+    # the front-door checks of `simulate`, on the first sample
+    first.plant.check_state(x0[0])
+    check_finite("x0", x0)
+    _check_arguments(first.plant, first.controller, first.model, t0=t0, t1=t1, ts=ts,
+                     n_save=n_save, dt0=dt0, max_steps=max_steps, map_tol=map_tol,
+                     y_ref=y_ref, u0=None if u0 is None else u0[0],
+                     overshoot_band=overshoot_band)
+    per = dict(loop=batched, x0=x0, u0=u0)
+    kw = dict(t0=t0, ts=ts, n_save=n_save, solver=solver,
+              stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
+              interactions=interactions, map_tol=map_tol)
+    exact_smc = isinstance(controller, SlidingMode) and isinstance(controller.switch, ExactSign)
+    if exact_smc:
+        def one(p):
+            return _simulate_body(eqx.combine(p["loop"], shared), p["x0"], t1, u0=p["u0"],
+                                  adjoint=dfx.RecursiveCheckpointAdjoint(), **kw)
+
+        return chunked_vmap(one, lanes, devices=devices)(per)
+    devs = resolve_devices(devices)
+    n_dev = max(1, min(len(devs), n))
+    if n_dev == 1:
+        return _simulate_pooled(per, shared, t1, lanes=lanes, **kw)
+    total = -(-n // n_dev) * n_dev
+    padded = jax.tree.map(
+        lambda a: jnp.concatenate([a, jnp.repeat(a[:1], total - n, axis=0)]), per)
+    out = _simulate_pooled_sharded(padded, shared, t1, lanes=lanes, devices=tuple(devs[:n_dev]),
+                                   **kw)
+    return jax.tree.map(lambda a: a[:n], out)
+
+
+def _pooled_body(per, shared, t1, *, t0, ts, n_save, solver, stepsize_controller, dt0,
+                 max_steps, interactions, map_tol, lanes):
+    t0, t1, ts = _grid(t0, t1, ts, n_save)
+
+    def loop_of(b):
+        return eqx.combine(b, shared)
+
+    y0s = jax.vmap(lambda p: _initial_state(loop_of(p["loop"]), p["x0"], p["u0"], t0,
+                                            interactions))(per)
+    solver = default_solver() if solver is None else solver
+    stepsize_controller = fail_fast(
+        default_stepsize_controller() if stepsize_controller is None else stepsize_controller
+    )
+    template = loop_of(jax.tree.map(lambda a: a[0], per["loop"]))
+    sols = pooled_solve(
+        lambda lp: lp.vector_field, per["loop"], shared, y0s, t0, t1, ts, solver=solver,
+        controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
+        events=_stop_conditions(template, map_tol), lanes=lanes)
+    rtol = _rtol(stepsize_controller)
+    return jax.vmap(lambda b, sol, y0: _package(loop_of(b), ts, [sol], y0, t0,
+                                                reaching=jnp.nan, rtol=rtol))(
+        per["loop"], sols, y0s)
+
+
+_simulate_pooled = eqx.filter_jit(_pooled_body)
+
+
+@eqx.filter_jit
+def _simulate_pooled_sharded(per, shared, t1, *, devices, **kw):
+    return shard_over(lambda p: _pooled_body(p, shared, t1, **kw), list(devices))(per)
+
+
 def exogenous_input(exogenous) -> AbstractLoad:
     """`exogenous` checked to be an `AbstractLoad`; `None` is no input (zero)."""
     if exogenous is None:
@@ -527,30 +661,15 @@ def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_s
 
 def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, dt0,
                    max_steps, interactions, adjoint, map_tol):
-    plant, load, controller = loop.plant, loop.load, loop.controller
-    t0 = jnp.asarray(t0, dtype=float)
-    t1 = jnp.asarray(t1, dtype=float)
-    if ts is None:
-        ts = jnp.linspace(t0, t1, n_save)
-    ts = jnp.asarray(ts, dtype=float)
-    if u0 is None:
-        u0 = plant.steady_input(plant.output(x0), load.power(t0))
-    c0 = controller.init_state(loop.controller_view, x0, u0)
-    y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(loop.quadrature_names))}
-    if loop.has_actuator:
-        y0["a"] = loop.initial_actuator(t0, x0, c0)
-    if interactions:
-        y0["z"] = jnp.zeros((3, 3))
+    controller = loop.controller
+    t0, t1, ts = _grid(t0, t1, ts, n_save)
+    y0 = _initial_state(loop, x0, u0, t0, interactions)
     solver = default_solver() if solver is None else solver
     stepsize_controller = fail_fast(
         default_stepsize_controller() if stepsize_controller is None else stepsize_controller
     )
-
-    # Boolean conditions: the solve stops at the end of the step on which a margin
-    # falls below `map_tol` (a root find on a near-singular condition can fail).
-    events = {"port": lambda t, y, args, **kw: plant.port_margin(y["x"]) < map_tol}
-    if controller.uses_energy_map:
-        events["map"] = lambda t, y, args, **kw: plant.map_margin(y["x"]) < map_tol
+    events = {name: (lambda t, y, args, cond=cond, **kw: cond(loop, t, y))
+              for name, cond in _stop_conditions(loop, map_tol).items()}
     kw = dict(
         solver=solver,
         controller=stepsize_controller,
@@ -566,7 +685,7 @@ def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_control
                         rtol=_rtol(stepsize_controller))
 
     # Exact sign: reaching phase, then Filippov sliding.
-    sigma0 = loop.sigma(t0, x0, c0, controller.M1)
+    sigma0 = loop.sigma(t0, x0, y0["c"], controller.M1)
 
     def phase(sliding):
         switch = PhasedSign(jnp.sign(sigma0), jnp.asarray(sliding))
@@ -604,6 +723,39 @@ def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_control
 
 
 _simulate = eqx.filter_jit(_simulate_body)
+
+
+def _grid(t0, t1, ts, n_save):
+    t0 = jnp.asarray(t0, dtype=float)
+    t1 = jnp.asarray(t1, dtype=float)
+    if ts is None:
+        ts = jnp.linspace(t0, t1, n_save)
+    return t0, t1, jnp.asarray(ts, dtype=float)
+
+
+def _initial_state(loop, x0, u0, t0, interactions):
+    """The solve's initial state: `x0`, the controller's state, zero quadratures (and
+    the actuator, and zero interaction variables)."""
+    plant = loop.plant
+    if u0 is None:
+        u0 = plant.steady_input(plant.output(x0), loop.load.power(t0))
+    c0 = loop.controller.init_state(loop.controller_view, x0, u0)
+    y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(loop.quadrature_names))}
+    if loop.has_actuator:
+        y0["a"] = loop.initial_actuator(t0, x0, c0)
+    if interactions:
+        y0["z"] = jnp.zeros((3, 3))
+    return y0
+
+
+def _stop_conditions(loop, map_tol):
+    """Boolean conditions `cond(loop, t, y)`: the solve stops at the end of the step on
+    which a margin falls below `map_tol` (a root find on a near-singular condition can
+    fail)."""
+    conds = {"port": lambda lp, t, y: lp.plant.port_margin(y["x"]) < map_tol}
+    if loop.controller.uses_energy_map:
+        conds["map"] = lambda lp, t, y: lp.plant.map_margin(y["x"]) < map_tol
+    return conds
 
 
 def _event(sol, name):

@@ -1,0 +1,110 @@
+"""The pooled batch (`simulate_batch`, `energyjax._pool`): lanes refilled as samples
+end give each sample its own solve, failures stay with their sample."""
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import energyjax as ej
+from energyjax._pool import pooled_solve
+
+# Issue-3 load profiles (P0, a1, a2, t1, t2, A); from (12.8 A, 79 V) the second loses
+# the operating point within a second, the fourth has a NaN load power.
+PROFILES = jnp.array([
+    [1063.981, 137.698, 26.175, 3.805, 7.448, 0.274],
+    [1214.443, -279.849, 137.793, 1.527, 7.590, 54.146],
+    [879.827, -46.388, -283.008, 1.373, 7.012, 64.719],
+    [jnp.nan, 0.0, 0.0, 2.0, 6.0, 0.0],
+    [760.0, 250.0, -120.0, 3.1, 5.5, 90.0],
+])
+X0 = jnp.array([12.8, 79.0])
+KW = dict(y_ref=80.0, u0=79.0, n_save=101, interactions=False,
+          stepsize_controller=ej.default_stepsize_controller(1e-6, 1e-8))
+
+
+def _load(prof):
+    P0, a1, a2, t1, t2, A = (prof[..., k] for k in range(6))
+    return (ej.ConstantLoad(P0) + ej.SigmoidStep(a1, t1, 10.0) + ej.SigmoidStep(a2, t2, 10.0)
+            + ej.Sinusoid(A, 0.5, 0.0))
+
+
+@jax.jit
+def _per_sample(profiles):
+    return jax.vmap(lambda p: ej.simulate(ej.InverterRLC(), _load(p),
+                                          ej.FeedbackLinearization(10.0, 10.0), X0, 10.0,
+                                          **KW))(profiles)
+
+
+@jax.jit
+def _pooled(profiles):
+    x0 = jnp.broadcast_to(X0, (profiles.shape[0], 2))
+    return ej.simulate_batch(ej.InverterRLC(), _load(profiles),
+                             ej.FeedbackLinearization(10.0, 10.0), x0, 10.0, lanes=2, **KW)
+
+
+def test_pooled_batch_gives_each_sample_its_solve_and_keeps_failures_to_their_sample():
+    pooled, single = _pooled(PROFILES), _per_sample(PROFILES)
+    status = [ej.status_name(s) for s in pooled.status]
+    assert status == [ej.status_name(s) for s in single.status]
+    assert status[0] == status[2] == status[4] == "ok"
+    assert status[1] in ("port_collapse", "singular_control_map"), status
+    assert status[3] == "nonfinite"
+    assert float(pooled.t_final[1]) < 1.0
+    assert np.all(np.isnan(np.asarray(pooled.y[1])[-10:]))  # masked after the failure
+    assert int(pooled.num_steps[3]) < 30  # the NaN sample ends at once
+    ok = jnp.array([0, 2, 4])
+    # The same steps to within round-off's effect on step decisions (measured: the
+    # pooled loop gives the steps of the sample solved alone in 38 of 40 profiles,
+    # and vmap differs from both by a few steps on some profiles).
+    steps = np.asarray(pooled.num_steps)[ok] - np.asarray(single.num_steps)[ok]
+    assert np.all(np.abs(steps) <= 5), steps
+    for name in ("x", "u", "E"):
+        a, b = np.asarray(getattr(pooled, name))[ok], np.asarray(getattr(single, name))[ok]
+        assert np.max(np.abs(a - b)) <= 1e-5 * np.max(np.abs(b)), name
+    tracking = np.asarray(pooled.quadratures["tracking"])[ok]
+    np.testing.assert_allclose(tracking, np.asarray(single.quadratures["tracking"])[ok],
+                               rtol=1e-5, atol=1e-9)
+    assert np.all(np.abs(np.asarray(pooled.y)[ok, -1] - 80.0) < 0.01)
+
+
+def test_pooled_solve_on_a_linear_decay_and_its_forward_derivative():
+    # y' = -k y with a passive quadrature of y^2: exact values and d/dk, with refills
+    # (3 lanes, 7 samples) and samples of very different stiffness.
+    ts = jnp.linspace(0.0, 2.0, 9)
+
+    def solve(ks):
+        return pooled_solve(
+            lambda k: (lambda t, y, args: {"s": -k * y["s"], "q": y["s"] ** 2}),
+            ks, None, {"s": jnp.ones_like(ks), "q": jnp.zeros_like(ks)}, 0.0, 2.0, ts,
+            solver=ej.Rodas5(passive=("q",)),
+            controller=dfx.PIDController(rtol=1e-9, atol=1e-12), dt0=1e-3, max_steps=10_000,
+            lanes=3)
+
+    ks = jnp.array([0.5, 2.0, 300.0, 1.0, 40.0, 0.1, 7.0])
+    sol = solve(ks)
+    assert np.all(np.asarray(sol.result._value) == dfx.RESULTS.successful._value)
+    exact = np.exp(-np.outer(np.asarray(ks), np.asarray(ts)))
+    np.testing.assert_allclose(sol.ys[0]["s"], exact, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(sol.ys[1]["q"][:, 0], (1 - np.exp(-4 * ks)) / (2 * ks),
+                               rtol=1e-6)
+    assert np.all(np.asarray(sol.ts[1][:, 0]) == 2.0)
+    steps = np.asarray(sol.stats["num_steps"])
+    assert steps[2] > steps[5]  # the stiff sample took more steps than the slow one
+    _, tangent = jax.jvp(lambda k: solve(k).ys[0]["s"], (ks,), (jnp.ones_like(ks),))
+    np.testing.assert_allclose(tangent, -np.asarray(ts) * exact, rtol=1e-5, atol=1e-9)
+
+
+def test_simulate_batch_names_what_is_wrong_with_its_arguments():
+    plant, fblc = ej.InverterRLC(), ej.FeedbackLinearization(10.0, 10.0)
+    load = _load(PROFILES[:2])
+    with pytest.raises(ValueError, match=r"x0 must have shape \(n_samples, n_x\)"):
+        ej.simulate_batch(plant, load, fblc, X0, 10.0, y_ref=80.0)
+    with pytest.raises(ValueError, match="u0 must be None, a scalar or one value per sample"):
+        ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), 10.0, y_ref=80.0,
+                          u0=jnp.ones(3))
+    with pytest.raises(ValueError, match="lanes must be an int >= 1"):
+        ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), 10.0, y_ref=80.0, lanes=0)
+    with pytest.raises(ValueError, match="t0 must be < t1"):
+        ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), -1.0, y_ref=80.0)
