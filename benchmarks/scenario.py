@@ -62,6 +62,17 @@ def simulate(prof, stepsize_controller, solver=None):
         interactions=False, stepsize_controller=stepsize_controller, solver=solver)
 
 
+def simulate_batch(profs, stepsize_controller, solver=None, lanes=64, devices=None):
+    """`simulate` over a batch of profiles (leading axis) through `ej.simulate_batch`: lanes
+    refilled as profiles end."""
+    profs = jnp.asarray(profs)
+    x0 = jnp.stack([profs[:, 0] / 79.0, jnp.full(profs.shape[0], 79.0)], 1)
+    return ej.simulate_batch(
+        ej.InverterRLC(R, L, C), load(profs), ej.FeedbackLinearization(K1, K2), x0, T1,
+        y_ref=V_REF, u0=79.0, n_save=N_SAVE, interactions=False,
+        stepsize_controller=stepsize_controller, solver=solver, lanes=lanes, devices=devices)
+
+
 def load_by_hand(t, prof, ops):
     """$(P, \\dot P, \\ddot P)$."""
     P0, a1, a2, t1, t2, A = prof

@@ -3,7 +3,8 @@ solvers and the peers over a sweep of tolerances, in one run, on held-out profil
 
     python benchmarks/work_precision.py [--n 10000] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8]
         [--ej-tols 1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8]
-        [--solvers rodas5,rodas5-unrolled,rodas4,rodas3p] [--peers casadi,LSODA,BDF,Radau]
+        [--solvers rodas5,rodas5-pooled,rodas5-unrolled,rodas4,rodas3p] [--lanes 64]
+        [--peers casadi,LSODA,BDF,Radau]
         [--peer-n 100] [--ref-n 32] [--seed 2026] [--threads 2] [--controller default|i|pi]
         [--out benchmarks/results/work_precision.json]
 
@@ -15,7 +16,8 @@ peers, so its points must go looser to meet theirs), all with `atol = rtol / 100
 
 - energyjax: `simulate` per profile, `chunked_vmap` over one XLA device per core, the
   `--solvers` in turn (`rodas5`: the default solver, a loop over its stages;
-  `rodas5-unrolled`: its stages unrolled; `rodas4`, unrolled; `rodas3p`), `--n`
+  `rodas5-pooled`: the same through `simulate_batch`, `--lanes` lanes per device refilled
+  as profiles end; `rodas5-unrolled`: its stages unrolled; `rodas4`, unrolled; `rodas3p`), `--n`
   profiles; its step-size control `--controller`: `default`
   (`default_stepsize_controller`: diffrax's `PIDController` with `pcoeff=0.2,
   icoeff=0.4`), `i` (integral only, diffrax's default) or `pi` (`pcoeff=0.4,
@@ -63,7 +65,9 @@ REF_TOL = 1e-10
 SOLVERS = {"rodas5": ej.Rodas5,
            "rodas5-unrolled": functools.partial(ej.Rodas5, unroll_stages=True),
            "rodas4": functools.partial(ej.Rodas4, unroll_stages=True),
-           "rodas3p": ej.Rodas3P}
+           "rodas3p": ej.Rodas3P,
+           # the default solver through `simulate_batch`: lanes refilled as profiles end
+           "rodas5-pooled": ej.Rodas5}
 TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at
 
 
@@ -75,8 +79,16 @@ def controller(kind, rtol, atol):
     return dfx.PIDController(rtol=rtol, atol=atol, norm=optx.rms_norm, pcoeff=0.4, icoeff=0.3)
 
 
-def ej_batch(solver_cls, chunk, kind="default"):
-    """The jitted batch solve of `solver_cls`, tolerances traced (one compile)."""
+def ej_batch(solver_cls, chunk, kind="default", pooled=False, lanes=64):
+    """The jitted batch solve of `solver_cls`, tolerances traced (one compile); `pooled`:
+    through `simulate_batch` with `lanes` lanes per device."""
+    if pooled:
+        def batch(profs, rtol, atol):
+            sol = sc.simulate_batch(profs, controller(kind, rtol, atol),
+                                    solver_cls(passive=("q", "z")), lanes, devices="all")
+            return dict(v=sol.y, status=sol.status, steps=sol.num_steps)
+
+        return jax.jit(batch)
 
     def one(prof, rtol, atol):
         sol = sc.simulate(prof, controller(kind, rtol, atol), solver_cls(passive=("q", "z")))
@@ -103,7 +115,8 @@ def main():
     ap.add_argument("--n", type=int, default=10_000)
     ap.add_argument("--tols", default="1e-4,1e-5,1e-6,1e-7,1e-8")
     ap.add_argument("--ej-tols", default="1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8")
-    ap.add_argument("--solvers", default="rodas5,rodas5-unrolled,rodas4,rodas3p")
+    ap.add_argument("--solvers", default="rodas5,rodas5-pooled,rodas5-unrolled,rodas4,rodas3p")
+    ap.add_argument("--lanes", type=int, default=64)
     ap.add_argument("--peers", default="casadi,LSODA,BDF,Radau")
     ap.add_argument("--peer-n", type=int, default=100)
     ap.add_argument("--ref-n", type=int, default=32)
@@ -132,7 +145,8 @@ def main():
     for name in args.solvers.split(","):
         p = jnp.asarray(profs)
         start = time.perf_counter()
-        fn = ej_batch(SOLVERS[name], args.chunk, args.controller).lower(p, ej_tols[0], ej_tols[0] / 100).compile()
+        fn = ej_batch(SOLVERS[name], args.chunk, args.controller, name.endswith("-pooled"),
+                      args.lanes).lower(p, ej_tols[0], ej_tols[0] / 100).compile()
         compile_s = time.perf_counter() - start
         jax.block_until_ready(fn(p, ej_tols[0], ej_tols[0] / 100))  # the first run is slower
         for tol in ej_tols:
