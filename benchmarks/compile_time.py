@@ -4,12 +4,15 @@ costs that its later ones do not).
 
     python benchmarks/compile_time.py rodas5            # the default: a loop over stages
     python benchmarks/compile_time.py rodas5-unrolled
+    python benchmarks/compile_time.py rodas5-pooled     # through simulate_batch, 64 lanes
 
 Reported: the compile of `work_precision.py`'s batched solve (10 000 held-out profiles,
 chunks of 128 over one XLA device per core; in all, and its tracing to a jaxpr, lowering
-and XLA's compile), and the first calls (compile included) of
+and XLA's compile; `rodas5-pooled`: the same solve through `simulate_batch`, 64 lanes per
+device), and the first calls (compile included) of
 `tuning.batch_cost` and `tuning.batch_value_and_grad` on the `rlc-constant` preset of
-`experiments/tune.py` (FBLC, 64 training profiles) with that solver.
+`experiments/tune.py` (FBLC, 64 training profiles) with that solver (the tuning batches
+through `chunked_vmap`, so `rodas5-pooled` gives `rodas5`'s there).
 """
 
 import os
@@ -37,7 +40,8 @@ def main():
     jax.config.update("jax_enable_x64", True)
     p = jnp.asarray(sc.profiles(10_000, seed=2026))
     start = time.perf_counter()
-    traced = wp.ej_batch(wp.SOLVERS[name], 128).trace(p, 1e-6, 1e-8)
+    traced = wp.ej_batch(wp.SOLVERS[name], 128, pooled=name.endswith("-pooled")).trace(
+        p, 1e-6, 1e-8)
     trace_s = time.perf_counter() - start
     lowered = traced.lower()
     lower_s = time.perf_counter() - start - trace_s

@@ -67,11 +67,12 @@ _MANIFEST_KEYS = ("format", "n", "chunk_size", "devices", "inputs", "fingerprint
 STORE_FORMAT = 1
 
 
-def chunk_function(fn, devices=None):
-    """`jit(vmap(fn))` over one chunk, sharded over `devices` with `jax.shard_map`
-    when there are several (the chunk's leading axis is split over them)."""
+def chunk_function(fn, devices=None, *, batched=False):
+    """`jit(vmap(fn))` over one chunk (`jit(fn)` with `batched`: `fn` maps a whole chunk),
+    sharded over `devices` with `jax.shard_map` when there are several (the chunk's
+    leading axis is split over them)."""
     devs = resolve_devices(devices)
-    batched = jax.vmap(fn)
+    batched = fn if batched else jax.vmap(fn)
     if len(devs) == 1:
         return jax.jit(batched), None
     from jax.sharding import NamedSharding
@@ -80,13 +81,15 @@ def chunk_function(fn, devices=None):
 
 
 def run_chunks(fn, inputs, chunk_size=DEFAULT_CHUNK_SIZE, *, devices=None, progress=None, store=None,
-               fingerprint=None):
+               fingerprint=None, batched=False):
     """`fn` (one sample → PyTree of arrays) over the leading axis of `inputs`,
     `chunk_size` samples at a time.
 
     **Arguments:**
 
-    - `fn`: one sample's inputs → a PyTree of arrays (the sample's outputs).
+    - `fn`: one sample's inputs → a PyTree of arrays (the sample's outputs); with
+      `batched=True`, a chunk's inputs (leading axis) → the chunk's outputs (leading
+      axis), e.g. through `simulate_batch`, whose lanes are refilled within the chunk.
     - `inputs`: a PyTree whose array leaves share a leading batch axis of size `n`;
       its other leaves are shared by every sample.
     - `chunk_size`: samples per compiled call (the last chunk is padded with copies of
@@ -137,7 +140,8 @@ def run_chunks(fn, inputs, chunk_size=DEFAULT_CHUNK_SIZE, *, devices=None, progr
                         devices=dict(count=len(devs), platform=devs[0].platform),
                         inputs=inputs_digest(host, static), fingerprint=fingerprint)
         store.check(manifest)  # another run's folder is refused before any compute
-    compiled, sharding = chunk_function(lambda a: fn(eqx.combine(a, static)), devs)
+    compiled, sharding = chunk_function(lambda a: fn(eqx.combine(a, static)), devs,
+                                        batched=batched)
 
     # XLA compiles a batch of one as unbatched code, whose round-off differs (and an
     # adaptive solve can amplify it into other step counts): every device gets at

@@ -108,3 +108,32 @@ def test_simulate_batch_names_what_is_wrong_with_its_arguments():
         ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), 10.0, y_ref=80.0, lanes=0)
     with pytest.raises(ValueError, match="t0 must be < t1"):
         ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), -1.0, y_ref=80.0)
+
+
+def test_exact_sign_smc_in_a_batch_runs_each_sample_in_two_phases():
+    # not pooled (a root find per sample): simulate_batch falls back to
+    # chunked_vmap(simulate); the reaching time attains |sigma(0)| / M0 in each sample
+    M0, M1, n = 5.4, 2.9, 3
+    sol = ej.simulate_batch(
+        ej.InverterRLC(), ej.ConstantLoad(jnp.array([990.0, 1000.0, 1010.0])),
+        ej.SlidingMode(M0, M1), jnp.tile(X0, (n, 1)), 4.0, y_ref=80.0, u0=79.0, n_save=101,
+        interactions=False, lanes=2,
+        stepsize_controller=ej.default_stepsize_controller(1e-8, 1e-8))
+    assert [ej.status_name(s) for s in sol.status] == ["ok"] * n
+    bound = np.abs(np.asarray(sol.sigma[:, 0])) / M0
+    assert np.all(np.asarray(sol.reaching_time) <= bound * (1 + 1e-6))
+    assert np.all(np.asarray(sol.reaching_time) >= 0.999 * bound)
+
+
+def test_run_chunks_maps_a_batched_function_chunk_by_chunk(tmp_path):
+    # batched=True: fn gets a chunk (leading axis), as a simulate_batch-based function does
+    inputs = {"a": jnp.arange(7.0), "b": jnp.arange(14.0).reshape(7, 2)}
+    widths = []
+
+    def chunk_fn(c):
+        widths.append(c["a"].shape[0])
+        return {"s": c["a"][:, None] + c["b"], "n": jnp.full(c["a"].shape, c["a"].shape[0])}
+
+    out = ej.run_chunks(chunk_fn, inputs, 3, batched=True, store=tmp_path / "chunks")
+    np.testing.assert_array_equal(out["s"], np.asarray(inputs["a"])[:, None] + inputs["b"])
+    assert np.all(np.asarray(out["n"]) == 3) and widths == [3]  # traced once, chunks of 3
