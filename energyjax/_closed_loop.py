@@ -403,7 +403,8 @@ def simulate(
     - `solver`: default `default_solver()`, `Rodas5(passive=("q", "z"))`;
       `stepsize_controller`: default
       `default_stepsize_controller()`, `PIDController(rtol=1e-8, atol=1e-8, pcoeff=0.2,
-      icoeff=0.4)` over every state; `dt0`, `max_steps`, `adjoint`: passed on.
+      icoeff=0.4)` over every state; `dt0` (the first step [s]; `None`: diffrax's
+      selection from the vector field at `t0`), `max_steps`, `adjoint`: passed on.
     - `interactions`: integrate the interaction variables $z$ as extra states.
     - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` at the end of the step
       on which `plant.map_margin(x)` falls below this (RLC: $|i_1| < 1$ mA by
@@ -500,8 +501,9 @@ def simulate_batch(
     Under `vmap(simulate)` every chunk of samples runs until its slowest sample ends.
     Here `lanes` samples are integrated at once and a lane whose sample has ended
     takes the next one (`energyjax._pool`), so only the batch's tail runs with idle
-    lanes. The steps, statuses and values are those of `simulate` on each sample, to
-    round-off. `devices` (`None`, `"all"` or a list, as for `chunked_vmap`) splits the
+    lanes. The statuses, steps and values are those of `simulate` on each sample, to
+    round-off (which, as between chunk sizes under `vmap`, can move a step decision and
+    change a sample's steps by a few). `devices` (`None`, `"all"` or a list, as for `chunked_vmap`) splits the
     samples over several devices, each with its own lanes.
 
     Exact-sign SMC (two phases and a root find per sample) is not pooled: it runs
@@ -533,6 +535,15 @@ def simulate_batch(
         return eqx.is_array(a) and a.ndim >= 1 and a.shape[0] == n
 
     batched, shared = eqx.partition(loop, per_sample)
+    for who in ("plant", "controller", "model"):
+        module = getattr(shared, who)
+        for path, leaf in jax.tree_util.tree_leaves_with_path(eqx.filter(module, eqx.is_array)):
+            if jnp.ndim(leaf) != 0:
+                raise TypeError(
+                    f"simulate_batch: {who} parameter {type(module).__name__}"
+                    f"{jax.tree_util.keystr(path)} has shape {jnp.shape(leaf)}: a parameter is "
+                    f"a scalar shared by the batch or has one value per sample (leading axis "
+                    f"{n}, the length of x0)")
     first = eqx.combine(jax.tree.map(lambda a: a[0], batched), shared)
     # the front-door checks of `simulate`, on the first sample
     first.plant.check_state(x0[0])
@@ -618,7 +629,8 @@ def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_s
                         ("overshoot_band", overshoot_band)):
         if value is not None:
             check_finite(name, value)
-    check_positive("dt0 (initial step) [s]", dt0)
+    if dt0 is not None:  # None: diffrax picks the first step from the vector field at t0
+        check_positive("dt0 (initial step) [s]", dt0)
     check_positive("map_tol (singular-map margin)", map_tol)
     a0, a1 = _concrete(t0), _concrete(t1)
     if a0 is not None and a1 is not None and not a0 < a1:

@@ -106,6 +106,9 @@ def test_simulate_batch_names_what_is_wrong_with_its_arguments():
                           u0=jnp.ones(3))
     with pytest.raises(ValueError, match="lanes must be an int >= 1"):
         ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), 10.0, y_ref=80.0, lanes=0)
+    with pytest.raises(TypeError, match=r"plant parameter InverterRLC.R has shape \(3,\)"):
+        ej.simulate_batch(ej.InverterRLC(R=jnp.ones(3)), load, fblc, jnp.stack([X0, X0]),
+                          10.0, y_ref=80.0)
     with pytest.raises(ValueError, match="t0 must be < t1"):
         ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), -1.0, y_ref=80.0)
 
