@@ -391,6 +391,11 @@ def _montecarlo_failures(summary) -> dict:
 @_option(MonteCarloConfig, "samples", type=COUNT, help="Disturbance samples.")
 @_option(MonteCarloConfig, "seed", type=SEED, help="Seed of the disturbance samplers.")
 @_option(MonteCarloConfig, "chunk_size", type=COUNT, help="Samples per compiled chunk.")
+@click.option("--lanes", type=COUNT, default=None,
+              help="Integrate each chunk through simulate_batch with this many lanes per "
+                   "device, a lane taking the next sample as soon as its own ends (default: "
+                   "the chunk under vmap, which waits for its slowest sample; with --lanes "
+                   "make --chunk-size several times larger, e.g. --lanes 64 --chunk-size 1024).")
 @click.option("--gains", nargs=2, type=FINITE, default=None,
               help="Two gains (K1 K2 or M0 M1); default the paper's.")
 @click.option("--devices", type=click.Choice(["one", "all"]), default="one", show_default=True,

@@ -200,7 +200,10 @@ class MonteCarloConfig:
     clip, the state ratings; the plants' `rated_limits()`), `None` (default) for them
     wherever the law can run under them, which is all but exact-sign SMC (its Filippov
     phase assumes the commanded input is applied), `True` to require them, `False` for
-    none. `applied_limits` says which."""
+    none. `applied_limits` says which. `lanes`: `None` (default) runs each chunk under
+    `vmap`, where it waits for its slowest sample; a number runs it through
+    `simulate_batch` with that many lanes per device, refilled as samples end (then
+    make `chunk_size` several times `lanes`)."""
 
     experiment: str = "rlc-timevarying"
     controller: str = "fblc"
@@ -220,6 +223,7 @@ class MonteCarloConfig:
     family: str = "preset"
     mismatch: bool = False
     limits: bool | None = None
+    lanes: int | None = None
 
     @property
     def exact_sign(self) -> bool:
@@ -254,6 +258,8 @@ class MonteCarloConfig:
         for name, lo in (("samples", 1), ("seed", 0), ("chunk_size", 1), ("n_save", 2),
                          ("max_steps", 1)):
             _check_int("", name, getattr(self, name), lo)
+        if self.lanes is not None:
+            _check_int("", "lanes", self.lanes, 1)
         for name in ("region", "spec_settling", "rtol", "atol", "smc_width"):
             _check_positive(name, getattr(self, name), optional=name == "smc_width")
         if self.gains is not None and not (

@@ -169,13 +169,20 @@ def sample_function(cfg, spec, controller):
     model = spec["plant"] if cfg.mismatch else None
     limits = spec["limits"].exact() if cfg.applied_limits else None
 
+    kw = dict(y_ref=y_ref, ts=ts, interactions=False, max_steps=cfg.max_steps,
+              stepsize_controller=ej.default_stepsize_controller(cfg.rtol, cfg.atol),
+              model=model, limits=limits)
+
     def one(s):
-        sol = ej.simulate(
-            s["plant"], s["load"], controller, s["x0"], T, y_ref=y_ref, u0=s["u0"],
-            exogenous=s["exogenous"], ts=ts, interactions=False, max_steps=cfg.max_steps,
-            stepsize_controller=ej.default_stepsize_controller(cfg.rtol, cfg.atol),
-            model=model, limits=limits,
-        )
+        return outputs(ej.simulate(s["plant"], s["load"], controller, s["x0"], T, u0=s["u0"],
+                                   exogenous=s["exogenous"], **kw))
+
+    def chunk(c):
+        sol = ej.simulate_batch(c["plant"], c["load"], controller, c["x0"], T, u0=c["u0"],
+                                exogenous=c["exogenous"], lanes=cfg.lanes, **kw)
+        return jax.vmap(outputs)(sol)
+
+    def outputs(sol):
         m = ej.metrics(sol, band)
         left = (sol.status == ej.Status.OK) & (
             jnp.max(jnp.abs(sol.y - y_ref)) > cfg.region * abs(y_ref))
@@ -203,7 +210,7 @@ def sample_function(cfg, spec, controller):
                        within_bound=applies & (reaching <= bound * (1 + 1e-6) + slack))
         return out
 
-    return one, ts
+    return (one if cfg.lanes is None else chunk), ts
 
 
 def meets_spec(cfg, spec, out):
@@ -473,6 +480,15 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
     fig.savefig(out_dir / "failures.png", dpi=100)
 
 
+def _fingerprint(cfg):
+    """The configuration as the chunk store records it; `lanes` only where set, so that a
+    store written before the option existed still resumes."""
+    fp = dataclasses.asdict(cfg)
+    if cfg.lanes is None:
+        del fp["lanes"]
+    return fp
+
+
 def _stored_samples(store, cfg):
     """Samples in the chunk files already in `store` (for the throughput only: a
     file found unusable is recomputed all the same)."""
@@ -520,7 +536,7 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
     start = time.perf_counter()
     result = ej.run_chunks(one, inputs, cfg.chunk_size, devices=cfg.devices,
                            progress=progress, store=store,
-                           fingerprint=dataclasses.asdict(cfg))
+                           fingerprint=_fingerprint(cfg), batched=cfg.lanes is not None)
     wall = time.perf_counter() - start
     # per-sample numbers into memory; the trajectories stay memory-mapped
     out = {k: (v if k == "y" else np.array(v)) for k, v in result.items()}

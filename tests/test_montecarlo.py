@@ -72,6 +72,26 @@ def test_an_injected_pathological_sample_is_reported_and_leaves_the_others_alone
         np.testing.assert_array_equal(out_bad[k][keep], out_good[k][keep], err_msg=k)
 
 
+def test_pooled_chunks_give_each_sample_its_vmapped_result_and_keep_failures_apart():
+    # MonteCarloConfig(lanes=2): each chunk of six through simulate_batch, two lanes refilled
+    cfg = dataclasses.replace(CFG, lanes=2)
+    one, _ = mc.sample_function(cfg, SPEC, mc.controller_for(cfg, SPEC))
+    inputs, _ = _inputs(seed=3)
+    bad = eqx.tree_at(lambda d: d["load"].terms[0].power0, inputs,
+                      inputs["load"].terms[0].power0.at[2].set(3000.0))
+    bad = eqx.tree_at(lambda d: d["x0"], bad, bad["x0"].at[2].set(jnp.array([12.8, 79.0])))
+    bad = eqx.tree_at(lambda d: d["u0"], bad, bad["u0"].at[2].set(79.0))
+    pooled = ej.run_chunks(one, bad, 6, batched=True)
+    vmapped = _run(bad, 6)
+    _equal(pooled, vmapped, ("status",))
+    assert ej.status_name(pooled["status"][2]) != "ok"
+    keep = np.array([0, 1, 3, 4, 5])
+    assert np.all(np.abs(pooled["num_steps"][keep] - vmapped["num_steps"][keep]) <= 3)
+    for k in ("peak_error", "effort", "wear", "y"):
+        np.testing.assert_allclose(pooled[k][keep], vmapped[k][keep], rtol=1e-5, atol=1e-9,
+                                   err_msg=k)
+
+
 def test_one_status_enumeration_with_bounds_checked_names():
     assert ej.status_name(ej.Status.LEFT_REGION) == "left_region"
     assert len(ej.STATUS_NAMES) == ej.Status.INACCURATE + 1
