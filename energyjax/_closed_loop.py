@@ -33,6 +33,11 @@ from ._validation import _concrete, check_finite, check_positive, check_scalar
 _PORTS = ("port", "control", "exogenous")
 
 
+def _exact_sign(controller) -> bool:
+    """Whether `controller` is SMC with the exact sign (the two-phase Filippov solve)."""
+    return isinstance(controller, SlidingMode) and isinstance(controller.switch, ExactSign)
+
+
 class ClosedLoop(eqx.Module):
     """Plant, load, exogenous input, controller and output reference `y_ref`;
     `overshoot_band` is the band of the `overshoot` cost integral; `model`, the plant
@@ -69,8 +74,7 @@ class ClosedLoop(eqx.Module):
                 f"model must be a {type(self.plant).__name__} like the plant, "
                 f"got {type(self.model).__name__}"
             )
-        if (self.model is not None and isinstance(self.controller, SlidingMode)
-                and isinstance(self.controller.switch, ExactSign)):
+        if self.model is not None and _exact_sign(self.controller):
             raise NotImplementedError(
                 "exact-sign SMC with a model that differs from the plant: its sliding "
                 "phase uses the equivalent sign of a perfect model; use a boundary layer "
@@ -81,8 +85,7 @@ class ClosedLoop(eqx.Module):
                 raise TypeError(f"limits must be energyjax.Limits or None, got "
                                 f"{type(self.limits).__name__}")
             self.limits.check_states(len(self.plant.state_names), type(self.plant).__name__)
-            if isinstance(self.controller, SlidingMode) and isinstance(self.controller.switch,
-                                                                       ExactSign):
+            if _exact_sign(self.controller):
                 raise NotImplementedError(
                     "exact-sign SMC with input limits: its sliding phase assumes the "
                     "commanded input is applied; use a boundary layer (TanhSwitch or "
@@ -535,15 +538,6 @@ def simulate_batch(
         return eqx.is_array(a) and a.ndim >= 1 and a.shape[0] == n
 
     batched, shared = eqx.partition(loop, per_sample)
-    for who in ("plant", "controller", "model"):
-        module = getattr(shared, who)
-        for path, leaf in jax.tree_util.tree_leaves_with_path(eqx.filter(module, eqx.is_array)):
-            if jnp.ndim(leaf) != 0:
-                raise TypeError(
-                    f"simulate_batch: {who} parameter {type(module).__name__}"
-                    f"{jax.tree_util.keystr(path)} has shape {jnp.shape(leaf)}: a parameter is "
-                    f"a scalar shared by the batch or has one value per sample (leading axis "
-                    f"{n}, the length of x0)")
     first = eqx.combine(jax.tree.map(lambda a: a[0], batched), shared)
     # the front-door checks of `simulate`, on the first sample
     first.plant.check_state(x0[0])
@@ -551,12 +545,12 @@ def simulate_batch(
     _check_arguments(first.plant, first.controller, first.model, t0=t0, t1=t1, ts=ts,
                      n_save=n_save, dt0=dt0, max_steps=max_steps, map_tol=map_tol,
                      y_ref=y_ref, u0=None if u0 is None else u0[0],
-                     overshoot_band=overshoot_band)
+                     overshoot_band=overshoot_band, batch=n)
     per = dict(loop=batched, x0=x0, u0=u0)
     kw = dict(t0=t0, ts=ts, n_save=n_save, solver=solver,
               stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
               interactions=interactions, map_tol=map_tol)
-    exact_smc = isinstance(controller, SlidingMode) and isinstance(controller.switch, ExactSign)
+    exact_smc = _exact_sign(controller)
     if exact_smc:
         def one(p):
             return _simulate_body(eqx.combine(p["loop"], shared), p["x0"], t1, u0=p["u0"],
@@ -619,8 +613,10 @@ def exogenous_input(exogenous) -> AbstractLoad:
 
 
 def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_steps, map_tol,
-                     y_ref, u0, overshoot_band):
-    """Front-door checks of `simulate`'s concrete arguments (tracers pass)."""
+                     y_ref, u0, overshoot_band, batch=None):
+    """Front-door checks of `simulate`'s concrete arguments (tracers pass); `batch`: the
+    batch size where `simulate_batch` checks its first sample (whose shared parameters
+    must then be scalars, traced or not)."""
     for name, value in (("t0", t0), ("t1 (horizon)", t1), ("dt0", dt0), ("map_tol", map_tol),
                         ("y_ref", y_ref), ("u0", u0), ("overshoot_band", overshoot_band)):
         if value is not None:
@@ -664,11 +660,17 @@ def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_s
     for who, module in (("plant", plant), ("controller", controller), ("model", model)):
         leaves = jax.tree_util.tree_leaves_with_path(eqx.filter(module, eqx.is_array))
         for path, leaf in leaves:
-            if not isinstance(leaf, jax.core.Tracer) and jnp.ndim(leaf) != 0:
-                field = type(module).__name__ + jax.tree_util.keystr(path)
+            if jnp.ndim(leaf) == 0 or (batch is None and isinstance(leaf, jax.core.Tracer)):
+                continue
+            field = type(module).__name__ + jax.tree_util.keystr(path)
+            if batch is not None:
                 raise TypeError(
-                    f"{who} parameter {field} must be a scalar in one simulation, got shape "
-                    f"{jnp.shape(leaf)} (for a batch, vmap simulate over the leading axis)")
+                    f"simulate_batch: {who} parameter {field} has shape {jnp.shape(leaf)}: "
+                    f"a parameter is a scalar shared by the batch or has one value per "
+                    f"sample (leading axis {batch}, the length of x0)")
+            raise TypeError(
+                f"{who} parameter {field} must be a scalar in one simulation, got shape "
+                f"{jnp.shape(leaf)} (for a batch, vmap simulate over the leading axis)")
 
 
 def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, dt0,
@@ -690,7 +692,7 @@ def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_control
         adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
     )
 
-    exact_smc = isinstance(controller, SlidingMode) and isinstance(controller.switch, ExactSign)
+    exact_smc = _exact_sign(controller)
     if not exact_smc:
         sol = _solve(loop, y0, t0, t1, ts, events=events, **kw)
         return _package(loop, ts, [sol], y0, t0, reaching=jnp.nan,

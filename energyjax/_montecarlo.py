@@ -72,12 +72,12 @@ def chunk_function(fn, devices=None, *, batched=False):
     sharded over `devices` with `jax.shard_map` when there are several (the chunk's
     leading axis is split over them)."""
     devs = resolve_devices(devices)
-    batched = fn if batched else jax.vmap(fn)
+    mapped = fn if batched else jax.vmap(fn)
     if len(devs) == 1:
-        return jax.jit(batched), None
+        return jax.jit(mapped), None
     from jax.sharding import NamedSharding
 
-    return jax.jit(shard_over(batched, devs)), NamedSharding(*sample_mesh(devs))
+    return jax.jit(shard_over(mapped, devs)), NamedSharding(*sample_mesh(devs))
 
 
 def run_chunks(fn, inputs, chunk_size=DEFAULT_CHUNK_SIZE, *, devices=None, progress=None, store=None,

@@ -162,7 +162,9 @@ def controller_for(cfg, spec):
 
 
 def sample_function(cfg, spec, controller):
-    """One sample → metrics, status, theorem checks and the output on the grid."""
+    """`(fn, ts)`: one sample → metrics, status, theorem checks and the output on the grid
+    (with `cfg.lanes`: one chunk → the same for each of its samples, through
+    `simulate_batch`; give it to `run_chunks(..., batched=True)`)."""
     T, y_ref, band = spec["horizon"], spec["y_ref"], spec["band"]
     ts = jnp.linspace(0.0, T, cfg.n_save)
     scales = tn.cost_scales(spec["plant"], y_ref, spec["nominal_load"], band)
