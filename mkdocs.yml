@@ -22,6 +22,7 @@ theme:
 # Generated tables, included into their pages with `--8<--` rather than pages themselves.
 exclude_docs: |
   results/*/*.md
+  javascripts/mathjax/README.md
 
 # Broken links and anchors fail the strict build.
 validation:
@@ -56,7 +57,8 @@ extra_css:
 
 extra_javascript:
   - javascripts/mathjax.js
-  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+  # shipped with the site (no CDN): the maths renders where the browser has no network
+  - javascripts/mathjax/tex-svg.js
 
 plugins:
   - search
@@ -76,6 +78,7 @@ plugins:
             show_bases: true
             show_signature_annotations: true
             separate_signature: true
+            line_length: 88            # signatures formatted by ruff (the docs extra)
             signature_crossrefs: false
             members_order: source
             filters: ["!^_"]
@@ -114,5 +117,6 @@ nav:
       - Batches and Monte Carlo: api/batch.md
       - Networks: api/network.md
       - Gain tuning (energyjax.tuning): api/tuning.md
+      - Files and resume (energyjax.io): api/io.md
   - What is not done: limitations.md
   - Tests: tests.md

@@ -13,7 +13,6 @@ sharded over N CPU devices (the script sets `XLA_FLAGS` itself).
 
 import argparse
 import os
-import sys
 
 
 def main():
@@ -27,7 +26,6 @@ def main():
     args = ap.parse_args()
     if args.devices > 1:
         os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
     import equinox as eqx
     import jax

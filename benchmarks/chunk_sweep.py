@@ -9,17 +9,15 @@ measured when the default error control covered the physical states only.)
 
 import argparse
 import os
-import sys
 
 os.environ.setdefault(
     "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
 )
-sys.path.insert(0, os.path.dirname(__file__))
 
-import jax.numpy as jnp  # noqa: E402
+import jax.numpy as jnp
 
-import rlc_fblc as bench  # noqa: E402
-import scenario as sc  # noqa: E402
+import rlc_fblc as bench
+import scenario as sc
 
 
 def main():

@@ -4,11 +4,11 @@ costs that its later ones do not).
 
     python benchmarks/compile_time.py rodas5            # the default: a loop over stages
     python benchmarks/compile_time.py rodas5-unrolled
-    python benchmarks/compile_time.py rodas5-pooled     # through simulate_batch, 64 lanes
+    python benchmarks/compile_time.py rodas5-pooled     # through simulate(..., batching=Pooled(...)), 64 lanes
 
 Reported: the compile of `work_precision.py`'s batched solve (10 000 held-out profiles,
 chunks of 128 over one XLA device per core; in all, and its tracing to a jaxpr, lowering
-and XLA's compile; `rodas5-pooled`: the same solve through `simulate_batch`, 64 lanes per
+and XLA's compile; `rodas5-pooled`: the same solve through `simulate(..., batching=Pooled(...))`, 64 lanes per
 device), and the first calls (compile included) of
 `tuning.batch_cost` and `tuning.batch_value_and_grad` on the `rlc-constant` preset of
 `experiments/tune.py` (FBLC, 64 training profiles) with that solver (the tuning batches
@@ -19,20 +19,18 @@ import os
 import sys
 
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import dataclasses  # noqa: E402
-import json  # noqa: E402
-import time  # noqa: E402
+import dataclasses
+import json
+import time
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import scenario as sc  # noqa: E402
-import work_precision as wp  # noqa: E402
+import jax
+import jax.numpy as jnp
+import scenario as sc
+import work_precision as wp
 
-from energyjax import tuning as tn  # noqa: E402
-from energyjax.experiments.tune import TuneConfig, build  # noqa: E402
+from energyjax import tuning as tn
+from energyjax.experiments.tune import TuneConfig, build
 
 
 def main():

@@ -9,17 +9,13 @@ iteration (Jacobian frozen over a step), Kvaerno5 with a full Newton iteration,
 Rodas4 and Rodas5.
 """
 
-import os
-import sys
-
 import diffrax as dfx
 import jax.numpy as jnp
 import optimistix as optx
 
-sys.path.insert(0, os.path.dirname(__file__))
-import scenario as sc  # noqa: E402
+import scenario as sc
 
-import energyjax as ej  # noqa: E402
+import energyjax as ej
 
 
 def main():

@@ -1,5 +1,5 @@
 """Monte Carlo with and without idle lanes: `energyjax montecarlo`'s chunks under `vmap`
-(the default) against chunks through `simulate_batch` (`MonteCarloConfig(lanes=...)`),
+(the default) against chunks through `simulate(..., batching=Pooled(...))` (`MonteCarloConfig(lanes=...)`),
 measured in one run.
 
     python benchmarks/montecarlo_pooling.py [--n 8192] [--experiments rlc-timevarying,generator]
@@ -7,7 +7,7 @@ measured in one run.
 
 For each experiment preset (FBLC at the paper's gains, the default disturbances, seed 0,
 `--n` samples, one XLA device per core, `devices="all"`): `run_chunks` over the sampled
-inputs with chunks of 64 under `vmap` and with chunks of 1 024 through `simulate_batch`
+inputs with chunks of 64 under `vmap` and with chunks of 1 024 through `simulate(..., batching=Pooled(...))`
 (64 lanes per device). Every call compiles (as a run of `energyjax montecarlo` does), so
 each is reported twice: its wall time, and its throughput after the first chunk (the
 first chunk's call traces and compiles; the rest is the run proper). The calls of the two
@@ -23,18 +23,17 @@ import time
 
 os.environ.setdefault(
     "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from energyjax.experiments import montecarlo as mc  # noqa: E402
-from energyjax.experiments.configs import MonteCarloConfig  # noqa: E402
+import jax
+import numpy as np
+from energyjax.experiments import montecarlo as mc
+from energyjax.experiments.configs import MonteCarloConfig
 
-import energyjax as ej  # noqa: E402
-from energyjax._io import dumps, provenance  # noqa: E402
+import energyjax as ej
+from energyjax.io import dumps, provenance
 
 CONFIGS = {"vmap, chunks of 64": dict(lanes=None, chunk_size=64),
-           "simulate_batch, 64 lanes, chunks of 1024": dict(lanes=64, chunk_size=1024)}
+           "Pooled, 64 lanes, chunks of 1024": dict(lanes=64, chunk_size=1024)}
 
 
 def main():

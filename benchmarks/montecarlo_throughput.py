@@ -15,11 +15,10 @@ import platform
 import subprocess
 import sys
 
-from energyjax._io import dumps as strict_dumps  # NaN/inf as null
+from energyjax.io import dumps as strict_dumps  # NaN/inf as null
 
 CHILD = r"""
-import json, resource, sys, time
-sys.path.insert(0, {root!r})
+import json, resource, time
 from energyjax.experiments import montecarlo as mc
 import energyjax as ej
 n = {n}
@@ -47,10 +46,9 @@ def main():
     ap.add_argument("--out", default="benchmarks/results/montecarlo_throughput.json")
     ap.add_argument("--n", type=int, nargs="*", default=[1000, 10000])
     args = ap.parse_args()
-    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
     rows = []
     for n in args.n:
-        res = subprocess.run([sys.executable, "-c", CHILD.format(root=root, n=n)],
+        res = subprocess.run([sys.executable, "-c", CHILD.format(n=n)],
                              capture_output=True, text=True, check=True)
         row = json.loads(res.stdout.strip().splitlines()[-1])
         rows.append(row)

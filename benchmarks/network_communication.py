@@ -24,14 +24,12 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-import energyjax as ej  # noqa: E402
-from energyjax._io import dumps, provenance  # noqa: E402
+import energyjax as ej
+from energyjax.io import dumps, provenance
 
 K1 = K2 = 10.0
 M0, M1 = 5.4, 2.9
@@ -59,11 +57,11 @@ def run(name, law, period, t1):
     y0 = net.initial_state()
     start = time.perf_counter()
     if period is None:
-        sol = ej.simulate_network(net, y0, t1, ts=jnp.linspace(0.0, t1, 2001))
+        sol = ej.simulate(net, y0, t1, ts=jnp.linspace(0.0, t1, 2001))
         held = None
     else:
-        sol = ej.simulate_network(net, y0, t1, communication=ej.Sampled(period * 1e-3),
-                                  saves_per_period=SAVES)
+        sol = ej.simulate(net, y0, t1, communication=ej.Sampled(period * 1e-3),
+                          saves_per_period=SAVES)
         held = sol.held
     jax.block_until_ready(sol.ys)
     wall = time.perf_counter() - start

@@ -16,7 +16,7 @@ with every source's voltage 0.05 V below it and runs `t1` seconds.
 
 Per network, each in its own process (so that its peak memory is its own):
 - the reference: sparse Rodas5 at rtol = atol = 1e-11;
-- energyjax: `simulate_network` with `Network.sparse_solver()` (the Jacobian's pattern
+- energyjax: `simulate(network, ...)` with `Network.sparse_solver()` (the Jacobian's pattern
   detected once, compressed jvps, the LU in XLA: `sparse`), from 100 nodes the same
   with SciPy's SuperLU through a host callback (`superlu`) and, up to `--dense-max`
   nodes, the default dense Rodas5, at each tolerance (rtol = atol);
@@ -39,8 +39,6 @@ import resource
 import subprocess
 import sys
 import time
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 REF_TOL = 1e-11
 
@@ -93,8 +91,9 @@ def one(n, kind, method, tols, t1, ref_path, repeats=1):
         if method == "sparse":
             solver = with_solver(solver)
         detect = time.perf_counter() - start
-        solve = jax.jit(lambda y, tol: ej.simulate_network(net, y, t1, ts=ts, rtol=tol, atol=tol,
-                                                           solver=solver))
+        solve = jax.jit(lambda y, tol: ej.simulate(
+            net, y, t1, ts=ts, stepsize_controller=ej.default_stepsize_controller(tol, tol),
+            solver=solver))
         for tol in ([REF_TOL] if method == "reference" else tols):
             start = time.perf_counter()
             sol = jax.block_until_ready(solve(y0, tol))
@@ -188,8 +187,9 @@ def profile(n, kind, t1, tol=1e-8):
         return out
 
     lu.factors, lu.solve = timed_factors, timed_solve  # before the trace binds them
-    run = jax.jit(lambda y: ej.simulate_network(net, y, t1, ts=jnp.array([0.0, t1]),
-                                                rtol=tol, atol=tol, solver=solver))
+    run = jax.jit(lambda y: ej.simulate(
+        net, y, t1, ts=jnp.array([0.0, t1]),
+        stepsize_controller=ej.default_stepsize_controller(tol, tol), solver=solver))
     jax.block_until_ready(run(y0))
     spent.update(factorise=0.0, solve=0.0, calls=0)
     start = time.perf_counter()
@@ -254,8 +254,6 @@ def step_parts(n, kind, repeats=7, steps=50):
     import jax.numpy as jnp
     from jax.flatten_util import ravel_pytree
 
-    from energyjax._sparse import compressed_jacobian, sparse_factor, sparse_solve
-
     net, y0 = network(n, kind)
     sp = net.sparse_solver(y0).sparsity
     s0, unravel = ravel_pytree(y0)
@@ -263,18 +261,18 @@ def step_parts(n, kind, repeats=7, steps=50):
     def f(t, s):
         return ravel_pytree(net.vector_field(t, unravel(s)))[0]
 
-    _, _, entries = compressed_jacobian(f, sp, 0.0, s0)
+    _, _, entries = sp.jacobian(f, 0.0, s0)
     se = sp.stiff_entries
     w = jnp.where(jnp.asarray(sp.rows[se] == sp.cols[se]), 1.0 / 1e-5, 0.0) - entries[se]
-    factors = sparse_factor(sp, w)
+    factors = sp.factor(w)
     # Each part feeds a vanishing multiple of its result back into its argument, so
     # that XLA cannot hoist it out of the loop.
     parts = {
         "vector_field": (lambda s: s + 1e-30 * f(0.0, s), s0),
-        "jacobian": (lambda s: s + 1e-30 * jnp.sum(compressed_jacobian(f, sp, 0.0, s)[2]), s0),
+        "jacobian": (lambda s: s + 1e-30 * jnp.sum(sp.jacobian(f, 0.0, s)[2]), s0),
         "factor": (lambda d: d + 1e-30 * sum(jnp.sum(a) for a in jax.tree.leaves(
-            sparse_factor(sp, d))), w),
-        "solve": (lambda r: r + 1e-30 * sparse_solve(sp, w, r, factors), s0[:sp.n_stiff]),
+            sp.factor(d))), w),
+        "solve": (lambda r: r + 1e-30 * sp.solve(w, r, factors), s0[:sp.n_stiff]),
     }
     out = {}
     for name, (body, x) in parts.items():
@@ -387,7 +385,7 @@ def main():
         n, kind, method = args.one
         one(int(n), kind, method, tols, args.t1, args.ref, args.repeats)
         return
-    from energyjax._io import dumps, provenance
+    from energyjax.io import dumps, provenance
 
     if args.replot:
         with open(args.out) as f:

@@ -25,13 +25,11 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-import energyjax as ej  # noqa: E402
-from energyjax import tuning as tn  # noqa: E402
-from energyjax._io import dumps, provenance  # noqa: E402
+import energyjax as ej
+from energyjax import tuning as tn
+from energyjax.io import dumps, provenance
 
 
 def main():

@@ -25,15 +25,13 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-import energyjax as ej  # noqa: E402
-from energyjax import tuning as tn  # noqa: E402
-from energyjax._io import dumps, provenance  # noqa: E402
+import energyjax as ej
+from energyjax import tuning as tn
+from energyjax.io import dumps, provenance
 
 
 def ring(k, law):

@@ -1,4 +1,4 @@
-"""Idle lanes in a batch: `chunked_vmap(simulate)` against `simulate_batch` (lanes refilled
+"""Idle lanes in a batch: `chunked_vmap(simulate)` against `simulate(..., batching=Pooled(...))` (lanes refilled
 as samples end) on the benchmark scenario, measured in one run.
 
     python benchmarks/pooling.py [--n 10000] [--seed 2026] [--chunk 128] [--lanes 32,64,128]
@@ -21,16 +21,14 @@ import time
 
 os.environ.setdefault(
     "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import scenario as sc  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scenario as sc
 
-import energyjax as ej  # noqa: E402
-from energyjax._io import dumps, provenance  # noqa: E402
+import energyjax as ej
+from energyjax.io import dumps, provenance
 
 
 def main():
@@ -55,16 +53,16 @@ def main():
 
     def pooled(lanes, devices):
         def batch(p):
-            sol = sc.simulate_batch(p, ctrl, lanes=lanes, devices=devices)
+            sol = sc.simulate_pooled(p, ctrl, lanes=lanes, devices=devices)
             return dict(v=sol.y, steps=sol.num_steps, status=sol.status)
         return jax.jit(batch)
 
     configs = [(f"chunked_vmap {args.chunk}, {n_all} devices", chunked("all"), n_all),
                (f"chunked_vmap {args.chunk}, 1 device", chunked(None), 1)]
     for lanes in (int(s) for s in args.lanes.split(",")):
-        configs.append((f"simulate_batch {lanes} lanes, {n_all} devices", pooled(lanes, "all"),
+        configs.append((f"Pooled {lanes} lanes, {n_all} devices", pooled(lanes, "all"),
                         n_all))
-    configs.append(("simulate_batch 64 lanes, 1 device", pooled(64, None), 1))
+    configs.append(("Pooled 64 lanes, 1 device", pooled(64, None), 1))
 
     rows = {}
     for name, fn, devs in configs:

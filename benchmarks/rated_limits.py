@@ -15,19 +15,16 @@ plant's `rated_limits()` (RLC: 0..160 V, 25 A; generator: valve 0..4.84 cm).
 import argparse
 import json
 import os
-import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import equinox as eqx  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-import energyjax as ej  # noqa: E402
-from energyjax._io import dumps  # noqa: E402
-from energyjax.experiments.configs import TuneConfig  # noqa: E402
-from energyjax.experiments.tune import build  # noqa: E402
+import energyjax as ej
+from energyjax.io import dumps
+from energyjax.experiments.configs import TuneConfig
+from energyjax.experiments.tune import build
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 

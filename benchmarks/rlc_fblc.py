@@ -29,11 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.integrate import solve_ivp
 
-sys.path.insert(0, os.path.dirname(__file__))
-import scenario as sc  # noqa: E402
+import scenario as sc
 
-import energyjax as ej  # noqa: E402
-from energyjax._io import dumps as strict_dumps  # noqa: E402  (NaN/inf as null)
+import energyjax as ej
+from energyjax.io import dumps as strict_dumps  # NaN/inf as null
 
 TS = np.linspace(0.0, sc.T1, sc.N_SAVE)
 MAX_ERR = 1e-3  # V: a result whose error exceeds this does not count

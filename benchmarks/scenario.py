@@ -6,22 +6,18 @@ $t_2 \sim U(5, 8)$ s, $A \sim U(0, 100)$ W; initial state $(P_0/79, 79, 79)$;
 $K_1 = K_2 = 10$; horizon 10 s, 201 saved points; rtol 1e-6, atol 1e-8.
 
 `closed_loop` is written by hand (every derivative derived on paper) for the
-peers: the energy terms come from the tests' reference equations, the load over
-an `ops` namespace, so SciPy (numpy) and CasADi (SX) integrate the same equations.
+peers: the energy terms (`rlc_energy_terms`, the hand derivation that
+`tests/reference_equations.py` also holds) and the load over an `ops` namespace, so
+SciPy (numpy) and CasADi (SX) integrate the same equations
+(`tests/test_benchmark_scenario.py` checks them against energyjax's loop).
 """
-
-import os
-import sys
 
 import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-import reference_equations as ref  # noqa: E402
-
-R, L, C, V_REF = ref.R, ref.L, ref.C, 80.0
+R, L, C, V_REF = 0.1, 1.12e-3, 6.8e-3, 80.0  # the RLC of section 6.1: ohm, H, F; V
 K1, K2 = 10.0, 10.0
 T1, N_SAVE = 10.0, 201
 RTOL, ATOL = 1e-6, 1e-8
@@ -62,15 +58,16 @@ def simulate(prof, stepsize_controller, solver=None):
         interactions=False, stepsize_controller=stepsize_controller, solver=solver)
 
 
-def simulate_batch(profs, stepsize_controller, solver=None, lanes=64, devices=None):
-    """`simulate` over a batch of profiles (leading axis) through `ej.simulate_batch`: lanes
-    refilled as profiles end."""
+def simulate_pooled(profs, stepsize_controller, solver=None, lanes=64, devices=None):
+    """`simulate` over a batch of profiles (leading axis) with `batching=ej.Pooled(lanes,
+    devices)`: lanes refilled as profiles end."""
     profs = jnp.asarray(profs)
     x0 = jnp.stack([profs[:, 0] / 79.0, jnp.full(profs.shape[0], 79.0)], 1)
-    return ej.simulate_batch(
+    return ej.simulate(
         ej.InverterRLC(R, L, C), load(profs), ej.FeedbackLinearization(K1, K2), x0, T1,
         y_ref=V_REF, u0=79.0, n_save=N_SAVE, interactions=False,
-        stepsize_controller=stepsize_controller, solver=solver, lanes=lanes, devices=devices)
+        stepsize_controller=stepsize_controller, solver=solver,
+        batching=ej.Pooled(lanes, devices))
 
 
 def load_by_hand(t, prof, ops):
@@ -87,14 +84,35 @@ def load_by_hand(t, prof, ops):
     return P, Pd, Pdd
 
 
-def closed_loop(t, state, prof, gains, ops):
-    """Rates of (i1, v1, u1) under FBLC, and the tracking-cost integrand.
+def rlc_energy_terms(t, i, v, u, load, V=V_REF):
+    r"""`(di1, dv1, e, de, base)` by hand: the RLC's rates, the energy error
+    $e = E - E^{ref}$, its rate $\dot e = p - p^{ref}$ and the terms of the FBLC input
+    that are not feedback ($u_z = \mathrm{base} + K_1 e + K_2 \dot e$). `load(t)` gives
+    $(P, \dot P, \ddot P)$; arithmetic only, so numpy and CasADi both evaluate it."""
+    P, Pd, Pdd = load(t)
+    di = (-R * i - v + u) / L
+    dv = (i - P / v) / C
+    E = 0.5 * L * i**2 + 0.5 * C * v**2
+    p = -R * i**2 + u * i - P
+    Et = 0.5 * L * di**2 + 0.5 * C * dv**2
+    vdd = (di - Pd / v + P * dv / v**2) / C
+    QC = C * v * vdd - C * dv**2
+    Q2 = Pd - 2 * P * dv / v
+    Eref = 0.5 * L * (P / V) ** 2 + 0.5 * C * V**2
+    pref = L * P * Pd / V**2
+    pdref = L * (Pd**2 + P * Pdd) / V**2
+    return di, dv, E - Eref, p - pref, 4 * Et + 2 * QC + Q2 - pdref
 
-    The energy terms and the map back are the tests' hand derivation
-    (`tests/reference_equations.py`); only the load is written here, over `ops`.
+
+def closed_loop(t, state, prof, gains, ops):
+    r"""Rates of (i1, v1, u1) under FBLC, and the tracking-cost integrand.
+
+    The energy terms are `rlc_energy_terms`, the map back the paper's
+    $\dot u_1 = (u_1 \dot i_1 - u_z)/i_1$; the load is written over `ops`.
     """
     i, v, u = state
     k1, k2 = gains
     load = lambda s: load_by_hand(s, prof, ops)  # noqa: E731
-    di, dv, e, de, base = ref.rlc_energy_terms(t, i, v, u, load, V=V_REF)
-    return tuple(ref.rlc_rates(i, di, dv, u, base + k1 * e + k2 * de)), (v - V_REF) ** 2
+    di, dv, e, de, base = rlc_energy_terms(t, i, v, u, load)
+    uz = base + k1 * e + k2 * de
+    return (di, dv, (u * di - uz) / i), (v - V_REF) ** 2

@@ -15,18 +15,14 @@ loop at the paper's gains for scale (1.4e4 V/s, `rated_limits.py`).
 
 import argparse
 import dataclasses
-import os
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from energyjax import tuning as tn  # noqa: E402
-from energyjax._io import dumps  # noqa: E402
-from energyjax.experiments.configs import TuneConfig  # noqa: E402
-from energyjax.experiments.tune import build  # noqa: E402
+from energyjax import tuning as tn
+from energyjax.io import dumps
+from energyjax.experiments.configs import TuneConfig
+from energyjax.experiments.tune import build
 
 
 def main():

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 import energyjax as ej
-from energyjax._io import dumps as strict_dumps  # NaN/inf as null
+from energyjax.io import dumps as strict_dumps  # NaN/inf as null
 from energyjax.experiments.paper import PaperConfig, experiments
 
 

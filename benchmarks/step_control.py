@@ -25,10 +25,8 @@ the integral controller reaches inside both ranges): below 1 means fewer steps.
 
 import argparse
 import json
-import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import diffrax as dfx
 import jax
 import numpy as np
@@ -37,7 +35,7 @@ import rlc_fblc as rf
 import scenario as sc
 
 import energyjax as ej
-from energyjax._io import dumps, provenance
+from energyjax.io import dumps, provenance
 from energyjax.experiments.paper import PaperConfig, experiments
 
 CONTROLLERS = {"I": (0.0, 1.0), "PI 0.4/0.3": (0.4, 0.3), "PI 0.3/0.3": (0.3, 0.3),

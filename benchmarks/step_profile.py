@@ -19,12 +19,8 @@ analysis of the step compiled alone) and the rate the batched solve reaches with
 import argparse
 import collections
 import json
-import os
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,12 +49,10 @@ def flops_per_step(profs):
     unrolled so that each is counted."""
     import diffrax as dfx
 
-    from energyjax._closed_loop import ClosedLoop, exogenous_input
-
     def one(prof):
-        loop = ClosedLoop(ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof),
-                          ej.FeedbackLinearization(sc.K1, sc.K2), exogenous_input(None),
-                          jnp.asarray(sc.V_REF), jnp.asarray(0.0))
+        loop = ej.ClosedLoop(ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof),
+                             ej.FeedbackLinearization(sc.K1, sc.K2), ej.ConstantLoad(0.0),
+                             jnp.asarray(sc.V_REF), jnp.asarray(0.0))
         y0 = {"x": jnp.stack([prof[0] / 79.0, 79.0]), "c": jnp.array([79.0]),
               "q": jnp.zeros(len(loop.quadrature_names))}
         # unrolled: XLA's cost analysis counts a loop's body once, not once per stage

@@ -36,22 +36,18 @@ import json
 import math
 import os
 import platform
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import equinox as eqx  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-import energyjax as ej  # noqa: E402
-from energyjax import tuning as tn  # noqa: E402
-from energyjax.tuning._problem import _reduce  # noqa: E402
-from energyjax._io import dumps  # noqa: E402
-from energyjax.experiments.configs import TuneConfig  # noqa: E402
-from energyjax.experiments.tune import build  # noqa: E402
+import energyjax as ej
+from energyjax import tuning as tn
+from energyjax.io import dumps
+from energyjax.experiments.configs import TuneConfig
+from energyjax.experiments.tune import build
 
 
 @eqx.filter_jit
@@ -60,7 +56,7 @@ def schedule_cost(problem, theta, profiles, bands):
     def one(profile, band):
         return problem.sample_cost(theta[band], profile)
     costs, terms, status = ej.chunked_vmap(one, problem.chunk_size)(profiles, bands)
-    return _reduce(costs, None, terms, status)
+    return tn.BatchCost.from_samples(costs, terms, status)
 
 
 @eqx.filter_jit
@@ -80,7 +76,7 @@ def schedule_value_and_grad(problem, theta, profiles, bands):
     costs, jac, terms, status = ej.chunked_vmap(one, problem.chunk_size)(profiles, bands)
     n = costs.shape[0]
     full = jnp.zeros((n,) + theta.shape, theta.dtype).at[jnp.arange(n), bands].set(jac)
-    return _reduce(costs, full.reshape(n, -1), terms, status)
+    return tn.BatchCost.from_samples(costs, terms, status, jac=full.reshape(n, -1))
 
 
 class Scheduled:

@@ -22,15 +22,13 @@ import platform
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import jax
+import numpy as np
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-from energyjax import tuning as tn  # noqa: E402
-from energyjax._io import dumps  # noqa: E402
-from energyjax.experiments.configs import TuneConfig  # noqa: E402
-from energyjax.experiments.tune import build  # noqa: E402
+from energyjax import tuning as tn
+from energyjax.io import dumps
+from energyjax.experiments.configs import TuneConfig
+from energyjax.experiments.tune import build
 
 SETS = (("K1", "K2"), ("K1", "K2", "plant.C"), ("K1", "K2", "plant.R", "plant.L", "plant.C"))
 

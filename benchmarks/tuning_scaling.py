@@ -17,11 +17,8 @@ count) and `OUT.png`. A sweep that is killed resumes: the band counts already in
 import argparse
 import json
 import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-import tuning_baselines as tb  # noqa: E402
+import tuning_baselines as tb
 
 
 def main():
@@ -37,7 +34,7 @@ def main():
 
     import dataclasses
 
-    from energyjax._io import dumps
+    from energyjax.io import dumps
     from energyjax.experiments.configs import TuneConfig
     from energyjax.experiments.tune import build
 

@@ -23,17 +23,15 @@ if "--devices" in sys.argv and sys.argv[sys.argv.index("--devices") + 1] == "all
         "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
     )
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import equinox as eqx  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-import energyjax as ej  # noqa: E402
-from energyjax._io import dumps as strict_dumps  # noqa: E402  (NaN/inf as null)
-from energyjax import tuning as tn  # noqa: E402
-from energyjax.experiments.tune import EXPERIMENTS, TuneConfig, build  # noqa: E402
+import energyjax as ej
+from energyjax.io import dumps as strict_dumps  # NaN/inf as null
+from energyjax import tuning as tn
+from energyjax.experiments.tune import EXPERIMENTS, TuneConfig, build
 
 
 @eqx.filter_jit

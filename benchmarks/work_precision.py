@@ -16,7 +16,7 @@ peers, so its points must go looser to meet theirs), all with `atol = rtol / 100
 
 - energyjax: `simulate` per profile, `chunked_vmap` over one XLA device per core, the
   `--solvers` in turn (`rodas5`: the default solver, a loop over its stages;
-  `rodas5-pooled`: the same through `simulate_batch`, `--lanes` lanes per device refilled
+  `rodas5-pooled`: the same through `simulate(..., batching=Pooled(...))`, `--lanes` lanes per device refilled
   as profiles end; `rodas5-unrolled`: its stages unrolled; `rodas4`, unrolled; `rodas3p`), `--n`
   profiles; its step-size control `--controller`: `default`
   (`default_stepsize_controller`: diffrax's `PIDController` with `pcoeff=0.2,
@@ -43,8 +43,6 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 # One XLA CPU device per core, before JAX starts (as rlc_fblc.py sets it).
 os.environ.setdefault(
     "XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
@@ -57,7 +55,7 @@ import rlc_fblc as rf
 import scenario as sc
 
 import energyjax as ej
-from energyjax._io import dumps, provenance
+from energyjax.io import dumps, provenance
 
 REF_TOL = 1e-10
 # rodas5 is `default_solver()`'s, its stages in a loop; rodas5-unrolled unrolls them (the
@@ -66,7 +64,7 @@ SOLVERS = {"rodas5": ej.Rodas5,
            "rodas5-unrolled": functools.partial(ej.Rodas5, unroll_stages=True),
            "rodas4": functools.partial(ej.Rodas4, unroll_stages=True),
            "rodas3p": ej.Rodas3P,
-           # the default solver through `simulate_batch`: lanes refilled as profiles end
+           # the default solver through `simulate(..., batching=Pooled(...))`: lanes refilled as profiles end
            "rodas5-pooled": ej.Rodas5}
 TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at
 
@@ -81,10 +79,10 @@ def controller(kind, rtol, atol):
 
 def ej_batch(solver_cls, chunk, kind="default", pooled=False, lanes=64):
     """The jitted batch solve of `solver_cls`, tolerances traced (one compile); `pooled`:
-    through `simulate_batch` with `lanes` lanes per device."""
+    through `simulate(..., batching=Pooled(...))` with `lanes` lanes per device."""
     if pooled:
         def batch(profs, rtol, atol):
-            sol = sc.simulate_batch(profs, controller(kind, rtol, atol),
+            sol = sc.simulate_pooled(profs, controller(kind, rtol, atol),
                                     solver_cls(passive=("q", "z")), lanes, devices="all")
             return dict(v=sol.y, status=sol.status, steps=sol.num_steps)
 

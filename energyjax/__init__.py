@@ -42,35 +42,47 @@ _EXPORTS = {
             "check_finite", "check_nonnegative", "check_positive", "check_scalar",
         ),
         "_closed_loop": (
-            "ClosedLoop", "simulate", "simulate_batch", "default_solver",
-            "default_stepsize_controller", "physical_norm",
+            "ClosedLoop", "default_solver", "default_stepsize_controller", "physical_norm",
         ),
+        "_simulate": ("simulate",),
         "_controllers": (
-            "AbstractController", "AbstractEnergyController", "AbstractSwitch",
+            "AbstractController", "AbstractEnergyController", "AbstractSwitch", "Tunable",
             "BraytonMoser", "ControlQuantities", "DroopGovernor", "ExactSign",
             "FeedbackLinearization", "Proportional", "SaturationSwitch", "SlidingMode",
             "TanhSwitch", "VoltageDroop",
         ),
-        "_batch": ("DEFAULT_CHUNK_SIZE", "chunked_vmap"),
+        "_batch": (
+            "AbstractBatching", "Chunks", "DEFAULT_CHUNK_SIZE", "DEFAULT_LANES", "Pooled",
+            "chunked_vmap",
+        ),
         "_montecarlo": (
             "ChunkStore", "StoreError", "chunk_function", "converged", "fblc_condition",
             "run_chunks", "smc_reaching_bound",
         ),
-        "_solution": ("STATUS_NAMES", "Solution", "Status", "status_name"),
+        "_solution": ("STATUS_NAMES", "Solution", "Status", "quantity_units",
+                      "state_labels", "status_name"),
         "_solvers": ("AbstractRosenbrock", "Rodas3P", "Rodas4", "Rodas5"),
         "_sparse": ("JacobianSparsity", "jacobian_sparsity"),
         "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
-        "_network": ("Case33bwOptions", "Line", "Network", "NetworkError", "NetworkSolution",
-                     "Ideal", "NodeDraw", "Sampled", "Source", "Trip", "case33bw",
-                     "network_metrics", "ring4", "simulate_network", "synthetic_network"),
+        "network._model": ("Ideal", "Line", "Network", "NetworkError", "NodeDraw",
+                           "Sampled", "Source", "Trip"),
+        "network._solve": ("NetworkSolution",),
+        "network._metrics": ("network_metrics",),
+        "network._cases": ("Case33bwOptions", "case33bw", "ring4", "synthetic_network"),
     }.items()
     for name in names
 }
 
 
+#: public subpackages and modules, imported on first use as `energyjax.<name>`
+_SUBMODULES = ("experiments", "io", "network", "tuning")
+
+
 def __getattr__(name):
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'energyjax' has no attribute {name!r}")
@@ -80,27 +92,26 @@ def __getattr__(name):
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+    return sorted(set(globals()) | set(_EXPORTS) | set(_SUBMODULES))
 
 
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:
-    from ._network import Case33bwOptions as Case33bwOptions
-    from ._network import Line as Line
-    from ._network import Network as Network
-    from ._network import NetworkError as NetworkError
-    from ._network import NetworkSolution as NetworkSolution
-    from ._network import Ideal as Ideal
-    from ._network import NodeDraw as NodeDraw
-    from ._network import Sampled as Sampled
-    from ._network import Trip as Trip
-    from ._network import network_metrics as network_metrics
-    from ._network import Source as Source
-    from ._network import case33bw as case33bw
-    from ._network import ring4 as ring4
-    from ._network import simulate_network as simulate_network
-    from ._network import synthetic_network as synthetic_network
+    from .network._model import Ideal as Ideal
+    from .network._model import Line as Line
+    from .network._model import Network as Network
+    from .network._model import NetworkError as NetworkError
+    from .network._model import NodeDraw as NodeDraw
+    from .network._model import Sampled as Sampled
+    from .network._model import Source as Source
+    from .network._model import Trip as Trip
+    from .network._solve import NetworkSolution as NetworkSolution
+    from .network._metrics import network_metrics as network_metrics
+    from .network._cases import Case33bwOptions as Case33bwOptions
+    from .network._cases import case33bw as case33bw
+    from .network._cases import ring4 as ring4
+    from .network._cases import synthetic_network as synthetic_network
     from ._energy import EnergyState as EnergyState
     from ._energy import PortPower as PortPower
     from ._energy import energy_rates as energy_rates
@@ -126,9 +137,9 @@ if TYPE_CHECKING:
     from ._validation import check_positive as check_positive
     from ._validation import check_scalar as check_scalar
     from ._closed_loop import ClosedLoop as ClosedLoop
-    from ._closed_loop import simulate as simulate
-    from ._closed_loop import simulate_batch as simulate_batch
+    from ._simulate import simulate as simulate
     from ._controllers import AbstractController as AbstractController
+    from ._controllers import Tunable as Tunable
     from ._controllers import AbstractEnergyController as AbstractEnergyController
     from ._controllers import AbstractSwitch as AbstractSwitch
     from ._controllers import BraytonMoser as BraytonMoser
@@ -142,6 +153,10 @@ if TYPE_CHECKING:
     from ._controllers import TanhSwitch as TanhSwitch
     from ._controllers import VoltageDroop as VoltageDroop
     from ._batch import DEFAULT_CHUNK_SIZE as DEFAULT_CHUNK_SIZE
+    from ._batch import DEFAULT_LANES as DEFAULT_LANES
+    from ._batch import AbstractBatching as AbstractBatching
+    from ._batch import Chunks as Chunks
+    from ._batch import Pooled as Pooled
     from ._batch import chunked_vmap as chunked_vmap
     from ._montecarlo import ChunkStore as ChunkStore
     from ._montecarlo import StoreError as StoreError
@@ -153,6 +168,8 @@ if TYPE_CHECKING:
     from ._solution import STATUS_NAMES as STATUS_NAMES
     from ._solution import Solution as Solution
     from ._solution import Status as Status
+    from ._solution import quantity_units as quantity_units
+    from ._solution import state_labels as state_labels
     from ._solution import status_name as status_name
     from ._closed_loop import default_solver as default_solver
     from ._solvers import AbstractRosenbrock as AbstractRosenbrock

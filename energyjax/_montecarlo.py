@@ -48,7 +48,6 @@ The theorem checks are pure functions of saved trajectories:
 import hashlib
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 
@@ -59,7 +58,7 @@ import numpy as np
 
 from ._batch import (DEFAULT_CHUNK_SIZE, batch_size, resolve_devices, sample_mesh,
                      shard_over)
-from ._io import dumps, write_json
+from .io import ResumeError, atomic_file, dumps, refusal, short, tree_digest, write_json
 
 #: the fields every manifest holds (`run_chunks` writes them all)
 _MANIFEST_KEYS = ("format", "n", "chunk_size", "devices", "inputs", "fingerprint", "outputs")
@@ -89,7 +88,7 @@ def run_chunks(fn, inputs, chunk_size=DEFAULT_CHUNK_SIZE, *, devices=None, progr
 
     - `fn`: one sample's inputs → a PyTree of arrays (the sample's outputs); with
       `batched=True`, a chunk's inputs (leading axis) → the chunk's outputs (leading
-      axis), e.g. through `simulate_batch`, whose lanes are refilled within the chunk.
+      axis), e.g. through `simulate(..., batching=Pooled(...))`, whose lanes are refilled within the chunk.
     - `inputs`: a PyTree whose array leaves share a leading batch axis of size `n`;
       its other leaves are shared by every sample.
     - `chunk_size`: samples per compiled call (the last chunk is padded with copies of
@@ -129,6 +128,9 @@ def run_chunks(fn, inputs, chunk_size=DEFAULT_CHUNK_SIZE, *, devices=None, progr
         )
     arrays, static = eqx.partition(inputs, eqx.is_array)
     n = batch_size(arrays, "run_chunks")
+    if n == 0:
+        raise ValueError("run_chunks: the batch is empty (every input has a leading axis of "
+                         "length 0); give it at least one sample")
     host = jax.tree.map(np.asarray, arrays)
     if store is not None and not isinstance(store, ChunkStore):
         store = ChunkStore(store)
@@ -138,7 +140,7 @@ def run_chunks(fn, inputs, chunk_size=DEFAULT_CHUNK_SIZE, *, devices=None, progr
                              "process would write the same files)")
         manifest = dict(format=STORE_FORMAT, n=n, chunk_size=chunk_size,
                         devices=dict(count=len(devs), platform=devs[0].platform),
-                        inputs=inputs_digest(host, static), fingerprint=fingerprint)
+                        inputs=tree_digest(host, static), fingerprint=fingerprint)
         store.check(manifest)  # another run's folder is refused before any compute
     compiled, sharding = chunk_function(lambda a: fn(eqx.combine(a, static)), devs,
                                         batched=batched)
@@ -189,21 +191,6 @@ def run_chunks(fn, inputs, chunk_size=DEFAULT_CHUNK_SIZE, *, devices=None, progr
     return jax.tree.unflatten(treedef, writer.close())
 
 
-def inputs_digest(host_arrays, static=None) -> str:
-    """SHA-256 of a PyTree's array leaves (path, dtype, shape, bytes) and of its
-    plain-Python non-array leaves: what `ChunkStore` compares on resume."""
-    h = hashlib.sha256()
-    for path, a in jax.tree.flatten_with_path(host_arrays)[0]:
-        a = np.ascontiguousarray(a)
-        h.update(f"{jax.tree_util.keystr(path)}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
-    for path, v in jax.tree.flatten_with_path(static)[0]:
-        plain = isinstance(v, (bool, int, float, complex, str))
-        text = repr(v) if plain else type(v).__name__
-        h.update(f"{jax.tree_util.keystr(path)}={text}|".encode())
-    return h.hexdigest()
-
-
 def _leaf_names(leaves):
     """File-name-safe, unique names of output leaves (`y`, `plant.R`, ...)."""
     names = []
@@ -216,7 +203,7 @@ def _leaf_names(leaves):
     return names
 
 
-class StoreError(ValueError):
+class StoreError(ResumeError):
     """A chunk store (`run_chunks(store=...)`) that cannot be used for this run: its
     manifest is not a run's, or it holds the chunks of another run (the message names
     what differs). A `ValueError`."""
@@ -229,7 +216,7 @@ class ChunkStore:
     Layout of `path`:
 
     - `manifest.json`: the run it belongs to: `n`, `chunk_size`, `devices` (count,
-      platform), `inputs` (`inputs_digest`), `outputs` (each leaf's name,
+      platform), `inputs` (`energyjax.io.tree_digest`), `outputs` (each leaf's name,
       per-sample shape and dtype), the caller's `fingerprint`. A resume with any of
       them different raises `ValueError` naming the fields.
     - `00000.npz`, `00001.npz`, ...: chunk k, samples `k*chunk_size` to
@@ -278,19 +265,12 @@ class ChunkStore:
         if old is None:
             return
         new = json.loads(dumps(manifest))
-        diffs = []
-        for key, value in new.items():
-            if key not in old or old[key] == value:
-                continue
-            if isinstance(old[key], dict) and isinstance(value, dict):
-                diffs += _dict_diffs(old[key], value, key)
-            else:
-                diffs.append(f"{key}: {_describe(key, old[key])} there, "
-                             f"{_describe(key, value)} here")
-        if diffs:
-            raise StoreError(f"{self.path} holds the chunks of another run ("
-                             + "; ".join(diffs) + "): use another folder, or delete it to "
-                             "start over")
+        shared = [k for k in new if k in old]
+        there, here = {k: old[k] for k in shared}, {k: new[k] for k in shared}
+        if there != here:
+            raise StoreError(refusal(self.path, "holds the chunks of another run", there, here,
+                                     "use another folder, or delete it to start over",
+                                     describe=_describe))
 
     def open(self, manifest):
         """Check `manifest` against the folder (see `check`), record it, clear stale
@@ -325,20 +305,10 @@ class ChunkStore:
         return leaves
 
     def save(self, k: int, start: int, stop: int, leaves):
-        """Write chunk `k` atomically (temporary file, fsync, `os.replace`)."""
-        path = self.chunk_path(k)
-        fd, tmp = tempfile.mkstemp(dir=self.path, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, __run__=np.array(self._run), __rows__=np.array([start, stop]),
-                         **{str(i): np.asarray(a) for i, a in enumerate(leaves)})
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        """Write chunk `k` atomically (`energyjax.io.atomic_file`)."""
+        with atomic_file(self.chunk_path(k), "wb") as f:
+            np.savez(f, __run__=np.array(self._run), __rows__=np.array([start, stop]),
+                     **{str(i): np.asarray(a) for i, a in enumerate(leaves)})
 
 
 class _Stacked:
@@ -365,11 +335,6 @@ class _Stacked:
         return [np.load(p, mmap_mode="r") for p in self.final]
 
 
-def _short(v, limit=60):
-    text = json.dumps(v)
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
 def _describe(key, value):
     """A manifest field as the refusal names it."""
     if key == "inputs" and isinstance(value, str):
@@ -380,21 +345,7 @@ def _describe(key, value):
                                    for o in value) + "]"
         except (KeyError, TypeError):
             pass
-    return _short(value)
-
-
-def _dict_diffs(old, new, prefix):
-    """`fingerprint.seed: 3 there, 4 here` for each entry that differs between two dicts."""
-    out = []
-    for key in sorted(set(old) | set(new)):
-        a, b = old.get(key), new.get(key)
-        if a == b:
-            continue
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += _dict_diffs(a, b, f"{prefix}.{key}")
-        else:
-            out.append(f"{prefix}.{key}: {_short(a)} there, {_short(b)} here")
-    return out
+    return short(value)
 
 
 def _put(a, sharding):

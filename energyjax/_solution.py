@@ -3,7 +3,9 @@ forms (names and units: `Solution.to_dataframe`, `Solution.to_xarray`)."""
 
 import importlib
 
+import diffrax as dfx
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -44,6 +46,16 @@ class Status:
     INACCURATE = 8
 
 
+#: what a status line adds, where a status has a likely cause a user can check
+_HINTS = {
+    Status.SINGULAR_CONTROL_MAP: (
+        " (the map back from energy space to the input became singular: the operating "
+        "point left the law's region, or, for a component of your own, an energy identity "
+        "may not hold: ej.check_plant(plant) names the one that fails)"),
+    Status.PORT_COLLAPSE: " (the port variable fell to map_tol: the component collapsed)",
+}
+
+
 def status_name(code) -> str:
     """The name of a status code, e.g. `status_name(sol.status)`.
 
@@ -60,6 +72,32 @@ def status_name(code) -> str:
             f"status code must be an integer in 0..{len(STATUS_NAMES) - 1} "
             f"({', '.join(STATUS_NAMES)}), got {value}")
     return STATUS_NAMES[value]
+
+
+def solve_status(sol, events):
+    """The `Status` of a diffrax solve saved with `SaveAt(subs=[SubSaveAt(ts=...),
+    SubSaveAt(t1=True)])`: the one status assembly of the single loop and the network.
+
+    The solver's result gives `OK`, `OUT_OF_STEPS`, `NONFINITE` or `SOLVER_FAILED`; a
+    boolean event of `events` (its name → the status it means) that ended the solve
+    gives its status; a non-finite state at the end gives `NONFINITE` whatever the rest
+    says (a solve can end "successfully" on a state it can no longer trust).
+
+    **Returns:** `(status, t_end)`.
+    """
+    results = dfx.RESULTS
+    y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
+    status = jnp.where(
+        sol.result == results.successful, Status.OK,
+        jnp.where(sol.result == results.max_steps_reached, Status.OUT_OF_STEPS,
+                  Status.SOLVER_FAILED))
+    status = jnp.where(sol.result == results.nonfinite, Status.NONFINITE, status)
+    ended = sol.result == results.event_occurred
+    for name, code in events.items():
+        if sol.event_mask is not None and name in sol.event_mask:
+            status = jnp.where(ended & jnp.asarray(sol.event_mask[name]), code, status)
+    finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y_end)]))
+    return jnp.where(finite, status, Status.NONFINITE), sol.ts[1][-1]
 
 
 def label(name: str, unit: str) -> str:
@@ -208,7 +246,7 @@ class Solution(eqx.Module):
         name = status_name(self.status)
         if int(self.status) == Status.OK:
             return "ok"
-        return f"{name} at t = {float(self.t_final):.6g} s"
+        return f"{name} at t = {float(self.t_final):.6g} s{_HINTS.get(int(self.status), '')}"
 
     # -- labelled results (pandas, xarray: `pip install 'energyjax[results]'`) ------
     def _batch_size(self):

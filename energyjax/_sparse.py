@@ -113,6 +113,23 @@ class JacobianSparsity:
         s[self.colours, np.arange(self.n_stiff)] = 1.0
         return s
 
+    def jacobian(self, f_t, t, s):
+        """`(f, ∂f/∂t, entries)` of `f_t(t, s)` (flat rates, stiff states then passive)
+        at `(t, s)` from `colours + 1` jvps: `entries`, those of `∂f/∂s` at `rows`,
+        `cols`."""
+        return compressed_jacobian(f_t, self, t, s)
+
+    def factor(self, data):
+        """The factors of the stiff block whose entries (at `stiff_entries`) are `data`,
+        for `solve`: made once, they serve every right-hand side."""
+        return sparse_factor(self, data)
+
+    def solve(self, data, b, factors=None):
+        """`x` with `A x = b`, `A` the stiff block whose entries are `data`, by this
+        pattern's `lu` (`factors` from `factor`, made here if not given); differentiable
+        in `data` and `b`. A singular matrix gives inf or NaN."""
+        return sparse_solve(self, data, b, factors)
+
     @functools.cached_property
     def _lu(self):
         """The factorisation of this pattern (`_LevelLU` or the `_SuperLU` holder), made

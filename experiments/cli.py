@@ -56,6 +56,10 @@ def _one_line():
     try:
         yield
     except click.UsageError as e:
+        if _debug():  # `--debug`: the traceback, then the one line
+            import traceback
+
+            traceback.print_exc(file=sys.stderr)
         if type(e).__name__ != "NoArgsIsHelpError":  # `energyjax` alone: the help
             e.ctx = None
         raise
@@ -189,10 +193,22 @@ class _OutDir(click.Path):
             if parent.exists():
                 if not parent.is_dir():
                     self.fail(f"{str(parent)!r} is a file, not a folder.", param, ctx)
-                if not os.access(parent, os.W_OK | os.X_OK):
+                if not os.access(parent, os.W_OK | os.X_OK) or not _can_write(parent):
                     self.fail(f"{str(parent)!r} is not writable.", param, ctx)
                 break
         return value
+
+
+def _can_write(folder) -> bool:
+    """Whether a file can be made in `folder` (tried: `os.access` says yes to root on a
+    read-only file system or a folder without write permission)."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
 
 
 def _default_out(ctx, default):
@@ -332,6 +348,10 @@ def tune(out, resume, strict, **options):
         cfg = TuneConfig(**options)
     ctx = click.get_current_context()
     out = out or _default_out(ctx, f"results/tune/{cfg.experiment}-{cfg.controller}")
+    if not resume and (Path(out) / "checkpoint.json").exists():
+        raise click.UsageError(f"{out} already holds a tuning run ({Path(out) / 'checkpoint.json'}): "
+                               "pass '--resume' to continue it, or choose another '--out' (or "
+                               "delete the folder) to start over")
     _info(f"energyjax tune {cfg.experiment} {cfg.controller} -> {out}"
           f"{' (resuming)' if resume else ''}; compiling the batch cost and its gradient ...")
     with (_output_folder(out), _user_errors(tn.CheckpointError, hint="'--resume'"),
@@ -392,7 +412,7 @@ def _montecarlo_failures(summary) -> dict:
 @_option(MonteCarloConfig, "seed", type=SEED, help="Seed of the disturbance samplers.")
 @_option(MonteCarloConfig, "chunk_size", type=COUNT, help="Samples per compiled chunk.")
 @click.option("--lanes", type=COUNT, default=None,
-              help="Integrate each chunk through simulate_batch with this many lanes per "
+              help="Integrate each chunk in pooled lanes, this many per "
                    "device, a lane taking the next sample as soon as its own ends (default: "
                    "the chunk under vmap, which waits for its slowest sample; with --lanes "
                    "make --chunk-size several times larger, e.g. --lanes 64 --chunk-size 1024).")
@@ -422,7 +442,7 @@ def _montecarlo_failures(summary) -> dict:
 def montecarlo(out, devices, gains, resume, strict, **options):
     """Monte Carlo over load, parameter, exogenous and initial-state disturbances."""
     from energyjax import StoreError
-    from energyjax._io import dumps
+    from energyjax.io import dumps
     from .montecarlo import run
 
     with _user_errors(ValueError, TypeError):
@@ -541,7 +561,9 @@ def network(out, resume, strict, **options):
         if not resume and (Path(out) / "chunks").exists():
             raise click.UsageError(f"{out} holds chunks of an earlier run: pass --resume to "
                                    "continue it, or choose another --out")
-        with _output_folder(out), _user_errors(*error_types, ej.StoreError):
+        # the store's refusal names its fields (chunk_size, ...), not the options: hinted
+        with (_output_folder(out), _user_errors(*error_types),
+              _user_errors(ej.StoreError, hint="'--out' / '--resume'")):
             summary = montecarlo(cfg, out, echo=_info)
         click.echo(montecarlo_table(summary))
         _info(f"wrote {out}/{{{','.join(MC_FILES)}}}")

@@ -202,7 +202,7 @@ class MonteCarloConfig:
     phase assumes the commanded input is applied), `True` to require them, `False` for
     none. `applied_limits` says which. `lanes`: `None` (default) runs each chunk under
     `vmap`, where it waits for its slowest sample; a number runs it through
-    `simulate_batch` with that many lanes per device, refilled as samples end (then
+    `simulate(..., batching=Pooled(lanes))` with that many lanes per device, refilled as samples end (then
     make `chunk_size` several times `lanes`)."""
 
     experiment: str = "rlc-timevarying"

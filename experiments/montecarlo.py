@@ -33,9 +33,7 @@ with the benchmark controller (`benchmarks/chunk_roundoff.py`; see
 `energyjax.run_chunks`).
 """
 
-import csv
 import dataclasses
-import io
 import json
 import re
 import time
@@ -47,18 +45,18 @@ import numpy as np
 
 import energyjax as ej
 from energyjax import tuning as tn
-from energyjax._io import provenance, write_json, write_text
-from energyjax._montecarlo import StoreError
-from energyjax._solution import label, quantity_units, state_labels
-from .paper import subplots
+from energyjax.io import provenance, write_json, write_text
+
+from . import report
 from .configs import FAMILIES, MonteCarloConfig
 from .configs import MONTECARLO_CONTROLLERS as CONTROLLERS
 from .configs import STUDY_NAMES as EXPERIMENTS
 from .presets import preset
+from .report import label, markdown_table, percent, save_figure, subplots
+
 Range = tuple[float, float]
 
 #: plant parameters drawn around their nominal values
-PARAMETERS = {ej.InverterRLC: ("R", "L", "C"), ej.SynchronousGenerator: ("J", "D", "T_t", "K_t")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +110,7 @@ def sample(experiment, disturbances: Disturbances, n, seed):
     leading axis n) and the sampled numbers by name."""
     spec = preset(experiment)
     nominal = spec["plant"]
-    names = PARAMETERS[type(nominal)]
+    names = tuple(type(nominal).parameter_units)  # the plant's physical parameters
     rng = np.random.default_rng([seed, 1])
     s = disturbances.parameter_spread
     values = {k: float(getattr(nominal, k)) * (1 + rng.uniform(-s, s, n)) for k in names}
@@ -164,7 +162,8 @@ def controller_for(cfg, spec):
 def sample_function(cfg, spec, controller):
     """`(fn, ts)`: one sample → metrics, status, theorem checks and the output on the grid
     (with `cfg.lanes`: one chunk → the same for each of its samples, through
-    `simulate_batch`; give it to `run_chunks(..., batched=True)`)."""
+    `simulate(..., batching=ej.Pooled(cfg.lanes))`; give it to
+    `run_chunks(..., batched=True)`)."""
     T, y_ref, band = spec["horizon"], spec["y_ref"], spec["band"]
     ts = jnp.linspace(0.0, T, cfg.n_save)
     scales = tn.cost_scales(spec["plant"], y_ref, spec["nominal_load"], band)
@@ -180,8 +179,8 @@ def sample_function(cfg, spec, controller):
                                    exogenous=s["exogenous"], **kw))
 
     def chunk(c):
-        sol = ej.simulate_batch(c["plant"], c["load"], controller, c["x0"], T, u0=c["u0"],
-                                exogenous=c["exogenous"], lanes=cfg.lanes, **kw)
+        sol = ej.simulate(c["plant"], c["load"], controller, c["x0"], T, u0=c["u0"],
+                          exogenous=c["exogenous"], batching=ej.Pooled(cfg.lanes), **kw)
         return jax.vmap(outputs)(sol)
 
     def outputs(sol):
@@ -282,7 +281,7 @@ def column_unit(key, plant=None) -> str:
     """The unit of a `samples.csv` column (`""`: none, or not declared by the plant):
     `param_R` ohm, `x0_v1` V, `y0` and the output errors in the plant's output unit,
     `u0` in its input unit, `exo_amplitude` in its exogenous unit, load powers W,
-    times s, `effort` and `wear` as `energyjax._solution.quantity_units`."""
+    times s, `effort` and `wear` as `energyjax.quantity_units`."""
     for pattern, unit in _UNITS:
         if re.fullmatch(pattern, key):
             return unit
@@ -292,7 +291,7 @@ def column_unit(key, plant=None) -> str:
     if key.startswith("param_"):
         return cls.parameter_units.get(key[len("param_"):], "")
     if key.startswith("x0_"):
-        return dict(state_labels(cls)).get(key[len("x0_"):], "")
+        return dict(ej.state_labels(cls)).get(key[len("x0_"):], "")
     if key in ("y0", "peak_error", "overshoot", "undershoot", "steady_state_error"):
         return cls.output_unit
     if key == "u0":
@@ -300,7 +299,7 @@ def column_unit(key, plant=None) -> str:
     if key in ("exo_amplitude", "exo_step"):
         return cls.exogenous_unit
     if key in ("effort", "wear"):
-        return quantity_units(cls)[key]
+        return ej.quantity_units(cls)[key]
     return ""
 
 
@@ -316,13 +315,12 @@ def write_csv(path, params, out, meets, plant=None):
     cols["status"] = np.array([ej.status_name(s) for s in out["status"]])
     cols["meets_spec"] = meets
     keys = list(cols)
-    text = io.StringIO(newline="")
-    w = csv.writer(text)
-    w.writerow(["sample"] + [label(k, column_unit(k, plant)) for k in keys])
-    for i in range(len(cols["status"])):
-        w.writerow([i] + [cols[k][i].item() if hasattr(cols[k][i], "item") else cols[k][i]
-                          for k in keys])
-    write_text(path, text.getvalue())
+    def cell(v):
+        return v.item() if hasattr(v, "item") else v
+
+    report.write_csv(path, ["sample"] + [label(k, column_unit(k, plant)) for k in keys],
+                     ([i] + [cell(cols[k][i]) for k in keys]
+                      for i in range(len(cols["status"]))))
 
 
 def rank_inputs(params, bad, among=None):
@@ -458,8 +456,7 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
     ax.set_title(f"{cfg.experiment}, {cfg.controller}: {n_ok} of {len(meets)} samples ok")
     if n_ok:  # no quantiles to label otherwise
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(out_dir / "fan.png", dpi=100)
+    save_figure(fig, out_dir / "fan.png")
 
     ok = out["status"] == ej.Status.OK
     keys = [k for k in ("settling_time", "peak_error", "overshoot", "steady_state_error",
@@ -471,15 +468,13 @@ def plot(out_dir, cfg, spec, ts, out, params, meets):
             ax.hist(v, bins=40)
         ax.set_title(title, fontsize=9)
     fig.suptitle(f"over the {int(ok.sum())} of {len(ok)} samples that ended ok", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out_dir / "histograms.png", dpi=100)
+    save_figure(fig, out_dir / "histograms.png")
 
     fig, axes = subplots(1, 2, figsize=(12, 5))
     failure_map(axes, out, params, meets, plant)
     fig.suptitle("failures and specification misses, each against the inputs most "
                  "rank-correlated with it", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out_dir / "failures.png", dpi=100)
+    save_figure(fig, out_dir / "failures.png")
 
 
 def _fingerprint(cfg):
@@ -526,12 +521,12 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
     store = out_dir / "chunks"
     held = (store / "manifest.json").exists()
     if resume and not held:
-        raise StoreError(f"nothing to resume in {out_dir}: "
-                                f"{store / 'manifest.json'} is missing (run without "
-                                "resume to start)")
+        raise ej.StoreError(f"nothing to resume in {out_dir}: {store / 'manifest.json'} is "
+                            "missing (run without resume to start)")
     if held and not resume:
-        raise StoreError(f"{out_dir} already holds a Monte Carlo run ({store}): resume it "
-                         "(resume=True, CLI --resume), or delete the folder to start over")
+        raise ej.StoreError(f"{out_dir} already holds a Monte Carlo run ({store}): resume "
+                            "it (resume=True, CLI --resume), or delete the folder to start "
+                            "over")
     stored = _stored_samples(store, cfg) if held else 0
     if stored:
         echo(f"  resuming: {stored} of {cfg.samples} samples in {store}")
@@ -564,14 +559,25 @@ def tuned_gains(experiment, controller, root="results/tuning"):
     if not path.exists():
         raise FileNotFoundError(f"tuned gains for {experiment}/{controller}: {path} is missing "
                                 "(run `energyjax tune-report`)")
+    law = {"fblc": ej.FeedbackLinearization, "smc": ej.SlidingMode}[controller]
+    names = law.tunable_names()
     try:
-        gains = tuple(float(g) for g in json.loads(path.read_text())["tuned_gains"].values())
-    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        saved = json.loads(path.read_text())["tuned_gains"]
+        if not isinstance(saved, dict):
+            raise TypeError(f"tuned_gains is a JSON {type(saved).__name__}, not an object")
+    except (ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path} is not the gains.json of `energyjax tune` "
                          f"({type(e).__name__}: {e})") from None
-    if len(gains) != 2:
-        raise ValueError(f"{path} holds {len(gains)} tuned gains, not 2")
-    return gains
+    if sorted(saved) != sorted(names):
+        raise ValueError(f"{path} holds the gains {sorted(saved)}, not {law.__name__}'s "
+                         f"{list(names)}")
+    bad = [f"{n} = {saved[n]!r}" for n in names
+           if not (isinstance(saved[n], (int, float)) and not isinstance(saved[n], bool)
+                   and np.isfinite(saved[n]) and saved[n] > 0)]
+    if bad:
+        raise ValueError(f"{path}: the tuned gains must be finite numbers > 0, got "
+                         f"{', '.join(bad)}")
+    return tuple(float(saved[n]) for n in names)
 
 
 def studies(tuning_root="results/tuning"):
@@ -630,10 +636,12 @@ GROUPS = {
     "generator-mismatch": "Generator, the ±10 % parameters unknown to the controller, 15 s",
 }
 
-TABLE_HEAD = ("| controller | gains | ok | meets spec | failures | settling p50 [s] | "
-              "steady-state error p50 / p95 | peak error p50 / p95 | wear p50 | "
-              "FBLC: condition held (mean) | FBLC: converged | SMC: reached | SMC: bound applies | "
-              "SMC: within bound (testable) | SMC: bound beyond horizon | wall [s] |")
+#: the columns of the report's tables (`table_cells`)
+TABLE_COLUMNS = ("controller", "gains", "ok", "meets spec", "failures", "settling p50 [s]",
+                 "steady-state error p50 / p95", "peak error p50 / p95", "wear p50",
+                 "FBLC: condition held (mean)", "FBLC: converged", "SMC: reached",
+                 "SMC: bound applies", "SMC: within bound (testable)",
+                 "SMC: bound beyond horizon", "wall [s]")
 
 
 def _q(summary, key, p):
@@ -641,26 +649,27 @@ def _q(summary, key, p):
     return "–" if q is None else f"{q[f'p{p}']:.3g}"
 
 
-def table_row(label, summary):
-    pct = lambda v: "–" if v is None else f"{100 * v:.1f}%"  # noqa: E731
+def table_cells(name, summary) -> list[str]:
+    """One study's row of the report's table (`TABLE_COLUMNS`) from its summary."""
     cfg = summary["config"]
     gains = "–" if cfg["controller"] == "benchmark" else (
         "paper" if cfg["gains"] is None else "(" + ", ".join(f"{g:.4g}" for g in cfg["gains"]) + ")")
-    fails = ", ".join(f"{k} {pct(v)}" for k, v in summary["failures"].items()) or "–"
+    fails = ", ".join(f"{k} {percent(v)}" for k, v in summary["failures"].items()) or "–"
     fb, sm = summary.get("fblc", {}), summary.get("smc", {})
-    cells = [label, gains, pct(summary["fraction_ok"]), pct(summary["fraction_meeting_spec"]),
-             fails, _q(summary, "settling_time", 50),
-             f"{_q(summary, 'steady_state_error', 50)} / {_q(summary, 'steady_state_error', 95)}",
-             f"{_q(summary, 'peak_error', 50)} / {_q(summary, 'peak_error', 95)}",
-             _q(summary, "wear", 50),
-             pct(fb.get("condition_fraction_mean")) if fb else "–",
-             pct(fb.get("error_converged")) if fb else "–",
-             pct(sm.get("reached")) if sm else "–",
-             pct(sm.get("bound_applies")) if sm else "–",
-             pct(sm.get("within_bound_where_testable")) if sm else "–",
-             pct(sm.get("bound_beyond_horizon")) if sm else "–",
-             f"{summary['wall_s']:.1f}"]
-    return "| " + " | ".join(cells) + " |"
+    return [name, gains, percent(summary["fraction_ok"]),
+            percent(summary["fraction_meeting_spec"]), fails,
+            _q(summary, "settling_time", 50),
+            f"{_q(summary, 'steady_state_error', 50)} / "
+            f"{_q(summary, 'steady_state_error', 95)}",
+            f"{_q(summary, 'peak_error', 50)} / {_q(summary, 'peak_error', 95)}",
+            _q(summary, "wear", 50),
+            percent(fb.get("condition_fraction_mean")) if fb else "–",
+            percent(fb.get("error_converged")) if fb else "–",
+            percent(sm.get("reached")) if sm else "–",
+            percent(sm.get("bound_applies")) if sm else "–",
+            percent(sm.get("within_bound_where_testable")) if sm else "–",
+            percent(sm.get("bound_beyond_horizon")) if sm else "–",
+            f"{summary['wall_s']:.1f}"]
 
 
 def _group(name):
@@ -676,16 +685,17 @@ def write_report(out="results/montecarlo", tuning_root="results/tuning"):
     for group, title in GROUPS.items():
         names = [n for n in runs if _group(n) == group]
         first = json.loads((out / names[0] / "summary.json").read_text())
-        lines += [f"**{title}**: {first['samples']} samples, seed {first['config']['seed']}, "
-                  f"the same samples in every row; specification: {first['specification']}. "
-                  "Quantiles over the samples that ended `ok`.\n", TABLE_HEAD,
-                  "|---" * TABLE_HEAD.count(" | ") + "|---|"]
+        lines.append(f"**{title}**: {first['samples']} samples, seed "
+                     f"{first['config']['seed']}, the same samples in every row; "
+                     f"specification: {first['specification']}. Quantiles over the samples "
+                     "that ended `ok`.\n")
+        rows = []
         for n in names:
             summary = json.loads((out / n / "summary.json").read_text())
             unlimited = summary.get("limits") is None
-            lines.append(table_row(runs[n][0] + (" (without limits)" if unlimited else ""),
-                                   summary))
-        lines.append("")
+            rows.append(table_cells(runs[n][0] + (" (without limits)" if unlimited else ""),
+                                    summary))
+        lines += [markdown_table(TABLE_COLUMNS, rows), ""]
     text = "\n".join(lines)
     write_text(out / "report.md", text)
     return text
@@ -697,8 +707,8 @@ def run_report(out="results/montecarlo", *, samples=1000, seed=0, tuning_root="r
     continues the studies that `<out>/<study>/chunks/` holds and starts the others;
     without it, a study folder that holds chunks is refused (`run`)."""
     out = Path(out)
-    for name, (label, kw) in studies(tuning_root).items():
-        echo(f"{name}: {label}")
+    for name, (title, kw) in studies(tuning_root).items():
+        echo(f"{name}: {title}")
         folder = out / name
         run(folder, MonteCarloConfig(samples=samples, seed=seed, **kw), echo=echo,
             progress=progress,

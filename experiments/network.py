@@ -1,7 +1,6 @@
 """`energyjax network`: one run of a DC network case, its traces, per-node metrics and
 a drawing of the network coloured by each node's worst voltage error."""
 
-import csv
 import dataclasses
 import time
 from pathlib import Path
@@ -9,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .configs import NetworkConfig
-from .paper import subplots
+from .report import markdown_table, save_figure, subplots, write_csv
 
 #: the files a run writes into its folder
 FILES = ("voltages.csv", "currents.csv", "metrics.csv", "metrics.json", "voltages.png",
@@ -67,10 +66,10 @@ def simulate(cfg: NetworkConfig, net, n_save):
     if cfg.period > 0:
         T = cfg.period * 1e-3
         per = max(1, int(round((n_save - 1) / np.ceil(cfg.horizon / T))))
-        return ej.simulate_network(net, y0, cfg.horizon, communication=ej.Sampled(T),
-                                   saves_per_period=per)
-    return ej.simulate_network(net, y0, cfg.horizon, ts=jnp.linspace(0.0, cfg.horizon, n_save),
-                               communication=ej.Ideal(rates=cfg.rates))
+        return ej.simulate(net, y0, cfg.horizon, communication=ej.Sampled(T),
+                           saves_per_period=per)
+    return ej.simulate(net, y0, cfg.horizon, ts=jnp.linspace(0.0, cfg.horizon, n_save),
+                       communication=ej.Ideal(rates=cfg.rates))
 
 
 def run(cfg: NetworkConfig, out, echo=print):
@@ -78,7 +77,7 @@ def run(cfg: NetworkConfig, out, echo=print):
     import jax
 
     import energyjax as ej
-    from energyjax._io import jsonable, provenance, write_json
+    from energyjax.io import provenance, write_json
 
     net = build(cfg)
     start = time.perf_counter()
@@ -92,17 +91,15 @@ def run(cfg: NetworkConfig, out, echo=print):
     ts = np.asarray(sol.ts)
     v = np.asarray(jax.vmap(net.voltages)(sol.ys))
     i = np.asarray(sol.ys["i"])
-    _write_csv(out / "voltages.csv", ["t"] + list(net.nodes), np.column_stack([ts, v]))
-    _write_csv(out / "currents.csv", ["t"] + [f"{a}-{b}" for a, b in net.line_ends],
-               np.column_stack([ts, i]))
-    with open(out / "metrics.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=_NODE_COLUMNS, restval="")
-        w.writeheader()
-        for row in m["nodes"]:
-            w.writerow({k: row.get(k, "") for k in _NODE_COLUMNS})
-    write_json(out / "metrics.json", jsonable(dict(
+    write_csv(out / "voltages.csv", ["t"] + list(net.nodes),
+              np.column_stack([ts, v]).tolist())
+    write_csv(out / "currents.csv", ["t"] + [f"{a}-{b}" for a, b in net.line_ends],
+              np.column_stack([ts, i]).tolist())
+    write_csv(out / "metrics.csv", _NODE_COLUMNS,
+              [[row.get(k, "") for k in _NODE_COLUMNS] for row in m["nodes"]])
+    write_json(out / "metrics.json", dict(
         config=dataclasses.asdict(cfg), network=m["network"], nodes=m["nodes"],
-        provenance=provenance())))
+        provenance=provenance()))
     plot_voltages(net, cfg, ts, v, out / "voltages.png")
     draw(net, m, out / "network.png", title=f"{cfg.case}, {cfg.controller}"
          + ", " + _communication(cfg))
@@ -111,26 +108,19 @@ def run(cfg: NetworkConfig, out, echo=print):
     return m
 
 
-def _write_csv(path, header, rows):
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows.tolist())
-
-
 def table(m) -> str:
     """The per-node metrics as a Markdown table, the network's line last."""
-    lines = ["| node | kind | final v [V] | peak error [V] | steady-state error [V] | "
-             "settling [s] | current [A] | share |", "|---|---|---|---|---|---|---|---|"]
-    for r in m["nodes"]:
-        cur = f"{r['current']:.2f} | {r['current_share']:.3f}" if "current" in r else "– | –"
-        lines.append(f"| {r['node']} | {r['kind']} | {r['final_voltage']:.3f} | "
-                     f"{r['peak_error']:.3g} | {r['steady_state_error']:.3g} | "
-                     f"{r['settling_time']:.3g} | {cur} |")
+    rows = [[r["node"], r["kind"], f"{r['final_voltage']:.3f}", f"{r['peak_error']:.3g}",
+             f"{r['steady_state_error']:.3g}", f"{r['settling_time']:.3g}",
+             *((f"{r['current']:.2f}", f"{r['current_share']:.3f}") if "current" in r
+               else ("–", "–"))]
+            for r in m["nodes"]]
     n = m["network"]
-    lines.append(f"\nworst node {n['worst_node']} (peak error {n['peak_error']:.3g} V), "
-                 f"sharing spread {n['sharing_spread']:.3f}, result {n['result']}")
-    return "\n".join(lines)
+    header = ("node", "kind", "final v [V]", "peak error [V]", "steady-state error [V]",
+              "settling [s]", "current [A]", "share")
+    return (markdown_table(header, rows)
+            + f"\n\nworst node {n['worst_node']} (peak error {n['peak_error']:.3g} V), "
+            f"sharing spread {n['sharing_spread']:.3f}, result {n['result']}")
 
 
 def plot_voltages(net, cfg, ts, v, path):
@@ -147,8 +137,7 @@ def plot_voltages(net, cfg, ts, v, path):
     ax.set(xlabel="t [s]", ylabel="node voltage [V]",
            title=f"{cfg.case}, {cfg.controller}, {comm}" + (" (sources labelled)" if many else ""))
     ax.legend(fontsize=8, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
 
 
 def draw(net, m, path, title=""):
@@ -181,8 +170,7 @@ def draw(net, m, path, title=""):
     fig.colorbar(sm, ax=ax, label="worst |v − v_ref| [V]")
     ax.set_title(title + "\n(squares: sources; red: no finite error)", fontsize=10)
     ax.set_axis_off()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
 
 
 # -- Monte Carlo over disturbances ----------------------------------------------------
@@ -240,7 +228,7 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
     import jax.numpy as jnp
 
     import energyjax as ej
-    from energyjax._io import jsonable, provenance, write_json
+    from energyjax.io import provenance, write_json
 
     base = build(dataclasses.replace(cfg, step=0.0, unplug=None))
     draws = draw_samples(base, cfg)
@@ -271,19 +259,19 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
     node_status = np.where(stopped[:, None], 3, node_status)
     here = stopped[:, None] & (node[:, None] == np.arange(n_nodes))
     node_status = np.where(here, 2, node_status)
-    with open(out / "samples.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["sample", "kind", "event", "t_event", "status", "stopped_at_node", "t_end",
-                    "steps", "worst_node", "worst_peak_error"])
-        for i in range(cfg.samples):
-            kind = int(draws["kind"][i])
-            event = ("" if kind == 0 else "-".join(base.line_ends[int(draws["line"][i])])
-                     if kind == 1 else base.nodes[int(draws["unplug"][i])])
-            w.writerow([i, KINDS[kind], event, "" if kind == 0 else float(draws["t_event"][i]),
-                        ej.status_name(int(status[i])),
+    samples = []
+    for i in range(cfg.samples):
+        kind = int(draws["kind"][i])
+        event = ("" if kind == 0 else "-".join(base.line_ends[int(draws["line"][i])])
+                 if kind == 1 else base.nodes[int(draws["unplug"][i])])
+        t_event = "" if kind == 0 else float(draws["t_event"][i])
+        samples.append([i, KINDS[kind], event, t_event, ej.status_name(int(status[i])),
                         base.nodes[int(node[i])] if node[i] >= 0 else "",
                         float(res["t_end"][i]), int(res["steps"][i]),
                         base.nodes[int(np.argmax(peak[i]))], float(np.max(peak[i]))])
+    write_csv(out / "samples.csv", ["sample", "kind", "event", "t_event", "status",
+                                    "stopped_at_node", "t_end", "steps", "worst_node",
+                                    "worst_peak_error"], samples)
     per_node = []
     for k, name in enumerate(base.nodes):
         counts = {s: int(np.sum(node_status[:, k] == j)) for j, s in enumerate(NODE_STATUSES)}
@@ -293,10 +281,7 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
                              if ran.any() else float("nan"),
                              max_peak_error=float(np.max(peak[ran, k])) if ran.any()
                              else float("nan")))
-    with open(out / "nodes.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(per_node[0]))
-        w.writeheader()
-        w.writerows(per_node)
+    write_csv(out / "nodes.csv", list(per_node[0]), [list(r.values()) for r in per_node])
     by_kind = {}
     for j, kind in enumerate(KINDS):
         sel = draws["kind"] == j
@@ -307,7 +292,7 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
     summary = dict(config=dataclasses.asdict(cfg), samples=cfg.samples, wall_s=wall,
                    ok=int(np.sum(~stopped)), all_nodes_ok=int(np.sum((node_status == 0).all(1))),
                    by_kind=by_kind, nodes=per_node, provenance=provenance())
-    write_json(out / "summary.json", jsonable(summary))
+    write_json(out / "summary.json", summary)
     m = {"nodes": [dict(node=r["node"], kind=r["kind"], peak_error=r["median_peak_error"])
                    for r in per_node]}
     draw(base, m, out / "network.png", title=f"{cfg.case}, {cfg.controller}, {cfg.samples} "
@@ -316,14 +301,14 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
 
 
 def montecarlo_table(summary) -> str:
-    lines = ["| sample kind | samples | run ended ok | every node within the band |",
-             "|---|---|---|---|"]
-    for kind, row in summary["by_kind"].items():
-        lines.append(f"| {kind} | {row['samples']} | {row.get('ok', 0)} | {row['all_nodes_ok']} |")
-    lines.append("\n| node | ok | outside band | stopped here | stopped elsewhere | "
-                 "median peak error [V] |")
-    lines.append("|---|---|---|---|---|---|")
-    for r in summary["nodes"]:
-        lines.append(f"| {r['node']} | {r['ok']} | {r['outside_band']} | {r['stopped_here']} | "
-                     f"{r['stopped_elsewhere']} | {r['median_peak_error']:.3g} |")
-    return "\n".join(lines)
+    """A Monte Carlo run's summary as two Markdown tables: by sample kind, and by node."""
+    kinds = markdown_table(
+        ("sample kind", "samples", "run ended ok", "every node within the band"),
+        [[kind, row["samples"], row.get("ok", 0), row["all_nodes_ok"]]
+         for kind, row in summary["by_kind"].items()])
+    nodes = markdown_table(
+        ("node", "ok", "outside band", "stopped here", "stopped elsewhere",
+         "median peak error [V]"),
+        [[r["node"], r["ok"], r["outside_band"], r["stopped_here"], r["stopped_elsewhere"],
+          f"{r['median_peak_error']:.3g}"] for r in summary["nodes"]])
+    return kinds + "\n\n" + nodes

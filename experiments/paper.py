@@ -5,7 +5,6 @@ and a flag of `energyjax paper`.
 """
 
 import dataclasses
-import math
 import time
 from pathlib import Path
 
@@ -13,30 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax._io import provenance, write_json, write_text
+from energyjax.io import provenance, write_json, write_text
 
 from .configs import PaperConfig
 from .presets import STUDIES
-
-
-#: what a `null` in the JSON results stands for; `nonfinite` says which it was
-NULL_NOTE = (
-    "null is a number JSON cannot hold; each row's `nonfinite` names them: 'inf' "
-    "(settling_time: did not settle into the band within the horizon) or 'nan' (not "
-    "defined: reaching_time of a controller without a sliding surface or of one that "
-    "never reached it, metrics of a run that did not end ok)"
-)
-
-
-def nonfinite(row: dict) -> dict:
-    """`row` (one result's numbers) with `nonfinite`: `{key: "nan" | "inf" | "-inf"}`
-    for each non-finite float, which strict JSON writes as `null`."""
-    bad = {
-        k: "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
-        for k, v in row.items()
-        if isinstance(v, float) and not math.isfinite(v)
-    }
-    return dict(row, nonfinite=bad)
+from .report import (METRIC_COLUMNS, NULL_NOTE, fmt, markdown_table, nonfinite,
+                     save_figure, subplots)
 
 
 def failures(results) -> dict:
@@ -184,33 +165,9 @@ def _row(sol, band, wall, spec=None):
     return m
 
 
-def _fmt(v):
-    if isinstance(v, str):
-        return v
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "–"
-    if isinstance(v, float) and math.isinf(v):
-        return "not settled"
-    if abs(v) >= 1e4 or (0 < abs(v) < 1e-3):
-        return f"{v:.3e}"
-    return f"{v:.4g}"
-
-
-COLUMNS = (
-    ("settling_time", "settling [s]"),
-    ("peak_error", "peak error"),
-    ("overshoot", "overshoot"),
-    ("undershoot", "undershoot"),
-    ("steady_state_error", "steady-state error"),
-    ("effort", "effort ∫(u−u_ss)²dt"),
-    ("wear", "wear ∫u̇²dt"),
-    ("num_steps", "steps"),
-    ("reaching_time", "SMC reaching [s]"),
-    ("status", "status"),
-)
-
-
-def markdown_table(results, specs) -> str:
+def metrics_table(results, specs) -> str:
+    """`metrics.md`: per study, a Markdown table of each controller's metrics
+    (`METRIC_COLUMNS`), and the generator's P_m settling after the load step."""
     lines = []
     for name, rows in results.items():
         spec = specs[name]
@@ -219,16 +176,17 @@ def markdown_table(results, specs) -> str:
             f"**{spec['title']}** (band ±{spec['band']} {unit}, horizon {spec['horizon']} s; "
             f"overshoot/undershoot/error in {unit})\n"
         )
-        lines.append("| controller | " + " | ".join(c[1] for c in COLUMNS) + " |")
-        lines.append("|---" * (len(COLUMNS) + 1) + "|")
-        for label, m in rows.items():
-            lines.append(f"| {label} | " + " | ".join(_fmt(m[c[0]]) for c in COLUMNS) + " |")
+        lines.append(markdown_table(
+            ["controller"] + [title for _, title in METRIC_COLUMNS],
+            [[label] + [fmt(m[key]) for key, _ in METRIC_COLUMNS]
+             for label, m in rows.items()]))
         if any("Pm_settling_after_step" in m for m in rows.values()):
             lines.append("")
             lines.append(
                 "P_m settling after the step (within 1 % of its final value, from 10 % of the "
                 "step's rise): "
-                + ", ".join(f"{k} {_fmt(m['Pm_settling_after_step'])} s" for k, m in rows.items())
+                + ", ".join(f"{k} {fmt(m['Pm_settling_after_step'])} s"
+                            for k, m in rows.items())
             )
         lines.append("")
     return "\n".join(lines)
@@ -248,15 +206,6 @@ _PANELS = {
         ("u", "valve position a1 [cm]"),
     ),
 }
-
-
-def subplots(*args, figsize, **kw):
-    """`(fig, axes)` from matplotlib's object API: no pyplot state, so plotting
-    headless needs no backend switch and a notebook's inline backend is left alone."""
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize)
-    return fig, fig.subplots(*args, **kw)
 
 
 def plot_experiment(spec, sols, path):
@@ -285,8 +234,7 @@ def plot_experiment(spec, sols, path):
         ax.set_xlabel("t [s]")
     axes.flat[1].legend()
     fig.suptitle(spec["title"])
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
 
 
 def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print):
@@ -318,7 +266,7 @@ def run_all(outdir="results/paper", cfg: PaperConfig = PaperConfig(), echo=print
         }
         for label, (sol, w) in sols.items():
             echo(f"  {name:16s} {label:14s} {sol.message:28s} {w:6.1f} s")
-    table = markdown_table(results, specs)
+    table = metrics_table(results, specs)
     write_text(outdir / "metrics.md", table)
     write_json(outdir / "metrics.json",
                metrics_payload(dataclasses.asdict(resolve(cfg)), results))

@@ -13,9 +13,7 @@ experiment's load family and writes:
 - `checkpoint.json`: the loop's state, for `--resume`.
 """
 
-import csv
 import dataclasses
-import io
 import json
 import math
 import time
@@ -28,21 +26,17 @@ import numpy as np
 
 import energyjax as ej
 from energyjax import tuning as tn
-from energyjax._io import provenance, write_json, write_text
-from energyjax._solution import label
-from . import paper
+from energyjax.io import provenance, write_json, write_text
+
 from .configs import STUDY_NAMES as EXPERIMENTS
 from .configs import TUNE_CONTROLLERS as CONTROLLERS
 from .configs import TuneConfig
 from .presets import preset
+from .report import (METRIC_COLUMNS, NULL_NOTE, fmt, label, markdown_table, nonfinite,
+                     save_figure, subplots, write_csv)
 
 
 #: the conventional benchmarks' parameters that `controller="benchmark"` tunes
-BENCHMARK_PARAMS = {
-    ej.Proportional: ("K_i", "K_v"),
-    ej.BraytonMoser: ("N1", "N2", "N3", "Pi"),
-    ej.DroopGovernor: ("r", "T_g"),
-}
 
 
 def build(cfg: TuneConfig):
@@ -53,9 +47,10 @@ def build(cfg: TuneConfig):
     params = None
     if cfg.controller == "benchmark":
         controller = spec["benchmark"][1]
-        params = BENCHMARK_PARAMS[type(controller)]
+        params = type(controller).tunable_names()
         paper = np.array([float(getattr(controller, n)) for n in params])
-        bounds = (paper / 100, paper * 100) if cfg.bounds is None else (
+        declared = np.array([t.bounds for t in type(controller).tunable])
+        bounds = (declared[:, 0], declared[:, 1]) if cfg.bounds is None else (
             np.full(len(params), cfg.bounds[0]), np.full(len(params), cfg.bounds[1]))
     else:
         paper = spec["paper"][cfg.controller]
@@ -136,30 +131,31 @@ def summarise(ev: dict) -> dict:
 # the paper-experiments table's columns, with the batch's summaries
 COLUMNS = (
     (("settling_time", "settling [s] (median)"),)
-    + paper.COLUMNS[1:-1]
+    + METRIC_COLUMNS[1:-1]
     + (("cost", "cost"), ("failed", "failed"))
 )
-_fmt = paper._fmt
 
 
 def comparison_table(title, rows: dict, n_val) -> str:
-    lines = [f"**{title}** ({n_val} validation profiles; means over the samples that did "
-             "not fail, settling time the median)\n",
-             "| controller | gains | " + " | ".join(c[1] for c in COLUMNS) + " |",
-             "|---" * (len(COLUMNS) + 2) + "|"]
-    for label, (gains, r) in rows.items():
-        cells = []
+    """`comparison.md`: a Markdown table of `rows` (`{controller: (gains, summary)}`,
+    `summarise`'s summaries over the `n_val` validation profiles)."""
+    cells = []
+    for name, (gains, r) in rows.items():
+        row = [name, gains]
         for key, _ in COLUMNS:
-            cell = _fmt(r[key])
+            cell = fmt(r[key])
             if key == "settling_time" and r.get("not_settled"):
                 cell += f" ({r['not_settled']} not settled)"
             if key == "reaching_time" and not math.isnan(r[key]) and r.get("not_reached"):
                 cell += f" ({r['not_reached']} not reached)"
             if key == "failed" and r["failures"]:
                 cell += " (" + ", ".join(f"{k} {v}" for k, v in r["failures"].items()) + ")"
-            cells.append(cell)
-        lines.append(f"| {label} | {gains} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+            row.append(cell)
+        cells.append(row)
+    return (f"**{title}** ({n_val} validation profiles; means over the samples that did "
+            "not fail, settling time the median)\n\n"
+            + markdown_table(["controller", "gains"] + [t for _, t in COLUMNS], cells)
+            + "\n")
 
 
 # -- files ----------------------------------------------------------------------
@@ -177,12 +173,8 @@ def write_history(path, history):
     """`history.csv`, written atomically: one row per iteration, the gain columns
     with their units (`K1 [1/s^2]`); costs and terms are dimensionless (scaled)."""
     keys = list(history[0])
-    text = io.StringIO(newline="")
-    w = csv.writer(text)
-    w.writerow([_gain_label(k) if k in _GAIN_UNITS else k for k in keys])
-    for row in history:
-        w.writerow([row[k] for k in keys])
-    write_text(path, text.getvalue())
+    write_csv(path, [_gain_label(k) if k in _GAIN_UNITS else k for k in keys],
+              [[row[k] for k in keys] for row in history])
 
 
 def _log_limits(ax, values):
@@ -201,7 +193,7 @@ def plot_convergence(history, names, path):
 
     acc = [h for h in history if h["accepted"]]
     rej = [h for h in history if not h["accepted"]]
-    fig, axes = paper.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = subplots(1, 3, figsize=(13, 3.6))
     ax = axes[0]
     _log_limits(ax, [h[k] for h in history for k in ("train_cost", "val_cost")])
     ax.semilogy([h["step"] for h in acc], [h["train_cost"] for h in acc], "o-", ms=3, label="train")
@@ -225,8 +217,7 @@ def plot_convergence(history, names, path):
     ax.set_xlabel("iteration")
     ax.set_ylabel("failed samples (train + val)")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path)
 
 
 def curve_limits(curves, include=(), margin=0.05):
@@ -248,7 +239,7 @@ def plot_before_after(spec, evs: dict, path, n_show=6):
 
     n_show = min(n_show, len(next(iter(evs.values()))["status"]))
     plant = spec["plant"]
-    fig, axes = paper.subplots(2, 3, figsize=(13, 6.5), sharex=True)
+    fig, axes = subplots(2, 3, figsize=(13, 6.5), sharex=True)
     styles = ["-", "-", "--", ":"]
     for i, ax in enumerate(axes.flat[:n_show]):
         for (name, ev), ls in zip(evs.items(), styles):
@@ -265,8 +256,7 @@ def plot_before_after(spec, evs: dict, path, n_show=6):
     for ax in axes[:, 0]:
         ax.set_ylabel(label(plant.output_name, plant.output_unit))
     axes[0, 0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path)
 
 
 # -- one run -----------------------------------------------------------------------
@@ -375,8 +365,8 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         # sets), and in each row of the validation table
         failed=dict(train=final["train_failed"], validation=final["val_failed"],
                     **{k: v[1]["failed"] for k, v in rows.items()}),
-        note=paper.NULL_NOTE,
-        validation={k: paper.nonfinite(v[1]) for k, v in rows.items()},
+        note=NULL_NOTE,
+        validation={k: nonfinite(v[1]) for k, v in rows.items()},
         tune_wall_s=t_tune,
         total_wall_s=time.perf_counter() - start,
     )

@@ -1,26 +1,33 @@
 """The benchmark's hand-written closed loop (what SciPy and CasADi integrate) is
 the same system as energyjax's RLC + FBLC loop."""
 
-import os
-import sys
+import importlib.util
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax._closed_loop import ClosedLoop
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-import scenario as sc  # noqa: E402
+
+def _load(path):
+    """The module of a script, by its path (benchmarks/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(f"benchmarks_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+sc = _load(Path(__file__).resolve().parent.parent / "benchmarks" / "scenario.py")
 
 
 def test_hand_written_rates_match_the_library():
     rng = np.random.default_rng(3)
     profs = sc.profiles(5, seed=1)
     for prof in profs:
-        loop = ClosedLoop(ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(jnp.asarray(prof)),
-                          ej.FeedbackLinearization(sc.K1, sc.K2), ej.ConstantLoad(0.0),
-                          jnp.asarray(sc.V_REF))
+        loop = ej.ClosedLoop(ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(jnp.asarray(prof)),
+                             ej.FeedbackLinearization(sc.K1, sc.K2), ej.ConstantLoad(0.0),
+                             jnp.asarray(sc.V_REF))
         for _ in range(3):
             t = rng.uniform(0, sc.T1)
             i, v, u = prof[0] / 79.0 * rng.uniform(0.8, 1.2), rng.uniform(70, 90), rng.uniform(70, 90)

@@ -317,7 +317,7 @@ def test_tune_lbfgs_runs_and_its_checkpoint_is_refused_by_adam(fakes, monkeypatc
 
 def test_paper_strict_exits_3_and_its_metrics_are_strict_json(tmp_path, monkeypatch):
     import energyjax.experiments.paper as ep
-    from energyjax._io import dumps
+    from energyjax.io import dumps
 
     results = {"rlc-constant": {
         "FBLC": {"settling_time": float("inf"), "reaching_time": float("nan"), "status": "ok"},
@@ -420,3 +420,35 @@ def test_network_montecarlo_reports_every_sample_and_node_and_resumes(tmp_path):
     again = invoke(*args, "--resume")
     assert again.exit_code == 0, (again.output, again.exception)
     assert {name: (out / name).read_text() for name in before} == before
+
+
+def test_tune_over_an_existing_run_without_resume_is_refused(tuned, tmp_path):
+    # the Monte Carlo and network commands refuse the same: a finished or killed run's
+    # checkpoint, gains and history are never silently replaced
+    out = tmp_path / "run"
+    shutil.copytree(tuned[0], out)
+    before = (out / "checkpoint.json").read_text()
+    r = invoke(*TUNE, "--out", out)
+    assert_usage_error(r, "already holds a tuning run", "'--resume'")
+    assert (out / "checkpoint.json").read_text() == before
+
+
+def test_debug_shows_the_traceback_of_a_click_level_error():
+    r = invoke("--debug", "tune", "--steps", "0")
+    assert r.exit_code == 2
+    assert "Traceback (most recent call last)" in r.stderr and "'--steps'" in r.stderr
+
+
+@pytest.mark.parametrize("bad", [float("nan"), -3.0, "ten"], ids=["nan", "negative", "text"])
+def test_montecarlo_report_checks_every_tuned_gain_before_it_starts(tmp_path, bad):
+    root = tmp_path / "tuning"
+    shutil.copytree(pathlib.Path(__file__).parent.parent / "docs/results/montecarlo/tuned-gains",
+                    root)
+    path = root / "generator-smc" / "gains.json"
+    saved = json.loads(path.read_text())
+    saved["tuned_gains"]["M1"] = bad
+    path.write_text(json.dumps(saved))
+    out = tmp_path / "mc"
+    r = invoke("montecarlo-report", "--samples", "2", "--tuning", root, "--out", out)
+    assert_usage_error(r, "'--tuning'", "generator-smc", "M1")
+    assert not out.exists()

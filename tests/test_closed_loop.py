@@ -71,7 +71,7 @@ def test_exact_smc_with_an_exogenous_input_reaches_the_surface():
 
 
 def test_event_newton_converges_in_more_than_two_iterates():
-    from energyjax._closed_loop import _EventNewton
+    from energyjax._simulate import _EventNewton
     import optimistix as optx
 
     def f(t, _):  # from the far end of the step, Newton needs four iterates

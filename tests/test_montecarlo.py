@@ -73,7 +73,7 @@ def test_an_injected_pathological_sample_is_reported_and_leaves_the_others_alone
 
 
 def test_pooled_chunks_give_each_sample_its_vmapped_result_and_keep_failures_apart():
-    # MonteCarloConfig(lanes=2): each chunk of six through simulate_batch, two lanes refilled
+    # MonteCarloConfig(lanes=2): each chunk of six through simulate(..., batching=Pooled(...)), two lanes refilled
     cfg = dataclasses.replace(CFG, lanes=2)
     one, _ = mc.sample_function(cfg, SPEC, mc.controller_for(cfg, SPEC))
     inputs, _ = _inputs(seed=3)

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import energyjax as ej
-from energyjax._network import NodeLoads
+from energyjax.network import NodeLoads
 
 
 def _solve(net, t1):
     y0 = net.initial_state()
-    sol = ej.simulate_network(net, y0, t1, ts=jnp.linspace(0.0, t1, 41))
+    sol = ej.simulate(net, y0, t1, ts=jnp.linspace(0.0, t1, 41))
     assert sol.result == dfx.RESULTS.successful, sol.result
     return sol
 
@@ -189,7 +189,7 @@ def _ring_fblc_from(offset, t1=3.0):
     net = _ring_fblc()
     y0 = net.initial_state()
     y0 = dict(y0, x=y0["x"].at[:, 1].add(offset))
-    sol = ej.simulate_network(net, y0, t1, ts=jnp.linspace(0.0, t1, 31))
+    sol = ej.simulate(net, y0, t1, ts=jnp.linspace(0.0, t1, 31))
     assert sol.result == dfx.RESULTS.successful
     return net, sol
 
@@ -243,7 +243,7 @@ def test_from_half_a_volt_below_the_map_back_of_a_source_turns_singular():
     net = _ring_fblc()
     y0 = net.initial_state()
     y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.5))
-    sol = ej.simulate_network(net, y0, 0.3, ts=jnp.linspace(0.0, 0.3, 31))
+    sol = ej.simulate(net, y0, 0.3, ts=jnp.linspace(0.0, 0.3, 31))
     assert int(sol.status) == ej.Status.SINGULAR_CONTROL_MAP and net.nodes[int(sol.node)] == "n2"
     assert 0.1 < float(sol.t_end) < 0.2 and sol.describe(net).startswith(
         "singular_control_map at node n2, t = 0.1")
@@ -265,7 +265,7 @@ def test_a_one_node_network_is_the_single_loop():
     y0 = net.initial_state()
     y0 = dict(y0, x=y0["x"].at[0, 1].set(79.0))
     ts = jnp.linspace(0.0, 3.0, 31)
-    sol = ej.simulate_network(net, y0, 3.0, ts=ts)
+    sol = ej.simulate(net, y0, 3.0, ts=ts)
     ref = ej.simulate(ej.InverterRLC(), load, ej.FeedbackLinearization(K1, K2), y0["x"][0], 3.0,
                       y_ref=80.0, u0=y0["c"][0, 0], ts=ts, interactions=False)
     assert ej.status_name(ref.status) == "ok"
@@ -341,7 +341,7 @@ def test_sampled_communication_holds_the_draw_and_its_error_enters_the_energy_dy
     y0 = net.initial_state()
     y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.1))
     T = 1e-3
-    sol = ej.simulate_network(net, y0, 0.02, communication=ej.Sampled(T), saves_per_period=2)
+    sol = ej.simulate(net, y0, 0.02, communication=ej.Sampled(T), saves_per_period=2)
     assert sol.result == dfx.RESULTS.successful
     assert sol.ts.shape == (41,) and np.all(np.isnan(np.asarray(sol.held.t0)))
     np.testing.assert_allclose(sol.ts[::2], np.arange(21) * T, atol=1e-15)
@@ -356,7 +356,7 @@ def test_sampled_communication_holds_the_draw_and_its_error_enters_the_energy_dy
         np.testing.assert_allclose(nxt.r_dot, true.r_dot, rtol=1e-9, atol=1e-6)
     assert res[0].max() < 1e-6 and res[1::2].max() > 1.0  # mid-period: the held draw is stale
     with pytest.raises(ValueError, match="leave ts=None"):
-        ej.simulate_network(net, y0, 0.02, communication=ej.Sampled(T), ts=sol.ts)
+        ej.simulate(net, y0, 0.02, communication=ej.Sampled(T), ts=sol.ts)
     with pytest.raises(ValueError, match=r"Sampled.period \(communication period, s\)"):
         ej.Sampled(0.0)
 
@@ -372,9 +372,9 @@ def test_fed_the_draws_rates_fblc_loses_a_synthetic_network_that_it_holds_withou
     y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.05))
     ts = jnp.linspace(0.0, 0.02, 5)
     src = [net.nodes.index(n) for n in net.source_nodes]
-    full = ej.simulate_network(net, y0, 0.02, ts=ts, max_steps=2000)
+    full = ej.simulate(net, y0, 0.02, ts=ts, max_steps=2000)
     assert full.describe(net) != "ok"
-    power = ej.simulate_network(net, y0, 0.02, ts=ts, communication=ej.Ideal(rates=False))
+    power = ej.simulate(net, y0, 0.02, ts=ts, communication=ej.Ideal(rates=False))
     assert power.describe(net) == "ok"
     err = np.abs(np.asarray(jax.vmap(net.voltages)(power.ys))[:, src] - 80.0)
     assert err.max() <= 0.05 + 1e-9 and err[-1].max() < 0.03
@@ -394,7 +394,7 @@ def test_an_unplugged_node_runs_islanded_and_is_replugged(ring):
     at_n2 = [k for k, ends in enumerate(cut.line_ends) if "n2" in ends]
     np.testing.assert_allclose(cut.line_resistance(0.03)[np.asarray(at_n2)], 0.2 * 1e4)
     np.testing.assert_allclose(cut.line_resistance(0.05), net.line_R)
-    sol = ej.simulate_network(cut, net.initial_state(), 0.06, ts=jnp.linspace(0.0, 0.06, 61))
+    sol = ej.simulate(cut, net.initial_state(), 0.06, ts=jnp.linspace(0.0, 0.06, 61))
     assert sol.result == dfx.RESULTS.successful
     i = np.abs(np.asarray(sol.ys["i"]))
     assert i[25:40, at_n2].max() < 0.01 and i[5:19, at_n2].max() > 1.0

@@ -1,5 +1,6 @@
-"""The pooled batch (`simulate_batch`, `energyjax._pool`): lanes refilled as samples
-end give each sample its own solve, failures stay with their sample."""
+"""Batches through the front door (`simulate(..., batching=Chunks(...) | Pooled(...))`):
+lanes refilled as samples end give each sample its own solve, failures stay with their
+sample; the pooled step loop takes diffeqsolve's steps."""
 
 import diffrax as dfx
 import jax
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 import energyjax as ej
-from energyjax._pool import pooled_solve
+from energyjax._batch import pooled_solve
 
 # Issue-3 load profiles (P0, a1, a2, t1, t2, A); from (12.8 A, 79 V) the second loses
 # the operating point within a second, the fourth has a NaN load power.
@@ -40,8 +41,27 @@ def _per_sample(profiles):
 @jax.jit
 def _pooled(profiles):
     x0 = jnp.broadcast_to(X0, (profiles.shape[0], 2))
-    return ej.simulate_batch(ej.InverterRLC(), _load(profiles),
-                             ej.FeedbackLinearization(10.0, 10.0), x0, 10.0, lanes=2, **KW)
+    return ej.simulate(ej.InverterRLC(), _load(profiles),
+                       ej.FeedbackLinearization(10.0, 10.0), x0, 10.0,
+                       batching=ej.Pooled(lanes=2), **KW)
+
+
+@jax.jit
+def _chunked(profiles):
+    x0 = jnp.broadcast_to(X0, (profiles.shape[0], 2))
+    return ej.simulate(ej.InverterRLC(), _load(profiles),
+                       ej.FeedbackLinearization(10.0, 10.0), x0, 10.0,
+                       batching=ej.Chunks(size=2), **KW)
+
+
+def test_chunked_batch_is_vmap_of_simulate():
+    chunked, single = _chunked(PROFILES), _per_sample(PROFILES)
+    assert [int(s) for s in chunked.status] == [int(s) for s in single.status]
+    ok = jnp.array([0, 2, 4])
+    np.testing.assert_array_equal(np.asarray(chunked.num_steps)[ok],
+                                  np.asarray(single.num_steps)[ok])
+    a, b = np.asarray(chunked.x)[ok], np.asarray(single.x)[ok]
+    assert np.max(np.abs(a - b)) <= 1e-9 * np.max(np.abs(b))
 
 
 def test_pooled_batch_gives_each_sample_its_solve_and_keeps_failures_to_their_sample():
@@ -95,32 +115,57 @@ def test_pooled_solve_on_a_linear_decay_and_its_forward_derivative():
     _, tangent = jax.jvp(lambda k: solve(k).ys[0]["s"], (ks,), (jnp.ones_like(ks),))
     np.testing.assert_allclose(tangent, -np.asarray(ts) * exact, rtol=1e-5, atol=1e-9)
 
+    # step for step what diffeqsolve does with the same solver and controller (the loop
+    # follows diffrax's own; pyproject.toml bounds the diffrax versions it was written for)
+    def alone(k):
+        return dfx.diffeqsolve(
+            dfx.ODETerm(lambda t, y, args: {"s": -k * y["s"], "q": y["s"] ** 2}),
+            ej.Rodas5(passive=("q",)), 0.0, 2.0, 1e-3, {"s": 1.0, "q": 0.0},
+            saveat=dfx.SaveAt(ts=ts), stepsize_controller=dfx.PIDController(rtol=1e-9, atol=1e-12),
+            max_steps=10_000)
 
-def test_simulate_batch_names_what_is_wrong_with_its_arguments():
+    ref = jax.vmap(alone)(ks)
+    for name in ("num_steps", "num_accepted_steps", "num_rejected_steps"):
+        np.testing.assert_array_equal(sol.stats[name], ref.stats[name], err_msg=name)
+    np.testing.assert_allclose(sol.ys[0]["s"], ref.ys["s"], rtol=1e-12, atol=1e-15)
+
+
+def test_a_batched_simulate_names_what_is_wrong_with_its_arguments():
     plant, fblc = ej.InverterRLC(), ej.FeedbackLinearization(10.0, 10.0)
     load = _load(PROFILES[:2])
+    pooled = ej.Pooled()
     with pytest.raises(ValueError, match=r"x0 must have shape \(n_samples, n_x\)"):
-        ej.simulate_batch(plant, load, fblc, X0, 10.0, y_ref=80.0)
+        ej.simulate(plant, load, fblc, X0, 10.0, y_ref=80.0, batching=pooled)
     with pytest.raises(ValueError, match="u0 must be None, a scalar or one value per sample"):
-        ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), 10.0, y_ref=80.0,
-                          u0=jnp.ones(3))
-    with pytest.raises(ValueError, match="lanes must be an int >= 1"):
-        ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), 10.0, y_ref=80.0, lanes=0)
+        ej.simulate(plant, load, fblc, jnp.stack([X0, X0]), 10.0, y_ref=80.0,
+                    u0=jnp.ones(3), batching=pooled)
+    with pytest.raises(ValueError, match="Pooled.lanes must be an int >= 1"):
+        ej.Pooled(lanes=0)
+    with pytest.raises(ValueError, match="Chunks.size must be an int >= 1"):
+        ej.Chunks(size=True)
+    with pytest.raises(ValueError, match="devices must be None, 'all'"):
+        ej.Chunks(devices="gpu")
+    with pytest.raises(TypeError, match="batching must be None, ej.Chunks"):
+        ej.simulate(plant, load, fblc, jnp.stack([X0, X0]), 10.0, y_ref=80.0, batching=64)
     with pytest.raises(TypeError, match=r"plant parameter InverterRLC.R has shape \(3,\)"):
-        ej.simulate_batch(ej.InverterRLC(R=jnp.ones(3)), load, fblc, jnp.stack([X0, X0]),
-                          10.0, y_ref=80.0)
+        ej.simulate(ej.InverterRLC(R=jnp.ones(3)), load, fblc, jnp.stack([X0, X0]),
+                    10.0, y_ref=80.0, batching=pooled)
     with pytest.raises(ValueError, match="t0 must be < t1"):
-        ej.simulate_batch(plant, load, fblc, jnp.stack([X0, X0]), -1.0, y_ref=80.0)
+        ej.simulate(plant, load, fblc, jnp.stack([X0, X0]), -1.0, y_ref=80.0,
+                    batching=ej.Chunks())
+    with pytest.raises(ValueError, match="takes no adjoint"):
+        ej.simulate(plant, load, fblc, jnp.stack([X0, X0]), 1.0, y_ref=80.0,
+                    batching=pooled, adjoint=dfx.ForwardMode())
 
 
 def test_exact_sign_smc_in_a_batch_runs_each_sample_in_two_phases():
-    # not pooled (a root find per sample): simulate_batch falls back to
-    # chunked_vmap(simulate); the reaching time attains |sigma(0)| / M0 in each sample
+    # not pooled (a root find per sample): Pooled runs it as Chunks; the reaching time
+    # attains |sigma(0)| / M0 in each sample
     M0, M1, n = 5.4, 2.9, 3
-    sol = ej.simulate_batch(
+    sol = ej.simulate(
         ej.InverterRLC(), ej.ConstantLoad(jnp.array([990.0, 1000.0, 1010.0])),
         ej.SlidingMode(M0, M1), jnp.tile(X0, (n, 1)), 4.0, y_ref=80.0, u0=79.0, n_save=101,
-        interactions=False, lanes=2,
+        interactions=False, batching=ej.Pooled(lanes=2),
         stepsize_controller=ej.default_stepsize_controller(1e-8, 1e-8))
     assert [ej.status_name(s) for s in sol.status] == ["ok"] * n
     bound = np.abs(np.asarray(sol.sigma[:, 0])) / M0
@@ -129,7 +174,7 @@ def test_exact_sign_smc_in_a_batch_runs_each_sample_in_two_phases():
 
 
 def test_run_chunks_maps_a_batched_function_chunk_by_chunk(tmp_path):
-    # batched=True: fn gets a chunk (leading axis), as a simulate_batch-based function does
+    # batched=True: fn gets a chunk (leading axis), as a function batched with ej.Pooled does
     inputs = {"a": jnp.arange(7.0), "b": jnp.arange(14.0).reshape(7, 2)}
     widths = []
 
@@ -140,3 +185,8 @@ def test_run_chunks_maps_a_batched_function_chunk_by_chunk(tmp_path):
     out = ej.run_chunks(chunk_fn, inputs, 3, batched=True, store=tmp_path / "chunks")
     np.testing.assert_array_equal(out["s"], np.asarray(inputs["a"])[:, None] + inputs["b"])
     assert np.all(np.asarray(out["n"]) == 3) and widths == [3]  # traced once, chunks of 3
+
+
+def test_run_chunks_names_an_empty_batch():
+    with pytest.raises(ValueError, match="the batch is empty"):
+        ej.run_chunks(lambda a: a, jnp.ones(0), 4)

@@ -118,3 +118,17 @@ def test_the_benchmark_is_tuned_from_its_paper_parameters(experiment, names):
     paper = [float(getattr(bench, n)) for n in names]
     assert [float(g) for g in problem.gains()] == paper
     assert list(map(float, problem.gain_map.upper)) == pytest.approx([100 * g for g in paper])
+
+
+def test_every_controller_declares_its_tunable_fields():
+    for cls in (ej.FeedbackLinearization, ej.SlidingMode, ej.Proportional, ej.BraytonMoser,
+                ej.DroopGovernor):
+        fields = {f.name for f in dataclasses.fields(cls)}
+        assert cls.tunable and set(cls.tunable_names()) <= fields, cls
+        for t in cls.tunable:
+            assert isinstance(t, ej.Tunable) and t.unit and 0 < t.bounds[0] < t.bounds[1], t
+    # the studies' benchmarks sit inside their declared bounds
+    for s in STUDIES.values():
+        c = s.benchmark[1]
+        for t in type(c).tunable:
+            assert t.bounds[0] < float(getattr(c, t.name)) < t.bounds[1], (s.name, t)

@@ -69,8 +69,7 @@ def test_user_plants_without_units_get_empty_defaults_and_label_by_name():
         assert cls.state_units == () and cls.input_unit == cls.output_unit == ""
         assert cls.exogenous_unit == "" and dict(cls.parameter_units) == {}
     # a results row of such a plant: names alone, no empty brackets
-    from energyjax._solution import state_labels
-    assert state_labels(DCMotor) == (("i", ""), ("omega", ""))
+    assert ej.state_labels(DCMotor) == (("i", ""), ("omega", ""))
     assert mc.column_unit("param_R", SeriesRLFeeder) == ""
     assert mc.column_unit("x0_i", SeriesRLFeeder) == ""
     assert mc.column_unit("settling_time", SeriesRLFeeder) == "s"  # plant-independent
@@ -80,7 +79,7 @@ def test_user_plants_without_units_get_empty_defaults_and_label_by_name():
 
     with pytest.raises(ValueError, match=r"Misdeclared.state_units must have one unit per "
                                          r"state \('i',\)"):
-        state_labels(Misdeclared)
+        ej.state_labels(Misdeclared)
 
 
 # -- Solution -> pandas / xarray ---------------------------------------------------

@@ -186,8 +186,8 @@ def test_network_sparse_solver_equals_dense():
     y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.05))
     solver = net.sparse_solver(y0)
     assert solver.sparsity.n_colours < solver.sparsity.n_stiff
-    a = ej.simulate_network(net, y0, 0.005, ts=jnp.linspace(0.0, 0.005, 3))
-    b = ej.simulate_network(net, y0, 0.005, ts=jnp.linspace(0.0, 0.005, 3), solver=solver)
+    a = ej.simulate(net, y0, 0.005, ts=jnp.linspace(0.0, 0.005, 3))
+    b = ej.simulate(net, y0, 0.005, ts=jnp.linspace(0.0, 0.005, 3), solver=solver)
     assert b.describe(net) == "ok"
     np.testing.assert_array_equal(a.stats["num_steps"], b.stats["num_steps"])
     for key in a.ys:
@@ -213,3 +213,23 @@ def test_a_radial_pattern_is_ordered_by_centroids():
     np.testing.assert_allclose(A @ x, b, atol=1e-12)
     ring = np.array([0, 1, 2, 0, 1, 2, 1, 2, 0]), np.array([0, 1, 2, 1, 2, 0, 0, 1, 2])
     assert _forest_order(3, *ring) is None
+
+
+@pytest.mark.parametrize("lu", ["xla", "superlu"])
+def test_the_pattern_gives_the_jacobian_and_solves_with_it(lu):
+    # f(t, y) = A y + t for a tridiagonal A: the compressed Jacobian reads A's entries and
+    # the time derivative (ones) from colours + 1 jvps, and the factors solve A x = b.
+    n = 6
+    A = (jnp.diag(jnp.full(n, -4.0)) + jnp.diag(jnp.arange(1.0, n), 1)
+         + jnp.diag(jnp.full(n - 1, 0.5), -1))
+    sp = ej.jacobian_sparsity(lambda t, y, a: A @ y + t, 0.0, jnp.ones(n), lu=lu)
+    assert sp.nnz == 3 * n - 2 and sp.n_colours == 3
+    f0, dfdt, entries = sp.jacobian(lambda t, s: A @ s + t, 0.5, jnp.ones(n))
+    np.testing.assert_allclose(f0, A @ jnp.ones(n) + 0.5, rtol=1e-14)
+    np.testing.assert_allclose(dfdt, 1.0, rtol=1e-14)
+    np.testing.assert_allclose(entries, A[sp.rows, sp.cols], rtol=1e-14)
+    b = jnp.arange(1.0, n + 1)
+    data = entries[sp.stiff_entries]
+    x = sp.solve(data, b, sp.factor(data))
+    np.testing.assert_allclose(A @ x, b, rtol=1e-12)
+    np.testing.assert_allclose(sp.solve(data, b), x, rtol=1e-14)

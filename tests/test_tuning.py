@@ -101,9 +101,8 @@ def test_an_unstable_profile_is_masked_counted_and_reported():
 def test_all_failed_batch_has_infinite_cost_and_zero_gradient():
     costs = jnp.array([jnp.nan, 1.0])
     jac = jnp.array([[jnp.nan, 0.0], [1.0, 1.0]])
-    from energyjax.tuning._problem import _reduce
-
-    out = _reduce(costs, jac, {"tracking": costs}, jnp.array([ej.Status.OK, ej.Status.PORT_COLLAPSE]))
+    status = jnp.array([ej.Status.OK, ej.Status.PORT_COLLAPSE])
+    out = tn.BatchCost.from_samples(costs, {"tracking": costs}, status, jac=jac)
     assert int(out.n_failed) == 2 and np.isinf(float(out.cost))
     np.testing.assert_array_equal(out.grad, [0.0, 0.0])
     assert [int(s) for s in out.status] == [ej.Status.NONFINITE, ej.Status.PORT_COLLAPSE]
@@ -150,7 +149,7 @@ def test_a_checkpoint_is_strict_json_and_resumes_every_float_exactly(tmp_path, m
     lacks): the checkpoint is strict JSON, and an interrupted, resumed run equals an
     uninterrupted one bit for bit, NaN for NaN."""
     import energyjax.tuning._optimise as opt
-    from energyjax._io import encode_floats
+    from energyjax.io import encode_floats
 
     def fake_evaluate(problem, theta, train, validation, grad=True):
         t = np.asarray(theta)
@@ -454,7 +453,7 @@ def test_a_checkpoint_is_refused_by_another_optimiser(tmp_path, monkeypatch):
                       (dict(require_descent=True), "options.require_descent"),
                       (dict(improvement_on="train"), "options.improvement_on")]:
         kw = dict(dict(optimizer=optax.adam(0.1), require_descent=False), **kw)
-        message = rf"different run \(it differs in {field}\)"
+        message = rf"different run \({field}: .* there, .* here\)"
         with pytest.raises(tn.CheckpointError, match=message):
             run(**kw)
     assert run(optimizer=tn.adam(0.1), require_descent=False).resumed_from == 2
@@ -796,10 +795,12 @@ def test_network_batch_gradient_through_a_sampled_link_matches_central_differenc
     theta = prob.gain_map.to_theta(jnp.array([10.0, 10.0]))
     bg = tn.batch_value_and_grad(prob, theta, prof)
     assert int(bg.n_failed) == 0 and float(bg.cost) > 0
-    # A step of 1e-2 in log-gain: at 1e-3 the differences of the cost (about 1e-9 of
-    # it) are within reach of round-off in the adaptive solve (1.5 % off after a change
-    # that moved the cost by 2e-9 of itself; 0.05 % at 1e-2).
-    h = 1e-2
+    # A step of 3e-3 in log-gain. The differences of the cost are about 1e-9 of it, within
+    # reach of the adaptive solve's step decisions: under PI step-size control (the
+    # default) the K1 difference was 1.4 % off at h = 1e-2 and 0.013 % at 3e-3; under
+    # integral control 0.05 % and 0.03 %. The forward-mode gradient itself was the same to
+    # 1e-6 relative under both controllers.
+    h = 3e-3
     # the values from the same compiled function (its cost output), not a second compile
     fd = [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), prof).cost)
            - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)

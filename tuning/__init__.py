@@ -5,8 +5,9 @@
 - the problem: `TuningProblem`, `make_problem`, `GainMap`, `batch_cost`,
   `batch_value_and_grad`, `sample_cost`;
 - the loop: `TuneOptions` (any optax transformation as `optimizer`; `adam`, `lbfgs`
-  build the two the CLI offers), `tune`, `TuneResult`, `CheckpointError`,
-  `write_json_atomic`.
+  build the two the CLI offers), `tune`, `TuneResult`, `CheckpointError`;
+  `write_json_atomic`, an alias of `energyjax.io.write_json` (checkpoints are written
+  with it, `encode=energyjax.io.encode_floats`).
 """
 
 import energyjax as _ej  # noqa: F401  (float64)
@@ -39,4 +40,8 @@ from ._optimise import TuneResult as TuneResult
 from ._optimise import adam as adam
 from ._optimise import lbfgs as lbfgs
 from ._optimise import tune as tune
-from ._optimise import write_json_atomic as write_json_atomic
+from energyjax.io import write_json as _write_json
+
+#: `energyjax.io.write_json` under its former name here (the tuning checkpoints are
+#: written by it, with `encode=energyjax.io.encode_floats`)
+write_json_atomic = _write_json

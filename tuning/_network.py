@@ -15,11 +15,11 @@ over the $S$ sources (their own integrals, `Network`'s `q` states).
 
 import diffrax as dfx
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax._closed_loop import _QUAD
 
 from ._problem import GAIN_NAMES, GRADIENT_MODES, GainMap
 
@@ -49,6 +49,15 @@ def network_profiles(network: ej.Network, n, *, seed=0, spread=0.3, window=(0.1,
     return NetworkProfiles(
         jnp.asarray(rng.uniform(-spread, spread, (n, k)) * nominal),
         jnp.asarray(rng.uniform(window[0] * horizon, window[1] * horizon, (n, k))))
+
+
+def _source_quadratures(network: ej.Network) -> tuple[str, ...]:
+    """The names of each source's cost integrals, in the order of the network's `"q"`
+    states: `ClosedLoop.quadrature_names` of a source's single loop (the network runs
+    its sources so; the load does not change the names)."""
+    s = jax.tree.map(lambda a: a[0], network.sources)
+    return ej.ClosedLoop(s.plant, ej.ConstantLoad(0.0), s.controller, ej.ConstantLoad(0.0),
+                         jnp.asarray(s.v_ref, float)).quadrature_names
 
 
 class NetworkTuningProblem(eqx.Module):
@@ -144,17 +153,17 @@ class NetworkTuningProblem(eqx.Module):
         net = self.network_with(self.gain_map.to_gains(theta)).with_load_steps(
             profile.amplitude, profile.t_step, profile.rate)
         y0 = net.initial_state()
-        kw = dict(rtol=self.rtol, atol=self.atol, max_steps=self.max_steps, solver=self.solver,
+        kw = dict(stepsize_controller=ej.default_stepsize_controller(self.rtol, self.atol),
+                  max_steps=self.max_steps, solver=self.solver,
                   adjoint=dfx.ForwardMode() if adjoint is None else adjoint)
         if self.communication is None:
-            sol = ej.simulate_network(net, y0, self.horizon,
-                                      ts=jnp.array([0.0, self.horizon]), **kw)
+            sol = ej.simulate(net, y0, self.horizon, ts=jnp.array([0.0, self.horizon]), **kw)
         else:
-            sol = ej.simulate_network(net, y0, self.horizon, communication=self.communication,
-                                      **kw)
+            sol = ej.simulate(net, y0, self.horizon, communication=self.communication, **kw)
         q = sol.ys["q"][-1]  # (sources, quadratures)
+        names = _source_quadratures(net)
         scale = self.band**2 * self.horizon
-        tracking = jnp.mean(q[:, _QUAD.index("tracking")]) / scale
-        effort = jnp.mean(q[:, _QUAD.index("effort")]) / scale
+        tracking = jnp.mean(q[:, names.index("tracking")]) / scale
+        effort = jnp.mean(q[:, names.index("effort")]) / scale
         cost = tracking + self.effort_weight * effort
         return cost, {"tracking": tracking, "effort": effort}, sol.status

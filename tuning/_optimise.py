@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from energyjax._io import decode_floats, encode_floats, write_text
+from energyjax.io import ResumeError, decode_floats, dumps, encode_floats, refusal, short, write_json
 
 from ._costs import TERMS
 from ._problem import batch_cost, batch_value_and_grad
@@ -289,7 +289,7 @@ def _rejection(options, ev, new, slope):
 # -- checkpoints ---------------------------------------------------------------
 
 
-class CheckpointError(ValueError):
+class CheckpointError(ResumeError):
     """A tuning checkpoint that cannot be resumed from: unreadable, not a JSON
     object, of another version or run, or with a field that is missing, of the wrong
     type or shape, not finite, or inconsistent with the rest. The message names the
@@ -307,19 +307,13 @@ def _leaves_to_json(tree):
     )
 
 
-def write_json_atomic(path, payload):
-    """Write `payload` to `path` as strict JSON, atomically (a temporary file in the
-    same folder, flushed and `os.replace`d over the old one: a kill leaves one or the
-    other). Non-finite floats are tagged (`energyjax._io.encode_floats`), so that
-    `decode_floats(json.loads(...))` gives back every float exactly."""
-    write_text(path, json.dumps(encode_floats(payload), allow_nan=False))
-
-
 def _save(path, state, fingerprint):
+    """The checkpoint: strict JSON, written atomically, non-finite floats tagged
+    (`energyjax.io.encode_floats`) so that `_load` gets back every float exactly."""
     payload = dict(version=_CHECKPOINT_VERSION, fingerprint=fingerprint, **state)
     payload["opt_state"] = _leaves_to_json(state["opt_state"])
     payload["theta"] = np.asarray(state["theta"]).tolist()
-    write_json_atomic(path, payload)
+    write_json(path, payload, encode=encode_floats, indent=None)
 
 
 def _same(a, b):
@@ -368,8 +362,7 @@ class _Checker:
 
 
 def _short(v):
-    text = json.dumps(v, default=repr) if not isinstance(v, float) else repr(v)
-    return text if len(text) <= 40 else text[:37] + "..."
+    return short(v, 40)
 
 
 _KEYS = ("fingerprint", "theta", "opt_state", "step", "scale", "rejections", "fresh", "ev",
@@ -407,11 +400,9 @@ def _load(path, fingerprint, theta0, opt_template, problem):
     if "fingerprint" not in raw:
         c.fail("field 'fingerprint' is missing")
     if raw["fingerprint"] != fingerprint:
-        raise CheckpointError(
-            f"checkpoint {path} was written by a different run (it differs in "
-            f"{', '.join(_differences(raw['fingerprint'], fingerprint))}); remove it or "
-            "resume with the same arguments"
-        )
+        raise CheckpointError(refusal(f"checkpoint {path}", "was written by a different run",
+                                      raw["fingerprint"], fingerprint,
+                                      "remove it or resume with the same arguments", depth=2))
     for key in _KEYS:
         if key not in raw:
             c.fail(f"field {key!r} is missing")
@@ -495,20 +486,6 @@ def _load(path, fingerprint, theta0, opt_template, problem):
     return st
 
 
-def _differences(saved, current, prefix=""):
-    """The dotted names of the fields in which two fingerprints differ (the first level
-    of objects below `options`, `user` and the rest)."""
-    objects = isinstance(saved, dict) and isinstance(current, dict)
-    if not objects or prefix.count(".") >= 2:
-        return [prefix.rstrip(".") or "fingerprint"]
-    out = []
-    for k in list(current) + [k for k in saved if k not in current]:
-        if saved.get(k, _MISSING) != current.get(k, _MISSING):
-            out += _differences(saved.get(k), current.get(k), f"{prefix}{k}.")
-    return out or [prefix.rstrip(".") or "fingerprint"]
-
-
-_MISSING = object()
 
 
 def _opt_state(c, saved, template):
@@ -582,7 +559,7 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         gains0=np.asarray(gains0).tolist(), names=list(problem.gain_names),
         n_train=len(train), n_val=len(validation),
     )
-    fp = json.loads(json.dumps(encode_floats(fp), allow_nan=False))
+    fp = json.loads(dumps(fp, encode=encode_floats))  # as the checkpoint holds it
     resumed_from = None
     if resume and checkpoint is not None and Path(checkpoint).exists():
         st = _load(checkpoint, fp, theta, opt_state, problem)

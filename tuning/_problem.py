@@ -14,7 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax._validation import check_finite, check_scalar
 
 from ._costs import CostScales, CostWeights, cost_scales, trajectory_cost
 
@@ -71,7 +70,8 @@ class GainMap(eqx.Module):
         return (hi - lo) / 4 * (jnp.log(s) - jnp.log1p(-s))
 
 
-GAIN_NAMES = {ej.FeedbackLinearization: ("K1", "K2"), ej.SlidingMode: ("M0", "M1")}
+#: the energy laws' gains, as their classes declare them (`AbstractController.tunable`)
+GAIN_NAMES = {law: law.tunable_names() for law in (ej.FeedbackLinearization, ej.SlidingMode)}
 GRADIENT_MODES = ("forward", "reverse")
 
 
@@ -271,9 +271,9 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
                              f"{float(value)} must be > 0 to be tuned (gains are e^theta)")
     for name, value in (("horizon", horizon), ("y_ref", y_ref), ("band", band),
                         ("nominal_load", nominal_load)):
-        check_scalar(f"make_problem: {name}", value)
+        ej.check_scalar(f"make_problem: {name}", value)
         if name == "nominal_load":
-            check_finite("make_problem: nominal_load (load power, W)", value)
+            ej.check_finite("make_problem: nominal_load (load power, W)", value)
         elif not (np.isfinite(float(value)) and float(value) > 0):
             raise ValueError(f"make_problem: {name} must be finite and > 0, got {value!r}")
     gain_map = GainMap(names) if bounds is None else GainMap(
@@ -310,24 +310,36 @@ class BatchCost(eqx.Module):
     status: jnp.ndarray
     failed: jnp.ndarray
 
+    @classmethod
+    def from_samples(cls, costs, terms, status, jac=None) -> "BatchCost":
+        """The batch cost of per-sample results, for a batch evaluated another way than
+        `batch_cost` (e.g. gains that differ between samples).
 
-def _reduce(costs, jac, terms, status):
-    finite = jnp.isfinite(costs)
-    if jac is not None:
-        finite = finite & jnp.all(jnp.isfinite(jac), axis=-1)
-    status = jnp.where((status == ej.Status.OK) & ~finite, ej.Status.NONFINITE, status)
-    ok = status == ej.Status.OK
-    n_ok = jnp.sum(ok)
-    denom = jnp.maximum(n_ok, 1)
-    cost = jnp.where(n_ok > 0, jnp.sum(jnp.where(ok, costs, 0.0)) / denom, jnp.inf)
-    grad = None
-    if jac is not None:
-        grad = jnp.sum(jnp.where(ok[:, None], jac, 0.0), axis=0) / denom
-    mean_terms = {k: jnp.sum(jnp.where(ok, v, 0.0)) / denom for k, v in terms.items()}
-    return BatchCost(
-        cost=cost, grad=grad, terms=mean_terms, n_failed=jnp.sum(~ok), costs=costs,
-        status=status, failed=~ok,
-    )
+        **Arguments:**
+
+        - `costs`: `(samples,)`; `terms`: `{name: (samples,)}`; `status`: `(samples,)`
+          `energyjax.Status` codes.
+        - `jac`: `(samples, parameters)`, each sample's gradient, or `None` (value only).
+
+        A sample fails where its status is not `OK` or its cost or gradient is not
+        finite; the means leave it out.
+        """
+        finite = jnp.isfinite(costs)
+        if jac is not None:
+            finite = finite & jnp.all(jnp.isfinite(jac), axis=-1)
+        status = jnp.where((status == ej.Status.OK) & ~finite, ej.Status.NONFINITE, status)
+        ok = status == ej.Status.OK
+        n_ok = jnp.sum(ok)
+        denom = jnp.maximum(n_ok, 1)
+        cost = jnp.where(n_ok > 0, jnp.sum(jnp.where(ok, costs, 0.0)) / denom, jnp.inf)
+        grad = None
+        if jac is not None:
+            grad = jnp.sum(jnp.where(ok[:, None], jac, 0.0), axis=0) / denom
+        mean_terms = {k: jnp.sum(jnp.where(ok, v, 0.0)) / denom for k, v in terms.items()}
+        return cls(
+            cost=cost, grad=grad, terms=mean_terms, n_failed=jnp.sum(~ok), costs=costs,
+            status=status, failed=~ok,
+        )
 
 
 @eqx.filter_jit
@@ -340,7 +352,7 @@ def batch_cost(problem: TuningProblem, theta, profiles) -> BatchCost:
     costs, terms, status = ej.chunked_vmap(one, problem.chunk_size, devices=problem.devices)(
         profiles
     )
-    return _reduce(costs, None, terms, status)
+    return BatchCost.from_samples(costs, terms, status)
 
 
 @eqx.filter_jit
@@ -367,7 +379,7 @@ def batch_value_and_grad(problem: TuningProblem, theta, profiles) -> BatchCost:
     costs, jac, terms, status = ej.chunked_vmap(
         one, problem.chunk_size, devices=problem.devices
     )(profiles)
-    return _reduce(costs, jac, terms, status)
+    return BatchCost.from_samples(costs, terms, status, jac=jac)
 
 
 def _reverse(problem, theta, profiles):
@@ -384,7 +396,7 @@ def _reverse(problem, theta, profiles):
     costs, jac, terms, status = ej.chunked_vmap(
         one, problem.chunk_size, devices=problem.devices
     )(profiles)
-    return _reduce(costs, jac, terms, status)
+    return BatchCost.from_samples(costs, terms, status, jac=jac)
 
 
 @eqx.filter_jit

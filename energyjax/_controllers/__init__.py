@@ -1,4 +1,5 @@
 from ._base import AbstractController as AbstractController
+from ._base import Tunable as Tunable
 from .benchmarks import BraytonMoser as BraytonMoser
 from .benchmarks import DroopGovernor as DroopGovernor
 from .benchmarks import Proportional as Proportional

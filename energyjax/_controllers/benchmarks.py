@@ -5,7 +5,12 @@ import jax.numpy as jnp
 
 from .._plants import InverterRLC, SynchronousGenerator
 from .._validation import as_float, check_nonnegative, check_positive
-from ._base import AbstractController, no_state
+from ._base import AbstractController, Tunable, no_state
+
+
+def _around(name, unit, paper):
+    """`Tunable` with bounds two decades either side of the paper's value."""
+    return Tunable(name, unit, (paper / 100, paper * 100))
 
 
 class Proportional(AbstractController):
@@ -17,6 +22,7 @@ class Proportional(AbstractController):
 
     K_i: jnp.ndarray
     K_v: jnp.ndarray
+    tunable = (_around("K_i", "ohm", 5.0), _around("K_v", "-", 0.5))
     plant_type = InverterRLC
 
     def __init__(self, K_i=5.0, K_v=0.5):
@@ -48,6 +54,8 @@ class BraytonMoser(AbstractController):
     N2: jnp.ndarray
     N3: jnp.ndarray
     Pi: jnp.ndarray
+    tunable = (_around("N1", "-", 8.0), _around("N2", "s", 1.0), _around("N3", "S", 2.0),
+               _around("Pi", "W", 3000.0))
     plant_type = InverterRLC
 
     def __init__(self, N1=8.0, N2=1.0, N3=2.0, Pi=3000.0):
@@ -88,6 +96,7 @@ class DroopGovernor(AbstractController):
     r: jnp.ndarray
     T_g: jnp.ndarray
     a0: jnp.ndarray | None
+    tunable = (_around("r", "rad/(s cm)", 0.2), _around("T_g", "s", 0.2))
     plant_type = SynchronousGenerator
 
     def __init__(self, r=0.2, T_g=0.2, a0=None):

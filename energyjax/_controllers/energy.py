@@ -11,7 +11,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._validation import as_float, check_positive
-from ._base import AbstractController
+from ._base import AbstractController, Tunable
 
 
 class ControlQuantities(eqx.Module):
@@ -80,6 +80,7 @@ class FeedbackLinearization(AbstractEnergyController):
 
     K1: jnp.ndarray
     K2: jnp.ndarray
+    tunable = (Tunable("K1", "1/s^2", (1e-2, 1e4)), Tunable("K2", "1/s", (1e-2, 1e4)))
 
     def __init__(self, K1=10.0, K2=10.0):
         self.K1, self.K2 = as_float(K1), as_float(K2)
@@ -166,6 +167,7 @@ class SlidingMode(AbstractEnergyController):
 
     M0: jnp.ndarray
     M1: jnp.ndarray
+    tunable = (Tunable("M0", "W/s", (1e-2, 1e4)), Tunable("M1", "1/s", (1e-2, 1e4)))
     switch: AbstractSwitch
 
     def __init__(self, M0=5.4, M1=2.9, switch=None):

@@ -29,55 +29,11 @@ the host, so each chunk can be stored as it finishes (Monte Carlo).
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
-import numpy as np
+
+from ._devices import batch_size, device_split, pad, shard_over
 
 #: samples per chunk, for `chunked_vmap`, `run_chunks` and the tuning problems
 DEFAULT_CHUNK_SIZE = 64
-
-
-def sample_mesh(devices):
-    """`(mesh, spec)`: the 1-D mesh over `devices` (axis `"samples"`) and the partition
-    that splits a leading batch axis over it."""
-    from jax.sharding import Mesh, PartitionSpec
-
-    return Mesh(np.array(devices), ("samples",)), PartitionSpec("samples")
-
-
-def shard_over(fn, devices):
-    """`fn` of arrays with a leading axis, that axis split over `devices` with
-    `jax.shard_map` (each device runs `fn` on its part)."""
-    mesh, spec = sample_mesh(devices)
-    return jax.shard_map(fn, mesh=mesh, in_specs=(spec,), out_specs=spec, check_vma=False)
-
-
-def batch_size(arrays, who: str) -> int:
-    """The leading axis that every array leaf of `arrays` shares (`who` names the
-    caller in the error)."""
-    leaves = jax.tree.leaves(arrays)
-    if not leaves:
-        raise ValueError(f"{who} needs at least one array argument to map over")
-    sizes = {leaf.shape[0] if leaf.ndim else None for leaf in leaves}
-    if len(sizes) != 1 or None in sizes:
-        raise ValueError(
-            f"every array argument must share one leading batch axis, got leading sizes "
-            f"{sorted(s for s in sizes if s is not None)}"
-            + (" and scalars" if None in sizes else "")
-        )
-    (n,) = sizes
-    return n
-
-
-def resolve_devices(devices) -> list:
-    """`None` → this process's first device; `"all"` → `jax.devices()` (every
-    process's, after `jax.distributed.initialize`); a list → itself."""
-    if devices is None:
-        return jax.local_devices()[:1]
-    if isinstance(devices, str):
-        if devices != "all":
-            raise ValueError(f"devices must be None, 'all' or a list, got {devices!r}")
-        return jax.devices()
-    return list(devices)
 
 
 def chunked_vmap(fn, chunk_size: int = DEFAULT_CHUNK_SIZE, *, devices=None):
@@ -105,16 +61,13 @@ def chunked_vmap(fn, chunk_size: int = DEFAULT_CHUNK_SIZE, *, devices=None):
     def mapped(*args):
         arrays, static = eqx.partition(args, eqx.is_array)
         n = batch_size(arrays, "chunked_vmap")
-        devs = resolve_devices(devices)
-        n_dev = max(1, min(len(devs), n))
-        chunk = min(chunk_size, -(-n // n_dev))
+        devs, per_device = device_split(n, devices)
+        n_dev = len(devs)
+        chunk = min(chunk_size, per_device)
         per_dev = -(-n // (chunk * n_dev))
         total = per_dev * chunk * n_dev
-        pad = total - n
 
         def split(a):
-            if pad:
-                a = jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)])
             return a.reshape((n_dev * per_dev, chunk) + a.shape[1:])
 
         def run(chunk_arrays):
@@ -123,9 +76,9 @@ def chunked_vmap(fn, chunk_size: int = DEFAULT_CHUNK_SIZE, *, devices=None):
         def loop(chunks):
             return jax.lax.map(run, chunks)
 
-        chunks = jax.tree.map(split, arrays)
+        chunks = jax.tree.map(split, pad(arrays, total))
         # each device maps over its `per_dev` consecutive chunks
-        out = loop(chunks) if n_dev == 1 else shard_over(loop, devs[:n_dev])(chunks)
+        out = loop(chunks) if n_dev == 1 else shard_over(loop, devs)(chunks)
         return jax.tree.map(lambda a: a.reshape((total,) + a.shape[2:])[:n], out)
 
     return mapped

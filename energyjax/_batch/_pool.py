@@ -28,9 +28,21 @@ import equinox as eqx
 import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
-from diffrax._solution import is_okay, is_successful
-
 RESULTS = dfx.RESULTS
+
+# What this loop copies of diffrax's own (`diffrax._integrate`, `diffrax._solution`),
+# written against the diffrax versions that pyproject.toml admits; tests/test_pool.py
+# checks that a lane takes diffeqsolve's steps and gives its values.
+
+
+def is_successful(result):
+    """diffrax's `is_successful`: the solve has not (yet) ended in a failure or event."""
+    return result == RESULTS.successful
+
+
+def is_okay(result):
+    """diffrax's `is_okay`: successful, or ended by an event."""
+    return is_successful(result) | (result == RESULTS.event_occurred)
 
 
 class PooledSolution(eqx.Module):

@@ -25,24 +25,22 @@ buses' states.
 import dataclasses
 from collections.abc import Mapping, Sequence
 
-import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._closed_loop import _PASSIVE, _QUAD, ClosedLoop, default_solver
-from ._controllers import AbstractController
-from ._controllers.energy import ExactSign, SlidingMode
-from ._energy import PortPower
-from ._loads import AbstractLoad, ConstantLoad, SigmoidStep
-from ._plants import AbstractPlant, InverterRLC
-from ._solution import Status, status_name
-from ._solvers import Rodas5
-from ._sparse import jacobian_sparsity
-from ._tracing import trace_once
-from ._validation import check_positive
+from .._closed_loop import _PASSIVE, ClosedLoop
+from .._controllers import AbstractController
+from .._controllers.energy import ExactSign, SlidingMode
+from .._energy import PortPower
+from .._loads import AbstractLoad, ConstantLoad, SigmoidStep
+from .._plants import AbstractPlant
+from .._solvers import Rodas5
+from .._sparse import jacobian_sparsity
+from .._tracing import trace_once
+from .._validation import check_positive
 
 
 class NetworkError(ValueError):
@@ -110,16 +108,6 @@ class Ideal:
     def __post_init__(self):
         if not isinstance(self.rates, bool):
             raise TypeError(f"Ideal.rates must be a bool, got {self.rates!r}")
-
-
-class _PowerOnly(eqx.Module):
-    """The network's vector field with `Ideal(rates=False)`: a module, not a closure, so
-    that another run of a network of the same structure reuses the compiled solve."""
-
-    network: "Network"
-
-    def __call__(self, t, y, args):
-        return self.network.vector_field(t, y, args, rates=False)
 
 
 class Source(eqx.Module):
@@ -660,7 +648,7 @@ class Network(eqx.Module):
         then costs about linear in the number of components instead of the dense
         $O(n^3)$: with `"xla"` it cost about the dense default's at 10 nodes and 4-10x
         less from 100 on, at a slightly longer compile (BENCHMARKS.md). Detect once per
-        network structure and pass the solver to every run of it (`simulate_network`'s
+        network structure and pass the solver to every run of it (`simulate(network, ...)`'s
         `solver`): the pattern holds for other parameters, loads and states."""
         y = self.initial_state() if y is None else y
         return Rodas5(passive=_PASSIVE, sparsity=jacobian_sparsity(
@@ -740,257 +728,6 @@ def _validate(nodes, sources, buses, lines, loads):
                            + (f" (nor {len(unreached) - 1} more)" if len(unreached) > 1 else ""))
 
 
-class NetworkSolution(eqx.Module):
-    """What `simulate_network` returns: the save times `ts`, the states `ys` (the
-    network's state dict, a leading time axis), the solver's `result` (a
-    `diffrax.RESULTS`; a sampled run reports its first failing period's, and saves NaN
-    from there on), `stats` (`num_steps`, accepted and rejected, summed), `status` (a
-    `Status` code: `PORT_COLLAPSE` where a node's voltage fell to `map_tol`,
-    `SINGULAR_CONTROL_MAP` where an energy-law source's map back reached its
-    singularity, RLC: i1 = 0; the run stops there), `t_end` and `node` (the index of
-    the node that stopped it, −1 if none; `describe` says it in words) and, for a
-    sampled run, `held`: the `NodeDraw` the controllers held at each saved instant (what
-    `Network.law_residual` and `vector_field` take as `held`/`args`)."""
-
-    ts: jnp.ndarray
-    ys: dict
-    result: dfx.RESULTS
-    stats: dict
-    status: jnp.ndarray  # a `Status` code
-    t_end: jnp.ndarray  # where the run ended (t1, or where it stopped)
-    node: jnp.ndarray  # index into `nodes` of the node that stopped it (-1: none)
-    held: NodeDraw | None = None  # sampled runs: the draw the controllers held at each ts
-
-    def describe(self, network) -> str:
-        """`"ok"`, or what stopped the run, at which node and when (one sample)."""
-        code = int(self.status)
-        if code == Status.OK:
-            return "ok"
-        where = f" at node {network.nodes[int(self.node)]}" if int(self.node) >= 0 else ""
-        return f"{status_name(code)}{where}, t = {float(self.t_end):.6g} s"
-
-
-def simulate_network(network: Network, y0, t1, *, ts=None, rtol=1e-8, atol=1e-8,
-                     solver=None, max_steps=100_000, communication=None,
-                     saves_per_period=1, map_tol=1e-3, adjoint=None) -> NetworkSolution:
-    """Integrate `network` from `y0` over [0, `t1`] (diffrax; by default the single loop's
-    `Rodas5`, linearly implicit: diffrax's Kvaerno5, whose Newton iterations diverge on
-    these stiff lines, left a network with energy laws at rest blowing up within 0.2 s).
-
-    - `communication`: `None` (ideal: every controller receives its node's draw and rates
-      at every instant), `Ideal(rates=False)` (the draw without its rates), or
-      `Sampled(period)`: they are sampled every period and held,
-      the run is integrated period by period (each `max_steps`) and saved
-      `saves_per_period` times per period, evenly, the last at its end (`ts` must then be
-      `None`).
-    - `ts`: the save times (default 201 points).
-    - Line trips (`Trip`, `Network.unplug`) are steps the solver is told about.
-    - The run stops, with its `status`, at the end of the step where a node's voltage
-      or (energy laws) a source's map-back margin falls below `map_tol`.
-    - A second run of a network of the same structure (other parameters, loads, initial
-      state or horizon) reuses the compiled solve; a sampled run's period count is
-      static, so another horizon or period compiles anew.
-    - `solver`: `network.sparse_solver()` for a sparse Jacobian and LU (faster per step
-      from 100 nodes on, compiles a little longer; the dense Rodas5 by default).
-    - `adjoint`: the solve's (each period's, when sampled), for gradients: default
-      diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp."""
-    check_positive("map_tol (singular-map margin)", map_tol)
-    event = dfx.Event(_events(network, map_tol))
-    solver = default_solver() if solver is None else solver
-    starts = jnp.concatenate([network.trip_start, network.trip_end])
-    jumps = jnp.concatenate([starts, starts + jnp.concatenate([network.trip_ramp] * 2)])
-    try:  # no trips (every window at infinity): no jump times
-        tripped = bool(jnp.any(jnp.isfinite(starts)))
-    except jax.errors.ConcretizationTypeError:  # a batch of trips
-        tripped = True
-    jumps = jnp.where(jnp.isfinite(jumps), jumps, float(t1) + 1.0)
-    controller = dfx.PIDController(rtol=rtol, atol=atol, jump_ts=jumps if tripped else None)
-    term = dfx.ODETerm(network.vector_field)
-    if isinstance(communication, Ideal):
-        if not communication.rates:
-            term = dfx.ODETerm(_PowerOnly(network))
-        communication = None
-    if communication is not None:
-        if not isinstance(communication, Sampled):
-            raise TypeError(f"communication must be None or Ideal (ideal) or Sampled, got "
-                            f"{type(communication).__name__}")
-        if ts is not None:
-            raise ValueError("a sampled run is saved at its sample times: leave ts=None")
-        if network.controlled is False:
-            raise ValueError("sampled communication needs sources with controllers")
-        if not (isinstance(saves_per_period, int) and saves_per_period >= 1):
-            raise ValueError(f"saves_per_period must be an int >= 1, got {saves_per_period!r}")
-        return _simulate_sampled(network, y0, solver, controller, float(t1), communication,
-                                 max_steps, saves_per_period, float(map_tol),
-                                 dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint)
-    ts = jnp.linspace(0.0, t1, 201) if ts is None else jnp.asarray(ts, float)
-    # t0 and t1 as arrays: traced, so that another horizon reuses the compiled solve
-    sol = dfx.diffeqsolve(term, solver, jnp.zeros(()), jnp.asarray(t1, float), None, y0,
-                          saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)]),
-                          stepsize_controller=controller, max_steps=max_steps, event=event,
-                          throw=False,
-                          adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint)
-    stats = {k: sol.stats[k] for k in _STATS}
-    status, t_end, node = _status(network, sol)
-    return NetworkSolution(sol.ts[0], sol.ys[0], sol.result, stats, status, t_end, node)
-
-
-_STATS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
-
-
-def _margins(network, y):
-    """`(port, map)` margins per node: every node's voltage, and at the sources under
-    energy laws the plant's map-back margin (elsewhere +inf)."""
-    n = len(network.nodes)
-    port = jnp.full(n, jnp.inf).at[network._source_index].set(
-        jax.vmap(lambda p, x: p.port_margin(x))(network.plant, y["x"])).at[
-        network._bus_index].set(y["v"])
-    mapm = jnp.full(n, jnp.inf)
-    if network.controlled and network.sources.controller.uses_energy_map:
-        mapm = mapm.at[network._source_index].set(
-            jax.vmap(lambda p, x: p.map_margin(x))(network.plant, y["x"]))
-    return port, mapm
-
-
-class _Margin(eqx.Module):
-    """A stop condition of `simulate_network`: a module (not a closure), so that a second
-    run of a network of the same structure reuses the compiled solve."""
-
-    network: "Network"
-    map_tol: float
-    which: int = eqx.field(static=True)  # 0: a node's voltage, 1: a source's map back
-
-    def __call__(self, t, y, args, **kwargs):
-        return jnp.any(_margins(self.network, y)[self.which] < self.map_tol)
-
-
-def _events(network, map_tol):
-    return {"port": _Margin(network, map_tol, 0), "map": _Margin(network, map_tol, 1)}
-
-
-def _status(network, sol):
-    """`(status, t_end, node)` of a solve saved with `SubSaveAt(ts)`, `SubSaveAt(t1)`."""
-    y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
-    t_end = sol.ts[1][-1]
-    port, mapm = _margins(network, y_end)
-    status = jnp.where(sol.result == dfx.RESULTS.successful, Status.OK,
-                       jnp.where(sol.result == dfx.RESULTS.max_steps_reached,
-                                 Status.OUT_OF_STEPS, Status.SOLVER_FAILED))
-    status = jnp.where(sol.result == dfx.RESULTS.nonfinite, Status.NONFINITE, status)
-    hit = sol.result == dfx.RESULTS.event_occurred
-    status = jnp.where(hit & sol.event_mask["port"], Status.PORT_COLLAPSE, status)
-    status = jnp.where(hit & sol.event_mask["map"], Status.SINGULAR_CONTROL_MAP, status)
-    finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(y_end)]))
-    status = jnp.where(finite | (status != Status.OK), status, Status.NONFINITE)
-    node = jnp.where(status == Status.PORT_COLLAPSE, jnp.argmin(port),
-                     jnp.where(status == Status.SINGULAR_CONTROL_MAP, jnp.argmin(mapm), -1))
-    return status, t_end, node
-
-
-@eqx.filter_jit
-def _simulate_sampled(network, y0, solver, controller, t1, comm, max_steps, m, map_tol, adjoint):
-    # jitted as a whole (with the period count static) so that a second run of a network
-    # of the same structure reuses the compiled scan
-    term = dfx.ODETerm(network.vector_field)
-    event = dfx.Event(_events(network, map_tol))
-    n = max(1, int(np.ceil(t1 / comm.period - 1e-9)))
-    grid = jnp.minimum(jnp.arange(n + 1) * comm.period, t1)
-    frac = jnp.arange(1, m + 1) / m
-    keys = _STATS
-
-    def period(carry, k):
-        y, result, stats, status, t_stop, node = carry
-        ok = status == Status.OK
-        t0 = grid[k]
-        t_end = jnp.where(ok, grid[k + 1], t0)  # after a failure: empty periods
-        d = network.draw_rates(t0, y, network.source_inputs(t0, y))
-        held = d if comm.extrapolate else eqx.tree_at(lambda d: d.t0, d, jnp.full((), jnp.nan))
-        sol = dfx.diffeqsolve(
-            term, solver, t0, t_end, None, y, args=held,
-            saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=t0 + frac * (t_end - t0)),
-                                    dfx.SubSaveAt(t1=True)]),
-            stepsize_controller=controller, max_steps=max_steps, event=event, throw=False,
-            adjoint=adjoint)
-        st, te, nd = _status(network, sol)
-        good = ok & (st == Status.OK)
-        result = dfx.RESULTS.where(ok, sol.result, result)
-        status, t_stop, node = (jnp.where(ok, st, status), jnp.where(ok, te, t_stop),
-                                jnp.where(ok, nd, node))
-        stats = {k: stats[k] + sol.stats[k] for k in keys}
-        saved = jax.tree.map(lambda a: jnp.where(good, a, jnp.nan), sol.ys[0])
-        y1 = jax.tree.map(lambda a, b: jnp.where(good, a[-1], b), sol.ys[0], y)
-        held_m = jax.tree.map(lambda a: jnp.broadcast_to(a, (m,) + a.shape), held)
-        return (y1, result, stats, status, t_stop, node), (saved, held_m)
-
-    zero = jnp.zeros((), int)
-    init = (y0, dfx.RESULTS.successful, {k: zero for k in keys}, jnp.asarray(Status.OK),
-            jnp.asarray(t1, float), jnp.asarray(-1))
-    (_, result, stats, status, t_stop, node), (ys, held) = jax.lax.scan(period, init,
-                                                                        jnp.arange(n))
-    flat = lambda a: a.reshape((n * m,) + a.shape[2:])  # noqa: E731
-    ys = jax.tree.map(lambda a0, a: jnp.concatenate([a0[None], flat(a)]), y0, ys)
-    d0 = network.draw_rates(0.0, y0, network.source_inputs(0.0, y0))
-    held = jax.tree.map(lambda a0, a: jnp.concatenate([jnp.asarray(a0, float)[None], flat(a)]),
-                        eqx.tree_at(lambda d: d.t0, d0, jnp.full((), jnp.nan)) if not comm.extrapolate else d0,
-                        held)
-    ts = jnp.concatenate([grid[:1], (grid[:-1, None] + frac * jnp.diff(grid)[:, None]).ravel()])
-    return NetworkSolution(ts, ys, result, stats, status, t_stop, node, held)
-
-
-def network_metrics(network: Network, sol: NetworkSolution, *, band=0.8,
-                    v_nominal=None) -> dict:
-    r"""Per-node and network-wide metrics of a run (computed on the host from the save
-    grid, so times have its resolution).
-
-    A node's reference is its source's `v_ref`, or for a bus `v_nominal` (default: the
-    mean of the sources' references). Per node (`"nodes"`, a list in `nodes` order):
-    `peak_error` (largest $|v - v^{ref}|$), `steady_state_error` (mean over the last 10 %
-    of the horizon), `settling_time` into `band` [V] (`inf` if it does not end inside),
-    `final_voltage`; at a source also `current` (its output current r/v at the end),
-    `current_share` (that over the mean of the sources'), and with controllers `effort`
-    ($\int (u - u_{ss})^2$) and `wear` ($\int \dot u^2$). Network-wide (`"network"`):
-    `worst_node` (the largest peak error) and its `peak_error`, the worst
-    `steady_state_error` and `settling_time`, `sharing_spread` (max − min of the
-    sources' current shares) and the run's `result`."""
-    check_positive("band (settling band, V)", band)
-    ts = np.asarray(sol.ts)
-    v = np.asarray(jax.vmap(network.voltages)(sol.ys))  # (time, nodes)
-    refs = network.reference_voltages(v_nominal)
-    err = np.abs(v - refs)
-    tail = err[int(len(ts) * 0.9):]
-    outside = ~(err <= band)
-    last = np.where(outside.any(0), len(ts) - 1 - np.argmax(outside[::-1], 0), -1)
-    settle = np.where(last < 0, ts[0], np.where(last == len(ts) - 1, np.inf,
-                                                 ts[np.clip(last + 1, 0, len(ts) - 1)]))
-    r_end = np.asarray(network.draws(sol.ts[-1], jax.tree.map(lambda a: a[-1], sol.ys)))
-    i_src = r_end / v[-1, network._source_index]
-    share = i_src / np.mean(i_src)
-    quad = {}
-    if network.controlled:
-        q_end = np.asarray(sol.ys["q"][-1])
-        quad = {k: q_end[:, _QUAD.index(k)] for k in ("effort", "wear")}
-    nodes = []
-    src_pos = {int(n): j for j, n in enumerate(network._source_index)}
-    for k, name in enumerate(network.nodes):
-        row = dict(node=name, kind="source" if k in src_pos else "bus", v_ref=float(refs[k]),
-                   peak_error=float(np.max(err[:, k])),
-                   steady_state_error=float(np.mean(tail[:, k])),
-                   settling_time=float(settle[k]), final_voltage=float(v[-1, k]))
-        if k in src_pos:
-            j = src_pos[k]
-            row.update(current=float(i_src[j]), current_share=float(share[j]))
-            row.update({q: float(vals[j]) for q, vals in quad.items()})
-        nodes.append(row)
-    peak = np.where(np.isnan(err).any(0), np.inf, err.max(0))
-    worst = int(np.argmax(peak))
-    net = dict(worst_node=network.nodes[worst], peak_error=float(peak[worst]),
-               steady_state_error=float(np.max(tail.mean(0))),
-               settling_time=float(np.max(settle)),
-               sharing_spread=float(np.max(share) - np.min(share)),
-               result=sol.describe(network))
-    return {"nodes": nodes, "network": net}
-
-
 def _trip_windows(line_ends, trips):
     windows = [(np.inf, np.inf, 1.0, 1e-3) for _ in line_ends]
     for tr in trips:
@@ -1015,129 +752,3 @@ def _check_window(what, t_start, t_end, factor, ramp):
         raise NetworkError(f"{what}: factor must be a finite number > 0, got {factor!r}")
     if not (np.isfinite(w) and w > 0):
         raise NetworkError(f"{what}: ramp must be a finite number > 0 [s], got {ramp!r}")
-
-
-# -- cases --------------------------------------------------------------------------
-
-
-def ring4(*, plant=None, controller=None, R=0.2, L=2.0e-6, loads=None,
-          v_refs=(80.0, 79.6, 80.4, 80.0), nominal_load=1000.0):
-    """Four sources (each the paper's RLC inverter by default) in a ring of RL lines
-    (`R` [Ω], `L` [H] each), a load at every node (default constant 800, 1 000, 1 200 and
-    900 W) and each source at its own reference `v_refs` [V], so that the lines carry
-    power (2, −4, 2 and 0 A at the defaults; every source still delivers power).
-    `controller`: the law every source runs (`None`: constant voltage commands)."""
-    plant = InverterRLC() if plant is None else plant
-    nodes = ("n1", "n2", "n3", "n4")
-    if loads is None:
-        loads = {n: ConstantLoad(p) for n, p in zip(nodes, (800.0, 1000.0, 1200.0, 900.0))}
-    sources = {n: Source(plant, v_ref=float(v), nominal_load=nominal_load,
-                         controller=controller) for n, v in zip(nodes, v_refs)}
-    lines = [Line(a, b, R, L) for a, b in zip(nodes, nodes[1:] + nodes[:1])]
-    return Network(nodes, sources, {}, lines, loads)
-
-
-@dataclasses.dataclass(frozen=True)
-class Case33bwOptions:
-    """How the Baran–Wu 33-bus feeder (pandapower's `case33bw`, 12.66 kV, radial: its
-    five tie lines are out of service) is recast as a DC network at the paper's level.
-
-    - `sources`: the buses with a source (default 0, the substation, and the ends of the
-      main feeder and of three laterals: 17, 21, 24, 32).
-    - `v_dc` [V]: the DC level (the paper's 80 V); `total_load` [W]: the case's 3.715 MW
-      scaled to this total (default 4 kW, about the paper's 1 kW per source).
-    - `impedance`: `"per-unit"` (default) scales the lines' R and X by the ratio of the
-      DC to the AC base impedance, v_dc² / total_load against 12.66 kV² / 3.715 MW, so that
-      the per-unit voltage drops stay those of the feeder.
-    - `frequency` [Hz]: line L = X / (2π f) (default 60, the feeder's).
-    - `bus_capacitance` [F]: at every node without a source (default 2.2 mF).
-    """
-
-    sources: tuple = (0, 17, 21, 24, 32)
-    v_dc: float = 80.0
-    total_load: float = 4000.0
-    impedance: str = "per-unit"
-    frequency: float = 60.0
-    bus_capacitance: float = 2.2e-3
-
-
-def case33bw(options: Case33bwOptions = Case33bwOptions(), *, plant=None, controller=None):
-    """The Baran–Wu 33-bus feeder read through pandapower (extra `[networks]`) and recast
-    as a DC network (`Case33bwOptions`); node names are the bus indices as strings.
-    `controller`: the law every source runs (`None`: constant voltage commands)."""
-    try:
-        import pandapower.networks as pn
-    except ImportError as e:  # an optional dependency
-        raise ImportError("case33bw needs pandapower: pip install 'energyjax[networks]'") from e
-    net = pn.case33bw()
-    plant = InverterRLC() if plant is None else plant
-    o = options
-    bad = [s for s in o.sources if s not in set(int(b) for b in net.bus.index)]
-    if bad:
-        raise NetworkError(f"case33bw: source bus {bad[0]} is not a bus of the feeder "
-                           f"(0..{len(net.bus) - 1})")
-    if o.impedance != "per-unit":
-        raise ValueError(f"Case33bwOptions.impedance must be 'per-unit', got {o.impedance!r}")
-    p_ac = float(net.load.p_mw[net.load.in_service].sum()) * 1e6
-    v_ac = float(net.bus.vn_kv.iloc[0]) * 1e3
-    z_scale = (o.v_dc**2 / o.total_load) / (v_ac**2 / p_ac)
-    omega = 2 * np.pi * o.frequency
-    nodes = tuple(str(int(b)) for b in net.bus.index)
-    lines = []
-    for _, ln in net.line[net.line.in_service].iterrows():
-        R = float(ln.r_ohm_per_km * ln.length_km / ln.parallel) * z_scale
-        X = float(ln.x_ohm_per_km * ln.length_km / ln.parallel) * z_scale
-        lines.append(Line(str(int(ln.from_bus)), str(int(ln.to_bus)), R, X / omega))
-    scale = o.total_load / p_ac
-    loads = {}
-    for _, ld in net.load[net.load.in_service].iterrows():
-        n = str(int(ld.bus))
-        p = float(ld.p_mw) * 1e6 * scale
-        loads[n] = ConstantLoad(p) if n not in loads else loads[n] + ConstantLoad(p)
-    srcs = {str(s): Source(plant, v_ref=o.v_dc, nominal_load=o.total_load / len(o.sources),
-                           controller=controller) for s in o.sources}
-    buses = {n: o.bus_capacitance for n in nodes if n not in srcs}
-    return Network(nodes, srcs, buses, lines, loads)
-
-
-def synthetic_network(n, kind="radial", *, seed=0, source_every=5, plant=None, controller=None,
-                      load=(100.0, 300.0), R=(0.02, 0.1), L=(1e-6, 5e-6),
-                      bus_capacitance=2.2e-3, v_ref=80.0, chords=None):
-    """A seeded random DC network of `n` nodes, for scaling studies.
-
-    - `kind`: `"radial"` (a random recursive tree: node k joins a uniformly drawn earlier
-      node) or `"meshed"` (that tree plus `chords` extra lines between random node pairs
-      not yet joined; default `n // 5`).
-    - A source (the paper's RLC by default, with `controller`) at every `source_every`-th
-      node, node 0 included; a bus capacitor (`bus_capacitance` [F]) at the others.
-    - A constant load drawn uniformly in `load` [W] at every node, line `R` [Ω] and `L`
-      [H] uniformly in their ranges; every source at `v_ref` [V].
-    """
-    if not (isinstance(n, int) and n >= 2):
-        raise ValueError(f"synthetic_network: n must be an int >= 2, got {n!r}")
-    if kind not in ("radial", "meshed"):
-        raise ValueError(f"synthetic_network: kind must be 'radial' or 'meshed', got {kind!r}")
-    rng = np.random.default_rng(seed)
-    plant = InverterRLC() if plant is None else plant
-    nodes = tuple(f"n{k}" for k in range(n))
-    edges = [(int(rng.integers(0, k)), k) for k in range(1, n)]
-    if kind == "meshed":
-        joined = {frozenset(e) for e in edges}
-        want = n // 5 if chords is None else int(chords)
-        tries = 0
-        while want > 0 and tries < 100 * n:
-            a, b = (int(x) for x in rng.integers(0, n, 2))
-            tries += 1
-            if a != b and frozenset((a, b)) not in joined:
-                joined.add(frozenset((a, b)))
-                edges.append((a, b))
-                want -= 1
-    lines = [Line(nodes[a], nodes[b], float(rng.uniform(*R)), float(rng.uniform(*L)))
-             for a, b in edges]
-    src_nodes = nodes[::source_every]
-    share = np.mean(load) * n / len(src_nodes)
-    sources = {m: Source(plant, v_ref=v_ref, nominal_load=float(share), controller=controller)
-               for m in src_nodes}
-    buses = {m: bus_capacitance for m in nodes if m not in sources}
-    loads = {m: ConstantLoad(float(rng.uniform(*load))) for m in nodes}
-    return Network(nodes, sources, buses, lines, loads)
