@@ -1,0 +1,1231 @@
+"""The figures on the user pages, rendered from the results files that hold them.
+
+    python benchmarks/pages.py            # rewrite every marked figure in place
+    python benchmarks/pages.py --check    # exit 1 and list each figure that disagrees
+    python benchmarks/pages.py --list     # every marked figure: page, source, key, text
+
+A figure that a run produced is written on a page between two HTML comments, which
+GitHub and the documentation site do not show:
+
+    at matched accuracy <!-- fig work_precision_pooled.json casadi_ratio_default -->5.3–6.7×<!-- /fig -->
+
+The opening comment names the results file and a key of `FIGURES`. Several runs are
+joined with `+` (`work_precision_pooled.json+work_precision_pooled_2.json`): the figure
+is then computed over all of them, a range over two runs for instance. A file is looked
+up in `benchmarks/results/`, then in `docs/results/` (a path inside either, such as
+`network/case33bw-mc-1ms.json`, works too); `.json` files are parsed, any other file
+(a `.log`) is passed as text. Each key is a small function of the loaded files that
+returns the figure's text; the functions compute as the scripts that wrote the files do
+(the work-precision ratios by the same log-log interpolation as `work_precision.py`).
+
+The pages are README.md, BENCHMARKS.md and docs/**/*.md. A marker may not open a
+Markdown block (a line after a blank line): Python-Markdown would read it as an HTML
+block. Only the standard library is imported, so the check runs in a fraction of a
+second (`tests/test_pages.py`).
+"""
+
+import argparse
+import json
+import math
+import pathlib
+import re
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+RESULTS = ("benchmarks/results", "docs/results")
+MARKER = re.compile(
+    r"<!-- fig (?P<source>\S+) (?P<key>[\w.-]+) -->(?P<text>.*?)<!-- /fig -->"
+)
+OPENS_BLOCK = re.compile(r"(?:\A|\n[ \t]*\n)[ \t]*<!-- fig ")
+
+FIGURES = {}
+
+
+def figure(key):
+    """Register `fn(*files) -> str` as the figure `key`."""
+
+    def register(fn):
+        if key in FIGURES:
+            raise ValueError(f"figure {key!r} registered twice")
+        FIGURES[key] = fn
+        return fn
+
+    return register
+
+
+# -------------------------------------------------------------------- formatting
+
+
+def num(x, sig=2):
+    """`x` to `sig` significant figures, but every integer digit from 10**sig on (126, not
+    130); digits grouped by a space from 1 000 on, as the pages write them (1 168)."""
+    if x == 0:
+        return "0"
+    dec = max(0, sig - 1 - math.floor(math.log10(abs(x))))
+    x = round(x, dec)
+    dec = max(0, sig - 1 - math.floor(math.log10(abs(x)))) if x else 0  # 9.96 -> 10
+    if dec == 0:
+        return count(x)
+    return f"{x:.{dec}f}"
+
+
+def fixed(x, dec=1):
+    return f"{x:.{dec}f}"
+
+
+def fixed2(x):
+    return fixed(x, 2)
+
+
+def count(x):
+    """An integer, grouped as `num` groups it (2 718, 10 258)."""
+    x = round(x)
+    return f"{x:,}".replace(",", " ") if abs(x) >= 1000 else str(x)
+
+
+def rounded(x, sig=2):
+    """`x` rounded to `sig` significant figures in every digit (6 447 -> 6 400)."""
+    digits = math.floor(math.log10(abs(x))) + 1
+    return count(round(x, sig - digits)) if digits > sig else num(x, sig)
+
+
+def sci(x, sig=2):
+    """`x` as 1.2e-7 (no exponent padding, as the pages write it)."""
+    mant, exp = f"{x:.{sig - 1}e}".split("e")
+    return f"{mant}e{int(exp)}"
+
+
+def span(values, fmt=num, suffix=""):
+    """min–max of `values` as formatted text ("5.3–7.3×"); one value if they agree."""
+    lo, hi = fmt(min(values)), fmt(max(values))
+    return (lo if lo == hi else f"{lo}–{hi}") + suffix
+
+
+def listing(items):
+    """ "a", "a and b", "a, b and c"."""
+    items = list(items)
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def runs(count, of):
+    words = {1: "one", 2: "two", 3: "three"}
+    if count == of:
+        return "both runs" if of == 2 else f"all {words.get(of, of)} runs"
+    if count == 0:
+        return "neither run" if of == 2 else "no run"
+    return f"{words.get(count, count)} run of {words.get(of, of)}"
+
+
+def json_lines(text):
+    """The JSON objects of a log, one a line (the lines that start with `{`)."""
+    return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+
+
+def log_table(text):
+    """The rows of the first Markdown table in a log, as dicts by header."""
+    lines = [line for line in text.splitlines() if line.startswith("|")]
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    return [dict(zip(cells[0], row)) for row in cells[2:]]
+
+
+# ----------------------------------------------------------- provenance of a run
+
+
+def _meta(doc):
+    if not isinstance(doc, dict):
+        return {}
+    return doc.get("meta") or doc.get("provenance") or doc.get("machine") or {}
+
+
+@figure("commit")
+def _commit(*docs):
+    """The commits the runs were made at (`git_commit` of their provenance)."""
+    return listing(dict.fromkeys(_meta(d)["git_commit"][:7] for d in docs))
+
+
+@figure("date")
+def _date(*docs):
+    """The dates the runs were made (`created` of their provenance)."""
+    return listing(dict.fromkeys(_meta(d)["created"][:10] for d in docs))
+
+
+@figure("machine")
+def _machine(*docs):
+    """The machine the provenance records: cores, OS and architecture, jax."""
+    out = []
+    for d in docs:
+        m = _meta(d)
+        cores = m.get("cores") or m.get("cpus")
+        if cores is None:
+            devices = m.get("devices")
+            cores = devices if isinstance(devices, int) else len(devices)
+        platform = m.get("platform") or m.get("machine") or ""
+        system = platform.split("-")[0]
+        arch = next((p for p in ("x86_64", "aarch64", "arm64") if p in platform), "")
+        jax = (m.get("versions") or {}).get("jax") or m.get("jax")
+        text = f"{cores} CPU cores, {system} {arch}".rstrip()
+        out.append(text + (f", jax {jax}" if jax else ""))
+    return listing(dict.fromkeys(out))
+
+
+# ------------------------------------------------------------- work-precision
+
+TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at (work_precision.py)
+SOLVERS = {
+    "default": "energyjax rodas5",
+    "pooled": "energyjax rodas5-pooled",
+    "unrolled": "energyjax rodas5-unrolled",
+    "rodas4": "energyjax rodas4",
+    "rodas3p": "energyjax rodas3p",
+}
+PEERS = {
+    "casadi": "casadi cvodes",
+    "lsoda": "scipy LSODA",
+    "bdf": "scipy BDF",
+    "radau": "scipy Radau",
+}
+PEER_TARGETS = {"casadi": 5.0, "lsoda": 100.0}
+
+
+def interpolate(points, x):
+    """log-log interpolation of y at `x` from (x, y) points; None outside their range
+    (`work_precision.interpolate`, `network_scaling.interpolate`)."""
+    pts = sorted((a, b) for a, b in points if a and a > 0 and b and b > 0)
+    if len(pts) < 2 or not pts[0][0] <= x <= pts[-1][0]:
+        return None
+    lx = math.log(x)
+    for i in range(len(pts) - 1):
+        (x0, y0), (x1, y1) = pts[i], pts[i + 1]
+        if x0 <= x <= x1:
+            if x1 == x0:
+                return y0
+            t = (lx - math.log(x0)) / (math.log(x1) - math.log(x0))
+            return math.exp(math.log(y0) + t * (math.log(y1) - math.log(y0)))
+    return None
+
+
+def wp_ratios(doc, tool, peer):
+    """energyjax `tool`'s throughput over `peer`'s at each peer error in the target
+    range, the energyjax points interpolated log-log."""
+    rows = doc["rows"]
+    ours = [(r["error_V"], r["traj_per_s"]) for r in rows if r["tool"] == tool]
+    out = []
+    for r in rows:
+        if r["tool"] != peer or not r.get("traj_per_s"):
+            continue
+        if not TARGET[0] <= r["error_V"] <= TARGET[1]:
+            continue
+        w = interpolate(ours, r["error_V"])
+        if w is not None:
+            out.append(w / r["traj_per_s"])
+    return out
+
+
+def _ratio_span(solver, peer):
+    def fn(*docs):
+        return span(
+            [q for d in docs for q in wp_ratios(d, SOLVERS[solver], PEERS[peer])],
+            suffix="×",
+        )
+
+    fn.__doc__ = (
+        f"{SOLVERS[solver]} over {PEERS[peer]} at the peer's errors in "
+        "1e-4 to 1e-2 V, min–max over the runs."
+    )
+    return fn
+
+
+def _runs_met(solver, peer):
+    def fn(*docs):
+        target = PEER_TARGETS[peer]
+        met = sum(min(wp_ratios(d, SOLVERS[solver], PEERS[peer])) >= target for d in docs)
+        return runs(met, len(docs))
+
+    fn.__doc__ = (
+        f"In how many runs {SOLVERS[solver]} reached {PEER_TARGETS[peer]:g}× "
+        f"{PEERS[peer]} at every matched point."
+    )
+    return fn
+
+
+for _s in SOLVERS:
+    for _p in PEERS:
+        figure(f"{_p}_ratio_{_s}")(_ratio_span(_s, _p))
+        if _p in PEER_TARGETS:
+            figure(f"{_p}_runs_met_{_s}")(_runs_met(_s, _p))
+
+
+@figure("us_per_step")
+def _us_per_step(*docs):
+    """µs per step per trajectory per core, every energyjax row of the runs."""
+    return span(
+        [
+            r["us_per_step_per_core"]
+            for d in docs
+            for r in d["rows"]
+            if r["tool"].startswith("energyjax")
+        ]
+    )
+
+
+@figure("us_per_step_rodas3p")
+def _us_per_step_rodas3p(*docs):
+    return span(
+        [
+            r["us_per_step_per_core"]
+            for d in docs
+            for r in d["rows"]
+            if r["tool"] == SOLVERS["rodas3p"]
+        ]
+    )
+
+
+@figure("rodas3p_over_rodas5")
+def _rodas3p_over_rodas5(*docs):
+    """Rodas3P's throughput over Rodas5's at every peer point in the target range."""
+    out = []
+    for d in docs:
+        for peer in PEERS.values():
+            a = wp_ratios(d, SOLVERS["rodas3p"], peer)
+            b = wp_ratios(d, SOLVERS["default"], peer)
+            out += [x / y for x, y in zip(a, b)]
+    return span(out)
+
+
+@figure("rodas3p_error_over_rodas5")
+def _rodas3p_error(*docs):
+    """Rodas3P's error over Rodas5's at the same rtol."""
+    out = []
+    for d in docs:
+        ours = {
+            r["rtol"]: r["error_V"] for r in d["rows"] if r["tool"] == SOLVERS["default"]
+        }
+        out += [
+            r["error_V"] / ours[r["rtol"]]
+            for r in d["rows"]
+            if r["tool"] == SOLVERS["rodas3p"] and r["rtol"] in ours
+        ]
+    return span(out, suffix="×")
+
+
+# ---------------------------------------------------- compile time, step profile
+
+
+def _compile(solver, field):
+    def fn(*logs):
+        return span(
+            [r[field] for log in logs for r in json_lines(log) if r["solver"] == solver],
+            fmt=fixed,
+        )
+
+    fn.__doc__ = f"`{field}` of `compile_time.py {solver}`, min–max over its runs [s]."
+    return fn
+
+
+for _solver, _name in (
+    ("rodas5", "default"),
+    ("rodas5-pooled", "pooled"),
+    ("rodas5-unrolled", "unrolled"),
+):
+    figure(f"compile_solve_{_name}")(_compile(_solver, "batched_solve_compile_s"))
+    figure(f"compile_trace_{_name}")(_compile(_solver, "of_which_trace_s"))
+    figure(f"compile_xla_{_name}")(_compile(_solver, "xla_compile_s"))
+    figure(f"compile_tuning_forward_{_name}")(_compile(_solver, "tuning_first_forward_s"))
+    figure(f"compile_tuning_grad_{_name}")(
+        _compile(_solver, "tuning_first_value_and_grad_s")
+    )
+
+
+def _profile(log, n_save=201):
+    return next(r for r in json_lines(log) if r.get("n_save") == n_save)
+
+
+@figure("profile_kernels")
+def _profile_kernels(log):
+    """XLA kernels a batched step launches (`step_profile.py`, 201 save points)."""
+    return num(_profile(log)["kernels_per_step"], 3)
+
+
+@figure("profile_us")
+def _profile_us(log):
+    return num(_profile(log)["us_per_step_per_trajectory"])
+
+
+@figure("profile_gflops")
+def _profile_gflops(log):
+    return num(_profile(log)["gflop_per_s"])
+
+
+@figure("profile_flops")
+def _profile_flops(log):
+    return rounded(
+        next(r for r in json_lines(log) if "flops_per_step_per_trajectory" in r)[
+            "flops_per_step_per_trajectory"
+        ]
+    )
+
+
+# ----------------------------------------------------------------- step control
+
+
+@figure("pi_steps_scenario")
+def _pi_steps_scenario(doc):
+    """PI (0.2, 0.4) steps at the same error over integral control's, the scenario."""
+    return span(doc["relative_work"]["scenario"]["PI 0.2/0.4"], fmt=fixed2)
+
+
+@figure("pi_fewer_steps_scenario")
+def _pi_fewer(doc):
+    w = doc["relative_work"]["scenario"]["PI 0.2/0.4"]
+    return span([100 * (1 - x) for x in w], suffix=" %")
+
+
+def _pi_loops(*loops):
+    def fn(doc):
+        return span(
+            [x for loop in loops for x in doc["relative_work"][loop]["PI 0.2/0.4"]],
+            fmt=fixed2,
+        )
+
+    fn.__doc__ = f"PI (0.2, 0.4) over integral control's steps: {', '.join(loops)}."
+    return fn
+
+
+figure("pi_steps_brayton_moser")(_pi_loops("rlc-timevarying Brayton-Moser"))
+figure("pi_steps_generator_fblc")(_pi_loops("generator FBLC"))
+figure("pi_steps_rlc_fblc")(_pi_loops("rlc-constant FBLC", "rlc-timevarying FBLC"))
+figure("pi_steps_other_loops")(
+    _pi_loops(
+        "rlc-constant proportional",
+        "rlc-constant SMC",
+        "rlc-timevarying SMC",
+        "generator droop",
+        "generator SMC",
+    )
+)
+
+
+@figure("pi_error_at_1e-2")
+def _pi_error(doc):
+    """The scenario's error at rtol 1e-2: integral control's, then PI (0.2, 0.4)'s [V]."""
+    e = {r["controller"]: r["error"] for r in doc["scenario"] if r["rtol"] == 1e-2}
+    return f"{num(e['I'])} V under it and {num(e['PI 0.2/0.4'])} V"
+
+
+# -------------------------------------------------------------------- first step
+
+
+def _first_step(dt0, rtol):
+    def fn(doc):
+        return fixed(
+            next(
+                r["mean_steps"]
+                for r in doc["rows"]
+                if r["dt0"] == dt0 and r["rtol"] == rtol
+            )
+        )
+
+    fn.__doc__ = f"Mean steps with dt0 = {dt0} at rtol {rtol:g}."
+    return fn
+
+
+for _dt0 in ("1e-6", "1e-4", "none"):
+    for _rtol in (1e-2, 1e-4, 1e-6, 1e-8):
+        figure(f"first_step_{_dt0}_{_rtol:.0e}".replace("e-0", "e-"))(
+            _first_step(_dt0, _rtol)
+        )
+
+
+def _first_step_saving(rtol):
+    def fn(doc):
+        m = {(r["dt0"], r["rtol"]): r["mean_steps"] for r in doc["rows"]}
+        return num(100 * (1 - m["1e-4", rtol] / m["1e-6", rtol])) + " %"
+
+    fn.__doc__ = (
+        f"The share of steps a fixed 1e-4 s first step saves against 1e-6 s, rtol {rtol:g}."
+    )
+    return fn
+
+
+for _rtol in (1e-2, 1e-4, 1e-6, 1e-8):
+    figure(f"first_step_saving_{_rtol:.0e}".replace("e-0", "e-"))(_first_step_saving(_rtol))
+
+
+# --------------------------------------------------------------- batches, pooling
+
+
+def _pool_median(doc, config):
+    return next(r["traj_per_s_median"] for r in doc["rows"] if r["config"] == config)
+
+
+@figure("pooling_gain")
+def _pooling_gain(doc):
+    """`simulate_batch` with 64 and 128 lanes over `chunked_vmap`'s median throughput,
+    2 devices."""
+    base = _pool_median(doc, "chunked_vmap 128, 2 devices")
+    return span(
+        [
+            _pool_median(doc, f"simulate_batch {n} lanes, 2 devices") / base
+            for n in (64, 128)
+        ],
+        fmt=lambda x: num(x, 3),
+        suffix="×",
+    )
+
+
+@figure("pooling_gain_one_device")
+def _pooling_gain_one(doc):
+    return (
+        num(
+            _pool_median(doc, "simulate_batch 64 lanes, 1 device")
+            / _pool_median(doc, "chunked_vmap 128, 1 device"),
+            3,
+        )
+        + "×"
+    )
+
+
+@figure("pooling_idle")
+def _pooling_idle(doc):
+    """The share of lane-steps idle in chunks of 128 under `vmap` (1 - mean/max)."""
+    return num(100 * (1 - doc["meta"]["chunked_mean_over_max"])) + " %"
+
+
+def _mc_pool(experiment):
+    def fn(doc):
+        rate = {
+            r["config"].split(",")[0]: r["rate_median"]
+            for r in doc["rows"]
+            if r["experiment"] == experiment
+        }
+        return num(rate["simulate_batch"] / rate["vmap"], 3) + "×"
+
+    fn.__doc__ = (
+        f"Monte Carlo samples/s after the first chunk, pooled over vmap: {experiment}."
+    )
+    return fn
+
+
+figure("mc_pooling_gain_rlc")(_mc_pool("rlc-timevarying"))
+figure("mc_pooling_gain_generator")(_mc_pool("generator"))
+
+
+@figure("mc_rate")
+def _mc_rate(*docs):
+    """Monte Carlo samples/s after the first (compiling) chunk, over every N of the runs."""
+    return span([r["samples_per_s_after_first_chunk"] for d in docs for r in d["rows"]])
+
+
+@figure("mc_first_chunk")
+def _mc_first_chunk(*docs):
+    return span([r["first_chunk_s"] for d in docs for r in d["rows"]], fmt=fixed)
+
+
+@figure("mc_peak_rss")
+def _mc_peak_rss(*docs):
+    """Peak RSS [MiB] for each N, in increasing N."""
+    rows = sorted((r for d in docs for r in d["rows"]), key=lambda r: r["n"])
+    return listing(
+        [
+            num(r["peak_rss_mib"], 3)
+            if r["peak_rss_mib"] < 1000
+            else num(r["peak_rss_mib"], 4)
+            for r in rows
+        ]
+    )
+
+
+@figure("mc_wall_100k")
+def _mc_wall_100k(doc):
+    return fixed(next(r["wall_s"] for r in doc["rows"] if r["n"] == 100_000))
+
+
+# ------------------------------------------------------- one tuning step, gradient
+
+
+@figure("tuning_step_ratio")
+def _tuning_step_ratio(doc):
+    """Value and gradient over the forward pass, every preset."""
+    return span([r["ratio"] for r in doc["rows"]], suffix="×")
+
+
+@figure("tuning_one_tangent_ratio")
+def _tuning_one_tangent(doc):
+    return span([r["one_tangent_ratio"] for r in doc["rows"]], suffix="×")
+
+
+@figure("tuning_tangent_cost")
+def _tuning_tangent_cost(doc):
+    """Forward passes one tangent adds to the primal (one-tangent ratio less one)."""
+    return span([r["one_tangent_ratio"] - 1 for r in doc["rows"]])
+
+
+def _mode_rows(doc, mode):
+    return sorted(
+        (r for r in doc["rows"] if r["mode"] == mode), key=lambda r: r["n_params"]
+    )
+
+
+@figure("reverse_mode_ratio")
+def _reverse_ratio(doc):
+    """Reverse mode's value and gradient over a value, at every parameter count."""
+    return span([r["ratio_to_value"] for r in _mode_rows(doc, "reverse")], suffix="×")
+
+
+@figure("forward_mode_ratio_2")
+def _forward_ratio_2(doc):
+    return num(_mode_rows(doc, "forward")[0]["ratio_to_value"]) + "×"
+
+
+@figure("forward_mode_per_parameter")
+def _forward_per_parameter(doc):
+    """The forward passes each parameter adds in forward mode (first to last count)."""
+    rows = _mode_rows(doc, "forward")
+    a, b = rows[0], rows[-1]
+    return num(
+        (b["ratio_to_value"] - a["ratio_to_value"]) / (b["n_params"] - a["n_params"])
+    )
+
+
+@figure("gradient_modes_compile")
+def _gradient_modes_compile(doc):
+    """First calls [s]: reverse mode's, then forward mode's."""
+    first = {
+        m: [r["first_call_s"] for r in _mode_rows(doc, m)] for m in ("reverse", "forward")
+    }
+    return (
+        f"{span(first['reverse'], fmt=lambda x: num(x))} s against "
+        f"{span(first['forward'], fmt=lambda x: num(x))} s"
+    )
+
+
+# ----------------------------------------------------- tuning against derivative-free
+
+METHODS = {
+    "nelder_mead": ("SciPy Nelder-Mead",),
+    "lbfgsb": ("SciPy L-BFGS-B (energyjax gradient)",),
+    "energyjax_lbfgs": ("energyjax tune, L-BFGS",),
+    "cmaes": ("CMA-ES (cma, sigma0 1, seed 0)", "CMA-ES (cma, sigma0 1, seed 1)"),
+}
+
+
+def _evals(method):
+    def fn(doc):
+        found = [
+            doc["methods"][m]["within_1pct"]["evals"]
+            for m in METHODS[method]
+            if m in doc["methods"] and doc["methods"][m]["within_1pct"]
+        ]
+        return span(found)
+
+    fn.__doc__ = f"Forward-equivalent evaluations to 1 % of the best cost: {method}."
+    return fn
+
+
+for _m in METHODS:
+    figure(f"evals_{_m}")(_evals(_m))
+
+
+@figure("cmaes_over_gradient")
+def _cmaes_over_gradient(doc):
+    """CMA-ES's evaluations to 1 % over L-BFGS-B's (energyjax gradient)."""
+    m = doc["methods"]
+    return (
+        num(
+            m[METHODS["cmaes"][0]]["within_1pct"]["evals"]
+            / m[METHODS["lbfgsb"][0]]["within_1pct"]["evals"]
+        )
+        + "×"
+    )
+
+
+def _scaling(method):
+    def fn(doc):
+        return span(
+            [
+                r["methods"][method]["within_1pct"]["evals"]
+                for r in doc["runs"]
+                if method in r["methods"] and r["methods"][method]["within_1pct"]
+            ]
+        )
+
+    fn.__doc__ = f"Evaluations to 1 % over the gain schedules that reached it: {method}."
+    return fn
+
+
+figure("scaling_evals_gradient")(_scaling(METHODS["lbfgsb"][0]))
+figure("scaling_evals_cmaes")(_scaling(METHODS["cmaes"][0]))
+
+
+@figure("scaling_parameters")
+def _scaling_parameters(doc):
+    """The parameter counts of the sweep (two gains per band)."""
+    return span([2 * r["schedule"] for r in doc["runs"]], fmt=count)
+
+
+@figure("rlc_applied_voltage")
+def _rlc_applied_voltage(doc):
+    """The RLC's applied voltage over every gain and study measured, without limits [V]."""
+    rows = [r for r in doc["rows"] if r["study"].startswith("rlc")]
+    return f"{num(min(r['u_min'] for r in rows))}–{num(max(r['u_max'] for r in rows))}"
+
+
+@figure("rlc_rated_input")
+def _rlc_rated_input(doc):
+    lo, hi = next(r["rated_u"] for r in doc["rows"] if r["study"].startswith("rlc"))
+    return f"{num(lo)}–{num(hi)}"
+
+
+def _valve(gains):
+    def fn(doc):
+        return num(
+            next(
+                r["u_max"]
+                for r in doc["rows"]
+                if r["study"] == "generator" and r["gains"] == gains
+            )
+        )
+
+    fn.__doc__ = (
+        f"The valve travel the generator's FBLC asks for at the {gains} gains [cm]."
+    )
+    return fn
+
+
+figure("generator_valve_paper")(_valve("paper"))
+figure("generator_valve_tuned")(_valve("published tuned"))
+
+
+@figure("generator_valve_rated")
+def _valve_rated(doc):
+    return num(next(r["rated_u"][1] for r in doc["rows"] if r["study"] == "generator"), 3)
+
+
+# ------------------------------------------------------------------------ networks
+
+
+def _net_rows(doc, n, kind, method):
+    return [
+        r
+        for r in doc["rows"]
+        if r["n"] in n and r["kind"] in kind and r["method"] == method
+    ]
+
+
+def _net_us(n, kind, method):
+    def fn(*docs):
+        return span(
+            [
+                r["us_per_step_per_component"]
+                for d in docs
+                for r in _net_rows(d, n, kind, method)
+            ]
+        )
+
+    fn.__doc__ = f"µs per step per component: {method}, N in {n}, {kind}."
+    return fn
+
+
+def _net_ratio(n, kind, method):
+    def fn(*docs):
+        out = []
+        for d in docs:
+            for size in n:
+                for k in kind:
+                    ours = [
+                        (r["error_V"], r["wall_s"])
+                        for r in _net_rows(d, (size,), (k,), method)
+                    ]
+                    for r in _net_rows(d, (size,), (k,), "scipy"):
+                        w = interpolate(ours, r["error_V"]) if r["error_V"] else None
+                        if w is not None:
+                            out.append(r["wall_s"] / w)
+        return span(out, suffix="×")
+
+    fn.__doc__ = (
+        f"Throughput over SciPy BDF's at its accuracy: {method}, N in {n}, {kind} "
+        "(`network_scaling.report`)."
+    )
+    return fn
+
+
+BOTH = ("radial", "meshed")
+for _name, _n, _kind in (
+    ("1000", (1000,), BOTH),
+    ("1000_radial", (1000,), ("radial",)),
+    ("1000_meshed", (1000,), ("meshed",)),
+    ("100", (100,), BOTH),
+    ("10", (10,), BOTH),
+    ("up_to_100", (10, 100), BOTH),
+):
+    figure(f"net_us_sparse_{_name}")(_net_us(_n, _kind, "sparse"))
+    figure(f"net_ratio_sparse_{_name}")(_net_ratio(_n, _kind, "sparse"))
+figure("net_us_dense_10")(_net_us((10,), BOTH, "dense"))
+figure("net_ratio_superlu_1000")(_net_ratio((1000,), BOTH, "superlu"))
+
+
+@figure("net_superlu_over_sparse")
+def _net_superlu_over_sparse(doc):
+    """A SuperLU step's cost over the sparse (XLA) step's, per size, kind and tolerance."""
+    out = []
+    for r in doc["rows"]:
+        if r["method"] != "superlu":
+            continue
+        s = [
+            q
+            for q in _net_rows(doc, (r["n"],), (r["kind"],), "sparse")
+            if q["tol"] == r["tol"]
+        ]
+        out.append(r["us_per_step_per_component"] / s[0]["us_per_step_per_component"])
+    return span(out, suffix="×")
+
+
+@figure("net_compile_sparse_1000")
+def _net_compile(*docs):
+    """The sparse step's compile at N = 1 000 [s], radial and meshed (the first call less
+    the best; the rows after a network's first reuse its compiled code)."""
+    return span(
+        [
+            max(r["compile_s"] for r in _net_rows(d, (1000,), (kind,), "sparse"))
+            for d in docs
+            for kind in BOTH
+        ],
+        fmt=fixed,
+    )
+
+
+M0_COMMUNICATION = (
+    5.4  # W/s: the SMC gain M∘ of network_communication.py (M0, M1 = 5.4, 2.9)
+)
+
+
+def _sampled(doc, law=None):
+    return [
+        r
+        for r in doc["rows"]
+        if r["period_ms"] is not None and (law is None or r["law"] == law)
+    ]
+
+
+@figure("comm_ideal_error")
+def _comm_ideal(doc):
+    """The energy laws' worst peak error with ideal communication [V]."""
+    return sci(
+        max(
+            r["peak_error_V"]
+            for r in doc["rows"]
+            if r["period_ms"] is None and r["law"] in ("fblc", "smc-tanh")
+        )
+    )
+
+
+@figure("comm_error_fastest_mV")
+def _comm_fastest(doc):
+    """The worst node's peak error at the shortest period, the worse law [mV]."""
+    fastest = min(r["period_ms"] for r in _sampled(doc))
+    return num(
+        1e3 * max(r["peak_error_V"] for r in _sampled(doc) if r["period_ms"] == fastest)
+    )
+
+
+@figure("comm_error_slowest")
+def _comm_slowest(doc):
+    """The worst node's peak error at the longest period, the worse law [V]."""
+    slowest = max(r["period_ms"] for r in _sampled(doc))
+    return num(max(r["peak_error_V"] for r in _sampled(doc) if r["period_ms"] == slowest))
+
+
+@figure("comm_periods")
+def _comm_periods(doc):
+    return span([r["period_ms"] for r in _sampled(doc)], fmt=lambda x: f"{x:g}")
+
+
+@figure("comm_fblc_condition")
+def _comm_condition(doc):
+    """Share of instants where the FBLC condition holds at the worst node, sampled."""
+    return span(
+        [100 * r["fblc_condition_worst_node"] for r in _sampled(doc, "fblc")], suffix=" %"
+    )
+
+
+@figure("comm_qm_over_m0")
+def _comm_qm(doc):
+    """The largest estimation error |Q̇ᵐ| over the SMC gain M∘, sampled."""
+    return span(
+        [r["max_abs_Qm"] / M0_COMMUNICATION for r in _sampled(doc, "smc-tanh")], suffix="×"
+    )
+
+
+def _comm_law(law):
+    def fn(doc):
+        return num(next(r["steady_state_error_V"] for r in doc["rows"] if r["law"] == law))
+
+    fn.__doc__ = (
+        f"The worst node's steady-state error under {law}, ideal communication [V]."
+    )
+    return fn
+
+
+figure("comm_droop_error")(_comm_law("droop"))
+figure("comm_proportional_error")(_comm_law("proportional"))
+
+
+def _change(before, after):
+    def fn(doc):
+        return num(100 * abs(doc[after] / doc[before] - 1)) + " %"
+
+    fn.__doc__ = f"|{after} / {before} − 1|, in per cent."
+    return fn
+
+
+figure("net_train_change")(_change("train_before", "train_after"))
+figure("net_val_change")(_change("val_before", "val_after"))
+
+
+@figure("net_iterations")
+def _net_iterations(doc):
+    return str(doc["steps"])
+
+
+@figure("net_gains")
+def _net_gains(doc):
+    return (
+        "("
+        + ", ".join(
+            num(g) if g < 1 else num(g, 4) if g >= 1000 else num(g) for g in doc["gains"]
+        )
+        + ")"
+    )
+
+
+@figure("net_max_gain_change")
+def _net_max_gain_change(doc):
+    change = max(abs(g / g0 - 1) for g, g0 in zip(doc["gains"], doc["initial_gains"]))
+    return num(100 * change) + " %"
+
+
+def _baseline(method):
+    def fn(doc):
+        best = next(r["best"] for r in doc["rows"] if r["method"] == method)
+        return num(doc["start_cost"] / best) + "×"
+
+    fn.__doc__ = f"The start cost over {method}'s best (ring4, one shared pair)."
+    return fn
+
+
+figure("net_cmaes_factor")(_baseline("CMA-ES"))
+figure("net_nelder_mead_factor")(_baseline("Nelder-Mead"))
+
+
+@figure("net_lbfgs_change")
+def _net_lbfgs_change(doc):
+    best = next(r["best"] for r in doc["rows"] if r["method"] == "energyjax L-BFGS")
+    return num(100 * (1 - best / doc["start_cost"]), 1) + " %"
+
+
+@figure("net_cmaes_gains")
+def _net_cmaes_gains(doc):
+    gains = next(r["gains"] for r in doc["rows"] if r["method"] == "CMA-ES")
+    return "(" + ", ".join(num(g, 3) if g < 1000 else num(g, 4) for g in gains) + ")"
+
+
+@figure("net_winner_sources")
+def _net_winner_sources(doc):
+    """The ring sizes at which CMA-ES found the lowest cost."""
+    wins = [
+        str(r["sources"])
+        for r in doc["runs"]
+        if min(r["rows"], key=lambda q: q["best"])["method"] == "CMA-ES"
+    ]
+    return listing(wins)
+
+
+@figure("net_gradient_cost")
+def _net_gradient_cost(doc):
+    """A reverse-mode value and gradient through the sampled link, in values."""
+    return span([r["grad_ratio"] for r in doc["runs"]])
+
+
+@figure("net_sources")
+def _net_sources(doc):
+    return span([r["sources"] for r in doc["runs"]], fmt=count)
+
+
+@figure("fixed_x0_collapsed")
+def _fixed_x0_collapsed(doc):
+    """From the paper's fixed initial state: the profiles that lose the operating point
+    (`port_collapse`), of those run (`rlc_fblc.py`)."""
+    fx = doc["fixed_x0"]
+    counts = dict(zip(fx["status_names"], fx["energyjax_status_counts"]))
+    return f"{counts['port_collapse']} of {fx['n']}"
+
+
+@figure("fixed_x0_finished")
+def _fixed_x0_finished(doc):
+    fx = doc["fixed_x0"]
+    return str(dict(zip(fx["status_names"], fx["energyjax_status_counts"]))["ok"])
+
+
+# ------------------------------------------------------------------ solver choice
+
+
+def _steps(doc, experiment, controller, solver):
+    return next(
+        r
+        for r in doc
+        if r["experiment"] == experiment
+        and r["controller"] == controller
+        and r["solver"] == solver
+    )
+
+
+def _sc_steps(experiment, controller, solver):
+    def fn(doc):
+        r = _steps(doc, experiment, controller, solver)
+        return (
+            count(r["steps"])
+            if r["status"] == "ok"
+            else f"out of steps ({count(r['steps'])})"
+        )
+
+    fn.__doc__ = f"Steps of {experiment} {controller} under {solver}."
+    return fn
+
+
+for _exp, _ctrl, _name in (
+    ("rlc_constant", "FBLC", "rlc_fblc"),
+    ("rlc_timevarying", "Brayton-Moser", "brayton_moser"),
+    ("rlc_timevarying", "FBLC", "rlc_tv_fblc"),
+    ("generator_step", "FBLC", "generator_fblc"),
+):
+    for _solver in ("rodas5", "kvaerno5", "tsit5"):
+        figure(f"steps_{_name}_{_solver}")(_sc_steps(_exp, _ctrl, _solver))
+
+
+def _over_rodas5(solver):
+    def fn(doc):
+        out = [
+            r["steps"] / _steps(doc, r["experiment"], r["controller"], "rodas5")["steps"]
+            for r in doc
+            if r["solver"] == solver
+            and r["status"] == "ok"
+            and r["experiment"].startswith("rlc")
+        ]
+        return span(out, suffix="×")
+
+    fn.__doc__ = f"{solver}'s steps over Rodas5's on the RLC loops it finishes."
+    return fn
+
+
+figure("kvaerno5_over_rodas5")(_over_rodas5("kvaerno5"))
+figure("tsit5_over_rodas5")(_over_rodas5("tsit5"))
+
+
+# ------------------------------------------------------ round-off, chunks, devices
+
+
+def _roundoff_rows(log, devices):
+    return [r for r in log_table(log) if (r["devices"] == "1") == (devices == 1)]
+
+
+@figure("roundoff_chunk_sizes")
+def _roundoff_chunk_sizes(log):
+    """The padded chunk sizes on one device that gave the reference's bits."""
+    same = [
+        r["chunk size"]
+        for r in _roundoff_rows(log, 1)
+        if r["chunk size"].isdigit() and r["samples differing"].startswith("0 ")
+    ]
+    return f"{same[0]} to {same[-1]}"
+
+
+@figure("roundoff_unpadded")
+def _roundoff_unpadded(log):
+    return next(
+        r["per output"].split()[0]
+        for r in log_table(log)
+        if r["chunk size"].endswith("unpadded")
+    ).replace("e-0", "e-")
+
+
+@figure("roundoff_devices")
+def _roundoff_devices(log):
+    """The largest difference per output on several devices, of an output's largest value."""
+    rows = _roundoff_rows(log, 4)
+    worst = max(rows, key=lambda r: float(r["per output"].split()[0]))
+    return sci(float(worst["per output"].split()[0]))
+
+
+@figure("roundoff_device_count")
+def _roundoff_device_count(log):
+    return {"2": "two", "4": "four", "8": "eight"}[_roundoff_rows(log, 4)[0]["devices"]]
+
+
+@figure("roundoff_same_statuses")
+def _roundoff_same(log):
+    rows = log_table(log)
+    same = all(
+        r["statuses equal"] == "True" and r["step counts equal"] == "True" for r in rows
+    )
+    return "the same" if same else "not always the same"
+
+
+# ------------------------------------------------------------------ the machinery
+
+
+def pages(root=ROOT):
+    """The user pages: README.md, BENCHMARKS.md and docs/**/*.md."""
+    root = pathlib.Path(root)
+    found = [root / "README.md", root / "BENCHMARKS.md"]
+    return [p for p in found if p.exists()] + sorted((root / "docs").rglob("*.md"))
+
+
+def locate(name, root=ROOT):
+    for folder in RESULTS:
+        path = pathlib.Path(root) / folder / name
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"{name} is in none of {', '.join(RESULTS)}")
+
+
+_CACHE = {}
+
+
+def load(name, root=ROOT):
+    path = locate(name, root)
+    key = (path, path.stat().st_mtime_ns)
+    if key not in _CACHE:
+        text = path.read_text(encoding="utf-8")
+        _CACHE[key] = json.loads(text) if path.suffix == ".json" else text
+    return _CACHE[key]
+
+
+def compute(source, key, root=ROOT):
+    """The text of figure `key` over the `+`-joined results files of `source`."""
+    if key not in FIGURES:
+        raise KeyError(f"no figure {key!r} in benchmarks/pages.py")
+    return FIGURES[key](*(load(name, root) for name in source.split("+")))
+
+
+# What a figure can raise on a file that lacks what it reads: reported, not raised.
+FIGURE_ERRORS = (
+    OSError,
+    LookupError,
+    ValueError,
+    TypeError,
+    ArithmeticError,
+    StopIteration,
+)
+
+
+def _figures(text, root, where):
+    """(marker match, computed text or None) for each figure of `text`, and the
+    problems: a figure that cannot be computed, a marker that opens a Markdown block."""
+    problems = [
+        f"{where}:{_line(text, m.end())}: a figure marker opens a Markdown block "
+        "(put text before it on the line)"
+        for m in OPENS_BLOCK.finditer(text)
+    ]
+    found = []
+    for m in MARKER.finditer(text):
+        try:
+            found.append((m, compute(m["source"], m["key"], root)))
+        except FIGURE_ERRORS as exc:
+            problems.append(
+                f"{where}:{_line(text, m.start())}: {m['source']} {m['key']}: "
+                f"{type(exc).__name__}: {exc}"
+            )
+            found.append((m, None))
+    return found, problems
+
+
+def _line(text, at):
+    return text.count("\n", 0, at) + 1
+
+
+def render(text, root=ROOT, where="page"):
+    """`text` with every marked figure recomputed, and the problems found."""
+    found, problems = _figures(text, root, where)
+    out, end = [], 0
+    for m, new in found:
+        out.append(text[end : m.start()])
+        out.append(
+            m[0]
+            if new is None
+            else f"<!-- fig {m['source']} {m['key']} -->{new}<!-- /fig -->"
+        )
+        end = m.end()
+    return "".join(out) + text[end:], problems
+
+
+def disagreements(text, root=ROOT, where="page"):
+    """Every figure of `text` whose written text is not what its file gives, and every
+    problem `render` finds."""
+    found, out = _figures(text, root, where)
+    for m, new in found:
+        if new is not None and new != m["text"]:
+            out.append(
+                f"{where}:{_line(text, m.start())}: {m['source']} {m['key']}: "
+                f"the page says {m['text']!r}, the file gives {new!r}"
+            )
+    return out
+
+
+def check(root=ROOT, paths=None):
+    """Every disagreement on the pages (or on `paths`), as 'page:line: ...' strings."""
+    root = pathlib.Path(root)
+    out = []
+    for path in paths if paths is not None else pages(root):
+        path = pathlib.Path(path)
+        where = path.relative_to(root) if path.is_relative_to(root) else path
+        out += disagreements(path.read_text(encoding="utf-8"), root, str(where))
+    return out
+
+
+def update(root=ROOT, paths=None):
+    """Rewrite every marked figure in place; returns the pages changed and the problems."""
+    root = pathlib.Path(root)
+    changed, problems = [], []
+    for path in paths if paths is not None else pages(root):
+        path = pathlib.Path(path)
+        text = path.read_text(encoding="utf-8")
+        new, found = render(text, root, str(path))
+        problems += found
+        if new != text:
+            path.write_text(new, encoding="utf-8")
+            changed.append(path)
+    return changed, problems
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--check",
+        action="store_true",
+        help="change nothing; exit 1 and list every figure that disagrees",
+    )
+    ap.add_argument("--list", action="store_true", help="list every marked figure")
+    args = ap.parse_args(argv)
+    if args.list:
+        for path in pages():
+            text = path.read_text(encoding="utf-8")
+            for m in MARKER.finditer(text):
+                line = text.count("\n", 0, m.start()) + 1
+                print(
+                    f"{path.relative_to(ROOT)}:{line}: {m['source']} {m['key']}: {m['text']}"
+                )
+        return 0
+    if args.check:
+        found = check()
+        for line in found:
+            print(line)
+        return 1 if found else 0
+    changed, problems = update()
+    for path in changed:
+        print(f"rewrote {path.relative_to(ROOT)}")
+    for line in problems:
+        print(line)
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
