@@ -52,13 +52,10 @@ _EXPORTS = {
             "TanhSwitch", "VoltageDroop",
         ),
         "_batch": (
-            "AbstractBatching", "Chunks", "DEFAULT_CHUNK_SIZE", "DEFAULT_LANES", "Pooled",
-            "chunked_vmap",
+            "AbstractBatching", "ChunkStore", "Chunks", "DEFAULT_CHUNK_SIZE", "DEFAULT_LANES",
+            "Pooled", "StoreError", "chunk_function", "chunked_vmap", "run_chunks",
         ),
-        "_montecarlo": (
-            "ChunkStore", "StoreError", "chunk_function", "converged", "fblc_condition",
-            "run_chunks", "smc_reaching_bound",
-        ),
+        "_theorems": ("converged", "fblc_condition", "smc_reaching_bound"),
         "_solution": ("STATUS_NAMES", "Solution", "Status", "quantity_units",
                       "state_labels", "status_name"),
         "_solvers": ("AbstractRosenbrock", "Rodas3P", "Rodas4", "Rodas5"),
@@ -158,13 +155,13 @@ if TYPE_CHECKING:
     from ._batch import Chunks as Chunks
     from ._batch import Pooled as Pooled
     from ._batch import chunked_vmap as chunked_vmap
-    from ._montecarlo import ChunkStore as ChunkStore
-    from ._montecarlo import StoreError as StoreError
-    from ._montecarlo import chunk_function as chunk_function
-    from ._montecarlo import converged as converged
-    from ._montecarlo import fblc_condition as fblc_condition
-    from ._montecarlo import run_chunks as run_chunks
-    from ._montecarlo import smc_reaching_bound as smc_reaching_bound
+    from ._batch import ChunkStore as ChunkStore
+    from ._batch import StoreError as StoreError
+    from ._batch import chunk_function as chunk_function
+    from ._theorems import converged as converged
+    from ._theorems import fblc_condition as fblc_condition
+    from ._batch import run_chunks as run_chunks
+    from ._theorems import smc_reaching_bound as smc_reaching_bound
     from ._solution import STATUS_NAMES as STATUS_NAMES
     from ._solution import Solution as Solution
     from ._solution import Status as Status

@@ -5,6 +5,7 @@ All are computed on the save grid, so times have its resolution; the integrals
 Written in `jax.numpy` so that they vmap over a batch of solutions.
 """
 
+import jax
 import jax.numpy as jnp
 
 from ._validation import check_positive
@@ -79,9 +80,13 @@ def metrics(sol, band) -> dict:
     - `wear`: $\int \dot u^2 dt$; `num_steps`: the solver's steps.
 
     `band` must be > 0 (a `ValueError` otherwise, where it is concrete).
+
+    **Returns:** a dict of Python numbers (`float`, `num_steps` an `int`) for one concrete
+    solution; of arrays inside `jit` or `vmap` (`jax.vmap(lambda s: metrics(s, band))`
+    gives one value per sample of a batch).
     """
     check_positive("band (settling band, units of y)", band)
-    return dict(
+    out = dict(
         settling_time=settling_time(sol, band),
         peak_error=peak_error(sol),
         overshoot=overshoot(sol, band),
@@ -91,3 +96,6 @@ def metrics(sol, band) -> dict:
         wear=sol.quadratures["wear"][-1],
         num_steps=sol.num_steps,
     )
+    if any(isinstance(v, jax.core.Tracer) or jnp.ndim(v) for v in out.values()):
+        return out
+    return {k: int(v) if k == "num_steps" else float(v) for k, v in out.items()}

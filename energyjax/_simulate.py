@@ -665,4 +665,5 @@ def _package(loop, ts, sols, y0, t0, *, reaching, switch_time=None, reached=None
         num_steps=n_steps,
         num_accepted_steps=n_acc,
         num_rejected_steps=n_rej,
+        plant_type=type(loop.plant),
     )

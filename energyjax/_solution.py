@@ -207,8 +207,10 @@ class Solution(eqx.Module):
     reached $\sigma = 0$ (`nan` otherwise or if never); `num_steps`,
     `num_accepted_steps`, `num_rejected_steps`. Values saved past `t_final` are `nan`.
 
-    Labelled, with the plant's names and units: `to_dataframe(plant)` (pandas) and
-    `to_xarray(plant)` (xarray), `pip install 'energyjax[results]'`.
+    `stats`: the step counts as a dict, as diffrax's `Solution.stats`. `plant_type`: the
+    class of the plant simulated, whose names and units the labelled forms use:
+    `to_dataframe()` (pandas) and `to_xarray()` (xarray), `pip install
+    'energyjax[results]'`.
     """
 
     ts: jnp.ndarray
@@ -235,10 +237,18 @@ class Solution(eqx.Module):
     num_steps: jnp.ndarray
     num_accepted_steps: jnp.ndarray
     num_rejected_steps: jnp.ndarray
+    #: the class of the plant simulated (static): where the names and units come from
+    plant_type: type | None = eqx.field(static=True, default=None)
 
     @property
     def ok(self):
         return self.status == Status.OK
+
+    @property
+    def stats(self) -> dict:
+        """The solver's step counts, as diffrax's `Solution.stats` names them."""
+        return {"num_steps": self.num_steps, "num_accepted_steps": self.num_accepted_steps,
+                "num_rejected_steps": self.num_rejected_steps}
 
     @property
     def message(self) -> str:
@@ -261,6 +271,7 @@ class Solution(eqx.Module):
     def _series(self, plant):
         """`[(name, unit, values)]` of every quantity on the save grid, values of the
         shape of `ts` (`(n,)` or `(batch, n)`), in the order of the columns."""
+        plant = self.plant_type if plant is None else plant
         units = quantity_units(plant)
         x = np.asarray(self.x)
         if plant is None:
@@ -297,9 +308,10 @@ class Solution(eqx.Module):
 
         **Arguments:**
 
-        - `plant`: the plant (or its class) the solution was simulated with, for the
-          names and units of its states and input. `None`: the states are `x0`,
-          `x1`, ..., the input `u`, and the plant's units are left out.
+        - `plant`: the plant (or its class) whose names and units label the columns.
+          `None` (default): the plant the solution was simulated with (`plant_type`);
+          for a Solution that does not know it, the states are `x0`, `x1`, ..., the
+          input `u`, and the plant's units are left out.
 
         **Returns:** a frame with the columns `t [s]`; each state by name and unit
         (`i1 [A]`, `v1 [V]`); each controller state (`c0`, ...; no unit); the input

@@ -51,7 +51,7 @@ from . import report
 from .configs import FAMILIES, MonteCarloConfig
 from .configs import MONTECARLO_CONTROLLERS as CONTROLLERS
 from .configs import STUDY_NAMES as EXPERIMENTS
-from .presets import preset
+from .presets import preset, study
 from .report import label, markdown_table, percent, save_figure, subplots
 
 Range = tuple[float, float]
@@ -145,18 +145,11 @@ def sample(experiment, disturbances: Disturbances, n, seed):
 
 
 def controller_for(cfg, spec):
-    if cfg.controller == "benchmark":
-        return spec["benchmark"][1]
-    gains = spec["paper"][cfg.controller] if cfg.gains is None else tuple(cfg.gains)
-    if cfg.controller == "fblc":
-        return ej.FeedbackLinearization(*gains)
-    if cfg.smc_switch == "exact":
-        return ej.SlidingMode(*gains)
-    width = cfg.smc_width
-    if width is None:
-        width = float(tn.cost_scales(spec["plant"], spec["y_ref"], spec["nominal_load"],
-                                     spec["band"]).p)
-    return ej.SlidingMode(*gains, ej.TanhSwitch(width))
+    """The run's controller: `Study.controller` of the study `spec` describes, at
+    `cfg.gains` (in the order of the law's tunable fields; default the paper's)."""
+    return study(spec["name"]).controller(
+        cfg.controller, None if cfg.controller == "benchmark" else cfg.gains,
+        switch=cfg.smc_switch, width=cfg.smc_width)
 
 
 def sample_function(cfg, spec, controller):

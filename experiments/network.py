@@ -20,10 +20,13 @@ _NODE_COLUMNS = ("node", "kind", "v_ref", "final_voltage", "peak_error", "steady
 def controller(cfg: NetworkConfig):
     import energyjax as ej
 
+    from .presets import energy_law
+
     return {
         "none": lambda: None,
-        "fblc": lambda: ej.FeedbackLinearization(cfg.K1, cfg.K2),
-        "smc": lambda: ej.SlidingMode(cfg.M0, cfg.M1, ej.TanhSwitch(cfg.smc_width)),
+        "fblc": lambda: energy_law("fblc", dict(K1=cfg.K1, K2=cfg.K2)),
+        "smc": lambda: energy_law("smc", dict(M0=cfg.M0, M1=cfg.M1), switch="tanh",
+                                  width=cfg.smc_width),
         "proportional": lambda: ej.Proportional(),
         "droop": lambda: ej.VoltageDroop(cfg.droop_R),
     }[cfg.controller]()

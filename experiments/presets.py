@@ -5,13 +5,59 @@ Each `Study` holds the plant, the reference and band, the paper's own run (its l
 initial state and horizon, section 6), the paper's gains of the two energy laws, the
 conventional benchmark the paper compares with, and the load family and initial states
 that tuning and Monte Carlo draw their profiles from. `STUDIES[name]` looks one up;
-`study(name)` does so with a clear error.
+`study(name)` does so with a clear error. `Study.controller` (and `energy_law` for a
+law outside a study) is where every study builds its controller, from gains by name.
 """
 
 import dataclasses
+from collections.abc import Mapping, Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
 
 import energyjax as ej
 from energyjax import tuning as tn
+
+#: the energy laws by the name the studies, their configs and the CLI use
+LAWS = {"fblc": ej.FeedbackLinearization, "smc": ej.SlidingMode}
+#: the SMC sign's realisations by name (`width`: the boundary layer [W])
+SWITCHES = {"exact": lambda width: ej.ExactSign(), "tanh": ej.TanhSwitch,
+            "sat": ej.SaturationSwitch}
+
+
+def named_gains(cls, gains) -> dict:
+    """`gains` of controller class `cls` by name: a mapping by its tunable names
+    (`cls.tunable_names()`), or a sequence in their order. Raises `ValueError` naming
+    what is missing, extra or of the wrong length."""
+    names = cls.tunable_names()
+    if isinstance(gains, Mapping):
+        if set(gains) != set(names):
+            raise ValueError(f"{cls.__name__} takes the gains {list(names)}, got "
+                             f"{sorted(gains)}")
+        return {n: gains[n] for n in names}
+    if not isinstance(gains, Sequence) or len(gains) != len(names):
+        raise ValueError(f"{cls.__name__} takes {len(names)} gains {list(names)}, got "
+                         f"{gains!r}")
+    return dict(zip(names, gains))
+
+
+def energy_law(law: str, gains, *, switch="exact", width=None):
+    """The energy law `law` (`"fblc"`, `"smc"`) at `gains` (by name, or in the order of
+    its tunable fields); for SMC, `switch` is `"exact"`, `"tanh"`, `"sat"` (with the
+    boundary layer `width` [W]) or an `ej.AbstractSwitch`."""
+    if law not in LAWS:
+        raise ValueError(f"law must be one of {tuple(LAWS)}, got {law!r}")
+    cls = LAWS[law]
+    values = named_gains(cls, gains)
+    if cls is not ej.SlidingMode:
+        return cls(**values)
+    if not isinstance(switch, ej.AbstractSwitch):
+        if switch not in SWITCHES:
+            raise ValueError(f"switch must be one of {tuple(SWITCHES)}, got {switch!r}")
+        if switch != "exact" and width is None:
+            raise ValueError(f"a {switch} switch needs its boundary-layer width [W]")
+        switch = SWITCHES[switch](width)
+    return cls(**values, switch=switch)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,15 +97,36 @@ class Study:
     gain_bounds: tuple = (1e-2, 1e4)
     limits: ej.Limits | None = None
 
+    @property
+    def cost_scales(self) -> tn.CostScales:
+        """The cost's scales at the study's operating point (`tuning.cost_scales`)."""
+        return tn.cost_scales(self.plant, self.y_ref, self.nominal_load, self.band)
+
+    def controller(self, law: str, gains=None, *, switch="exact", width=None):
+        """The study's controller: `law` `"fblc"` or `"smc"` at `gains` (by name, in the
+        order of the law's tunable fields, or `None`: the paper's), or `"benchmark"` (the
+        conventional controller). SMC's `switch`: `"exact"` (default), `"tanh"`, `"sat"`
+        or an `ej.AbstractSwitch`; a layer's `width` [W] defaults to the cost's power
+        scale $s_p$, the one place that default is worked out."""
+        if law == "benchmark":
+            if gains is None:
+                return self.benchmark[1]
+            c = self.benchmark[1]
+            values = named_gains(type(c), gains)
+            return eqx.tree_at(lambda m: [getattr(m, n) for n in values], c,
+                               [jnp.asarray(v, float) for v in values.values()])
+        if law not in LAWS:
+            raise ValueError(f"law must be one of {tuple(LAWS) + ('benchmark',)}, got {law!r}")
+        if law == "smc" and switch not in ("exact", None) and width is None \
+                and not isinstance(switch, ej.AbstractSwitch):
+            width = float(self.cost_scales.p)
+        return energy_law(law, self.paper_gains[law] if gains is None else gains,
+                          switch="exact" if switch is None else switch, width=width)
+
     def paper_controller(self, law: str, switch=None):
         """The energy law `"fblc"` or `"smc"` at the paper's gains (`switch`: the SMC
         sign, default exact)."""
-        if law == "fblc":
-            return ej.FeedbackLinearization(*self.paper_gains["fblc"])
-        if law == "smc":
-            return ej.SlidingMode(*self.paper_gains["smc"],
-                                  ej.ExactSign() if switch is None else switch)
-        raise ValueError(f"law must be 'fblc' or 'smc', got {law!r}")
+        return self.controller(law, switch=switch)
 
     def as_dict(self) -> dict:
         """The fields by name (what `experiments.tune.preset` returns)."""

@@ -31,7 +31,7 @@ from energyjax.io import provenance, write_json, write_text
 from .configs import STUDY_NAMES as EXPERIMENTS
 from .configs import TUNE_CONTROLLERS as CONTROLLERS
 from .configs import TuneConfig
-from .presets import preset
+from .presets import preset, study
 from .report import (METRIC_COLUMNS, NULL_NOTE, fmt, label, markdown_table, nonfinite,
                      save_figure, subplots, write_csv)
 
@@ -48,17 +48,14 @@ def build(cfg: TuneConfig):
     if cfg.controller == "benchmark":
         controller = spec["benchmark"][1]
         params = type(controller).tunable_names()
-        paper = np.array([float(getattr(controller, n)) for n in params])
         declared = np.array([t.bounds for t in type(controller).tunable])
         bounds = (declared[:, 0], declared[:, 1]) if cfg.bounds is None else (
             np.full(len(params), cfg.bounds[0]), np.full(len(params), cfg.bounds[1]))
     else:
-        paper = spec["paper"][cfg.controller]
-        if cfg.controller == "fblc":
-            controller = ej.FeedbackLinearization(*paper)
-        else:
-            width = float(scales.p) if cfg.smc_width is None else cfg.smc_width
-            controller = ej.SlidingMode(*paper, ej.TanhSwitch(width))
+        # SMC is tuned with a tanh layer (its gradient); the study works out its width
+        controller = study(cfg.experiment).controller(
+            cfg.controller, switch="tanh" if cfg.controller == "smc" else "exact",
+            width=cfg.smc_width)
         lo, hi = spec["bounds"] if cfg.bounds is None else cfg.bounds
         bounds = (np.full(2, lo), np.full(2, hi))
     limits = spec["limits"] if cfg.limits else None

@@ -452,3 +452,15 @@ def test_montecarlo_report_checks_every_tuned_gain_before_it_starts(tmp_path, ba
     r = invoke("montecarlo-report", "--samples", "2", "--tuning", root, "--out", out)
     assert_usage_error(r, "'--tuning'", "generator-smc", "M1")
     assert not out.exists()
+
+
+def test_tune_in_python_prints_its_progress_when_verbose(fakes, capsys):
+    from energyjax.experiments.configs import TuneConfig
+
+    _, problem, train, val = et.build(TuneConfig(n_train=2, n_val=2))
+    tn.tune(problem, train, val, options=tn.TuneOptions(max_steps=2, optimizer=tn.adam(0.2)),
+            verbose=True)
+    out = capsys.readouterr().out
+    assert "tune: step   0" in out and "tune: step   1" in out and "tune: stopped after" in out
+    tn.tune(problem, train, val, options=tn.TuneOptions(max_steps=1, optimizer=tn.adam(0.2)))
+    assert capsys.readouterr().out == ""  # quiet by default

@@ -132,3 +132,21 @@ def test_every_controller_declares_its_tunable_fields():
         c = s.benchmark[1]
         for t in type(c).tunable:
             assert t.bounds[0] < float(getattr(c, t.name)) < t.bounds[1], (s.name, t)
+
+
+def test_a_study_builds_its_controllers_from_gains_by_name():
+    s = STUDIES["rlc-constant"]
+    by_name = s.controller("fblc", {"K2": 3.0, "K1": 2.0})
+    assert (float(by_name.K1), float(by_name.K2)) == (2.0, 3.0)
+    assert float(s.controller("fblc", (2.0, 3.0)).K2) == 3.0  # in the declared order
+    smc = s.controller("smc", switch="tanh")  # the layer's width: the cost's power scale
+    assert float(smc.switch.width) == float(s.cost_scales.p)
+    assert isinstance(s.controller("smc").switch, ej.ExactSign)
+    bench = s.controller("benchmark", {"K_i": 1.0, "K_v": 2.0})
+    assert isinstance(bench, ej.Proportional) and float(bench.K_v) == 2.0
+    with pytest.raises(ValueError, match=r"takes the gains \['K1', 'K2'\], got \['K1', 'M1'\]"):
+        s.controller("fblc", {"K1": 1.0, "M1": 2.0})
+    with pytest.raises(ValueError, match="takes 2 gains"):
+        s.controller("smc", (1.0,))
+    with pytest.raises(ValueError, match="law must be one of"):
+        s.controller("pid")

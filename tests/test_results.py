@@ -105,8 +105,10 @@ def test_to_dataframe_columns_units_and_values_equal_the_solution(sol):
     np.testing.assert_array_equal(df["effort [V^2 s]"], sol.quadratures["effort"])
     np.testing.assert_array_equal(df["z_port_P [J]"], sol.interactions["port"][:, 0])
     assert (df["y_ref [V]"] == 80.0).all()
-    # without the plant: generic names, no plant units, the SI quantities keep theirs
-    plain = sol.to_dataframe()
+    # a Solution that does not know its plant: generic names, no plant units, the SI
+    # quantities keep theirs (one from simulate knows it: the columns above by default)
+    assert list(sol.to_dataframe().columns) == list(df.columns)
+    plain = dataclasses.replace(sol, plant_type=None).to_dataframe()
     assert list(plain.columns[:6]) == ["t [s]", "x0", "x1", "u", "u_dot", "y"]
     assert "E [J]" in plain.columns and "effort" in plain.columns
     with pytest.raises(ValueError, match=r"has 2 states, SeriesRLFeeder has 1 \('i',\): "
@@ -250,3 +252,16 @@ def test_before_after_limits_show_every_curve():
     assert tune.curve_limits([np.full(3, np.nan)]) is None
     lo, hi = tune.curve_limits([np.full(3, 80.0)], include=80.0)
     assert lo < 80.0 < hi
+
+
+def test_a_solution_knows_its_plant_and_gives_floats_and_stats(sol, batch):
+    assert sol.plant_type is ej.InverterRLC
+    # labelled with the plant's names and units without being told the plant
+    assert list(sol.to_dataframe().columns) == list(sol.to_dataframe(RLC).columns)
+    assert "i1 [A]" in sol.to_dataframe().columns
+    m = ej.metrics(sol, band=0.1)
+    assert isinstance(m["num_steps"], int) and all(
+        isinstance(v, float) for k, v in m.items() if k != "num_steps")
+    assert sol.stats["num_steps"] == sol.num_steps
+    batched = jax.vmap(lambda s: ej.metrics(s, band=0.1))(batch)  # traced: arrays
+    assert np.shape(batched["peak_error"]) == (2,)

@@ -807,3 +807,14 @@ def test_network_batch_gradient_through_a_sampled_link_matches_central_differenc
           for i in range(2)]
     np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-2)
     assert np.all(np.abs(fd) > 1e-4 * float(bg.cost))
+
+
+def test_a_load_family_that_does_not_fit_the_run_is_named():
+    fam = tn.LoadFamily.steps(n=1)  # the paper's: about 1 kW, steps at seconds
+    assert tn.check_family(fam, horizon=100.0, nominal_load=1000.0) == []
+    problems = tn.check_family(fam, horizon=0.05, nominal_load=50.0)
+    assert any("step_time" in p and "horizon 0.05 s" in p for p in problems), problems
+    assert any("nominal load 50 W" in p for p in problems), problems
+    with pytest.warns(UserWarning, match="does not fit the run"):
+        tn.train_validation(ej.InverterRLC(), fam, tn.InitialStates(output=(79.0, 80.0)), 2, 2,
+                            horizon=0.05, nominal_load=50.0)

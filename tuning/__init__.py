@@ -23,6 +23,7 @@ from ._profiles import LoadFamily as LoadFamily
 from ._profiles import Profiles as Profiles
 from ._profiles import sample_profiles as sample_profiles
 from ._profiles import train_validation as train_validation
+from ._profiles import check_family as check_family
 from ._network import NetworkProfiles as NetworkProfiles
 from ._network import NetworkTuningProblem as NetworkTuningProblem
 from ._network import network_profiles as network_profiles

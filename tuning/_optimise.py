@@ -525,8 +525,29 @@ def _opt_state(c, saved, template):
 # -- the loop -----------------------------------------------------------------
 
 
+def _printing(callback, n_train, n_val):
+    """`callback` preceded by a printed line per history row (`tune(verbose=True)`)."""
+
+    def printed(row):
+        line = (f"tune: step {row['step']:3d}  train {row['train_cost']:.6g}  "
+                f"validation {row['val_cost']:.6g}  failed {row['train_failed']}/{n_train} "
+                f"train, {row['val_failed']}/{n_val} validation")
+        print(line + ("" if row["accepted"] else f"  (rejected: {row['reason']})"), flush=True)
+        if row["step"] == 0 and row["train_failed"] + row["val_failed"]:
+            print(f"tune: warning: {row['train_failed']} of {n_train} training and "
+                  f"{row['val_failed']} of {n_val} validation profiles did not end ok at "
+                  "the initial gains; their cost is left out. Check that the load family "
+                  "and the initial states fit the plant and the horizon (LoadFamily's "
+                  "defaults are the paper's: about 1 kW, events at 1-8 s)", flush=True)
+        if callback is not None:
+            callback(row)
+
+    return printed
+
+
 def tune(problem, train, validation, initial_gains=None, options: TuneOptions = TuneOptions(),
-         *, checkpoint=None, resume=False, fingerprint=None, callback=None) -> TuneResult:
+         *, checkpoint=None, resume=False, fingerprint=None, callback=None,
+         verbose: bool = False) -> TuneResult:
     """Tune `problem`'s gains on the `train` profiles, guarded by `validation`.
 
     **Arguments:**
@@ -546,7 +567,12 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
       `options.optimizer_name`, the structure of its state and its first updates
       for fixed probe gradients (see `TuneOptions`).
     - `callback(row)`: called after every iteration with its history row.
+    - `verbose`: print a line per iteration (costs, failed samples, rejections) and why
+      the loop stopped; at the start, how many profiles did not end ok at the initial
+      gains (a load family that does not fit the plant or the horizon shows there).
     """
+    if verbose:
+        callback = _printing(callback, len(train), len(validation))
     gains0 = problem.gains() if initial_gains is None else jnp.asarray(initial_gains, float)
     theta = problem.gain_map.to_theta(gains0)
     opt = _with_value(options.optimizer)
@@ -631,6 +657,8 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
             callback(history[-1])
     if checkpoint is not None:
         _save(checkpoint, state(), fp)
+    if verbose:
+        print(f"tune: stopped after {step} iterations: {stop_reason}", flush=True)
     return TuneResult(
         gains=np.asarray(problem.gain_map.to_gains(theta)),
         initial_gains=np.asarray(gains0),

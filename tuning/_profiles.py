@@ -9,6 +9,7 @@ draws from it with NumPy's `default_rng(seed)`.
 """
 
 import dataclasses
+import warnings
 
 import equinox as eqx
 import jax
@@ -189,9 +190,36 @@ def _output_index(plant, x):
     return int(np.argmax(np.abs(grad)))
 
 
-def train_validation(plant, family, initial, n_train, n_val, seed=0):
+def check_family(family: LoadFamily, *, horizon=None, nominal_load=None) -> list[str]:
+    """What does not fit in `family` for a run of `horizon` [s] around `nominal_load`
+    [W] (each `None`: not checked): events (steps, ramps) that can start after the
+    horizon, a base load range that does not hold the nominal load within a factor of
+    two. An empty list when it fits."""
+    problems = []
+    if horizon is not None:
+        late = [(name, r) for name, r, n in (("step_time", family.step_time, family.n_steps),
+                                             ("ramp_start", family.ramp_start, family.n_ramps))
+                if n and r[1] > horizon]
+        problems += [f"{name} {r} reaches past the horizon {horizon:g} s" for name, r in late]
+    if nominal_load is not None:
+        lo, hi = family.base
+        if not (lo <= 2 * abs(nominal_load) and hi >= 0.5 * abs(nominal_load)):
+            problems.append(f"base {family.base} W is far from the nominal load "
+                            f"{nominal_load:g} W (LoadFamily's default is the paper's, about "
+                            f"1 kW)")
+    return problems
+
+
+def train_validation(plant, family, initial, n_train, n_val, seed=0, *, horizon=None,
+                     nominal_load=None):
     """Two independent batches: `(train, validation)`, seeds `seed` and `seed + 1`
-    offset so that they never share a stream."""
+    offset so that they never share a stream. Given the run's `horizon` [s] and
+    `nominal_load` [W], a family that does not fit them (`check_family`) is warned about
+    (`UserWarning`)."""
+    problems = check_family(family, horizon=horizon, nominal_load=nominal_load)
+    if problems:
+        warnings.warn("the load family does not fit the run: " + "; ".join(problems),
+                      UserWarning, stacklevel=2)
     return (
         sample_profiles(plant, family, initial, n_train, seed=2 * seed),
         sample_profiles(plant, family, initial, n_val, seed=2 * seed + 1),

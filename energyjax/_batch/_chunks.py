@@ -12,7 +12,7 @@ sample is compiled as unbatched code, which is furthest from the others (up to
 FBLC); `energyjax.run_chunks` pads such chunks to two, `chunked_vmap` does not.
 Chunk sizes from 2 to 32 gave the same bits, 64 (the default) too but for one value
 at 2e-16, and 128 differed by at most 4e-6 of an output's largest value, with the same statuses and step counts
-(`benchmarks/chunk_roundoff.py`, via `run_chunks`; see `energyjax._montecarlo`).
+(`benchmarks/chunk_roundoff.py`, via `run_chunks`; see `energyjax._batch._host`).
 
 XLA runs a vmapped CPU computation on one core. To use more, ask for one CPU
 device per core before JAX starts, ``XLA_FLAGS=--xla_force_host_platform_device_count=2``,

@@ -1,4 +1,6 @@
-r"""Batched Monte Carlo: a chunked, sharded evaluation engine and the theorem checks.
+r"""The host loop: `run_chunks` evaluates a batch chunk by chunk from Python, sharded
+over devices, each chunk stored as it finishes (`ChunkStore`) so that a killed run
+resumes. The engine of batched Monte Carlo, beside `chunked_vmap` and `pooled_solve`.
 
 `run_chunks(fn, inputs, chunk_size, devices=...)` evaluates a per-sample function
 over a batch, one chunk at a time from a host loop: every chunk has the same shape
@@ -33,16 +35,6 @@ over the same inputs, puts its own shards of each chunk on its own devices
 (`jax.make_array_from_callback`), and gathers the results from every process
 (`multihost_utils.process_allgather`), so each process returns the whole batch.
 Tested with two CPU processes of two devices each (`tests/test_montecarlo.py`).
-
-The theorem checks are pure functions of saved trajectories:
-
-- FBLC (eq. FBLC): with $\dot Q^m = 0$ the error obeys $\ddot e = -K_1 e - K_2 \dot e$;
-  $\dot Q^m$ drives it, and the paper's condition for convergence is
-  $|\dot Q^m| \le K_2 |p - p^{ref}|$. `fblc_condition` returns the fraction of the
-  saved instants where it held, `converged` whether the error ended within a tolerance.
-- SMC: with $|\dot Q^m| \le \bar M < M_\circ$, the surface is reached within
-  $|\sigma(0)| / (M_\circ - \bar M)$; `smc_reaching_bound` returns that bound with
-  $\bar M = \max_t |\dot Q^m|$ and whether it applies ($M_\circ > \bar M$).
 """
 
 import hashlib
@@ -53,12 +45,11 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ._batch import (DEFAULT_CHUNK_SIZE, batch_size, resolve_devices, sample_mesh,
-                     shard_over)
-from .io import ResumeError, atomic_file, dumps, refusal, short, tree_digest, write_json
+from ..io import ResumeError, atomic_file, dumps, refusal, short, tree_digest, write_json
+from ._chunks import DEFAULT_CHUNK_SIZE
+from ._devices import batch_size, resolve_devices, sample_mesh, shard_over
 
 #: the fields every manifest holds (`run_chunks` writes them all)
 _MANIFEST_KEYS = ("format", "n", "chunk_size", "devices", "inputs", "fingerprint", "outputs")
@@ -360,30 +351,3 @@ def _host(a):
     from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.process_allgather(a, tiled=True))
-
-
-def fblc_condition(Qdot_m, p_error, K2, valid=None):
-    r"""Fraction of the saved instants where $|\dot Q^m| \le K_2 |p - p^{ref}|$
-    (the condition of the FBLC theorem), over `valid` instants (default: finite ones)."""
-    Qdot_m, p_error = jnp.asarray(Qdot_m), jnp.asarray(p_error)
-    if valid is None:
-        valid = jnp.isfinite(Qdot_m) & jnp.isfinite(p_error)
-    held = (jnp.abs(Qdot_m) <= K2 * jnp.abs(p_error)) & valid
-    return jnp.sum(held) / jnp.maximum(jnp.sum(valid), 1)
-
-
-def converged(error, tol):
-    """Whether `error` (on the save grid) ends within `tol` and is finite."""
-    last = jnp.asarray(error)[-1]
-    return jnp.isfinite(last) & (jnp.abs(last) <= tol)
-
-
-def smc_reaching_bound(sigma0, M0, Qdot_m):
-    r"""`(bound, applies)`: $|\sigma(0)| / (M_\circ - \bar M)$ with
-    $\bar M = \max_t |\dot Q^m|$ over the finite saved values; it applies where
-    $M_\circ > \bar M$ (`bound` is `inf` otherwise)."""
-    Qdot_m = jnp.asarray(Qdot_m)
-    M_bar = jnp.max(jnp.where(jnp.isfinite(Qdot_m), jnp.abs(Qdot_m), 0.0))
-    applies = M0 > M_bar
-    bound = jnp.where(applies, jnp.abs(sigma0) / jnp.where(applies, M0 - M_bar, 1.0), jnp.inf)
-    return bound, applies
