@@ -453,8 +453,15 @@ for _rtol in (1e-2, 1e-4, 1e-6, 1e-8):
 # --------------------------------------------------------------- batches, pooling
 
 
+# the pooled strategy's label: `Pooled` since the front door took a batching argument,
+# `simulate_batch` in the runs made before
+_POOLED = ("Pooled", "simulate_batch")
+
+
 def _pool_median(doc, config):
-    return next(r["traj_per_s_median"] for r in doc["rows"] if r["config"] == config)
+    """The median throughput of `config`; a `{pooled}` in it matches either label."""
+    names = {config.format(pooled=p) for p in _POOLED}
+    return next(r["traj_per_s_median"] for r in doc["rows"] if r["config"] in names)
 
 
 @figure("pooling_gain")
@@ -464,7 +471,7 @@ def _pooling_gain(doc):
     base = _pool_median(doc, "chunked_vmap 128, 2 devices")
     return span(
         [
-            _pool_median(doc, f"simulate_batch {n} lanes, 2 devices") / base
+            _pool_median(doc, f"{{pooled}} {n} lanes, 2 devices") / base
             for n in (64, 128)
         ],
         fmt=lambda x: num(x, 3),
@@ -476,7 +483,7 @@ def _pooling_gain(doc):
 def _pooling_gain_one(doc):
     return (
         num(
-            _pool_median(doc, "simulate_batch 64 lanes, 1 device")
+            _pool_median(doc, "{pooled} 64 lanes, 1 device")
             / _pool_median(doc, "chunked_vmap 128, 1 device"),
             3,
         )
@@ -497,7 +504,8 @@ def _mc_pool(experiment):
             for r in doc["rows"]
             if r["experiment"] == experiment
         }
-        return num(rate["simulate_batch"] / rate["vmap"], 3) + "×"
+        pooled = next(rate[p] for p in _POOLED if p in rate)
+        return num(pooled / rate["vmap"], 3) + "×"
 
     fn.__doc__ = (
         f"Monte Carlo samples/s after the first chunk, pooled over vmap: {experiment}."

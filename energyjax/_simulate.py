@@ -200,7 +200,8 @@ def simulate(
         loop_only = dict(y_ref=y_ref, u0=u0, exogenous=exogenous, model=model, limits=limits)
         given = [k for k, v in loop_only.items() if v is not None]
         given += [k for k, v, d in (("interactions", interactions, True),
-                                    ("overshoot_band", overshoot_band, 0.0)) if v is not d]
+                                    ("overshoot_band", overshoot_band, 0.0))
+                  if not (isinstance(v, (bool, int, float)) and v == d)]
         if given:
             raise TypeError(f"simulate(network, y0, t1, ...): {', '.join(given)} "
                             f"belong to a single closed loop, not to a network")
@@ -277,9 +278,9 @@ def _check_strategies(solver, stepsize_controller, batching):
                 f"stepsize_controller must be a diffrax step-size controller (e.g. "
                 f"ej.default_stepsize_controller(rtol=1e-6, atol=1e-8)), got "
                 f"{stepsize_controller!r}")
-        inner = stepsize_controller
-        if isinstance(inner, dfx.PIDController):
-            rtol, atol = _concrete(inner.rtol), _concrete(inner.atol)
+        if isinstance(stepsize_controller, dfx.PIDController):
+            rtol = _concrete(stepsize_controller.rtol)
+            atol = _concrete(stepsize_controller.atol)
             for name, value in (("rtol", rtol), ("atol", atol)):
                 if value is not None and not (np.all(np.isfinite(value)) and np.all(value >= 0)):
                     raise ValueError(f"stepsize_controller: {name} must be finite and >= 0, "

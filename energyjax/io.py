@@ -60,6 +60,19 @@ def _plain(obj):
     return obj
 
 
+def _map_floats(obj, on_float):
+    """`obj` as plain Python values (`_plain`, dictionary keys as strings, tuples as
+    lists), each float replaced by `on_float(x)`."""
+    obj = _plain(obj)
+    if isinstance(obj, float):
+        return on_float(obj)
+    if isinstance(obj, dict):
+        return {str(k): _map_floats(v, on_float) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_map_floats(v, on_float) for v in obj]
+    return obj
+
+
 def jsonable(obj: Any) -> Any:
     """`obj` with every non-finite float replaced by `None` (JSON `null`), NumPy and
     JAX values as Python ones, tuples as lists and dictionary keys as strings.
@@ -72,28 +85,19 @@ def jsonable(obj: Any) -> Any:
     **Returns:** the same structure of plain Python values, which `json.dumps(...,
     allow_nan=False)` accepts.
     """
-    obj = _plain(obj)
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    return obj
+    return _map_floats(obj, lambda x: x if math.isfinite(x) else None)
 
 
 def encode_floats(obj: Any) -> Any:
     """`obj` as `jsonable` makes it, but with each non-finite float as
     `{"float": "nan" | "inf" | "-inf"}`: strict JSON that `decode_floats` turns back
     into the same floats."""
-    obj = _plain(obj)
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return {"float": "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")}
-    if isinstance(obj, dict):
-        return {str(k): encode_floats(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [encode_floats(v) for v in obj]
-    return obj
+    def tag(x):
+        if math.isfinite(x):
+            return x
+        return {"float": "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")}
+
+    return _map_floats(obj, tag)
 
 
 def decode_floats(obj: Any) -> Any:

@@ -117,8 +117,8 @@ class Study:
                                [jnp.asarray(v, float) for v in values.values()])
         if law not in LAWS:
             raise ValueError(f"law must be one of {tuple(LAWS) + ('benchmark',)}, got {law!r}")
-        if law == "smc" and switch not in ("exact", None) and width is None \
-                and not isinstance(switch, ej.AbstractSwitch):
+        named_layer = not isinstance(switch, ej.AbstractSwitch) and switch not in ("exact", None)
+        if law == "smc" and named_layer and width is None:
             width = float(self.cost_scales.p)
         return energy_law(law, self.paper_gains[law] if gains is None else gains,
                           switch="exact" if switch is None else switch, width=width)

@@ -2,6 +2,8 @@
 lanes refilled as samples end give each sample its own solve, failures stay with their
 sample; the pooled step loop takes diffeqsolve's steps."""
 
+import functools
+
 import diffrax as dfx
 import jax
 import jax.numpy as jnp
@@ -38,24 +40,17 @@ def _per_sample(profiles):
                                           **KW))(profiles)
 
 
-@jax.jit
-def _pooled(profiles):
+@functools.partial(jax.jit, static_argnums=1)
+def _batched(profiles, batching):
+    """The profiles through the front door with `batching` (a static strategy)."""
     x0 = jnp.broadcast_to(X0, (profiles.shape[0], 2))
     return ej.simulate(ej.InverterRLC(), _load(profiles),
-                       ej.FeedbackLinearization(10.0, 10.0), x0, 10.0,
-                       batching=ej.Pooled(lanes=2), **KW)
-
-
-@jax.jit
-def _chunked(profiles):
-    x0 = jnp.broadcast_to(X0, (profiles.shape[0], 2))
-    return ej.simulate(ej.InverterRLC(), _load(profiles),
-                       ej.FeedbackLinearization(10.0, 10.0), x0, 10.0,
-                       batching=ej.Chunks(size=2), **KW)
+                       ej.FeedbackLinearization(10.0, 10.0), x0, 10.0, batching=batching,
+                       **KW)
 
 
 def test_chunked_batch_is_vmap_of_simulate():
-    chunked, single = _chunked(PROFILES), _per_sample(PROFILES)
+    chunked, single = _batched(PROFILES, ej.Chunks(size=2)), _per_sample(PROFILES)
     assert [int(s) for s in chunked.status] == [int(s) for s in single.status]
     ok = jnp.array([0, 2, 4])
     np.testing.assert_array_equal(np.asarray(chunked.num_steps)[ok],
@@ -65,7 +60,7 @@ def test_chunked_batch_is_vmap_of_simulate():
 
 
 def test_pooled_batch_gives_each_sample_its_solve_and_keeps_failures_to_their_sample():
-    pooled, single = _pooled(PROFILES), _per_sample(PROFILES)
+    pooled, single = _batched(PROFILES, ej.Pooled(lanes=2)), _per_sample(PROFILES)
     status = [ej.status_name(s) for s in pooled.status]
     assert status == [ej.status_name(s) for s in single.status]
     assert status[0] == status[2] == status[4] == "ok"

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._batch import Chunks
 from .._closed_loop import default_solver, default_stepsize_controller
 from .._fail_fast import fail_fast
 from .._solution import Status, solve_status, status_name
@@ -87,8 +88,6 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
       a leading axis), the network shared; for per-sample network parameters map a
       function that builds the network (`Chunks(...).map(fn)`). `Pooled` is not
       implemented for networks."""
-    from .._batch import Chunks
-
     if batching is not None:
         if not isinstance(batching, Chunks):
             raise NotImplementedError(
