@@ -18,7 +18,10 @@ up in `benchmarks/results/`, then in `docs/results/` (a path inside either, such
 returns the figure's text; the functions compute as the scripts that wrote the files do
 (the work-precision ratios by the same log-log interpolation as `work_precision.py`).
 
-The pages are README.md, BENCHMARKS.md and docs/**/*.md. A marker may not open a
+The pages are README.md, BENCHMARKS.md and docs/**/*.md. The site's `docs/benchmarks.md`
+is not written by hand: it is BENCHMARKS.md with its links re-rooted in `docs/` and its
+plots copied to `docs/bench/` (`site_copy`), rewritten with the figures and checked
+with them. A marker may not open a
 Markdown block (a line after a blank line): Python-Markdown would read it as an HTML
 block. Only the standard library is imported, so the check runs in a fraction of a
 second (`tests/test_pages.py`).
@@ -1077,6 +1080,79 @@ def _roundoff_same(log):
     return "the same" if same else "not always the same"
 
 
+# ------------------------------------------------------------------ the site's copy
+
+#: BENCHMARKS.md (the repository's page) and its copy for the documentation site
+SITE_COPY = ("BENCHMARKS.md", "docs/benchmarks.md")
+SITE_NOTE = (
+    "This page is `BENCHMARKS.md` at the root of the repository, rendered for the site."
+)
+_LINK = re.compile(r"(?P<bang>!?)\[(?P<text>[^\]]*)\]\((?P<target>[^)\s]+)\)")
+
+
+def _site_link(m):
+    target = m["target"]
+    if target.startswith(("http://", "https://", "#")):
+        return m[0]
+    if target.startswith("docs/"):
+        return f"{m['bang']}[{m['text']}]({target[len('docs/'):]})"
+    if m["bang"] and target.startswith("benchmarks/results/"):
+        return f"![{m['text']}](bench/{pathlib.PurePosixPath(target).name})"
+    # a file of the repository outside the site: named, not linked
+    code = f"`{target}`"
+    return code if m["text"].strip("`") == target else f"{m['text']} ({code})"
+
+
+def site_copy(text):
+    """`docs/benchmarks.md` from the text of BENCHMARKS.md, and the plots it shows:
+    `(copy's text, [(results plot, site plot)])`. Links into `docs/` are re-rooted there,
+    plots from `benchmarks/results/` are shown from `docs/bench/`, and other files of the
+    repository are named as code, as the site does not hold them."""
+    body = _LINK.sub(_site_link, text)
+    plots = [
+        (f"benchmarks/results/{name}", f"docs/bench/{name}")
+        for name in re.findall(r"!\[[^\]]*\]\(bench/([^)\s]+)\)", body)
+    ]
+    title, sep, rest = body.partition("\n\n")
+    return f"{title}{sep}{SITE_NOTE} {rest}" if sep else body, plots
+
+
+def site_disagreements(root=ROOT):
+    """Where `docs/benchmarks.md` or its plots are not what `site_copy` makes."""
+    root = pathlib.Path(root)
+    source, copy = (root / p for p in SITE_COPY)
+    if not source.exists():
+        return []
+    text, plots = site_copy(source.read_text(encoding="utf-8"))
+    out = []
+    if not copy.exists() or copy.read_text(encoding="utf-8") != text:
+        out.append(f"{SITE_COPY[1]}: not the site's copy of {SITE_COPY[0]} "
+                   "(python benchmarks/pages.py rewrites it)")
+    for src, dst in plots:
+        if not (root / dst).exists() or (root / dst).read_bytes() != (root / src).read_bytes():
+            out.append(f"{dst}: not a copy of {src} (python benchmarks/pages.py copies it)")
+    return out
+
+
+def write_site_copy(root=ROOT):
+    """Write `docs/benchmarks.md` and its plots; returns the paths changed."""
+    root = pathlib.Path(root)
+    source, copy = (root / p for p in SITE_COPY)
+    if not source.exists():
+        return []
+    text, plots = site_copy(source.read_text(encoding="utf-8"))
+    changed = []
+    if not copy.exists() or copy.read_text(encoding="utf-8") != text:
+        copy.write_text(text, encoding="utf-8")
+        changed.append(copy)
+    for src, dst in plots:
+        data = (root / src).read_bytes()
+        if not (root / dst).exists() or (root / dst).read_bytes() != data:
+            (root / dst).write_bytes(data)
+            changed.append(root / dst)
+    return changed
+
+
 # ------------------------------------------------------------------ the machinery
 
 
@@ -1179,9 +1255,10 @@ def disagreements(text, root=ROOT, where="page"):
 
 
 def check(root=ROOT, paths=None):
-    """Every disagreement on the pages (or on `paths`), as 'page:line: ...' strings."""
+    """Every disagreement on the pages (or on `paths`), as 'page:line: ...' strings; with
+    every page, also where the site's copy of BENCHMARKS.md is not its copy."""
     root = pathlib.Path(root)
-    out = []
+    out = site_disagreements(root) if paths is None else []
     for path in paths if paths is not None else pages(root):
         path = pathlib.Path(path)
         where = path.relative_to(root) if path.is_relative_to(root) else path
@@ -1201,6 +1278,8 @@ def update(root=ROOT, paths=None):
         if new != text:
             path.write_text(new, encoding="utf-8")
             changed.append(path)
+    if paths is None:
+        changed += write_site_copy(root)
     return changed, problems
 
 

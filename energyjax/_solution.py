@@ -1,6 +1,7 @@
 """The result of a closed-loop simulation, its status codes, and its labelled
 forms (names and units: `Solution.to_dataframe`, `Solution.to_xarray`)."""
 
+import enum
 import importlib
 
 import diffrax as dfx
@@ -11,21 +12,37 @@ import numpy as np
 
 from ._plants._base import AbstractPlant
 
-STATUS_NAMES = (
-    "ok",
-    "out_of_steps",
-    "nonfinite",
-    "singular_control_map",
-    "port_collapse",
-    "solver_failed",
-    "sliding_lost",
-    "left_region",
-    "inaccurate",
-)
+class _StatusType(enum.EnumMeta):
+    """`Status(code)` checks its argument: one integer (a Python or NumPy integer, or a
+    one-element array such as an unbatched `sol.status`) in range, or a clear error."""
+
+    def __call__(cls, value, *args, **kwargs):
+        if args or kwargs or not cls._member_map_:
+            return super().__call__(value, *args, **kwargs)
+        return super().__call__(_code(value, len(cls._member_map_)))
 
 
-class Status:
-    """Integer status codes of `Solution.status` (vmap-friendly)."""
+def _code(value, n):
+    if isinstance(value, enum.Enum):
+        value = value.value
+    arr = np.asarray(value)
+    if arr.size != 1 or not (np.issubdtype(arr.dtype, np.integer) or
+                             (np.issubdtype(arr.dtype, np.floating) and float(arr) == int(arr))):
+        raise TypeError(f"a status is one integer code, got {value!r}: index a batch's "
+                        "`sol.status[i]` first")
+    code = int(arr.reshape(()))
+    if not 0 <= code < n:
+        raise ValueError(f"status code must be an integer in 0..{n - 1} "
+                         f"({', '.join(m.label for m in Status)}), got {code}")
+    return code
+
+
+class Status(enum.IntEnum, metaclass=_StatusType):
+    """The outcome of a solve. `Solution.status` holds the integer codes (they batch
+    under `vmap`); `ej.Status(sol.status)` is the member of one solution (or of
+    `sol.status[i]`), `.label` its name in files and reports, `sol.message` the line
+    with the time and a hint. The members compare equal to their codes:
+    `sol.status == ej.Status.OK` works on a batch."""
 
     OK = 0
     OUT_OF_STEPS = 1  #: the solver used `max_steps` before the horizon
@@ -45,6 +62,14 @@ class Status:
     #: trusted (tighten the tolerances, or the gains are beyond what it can integrate)
     INACCURATE = 8
 
+    @property
+    def label(self) -> str:
+        """The status's name as files and reports write it: `"singular_control_map"`."""
+        return self.name.lower()
+
+
+#: the labels of the status codes, in code order (`STATUS_NAMES[code]`)
+STATUS_NAMES = tuple(m.label for m in Status)
 
 #: what a status line adds, where a status has a likely cause a user can check
 _HINTS = {
@@ -57,21 +82,12 @@ _HINTS = {
 
 
 def status_name(code) -> str:
-    """The name of a status code, e.g. `status_name(sol.status)`.
+    """The label of a status code: `status_name(c) == ej.Status(c).label`.
 
     Raises `ValueError` for an integer that is not a status code, and `TypeError` for a
     non-integer or an array with more than one element.
     """
-    arr = np.asarray(code)
-    if arr.size != 1 or not (np.issubdtype(arr.dtype, np.integer) or
-                             (np.issubdtype(arr.dtype, np.floating) and float(arr) == int(arr))):
-        raise TypeError(f"status_name expects one integer status code, got {code!r}")
-    value = int(arr.reshape(()))
-    if not 0 <= value < len(STATUS_NAMES):
-        raise ValueError(
-            f"status code must be an integer in 0..{len(STATUS_NAMES) - 1} "
-            f"({', '.join(STATUS_NAMES)}), got {value}")
-    return STATUS_NAMES[value]
+    return Status(code).label
 
 
 def solve_status(sol, events):

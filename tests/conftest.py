@@ -1,3 +1,4 @@
+import importlib.metadata
 import os
 from pathlib import Path
 
@@ -15,6 +16,32 @@ os.environ.setdefault(
 # they give NaN instead; `simulate` checks the same arguments itself before tracing
 # (tests/test_closed_loop.py, test_front_door.py), so no test depends on them raising.
 os.environ.setdefault("EQX_ON_ERROR", "nan")
+
+# XLA's CPU backend with its older (LLVM IR) fusion emitters: on the closed-loop solves it
+# compiles in about two thirds of the time of the default emitters and the programs run
+# as fast or faster (`benchmarks/compile_time.py`, both settings in one run), and the
+# suite is almost all compiling. Set only for the jaxlib it was measured on, since XLA
+# aborts on a flag it does not know; a user's own XLA_FLAGS naming it wins.
+if importlib.metadata.version("jaxlib").startswith("0.10.") and (
+        "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "")):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+
+
+def pytest_collection_modifyitems(config, items):
+    """The notebooks first, the longest first: started last, one of them would run
+    alone on one worker at the end of the run."""
+    order = ["06_network", "04_smc_switching", "03_parameter_sensitivity",
+             "05_robustness", "02_gain_sensitivity", "01_quickstart"]
+
+    def rank(item):
+        if item.originalname == "test_notebook_executes_and_is_committed_with_outputs":
+            stem = item.callspec.id
+            return order.index(stem) if stem in order else len(order)
+        return len(order) + 1
+
+    items.sort(key=rank)  # stable: the rest keep their order
+
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -101,6 +101,14 @@ def test_one_status_enumeration_with_bounds_checked_names():
     with pytest.raises(TypeError, match="one integer"):
         ej.status_name(np.array([0, 1]))
     assert ej.status_name(np.int32(2)) == "nonfinite"
+    # the one enumeration: a member from a code (a solution's 0-d status included)
+    assert ej.Status(jnp.asarray(3)) is ej.Status.SINGULAR_CONTROL_MAP
+    assert ej.Status(ej.Status.OK) is ej.Status.OK and ej.Status.OK.label == "ok"
+    assert [m.label for m in ej.Status] == list(ej.STATUS_NAMES)
+    with pytest.raises(ValueError, match="status code"):
+        ej.Status(9)
+    with pytest.raises(TypeError, match="index a batch"):
+        ej.Status(jnp.array([0, 3]))
 
 
 @pytest.mark.slow

@@ -59,6 +59,32 @@ def test_a_wrong_figure_is_reported_and_rewritten(tmp_path):
     assert f"-->{right}<!--" in page.read_text(encoding="utf-8")
 
 
+def test_the_sites_benchmarks_page_is_benchmarks_md_re_rooted(tmp_path):
+    """docs/benchmarks.md is made from BENCHMARKS.md, never edited apart: links into
+    docs/ re-rooted, plots shown from docs/bench/, other files named; a copy edited by
+    hand, or a stale plot, is reported, and `update` mends both."""
+    (tmp_path / "docs" / "bench").mkdir(parents=True)
+    (tmp_path / "benchmarks" / "results").mkdir(parents=True)
+    (tmp_path / "benchmarks" / "results" / "a.png").write_bytes(b"plot")
+    (tmp_path / "BENCHMARKS.md").write_text(
+        "# Benchmarks\n\nSee [the guide](docs/guides/x.md#y), [HISTORY](benchmarks/HISTORY.md)"
+        " and [https](https://example.org).\n\n![a plot](benchmarks/results/a.png)\n",
+        encoding="utf-8",
+    )
+    assert len(pages.site_disagreements(tmp_path)) == 2  # no copy, no plot
+    pages.write_site_copy(tmp_path)
+    copy = (tmp_path / "docs" / "benchmarks.md").read_text(encoding="utf-8")
+    assert copy.startswith(f"# Benchmarks\n\n{pages.SITE_NOTE} See [the guide](guides/x.md#y)")
+    assert "HISTORY (`benchmarks/HISTORY.md`)" in copy and "(https://example.org)" in copy
+    assert "![a plot](bench/a.png)" in copy
+    assert (tmp_path / "docs" / "bench" / "a.png").read_bytes() == b"plot"
+    assert pages.site_disagreements(tmp_path) == []
+    (tmp_path / "docs" / "benchmarks.md").write_text(copy + "edited\n", encoding="utf-8")
+    (tmp_path / "benchmarks" / "results" / "a.png").write_bytes(b"new plot")
+    found = pages.site_disagreements(tmp_path)
+    assert len(found) == 2 and "docs/benchmarks.md" in found[0] and "a.png" in found[1]
+
+
 def test_a_figure_that_cannot_be_computed_is_reported(tmp_path):
     page = tmp_path / "page.md"
     page.write_text(
