@@ -37,7 +37,7 @@ def main():
     n = args.samples
     cfg = mc.MonteCarloConfig(experiment=args.experiment, controller=args.controller,
                               samples=n, n_save=51)
-    spec = mc.preset(cfg.experiment)
+    spec = mc.study(cfg.experiment)
     inputs, _ = mc.sample(cfg.experiment, mc.default_disturbances(cfg.experiment), n, 3)
     one, _ = mc.sample_function(cfg, spec, mc.controller_for(cfg, spec))
     ref = ej.run_chunks(one, inputs, args.reference)

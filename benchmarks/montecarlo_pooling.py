@@ -48,7 +48,7 @@ def main():
         runs = {}
         for name, kw in CONFIGS.items():
             cfg = MonteCarloConfig(experiment=exp, samples=args.n, devices="all", **kw)
-            spec = mc.preset(exp)
+            spec = mc.study(exp)
             inputs, _ = mc.sample(exp, mc.default_disturbances(exp, cfg.family), args.n, cfg.seed)
             fn, _ = mc.sample_function(cfg, spec, mc.controller_for(cfg, spec))
             runs[name] = (cfg, fn, inputs)

@@ -23,7 +23,7 @@ from energyjax.experiments import montecarlo as mc
 import energyjax as ej
 n = {n}
 cfg = mc.MonteCarloConfig(experiment="rlc-timevarying", controller="fblc", samples=n, chunk_size=128)
-spec = mc.preset(cfg.experiment)
+spec = mc.study(cfg.experiment)
 inputs, _ = mc.sample(cfg.experiment, mc.default_disturbances(cfg.experiment), n, cfg.seed)
 one, _ = mc.sample_function(cfg, spec, mc.controller_for(cfg, spec))
 marks = []

@@ -85,7 +85,7 @@ def band_limited_family(experiment):
     """The preset's base load plus a six-tone random multisine
     (`LoadFamily.band_limited`): up to 50 W per tone below 0.5 Hz on the RLC,
     up to 100 W below 0.2 Hz on the slower generator."""
-    base = preset(experiment)["family"].base
+    base = study(experiment).family.base
     if experiment == "generator":
         return tn.LoadFamily.band_limited(n=6, f_max=0.2, amplitude=(0.0, 100.0), base=base)
     return tn.LoadFamily.band_limited(n=6, f_max=0.5, amplitude=(0.0, 50.0), base=base)
@@ -94,22 +94,22 @@ def band_limited_family(experiment):
 def default_disturbances(experiment, family="preset"):
     if family not in FAMILIES:
         raise ValueError(f"family must be one of {FAMILIES}, got {family!r}")
-    spec = dict(preset(experiment))
+    spec = study(experiment)
     if family == "band-limited":
-        spec["family"] = band_limited_family(experiment)
+        spec = dataclasses.replace(spec, family=band_limited_family(experiment))
     if experiment == "generator":
-        return Disturbances(spec["family"], spec["initial"], 0.1, (0.0, 20.0), (0.1, 1.0),
+        return Disturbances(spec.family, spec.initial, 0.1, (0.0, 20.0), (0.1, 1.0),
                             (-50.0, 50.0), (2.0, 10.0))
-    T = spec["horizon"]
-    return Disturbances(spec["family"], spec["initial"], 0.1, (0.0, 0.1), (0.1, 1.0),
+    T = spec.horizon
+    return Disturbances(spec.family, spec.initial, 0.1, (0.0, 0.1), (0.1, 1.0),
                         (-0.1, 0.1), (1.0, T - 1.0))
 
 
 def sample(experiment, disturbances: Disturbances, n, seed):
     """`(inputs, params)`: the per-sample PyTree (plant, load, exogenous, x0, u0,
     leading axis n) and the sampled numbers by name."""
-    spec = preset(experiment)
-    nominal = spec["plant"]
+    spec = study(experiment)
+    nominal = spec.plant
     names = tuple(type(nominal).parameter_units)  # the plant's physical parameters
     rng = np.random.default_rng([seed, 1])
     s = disturbances.parameter_spread
@@ -133,7 +133,7 @@ def sample(experiment, disturbances: Disturbances, n, seed):
     params.update({f"param_{k}": v for k, v in values.items()})
     # the lowest load power over the horizon (on a 5 ms grid): where it reaches zero the
     # RLC's reference current P/v1 does too, and the energy laws' map back divides by i1
-    grid = jnp.linspace(0.0, spec["horizon"], int(round(spec["horizon"] / 5e-3)) + 1)
+    grid = jnp.linspace(0.0, spec.horizon, int(round(spec.horizon / 5e-3)) + 1)
     params["load_min"] = np.asarray(jnp.min(jax.vmap(lambda ld: jax.vmap(ld.power)(grid))(
         prof.load), axis=1))
     params.update(exo_amplitude=A, exo_frequency=f, exo_phase=phase, exo_step=B, exo_step_time=tB)
@@ -147,7 +147,7 @@ def sample(experiment, disturbances: Disturbances, n, seed):
 def controller_for(cfg, spec):
     """The run's controller: `Study.controller` of the study `spec` describes, at
     `cfg.gains` (in the order of the law's tunable fields; default the paper's)."""
-    return study(spec["name"]).controller(
+    return spec.controller(
         cfg.controller, None if cfg.controller == "benchmark" else cfg.gains,
         switch=cfg.smc_switch, width=cfg.smc_width)
 
@@ -157,11 +157,11 @@ def sample_function(cfg, spec, controller):
     (with `cfg.lanes`: one chunk → the same for each of its samples, through
     `simulate(..., batching=ej.Pooled(cfg.lanes))`; give it to
     `run_chunks(..., batched=True)`)."""
-    T, y_ref, band = spec["horizon"], spec["y_ref"], spec["band"]
+    T, y_ref, band = spec.horizon, spec.y_ref, spec.band
     ts = jnp.linspace(0.0, T, cfg.n_save)
-    scales = tn.cost_scales(spec["plant"], y_ref, spec["nominal_load"], band)
-    model = spec["plant"] if cfg.mismatch else None
-    limits = spec["limits"].exact() if cfg.applied_limits else None
+    scales = spec.cost_scales
+    model = spec.plant if cfg.mismatch else None
+    limits = spec.limits.exact() if cfg.applied_limits else None
 
     kw = dict(y_ref=y_ref, ts=ts, interactions=False, max_steps=cfg.max_steps,
               stepsize_controller=ej.default_stepsize_controller(cfg.rtol, cfg.atol),
@@ -211,7 +211,7 @@ def meets_spec(cfg, spec, out):
     """Per sample: ended `ok`, settled into the band within `cfg.spec_settling` and a
     steady-state error within the band."""
     return (out["status"] == ej.Status.OK) & (out["settling_time"] <= cfg.spec_settling) & (
-        out["steady_state_error"] <= spec["band"])
+        out["steady_state_error"] <= spec.band)
 
 
 def summarise(cfg, spec, out):
@@ -227,12 +227,12 @@ def summarise(cfg, spec, out):
     meets = meets_spec(cfg, spec, out)
     summary = dict(
         config=dataclasses.asdict(cfg),
-        limits=spec["limits"].exact().as_dict() if cfg.applied_limits else None,
+        limits=spec.limits.exact().as_dict() if cfg.applied_limits else None,
         samples=n,
         fraction_ok=float(np.mean(ok)),
         fraction_meeting_spec=float(np.mean(meets)),
-        specification=f"settling into ±{spec['band']} within {cfg.spec_settling} s and "
-                      f"steady-state error ≤ {spec['band']}",
+        specification=f"settling into ±{spec.band} within {cfg.spec_settling} s and "
+                      f"steady-state error ≤ {spec.band}",
         failures={ej.status_name(code): float(np.mean(status == code))
                   for code in np.unique(status) if code != ej.Status.OK},
         quantiles=quantiles,
@@ -443,9 +443,9 @@ def failure_map(axes, out, params, meets, plant=None):
 
 
 def plot(out_dir, cfg, spec, ts, out, params, meets):
-    plant = spec["plant"]
+    plant = spec.plant
     fig, ax = subplots(figsize=(8, 4))
-    n_ok = fan_chart(ax, ts, out, spec["y_ref"], plant)
+    n_ok = fan_chart(ax, ts, out, spec.y_ref, plant)
     ax.set_title(f"{cfg.experiment}, {cfg.controller}: {n_ok} of {len(meets)} samples ok")
     if n_ok:  # no quantiles to label otherwise
         ax.legend()
@@ -505,7 +505,7 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
     **Returns:** `(summary, out, params)`: the summary dict, the outputs by name
     (`out["y"]` memory-mapped from `<out>/chunks/outputs/y.npy`), the sampled inputs.
     """
-    spec = preset(cfg.experiment)
+    spec = study(cfg.experiment)
     controller = controller_for(cfg, spec)
     inputs, params = sample(cfg.experiment, default_disturbances(cfg.experiment, cfg.family),
                             cfg.samples, cfg.seed)
@@ -533,7 +533,7 @@ def run(out, cfg: MonteCarloConfig = MonteCarloConfig(), *, resume=False, echo=p
     summary, meets = summarise(cfg, spec, out)
     summary["wall_s"] = wall
     summary["samples_per_s"] = (cfg.samples - stored) / wall
-    write_csv(out_dir / "samples.csv", params, out, meets, spec["plant"])
+    write_csv(out_dir / "samples.csv", params, out, meets, spec.plant)
     write_json(out_dir / "summary.json", summary)
     write_json(out_dir / "provenance.json", provenance())
     plot(out_dir, cfg, spec, np.asarray(ts), out, params, meets)
@@ -581,7 +581,7 @@ def studies(tuning_root="results/tuning"):
     out = {}
     for experiment in EXPERIMENTS:
         fblc, smc = (tuned_gains(experiment, c, tuning_root) for c in ("fblc", "smc"))
-        name = preset(experiment)["benchmark"][0]
+        name = study(experiment).benchmark[0]
         out.update({
             f"{experiment}-fblc": ("FBLC, paper gains", dict(experiment=experiment)),
             f"{experiment}-fblc-tuned": ("FBLC, tuned", dict(experiment=experiment, gains=fblc)),
@@ -598,7 +598,7 @@ def studies(tuning_root="results/tuning"):
     for experiment, group in (("rlc-timevarying", "rlc-mismatch"),
                               ("generator", "generator-mismatch")):
         fblc, smc = (tuned_gains(experiment, c, tuning_root) for c in ("fblc", "smc"))
-        name = preset(experiment)["benchmark"][0]
+        name = study(experiment).benchmark[0]
         mm = dict(experiment=experiment, mismatch=True)
         out.update({
             f"{group}-fblc": ("FBLC, paper gains", mm),

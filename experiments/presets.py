@@ -128,12 +128,23 @@ class Study:
         sign, default exact)."""
         return self.controller(law, switch=switch)
 
+    def __getitem__(self, key: str):
+        """`study["horizon"]` is `study.horizon` (with `"paper"` for `paper_gains` and
+        `"bounds"` for `gain_bounds`): studies were once read as dicts, and scripts
+        written then still run."""
+        name = _ALIASES.get(key, key)
+        if name not in {f.name for f in dataclasses.fields(self)}:
+            raise KeyError(key)
+        return getattr(self, name)
+
     def as_dict(self) -> dict:
-        """The fields by name (what `experiments.tune.preset` returns)."""
+        """The fields by name, with the aliases `paper` and `bounds`."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        out["paper"] = out["paper_gains"]
-        out["bounds"] = out["gain_bounds"]
+        out.update({alias: out[name] for alias, name in _ALIASES.items()})
         return out
+
+
+_ALIASES = {"paper": "paper_gains", "bounds": "gain_bounds"}
 
 
 def _timevarying_load():
@@ -201,7 +212,7 @@ def study(name: str) -> Study:
     return STUDIES[name]
 
 
-def preset(name: str) -> dict:
-    """`study(name).as_dict()`: the study's fields by name, with `paper` (the gains)
-    and `bounds` (the gain bounds), as tuning and Monte Carlo read them."""
-    return study(name).as_dict()
+def preset(name: str) -> Study:
+    """`study(name)`, under the name scripts written before `Study` use (its fields are
+    attributes, and still readable by name: `preset(name)["horizon"]`)."""
+    return study(name)

@@ -41,36 +41,36 @@ from .report import (METRIC_COLUMNS, NULL_NOTE, fmt, label, markdown_table, nonf
 
 def build(cfg: TuneConfig):
     """`(spec, problem, train, validation)` for a run."""
-    spec = preset(cfg.experiment)
-    plant = spec["plant"]
-    scales = tn.cost_scales(plant, spec["y_ref"], spec["nominal_load"], spec["band"])
+    spec = study(cfg.experiment)
+    plant = spec.plant
+    scales = spec.cost_scales
     params = None
     if cfg.controller == "benchmark":
-        controller = spec["benchmark"][1]
+        controller = spec.benchmark[1]
         params = type(controller).tunable_names()
         declared = np.array([t.bounds for t in type(controller).tunable])
         bounds = (declared[:, 0], declared[:, 1]) if cfg.bounds is None else (
             np.full(len(params), cfg.bounds[0]), np.full(len(params), cfg.bounds[1]))
     else:
         # SMC is tuned with a tanh layer (its gradient); the study works out its width
-        controller = study(cfg.experiment).controller(
+        controller = spec.controller(
             cfg.controller, switch="tanh" if cfg.controller == "smc" else "exact",
             width=cfg.smc_width)
-        lo, hi = spec["bounds"] if cfg.bounds is None else cfg.bounds
+        lo, hi = spec.gain_bounds if cfg.bounds is None else cfg.bounds
         bounds = (np.full(2, lo), np.full(2, hi))
-    limits = spec["limits"] if cfg.limits else None
+    limits = spec.limits if cfg.limits else None
     if limits is not None:
         width = (0.01 * float(limits.u_max - limits.u_min) if cfg.limit_width is None
                  else cfg.limit_width)
         limits = limits.smooth(width)
     problem = tn.make_problem(
-        plant, controller, horizon=spec["horizon"], y_ref=spec["y_ref"], band=spec["band"],
-        nominal_load=spec["nominal_load"], scales=scales,
+        plant, controller, horizon=spec.horizon, y_ref=spec.y_ref, band=spec.band,
+        nominal_load=spec.nominal_load, scales=scales,
         bounds=tuple(jnp.asarray(b, float) for b in bounds), params=params,
         rtol=cfg.rtol, atol=cfg.atol,
         devices="all" if len(jax.devices()) > 1 else None, limits=limits,
     )
-    train, val = tn.train_validation(plant, spec["family"], spec["initial"], cfg.n_train,
+    train, val = tn.train_validation(plant, spec.family, spec.initial, cfg.n_train,
                                      cfg.n_val, seed=cfg.seed)
     return spec, problem, train, val
 
@@ -235,17 +235,17 @@ def curve_limits(curves, include=(), margin=0.05):
 def plot_before_after(spec, evs: dict, path, n_show=6):
 
     n_show = min(n_show, len(next(iter(evs.values()))["status"]))
-    plant = spec["plant"]
+    plant = spec.plant
     fig, axes = subplots(2, 3, figsize=(13, 6.5), sharex=True)
     styles = ["-", "-", "--", ":"]
     for i, ax in enumerate(axes.flat[:n_show]):
         for (name, ev), ls in zip(evs.items(), styles):
             ax.plot(ev["ts"], ev["y"][i], ls, lw=1.3, label=name)
-        ax.axhline(spec["y_ref"], color="k", lw=0.6, ls=":")
+        ax.axhline(spec.y_ref, color="k", lw=0.6, ls=":")
         ax.set_title(f"validation profile {i}", fontsize=9)
         ax.grid(alpha=0.3)
         # every curve in full: a fixed window around y_ref clipped the paper gains'
-        limits = curve_limits([ev["y"][i] for ev in evs.values()], include=spec["y_ref"])
+        limits = curve_limits([ev["y"][i] for ev in evs.values()], include=spec.y_ref)
         if limits is not None:
             ax.set_ylim(*limits)
     for ax in axes[1]:
@@ -305,13 +305,13 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
             ("SMC tuned, exact sign", exact(tuned_c), result.gains),
         ]
     elif cfg.controller == "benchmark":
-        label = spec["benchmark"][0]
+        label = spec.benchmark[0]
         runs = [(f"{label} (benchmark), paper's", paper_c, result.initial_gains),
                 (f"{label} (benchmark), tuned", tuned_c, result.gains)]
     else:
         runs = [(f"{label} paper gains", paper_c, result.initial_gains),
                 (f"{label} tuned", tuned_c, result.gains)]
-    bench_name, bench = spec["benchmark"]
+    bench_name, bench = spec.benchmark
     if cfg.controller != "benchmark":
         runs.append((f"{bench_name} (benchmark)", bench, None))
     # evaluated with the exact clip; exact-sign SMC cannot run under limits (its

@@ -23,7 +23,13 @@ def test_every_reader_takes_the_registry():
         assert (float(fblc.K1), float(fblc.K2)) == s.paper_gains["fblc"]
         assert (float(smc.M0), float(smc.M1)) == s.paper_gains["smc"]
         assert s.benchmark[0] in spec["controllers"]
-        assert tune.preset(name)["paper"] == s.paper_gains
+        assert tune.preset(name) is s and s["paper"] == s.paper_gains
+    # a study read as the dict it once was: fields by name, the two aliases, KeyError
+    st = STUDIES["rlc-constant"]
+    assert st["horizon"] == st.horizon and st["bounds"] == st.gain_bounds
+    assert st.as_dict()["paper"] == st.paper_gains
+    with pytest.raises(KeyError):
+        st["K1"]
     assert isinstance(study("generator"), Study)
     with pytest.raises(ValueError, match="experiment must be one of"):
         study("rlc")
