@@ -784,7 +784,8 @@ def test_network_batch_gradient_through_a_sampled_link_matches_central_differenc
     """The network's tuning cost through a zero-order hold (per-period solves in a scan)
     differentiated in forward mode equals central differences of its value. The cost is
     flat in the gains (the stale draw, not the gains, sets the error: ∂J/∂θ ~ 1e-3 J),
-    so the differences need tight tolerances and a wide step, and agree to 1 %."""
+    so the differences need tight tolerances and a wide step; they agree to 1 % (the
+    smaller component to 0.2 % of the gradient's size)."""
     import diffrax as dfx
 
     # an explicit solver: the gradient's equality with the differences does not depend on
@@ -805,7 +806,12 @@ def test_network_batch_gradient_through_a_sampled_link_matches_central_differenc
     fd = [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), prof).cost)
            - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)
           for i in range(2)]
-    np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-2)
+    # K1's component is 1/45 of K2's, and its differences sit at the solve's noise: the
+    # same code compiled by XLA's other CPU emitters (the suite's, tests/conftest.py) put
+    # them 3.9 % from the gradient (3e-8 of 8e-7). So each component to 1 %, or within
+    # 0.2 % of the gradient's size.
+    np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-2,
+                               atol=2e-3 * float(np.max(np.abs(fd))))
     assert np.all(np.abs(fd) > 1e-4 * float(bg.cost))
 
 
