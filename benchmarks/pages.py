@@ -1080,6 +1080,38 @@ def _roundoff_same(log):
     return "the same" if same else "not always the same"
 
 
+# --------------------------------------------------------------- XLA's CPU emitters
+
+_LLVM_IR = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _emitter_ratios(results, key):
+    """Per round, the LLVM IR emitters' `key` over the default emitters'."""
+    rows = results["rows"]
+    by = {(r["round"], r["setting"]): r[key] for r in rows}
+    return [by[(n, _LLVM_IR)] / v for (n, setting), v in by.items() if setting != _LLVM_IR]
+
+
+@figure("emitters_compile_ratio")
+def _emitters_compile(results):
+    return span(_emitter_ratios(results, "compile_s"), fixed2)
+
+
+@figure("emitters_batch_first_ratio")
+def _emitters_first(results):
+    return span(_emitter_ratios(results, "batch_first_s"), fixed2)
+
+
+@figure("emitters_grad_first_ratio")
+def _emitters_grad(results):
+    return span(_emitter_ratios(results, "grad_first_s"), fixed2)
+
+
+@figure("emitters_run_ratio")
+def _emitters_run(results):
+    return span(_emitter_ratios(results, "batch_run_s"), fixed2)
+
+
 # ------------------------------------------------------------------ the site's copy
 
 #: BENCHMARKS.md (the repository's page) and its copy for the documentation site

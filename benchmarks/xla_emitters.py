@@ -8,13 +8,13 @@ jaxlib 0.10); `--xla_cpu_use_fusion_emitters=false` goes back to its LLVM IR emi
 test suite is almost all compiling, so it runs under the second (`tests/conftest.py`).
 Each measurement is a fresh process with no persistent compilation cache; within a round
 the settings alternate, so that a noisy machine weighs on both alike. Measured per
-process, on the RLC under FBLC (K1 = K2 = 10):
+process, on the RLC under FBLC (K1 = K2 = 10) with a 1 kW load and a 200 W step at 1 s:
 
 - `trace_lower_s`, `compile_s`: tracing and lowering, then XLA's compile, of one
   unbatched `ej.simulate` (1 s, 11 saved points);
 - `batch_first_s`, `batch_run_s`: the first call (compile included) and the best of three
-  later calls of a batch of 256 initial states, 5 s, 201 saved points, through
-  `ej.Chunks(64)`;
+  later calls of a batch of 256 initial states (1 % spread), 5 s, 201 saved points,
+  through `ej.Chunks(64)`; every sample must end `ok`;
 - `grad_first_s`: the first call of `jax.jacfwd` of a cost of one solve against (K1, K2)
   (what the tuner's forward-mode gradient compiles).
 """
@@ -30,20 +30,21 @@ SETTINGS = {"default (MLIR fusion emitters)": "",
 
 CHILD = r"""
 import json, time
+import diffrax as dfx
 import jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
 import energyjax as ej
-plant, load = ej.InverterRLC(), ej.SigmoidStep(1000.0, 1.0, 200.0)
+plant, load = ej.InverterRLC(), ej.ConstantLoad(1000.0) + ej.SigmoidStep(200.0, 1.0, 5.0)
 x0 = jnp.array([12.8, 79.0])
 out = {}
 
-def final(K):
+def final(K, adjoint=None):
     s = ej.simulate(plant, load, ej.FeedbackLinearization(K[0], K[1]), x0, 1.0, y_ref=80.0,
-                    u0=79.0, n_save=11)
-    return s.quadratures["tracking"][-1]
+                    u0=79.0, n_save=11, adjoint=adjoint)
+    return s.quadratures["tracking"][-1], s.status
 
 t = time.perf_counter()
-lowered = jax.jit(final).trace(jnp.array([10.0, 10.0])).lower()
+lowered = jax.jit(lambda K: final(K)[0]).trace(jnp.array([10.0, 10.0])).lower()
 out["trace_lower_s"] = time.perf_counter() - t
 t = time.perf_counter()
 lowered.compile()
@@ -52,9 +53,9 @@ out["compile_s"] = time.perf_counter() - t
 x0s = x0 * (1 + 0.01 * jax.random.normal(jax.random.PRNGKey(0), (256, 1)))
 batch = jax.jit(lambda x: ej.simulate(plant, load, ej.FeedbackLinearization(10.0, 10.0), x, 5.0,
                                       y_ref=80.0, u0=79.0, n_save=201,
-                                      batching=ej.Chunks(64)).y)
+                                      batching=ej.Chunks(64)))
 t = time.perf_counter()
-y = jax.block_until_ready(batch(x0s))
+sol = jax.block_until_ready(batch(x0s))
 out["batch_first_s"] = time.perf_counter() - t
 runs = []
 for _ in range(3):
@@ -62,12 +63,17 @@ for _ in range(3):
     jax.block_until_ready(batch(x0s))
     runs.append(time.perf_counter() - t)
 out["batch_run_s"] = min(runs)
-out["batch_y_end_mean"] = float(jnp.mean(y[:, -1]))
+out["batch_ok"] = int(jnp.sum(sol.status == ej.Status.OK))
+out["batch_steps_mean"] = float(jnp.mean(sol.num_steps))
+out["batch_y_end_mean"] = float(jnp.mean(sol.y[:, -1]))
 
 t = time.perf_counter()
-g = jax.block_until_ready(jax.jacfwd(final)(jnp.array([10.0, 10.0])))
+g, status = jax.block_until_ready(jax.jacfwd(lambda K: final(K, dfx.ForwardMode()),
+                                              has_aux=True)(jnp.array([10.0, 10.0])))
 out["grad_first_s"] = time.perf_counter() - t
 out["grad"] = [float(v) for v in g]
+out["grad_status"] = ej.Status(status).label
+assert out["batch_ok"] == 256 and out["grad_status"] == "ok", out  # a failed solve times nothing
 print(json.dumps(out))
 """
 
