@@ -1092,24 +1092,37 @@ def _emitter_ratios(results, key):
     return [by[(n, _LLVM_IR)] / v for (n, setting), v in by.items() if setting != _LLVM_IR]
 
 
+def _median_and_span(values):
+    """ "0.64 (0.37–0.83)": the median of the rounds, and their range."""
+    v = sorted(values)
+    mid = len(v) // 2
+    median = v[mid] if len(v) % 2 else 0.5 * (v[mid - 1] + v[mid])
+    return f"{fixed2(median)} ({span(v, fixed2)})"
+
+
 @figure("emitters_compile_ratio")
 def _emitters_compile(results):
-    return span(_emitter_ratios(results, "compile_s"), fixed2)
+    return _median_and_span(_emitter_ratios(results, "compile_s"))
 
 
 @figure("emitters_batch_first_ratio")
 def _emitters_first(results):
-    return span(_emitter_ratios(results, "batch_first_s"), fixed2)
+    return _median_and_span(_emitter_ratios(results, "batch_first_s"))
 
 
 @figure("emitters_grad_first_ratio")
 def _emitters_grad(results):
-    return span(_emitter_ratios(results, "grad_first_s"), fixed2)
+    return _median_and_span(_emitter_ratios(results, "grad_first_s"))
 
 
 @figure("emitters_run_ratio")
 def _emitters_run(results):
-    return span(_emitter_ratios(results, "batch_run_s"), fixed2)
+    return _median_and_span(_emitter_ratios(results, "batch_run_s"))
+
+
+@figure("emitters_rounds")
+def _emitters_rounds(results):
+    return str(len({r["round"] for r in results["rows"]}))
 
 
 # ------------------------------------------------------------------ the site's copy
