@@ -1100,24 +1100,13 @@ def _median_and_span(values):
     return f"{fixed2(median)} ({span(v, fixed2)})"
 
 
-@figure("emitters_compile_ratio")
-def _emitters_compile(results):
-    return _median_and_span(_emitter_ratios(results, "compile_s"))
-
-
-@figure("emitters_batch_first_ratio")
-def _emitters_first(results):
-    return _median_and_span(_emitter_ratios(results, "batch_first_s"))
-
-
-@figure("emitters_grad_first_ratio")
-def _emitters_grad(results):
-    return _median_and_span(_emitter_ratios(results, "grad_first_s"))
-
-
-@figure("emitters_run_ratio")
-def _emitters_run(results):
-    return _median_and_span(_emitter_ratios(results, "batch_run_s"))
+# the LLVM IR emitters' compile, first batch call, first gradient and batch run time over
+# the default emitters', per round: the median and the range
+for _key, _field in (("emitters_compile_ratio", "compile_s"),
+                     ("emitters_batch_first_ratio", "batch_first_s"),
+                     ("emitters_grad_first_ratio", "grad_first_s"),
+                     ("emitters_run_ratio", "batch_run_s")):
+    figure(_key)(lambda results, field=_field: _median_and_span(_emitter_ratios(results, field)))
 
 
 @figure("emitters_rounds")

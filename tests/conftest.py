@@ -18,9 +18,9 @@ os.environ.setdefault(
 os.environ.setdefault("EQX_ON_ERROR", "nan")
 
 # XLA's CPU backend with its older (LLVM IR) fusion emitters: on the closed-loop solves it
-# compiles in half to two thirds of the time of the default (MLIR) emitters and the
+# compiles in about two thirds of the time of the default (MLIR) emitters and the
 # programs run as fast or faster (`benchmarks/xla_emitters.py`, both settings in each
-# round: benchmarks/results/xla_emitters.json), and
+# round; the figures are in docs/tests.md), and
 # the suite is almost all compiling: with it, a fresh clone's .ci/run took 20 min of CPU,
 # not 31. Set only for the jaxlib it was measured on, since XLA
 # aborts on a flag it does not know; a user's own XLA_FLAGS naming it wins.
