@@ -21,6 +21,11 @@ from ._costs import trajectory_cost as trajectory_cost
 from ._profiles import InitialStates as InitialStates
 from ._profiles import LoadFamily as LoadFamily
 from ._profiles import Profiles as Profiles
+from ._profiles import plant_spread as plant_spread
+from ._risk import CVaR as CVaR
+from ._risk import AbstractRisk as AbstractRisk
+from ._risk import Mean as Mean
+from ._risk import Quantile as Quantile
 from ._profiles import sample_profiles as sample_profiles
 from ._profiles import train_validation as train_validation
 from ._profiles import check_family as check_family

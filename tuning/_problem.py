@@ -16,6 +16,7 @@ import numpy as np
 import energyjax as ej
 
 from ._costs import CostScales, CostWeights, cost_scales, trajectory_cost
+from ._risk import AbstractRisk, Mean
 
 
 class GainMap(eqx.Module):
@@ -98,6 +99,10 @@ class TuningProblem(eqx.Module):
       `plant.rated_limits(width=...)`; default `None`). Tune with a smooth saturation
       (`width > 0`: the cost is differentiable) and evaluate with `limits.exact()`;
       the state ratings enter the cost through its `limit` term.
+    - `risk`: how the batch's per-sample costs combine into the tuned cost
+      (`tuning.Mean()`, the default; `Quantile(q)`, `CVaR(alpha)`). With profiles on
+      a spread of plants (`Profiles.with_plants(plant_spread(...))`), `CVaR(0.9)`
+      tunes the mean of the worst tenth of the plants and loads.
     """
 
     plant: ej.AbstractPlant
@@ -116,11 +121,15 @@ class TuningProblem(eqx.Module):
     devices: str | None = eqx.field(static=True, default=None)
     limits: ej.Limits | None = None
     gradient: str = eqx.field(static=True, default="forward")
+    risk: AbstractRisk = Mean()
 
     def __check_init__(self):
         if self.gradient not in GRADIENT_MODES:
             raise ValueError(f"TuningProblem.gradient must be one of {GRADIENT_MODES}, got "
                              f"{self.gradient!r}")
+        if not isinstance(self.risk, AbstractRisk):
+            raise TypeError(f"TuningProblem.risk must be tuning.Mean(), Quantile(q) or "
+                            f"CVaR(alpha), got {self.risk!r}")
 
     @property
     def gain_names(self):
@@ -150,9 +159,16 @@ class TuningProblem(eqx.Module):
         return eqx.tree_at(where, self, tuple(gains[i] for i in range(len(names))))
 
     def simulate(self, controller, profile, *, ts, adjoint=None):
-        """One closed loop for one profile (`Profiles[i]`)."""
+        """One closed loop for one profile (`Profiles[i]`): on the profile's own plant
+        where it has one (`Profiles.with_plants`), the controller designed on the
+        problem's plant (`model`)."""
+        own = getattr(profile, "plant", None)
+        tuned = [n for n in self.gain_names if n.startswith("plant.")]
+        if own is not None and tuned:
+            raise ValueError(f"profiles on their own plants (Profiles.with_plants) cannot "
+                             f"also tune the plant's {tuned}: tune the controller's gains")
         return ej.simulate(
-            self.plant,
+            self.plant if own is None else own,
             profile.load,
             controller,
             profile.x0,
@@ -167,6 +183,7 @@ class TuningProblem(eqx.Module):
             adjoint=adjoint,
             overshoot_band=self.weights.overshoot_band * self.scales.y,
             limits=self.limits,
+            model=None if own is None else self.plant,
         )
 
     def sample_cost(self, theta, profile, adjoint=None):
@@ -311,7 +328,7 @@ class BatchCost(eqx.Module):
     failed: jnp.ndarray
 
     @classmethod
-    def from_samples(cls, costs, terms, status, jac=None) -> "BatchCost":
+    def from_samples(cls, costs, terms, status, jac=None, risk=None) -> "BatchCost":
         """The batch cost of per-sample results, for a batch evaluated another way than
         `batch_cost` (e.g. gains that differ between samples).
 
@@ -320,6 +337,10 @@ class BatchCost(eqx.Module):
         - `costs`: `(samples,)`; `terms`: `{name: (samples,)}`; `status`: `(samples,)`
           `energyjax.Status` codes.
         - `jac`: `(samples, parameters)`, each sample's gradient, or `None` (value only).
+
+        - `risk`: how the samples' costs are combined (`tuning.Mean()`, the default;
+          `Quantile(q)`, `CVaR(alpha)`): `cost`, `grad` and `terms` are then the
+          measure's weighted sums over the samples that did not fail.
 
         A sample fails where its status is not `OK` or its cost or gradient is not
         finite; the means leave it out.
@@ -330,6 +351,18 @@ class BatchCost(eqx.Module):
         status = jnp.where((status == ej.Status.OK) & ~finite, ej.Status.NONFINITE, status)
         ok = status == ej.Status.OK
         n_ok = jnp.sum(ok)
+        if risk is not None and not isinstance(risk, Mean):
+            w = risk.weights(jnp.where(ok, costs, 0.0), ok)
+
+            def wsum(v):
+                return jnp.sum(jnp.where(ok, w * v, 0.0))
+
+            grad = None if jac is None else jnp.sum(
+                jnp.where(ok[:, None], w[:, None] * jac, 0.0), axis=0)
+            return cls(
+                cost=jnp.where(n_ok > 0, wsum(costs), jnp.inf), grad=grad,
+                terms={k: wsum(v) for k, v in terms.items()}, n_failed=jnp.sum(~ok),
+                costs=costs, status=status, failed=~ok)
         denom = jnp.maximum(n_ok, 1)
         cost = jnp.where(n_ok > 0, jnp.sum(jnp.where(ok, costs, 0.0)) / denom, jnp.inf)
         grad = None
@@ -352,7 +385,7 @@ def batch_cost(problem: TuningProblem, theta, profiles) -> BatchCost:
     costs, terms, status = ej.chunked_vmap(one, problem.chunk_size, devices=problem.devices)(
         profiles
     )
-    return BatchCost.from_samples(costs, terms, status)
+    return BatchCost.from_samples(costs, terms, status, risk=problem.risk)
 
 
 @eqx.filter_jit
@@ -379,7 +412,7 @@ def batch_value_and_grad(problem: TuningProblem, theta, profiles) -> BatchCost:
     costs, jac, terms, status = ej.chunked_vmap(
         one, problem.chunk_size, devices=problem.devices
     )(profiles)
-    return BatchCost.from_samples(costs, terms, status, jac=jac)
+    return BatchCost.from_samples(costs, terms, status, jac=jac, risk=problem.risk)
 
 
 def _reverse(problem, theta, profiles):
@@ -396,7 +429,7 @@ def _reverse(problem, theta, profiles):
     costs, jac, terms, status = ej.chunked_vmap(
         one, problem.chunk_size, devices=problem.devices
     )(profiles)
-    return BatchCost.from_samples(costs, terms, status, jac=jac)
+    return BatchCost.from_samples(costs, terms, status, jac=jac, risk=problem.risk)
 
 
 @eqx.filter_jit

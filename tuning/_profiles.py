@@ -118,18 +118,62 @@ class InitialStates:
 
 class Profiles(eqx.Module):
     """A batch of `n` profiles: `load` (leading axis `n` on every leaf), `x0`
-    `(n, n_x)`, `u0` `(n,)`, and `params`, the sampled numbers by name `(n,)`."""
+    `(n, n_x)`, `u0` `(n,)`, `params`, the sampled numbers by name `(n,)`, and
+    `plant`: `None` (every profile runs on the problem's plant) or a plant with a leading
+    axis `n` on its parameters (`with_plants`), which each profile then runs on while the
+    controller keeps the problem's plant as its model."""
 
     load: ej.AbstractLoad
     x0: jnp.ndarray
     u0: jnp.ndarray
     params: dict
+    plant: ej.AbstractPlant | None = None
 
     def __len__(self):
         return int(self.x0.shape[0])
 
     def __getitem__(self, index):
         return jax.tree.map(lambda a: a[index], self)
+
+    def with_plants(self, plant) -> "Profiles":
+        """The profiles, each run on its own plant: `plant`'s parameters have a leading
+        axis of `len(self)` (`plant_spread` draws one). Their values are added to
+        `params` as `plant.<field>`."""
+        n = len(self)
+        names = tuple(type(plant).parameter_units)
+        values = {k: jnp.asarray(getattr(plant, k), float) for k in names}
+        bad = {k: v.shape for k, v in values.items() if v.shape != (n,)}
+        if bad:
+            raise ValueError(f"with_plants: every plant parameter needs the shape ({n},) "
+                             f"of the {n} profiles, got {bad}")
+        params = dict(self.params, **{f"plant.{k}": np.asarray(v) for k, v in values.items()})
+        return eqx.tree_at(lambda p: (p.plant, p.params), self, (plant, params),
+                           is_leaf=lambda x: x is None)
+
+
+def plant_spread(plant, n: int, spread, seed: int):
+    """`n` plants around `plant`: each physical parameter (`parameter_units`) scaled by
+    an independent uniform factor in `[1 - spread, 1 + spread]` (`spread` a number for
+    all, or `{name: spread}`; unnamed parameters stay nominal), drawn with NumPy's
+    `default_rng([seed, 2])`. The result has a leading axis `n` on every parameter:
+    give it to `Profiles.with_plants`."""
+    names = tuple(type(plant).parameter_units)
+    spreads = spread if isinstance(spread, dict) else {k: spread for k in names}
+    unknown = sorted(set(spreads) - set(names))
+    if unknown:
+        raise ValueError(f"plant_spread: {type(plant).__name__} has no parameter "
+                         f"{unknown} (its parameters: {names})")
+    for k, s in spreads.items():
+        if not (np.isfinite(s) and 0.0 <= s < 1.0):
+            raise ValueError(f"plant_spread: the spread of {k} must be in [0, 1), got {s!r}")
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"plant_spread: n must be a positive int, got {n!r}")
+    rng = np.random.default_rng([seed, 2])
+    values = {}
+    for k in names:  # every parameter draws, so that one spread does not move another's
+        factor = 1 + rng.uniform(-1.0, 1.0, n) * spreads.get(k, 0.0)
+        values[k] = jnp.asarray(float(getattr(plant, k)) * factor)
+    return type(plant)(**values)
 
 
 def _draw(rng, r, n):
