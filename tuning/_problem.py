@@ -375,6 +375,11 @@ class BatchCost(eqx.Module):
         )
 
 
+def _risk(problem):
+    """The problem's risk measure (a network's tuning problem has none: the mean)."""
+    return getattr(problem, "risk", None)
+
+
 @eqx.filter_jit
 def batch_cost(problem: TuningProblem, theta, profiles) -> BatchCost:
     """The batch cost at `theta` (value only), vmapped in chunks over `profiles`."""
@@ -385,7 +390,7 @@ def batch_cost(problem: TuningProblem, theta, profiles) -> BatchCost:
     costs, terms, status = ej.chunked_vmap(one, problem.chunk_size, devices=problem.devices)(
         profiles
     )
-    return BatchCost.from_samples(costs, terms, status, risk=problem.risk)
+    return BatchCost.from_samples(costs, terms, status, risk=_risk(problem))
 
 
 @eqx.filter_jit
@@ -412,7 +417,7 @@ def batch_value_and_grad(problem: TuningProblem, theta, profiles) -> BatchCost:
     costs, jac, terms, status = ej.chunked_vmap(
         one, problem.chunk_size, devices=problem.devices
     )(profiles)
-    return BatchCost.from_samples(costs, terms, status, jac=jac, risk=problem.risk)
+    return BatchCost.from_samples(costs, terms, status, jac=jac, risk=_risk(problem))
 
 
 def _reverse(problem, theta, profiles):
@@ -429,7 +434,7 @@ def _reverse(problem, theta, profiles):
     costs, jac, terms, status = ej.chunked_vmap(
         one, problem.chunk_size, devices=problem.devices
     )(profiles)
-    return BatchCost.from_samples(costs, terms, status, jac=jac, risk=problem.risk)
+    return BatchCost.from_samples(costs, terms, status, jac=jac, risk=_risk(problem))
 
 
 @eqx.filter_jit
