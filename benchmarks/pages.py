@@ -1151,40 +1151,34 @@ def site_copy(text):
     return f"{title}{sep}{SITE_NOTE} {rest}" if sep else body, plots
 
 
-def site_disagreements(root=ROOT):
-    """Where `docs/benchmarks.md` or its plots are not what `site_copy` makes."""
+def _stale_site_files(root):
+    """`[(path, what it should hold, message)]` for the site's copy of BENCHMARKS.md and
+    each of its plots where the file is missing or differs."""
     root = pathlib.Path(root)
     source, copy = (root / p for p in SITE_COPY)
     if not source.exists():
         return []
     text, plots = site_copy(source.read_text(encoding="utf-8"))
-    out = []
-    if not copy.exists() or copy.read_text(encoding="utf-8") != text:
-        out.append(f"{SITE_COPY[1]}: not the site's copy of {SITE_COPY[0]} "
-                   "(python benchmarks/pages.py rewrites it)")
-    for src, dst in plots:
-        if not (root / dst).exists() or (root / dst).read_bytes() != (root / src).read_bytes():
-            out.append(f"{dst}: not a copy of {src} (python benchmarks/pages.py copies it)")
-    return out
+    wanted = [(copy, text.encode("utf-8"), f"{SITE_COPY[1]}: not the site's copy of "
+               f"{SITE_COPY[0]} (python benchmarks/pages.py rewrites it)")]
+    wanted += [(root / dst, (root / src).read_bytes(),
+                f"{dst}: not a copy of {src} (python benchmarks/pages.py copies it)")
+               for src, dst in plots]
+    return [(path, data, message) for path, data, message in wanted
+            if not path.exists() or path.read_bytes() != data]
+
+
+def site_disagreements(root=ROOT):
+    """Where `docs/benchmarks.md` or its plots are not what `site_copy` makes."""
+    return [message for _, _, message in _stale_site_files(root)]
 
 
 def write_site_copy(root=ROOT):
     """Write `docs/benchmarks.md` and its plots; returns the paths changed."""
-    root = pathlib.Path(root)
-    source, copy = (root / p for p in SITE_COPY)
-    if not source.exists():
-        return []
-    text, plots = site_copy(source.read_text(encoding="utf-8"))
-    changed = []
-    if not copy.exists() or copy.read_text(encoding="utf-8") != text:
-        copy.write_text(text, encoding="utf-8")
-        changed.append(copy)
-    for src, dst in plots:
-        data = (root / src).read_bytes()
-        if not (root / dst).exists() or (root / dst).read_bytes() != data:
-            (root / dst).write_bytes(data)
-            changed.append(root / dst)
-    return changed
+    stale = _stale_site_files(root)
+    for path, data, _ in stale:
+        path.write_bytes(data)
+    return [path for path, _, _ in stale]
 
 
 # ------------------------------------------------------------------ the machinery

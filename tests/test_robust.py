@@ -1,5 +1,7 @@
 """Tuning over a spread of plants, and risk measures of a batch's costs."""
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -90,16 +92,10 @@ def test_profiles_on_a_spread_of_plants_run_each_on_its_own_plant_with_the_nomin
     off = tn.batch_cost(problem, theta, spread)
     assert int(off.n_failed) == 0
     assert not np.allclose(np.asarray(off.costs), np.asarray(nominal.costs), rtol=1e-3)
-    worst = tn.batch_cost(eqx_replace(problem, risk=tn.CVaR(0.75)), theta, spread)
+    worst = tn.batch_cost(dataclasses.replace(problem, risk=tn.CVaR(0.75)), theta, spread)
     assert float(worst.cost) == pytest.approx(float(np.max(np.asarray(off.costs))), rel=1e-12)
     with pytest.raises(ValueError, match="cannot also tune the plant"):
         tn.batch_cost(tn.make_problem(plant, ej.FeedbackLinearization(10.0, 10.0), horizon=1.0,
                                       y_ref=80.0, band=0.1, nominal_load=1000.0,
                                       params=("K1", "plant.C")),
                       jnp.zeros(2), spread)
-
-
-def eqx_replace(problem, **kw):
-    import equinox as eqx
-
-    return eqx.tree_at(lambda p: [getattr(p, k) for k in kw], problem, list(kw.values()))
