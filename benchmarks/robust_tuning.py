@@ -6,12 +6,13 @@ on plants held out from tuning.
 
 The problem is `energyjax tune`'s default (`rlc-constant`, FBLC from the paper's gains,
 the rated limits as a smooth saturation), with `--n-train` training and as many
-validation profiles. Two tunings from the same start:
+validation profiles. Three tunings, the first two from the same start:
 
 - `nominal`: every profile on the model (the mean cost, as `energyjax tune` does);
 - `robust`: every training and validation profile on its own plant drawn around the
   model (`tuning.plant_spread`, uniform ±`--spread` on R, L and C), the controller
-  designed on the model, the cost `CVaR(--alpha)` over the samples.
+  designed on the model, the cost `CVaR(--alpha)` over the samples;
+- `robust-from-nominal`: the robust cost, started at the nominal tuning's optimum.
 
 Each tuned gain pair (and the paper's) is then evaluated on `--n-test` new profiles on
 new plants (other seeds): the mean cost, the CVaR, the worst cost and how many samples
@@ -65,7 +66,10 @@ def main(argv=None):
     options = tn.TuneOptions(max_steps=args.steps)
 
     runs = {}
-    for name, prob, tr, va in (("nominal", problem, train, val), ("robust", robust, train_p, val_p)):
+    for name, prob, tr, va in (("nominal", problem, train, val), ("robust", robust, train_p, val_p),
+                               ("robust-from-nominal", robust, train_p, val_p)):
+        if name == "robust-from-nominal":  # the robust cost, started at the nominal optimum
+            prob = prob.with_gains(jnp.asarray(runs["nominal"]["gains"], float))
         start = time.perf_counter()
         res = tn.tune(prob, tr, va, options=options)
         runs[name] = {"gains": [float(g) for g in res.gains], "stop_reason": res.stop_reason,
