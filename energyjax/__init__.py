@@ -48,8 +48,8 @@ _EXPORTS = {
         "_controllers": (
             "AbstractController", "AbstractEnergyController", "AbstractSwitch", "Tunable",
             "BraytonMoser", "ControlQuantities", "DroopGovernor", "ExactSign",
-            "FeedbackLinearization", "Proportional", "SaturationSwitch", "SlidingMode",
-            "TanhSwitch", "VoltageDroop",
+            "FeedbackLinearization", "IntegralAction", "Proportional", "SaturationSwitch",
+            "SlidingMode", "TanhSwitch", "VoltageDroop",
         ),
         "_batch": (
             "AbstractBatching", "ChunkStore", "Chunks", "DEFAULT_CHUNK_SIZE", "DEFAULT_LANES",
@@ -144,6 +144,7 @@ if TYPE_CHECKING:
     from ._controllers import DroopGovernor as DroopGovernor
     from ._controllers import ExactSign as ExactSign
     from ._controllers import FeedbackLinearization as FeedbackLinearization
+    from ._controllers import IntegralAction as IntegralAction
     from ._controllers import Proportional as Proportional
     from ._controllers import SaturationSwitch as SaturationSwitch
     from ._controllers import SlidingMode as SlidingMode

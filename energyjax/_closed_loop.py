@@ -118,16 +118,27 @@ class ClosedLoop(eqx.Module):
         m, m_dot, _ = self.exogenous.derivatives(t)
         return r, r_dot, m, m_dot
 
-    def reference(self, t):
-        r"""$(E^{ref}, p^{ref}, \dot p^{ref})$ at `t`, by AD in time."""
+    def reference(self, t, shift=None):
+        r"""$(E^{ref}, p^{ref}, \dot p^{ref})$ at `t`, by AD in time.
+
+        `shift`: `None`, or `(d, d_dot, d_ddot)`, a shift of the output reference and its
+        first two rates at `t` (integral action): the reference is then that of the
+        output $y^{ref} + d(s)$, $d(s)$ the shift's second-order Taylor polynomial at
+        `t`, so that its rates enter $p^{ref}$ and $\dot p^{ref}$ exactly."""
+        t = jnp.asarray(t, dtype=float)
+
+        def y_ref(s):
+            if shift is None:
+                return self.y_ref
+            d, d_dot, d_ddot = shift
+            return self.y_ref + d + d_dot * (s - t) + 0.5 * d_ddot * (s - t) ** 2
 
         def e_ref(s):
-            return self.plant.energy_reference(self.y_ref, self.load.power(s))
+            return self.plant.energy_reference(y_ref(s), self.load.power(s))
 
         def first(s):
             return jax.jvp(e_ref, (s,), (jnp.ones_like(s),))
 
-        t = jnp.asarray(t, dtype=float)
         (E, p), (_, p_dot) = jax.jvp(first, (t,), (jnp.ones_like(t),))
         return E, p, p_dot
 

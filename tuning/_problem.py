@@ -73,6 +73,16 @@ class GainMap(eqx.Module):
 
 #: the energy laws' gains, as their classes declare them (`AbstractController.tunable`)
 GAIN_NAMES = {law: law.tunable_names() for law in (ej.FeedbackLinearization, ej.SlidingMode)}
+
+
+def default_gain_names(controller) -> tuple[str, ...] | None:
+    """The gains `make_problem` tunes by default: an energy law's (`GAIN_NAMES`), and
+    around `ej.IntegralAction` its law's (`law.K1`, ...) and `KI`; `None` for any other
+    controller."""
+    if isinstance(controller, ej.IntegralAction):
+        inner = GAIN_NAMES.get(type(controller.law))
+        return None if inner is None else tuple(f"law.{n}" for n in inner) + ("KI",)
+    return GAIN_NAMES.get(type(controller))
 GRADIENT_MODES = ("forward", "reverse")
 
 
@@ -255,8 +265,9 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
     """A `TuningProblem` with scales from `cost_scales(plant, y_ref, nominal_load, band)`.
     `bounds`: `None` or `(lower, upper)` arrays of the gains. `params`: the names of the
     controller's fields to tune, each a positive scalar (default: the energy laws'
-    gains, `GAIN_NAMES`; give them to tune another controller, such as a benchmark's
-    `("K_i", "K_v")` for a fair comparison). A name `plant.<field>` tunes a positive
+    gains, `GAIN_NAMES`, and around `ej.IntegralAction` `law.K1`, `law.K2`, `KI`; give
+    them to tune another controller, such as a benchmark's `("K_i", "K_v")` for a fair
+    comparison). A name `plant.<field>` tunes a positive
     scalar field of the plant, e.g. `("K1", "K2", "plant.C")` sizes the capacitor with
     the gains; the controller is built on the tuned plant (co-design: it knows it). A
     dotted name reaches a field of a sub-module (`inner.K_i`).
@@ -266,11 +277,12 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
     same problem as the names above. Every selected field must be a positive scalar."""
     if callable(params):
         params = _selected_names(plant, controller, params)
-    names = GAIN_NAMES.get(type(controller)) if params is None else tuple(params)
+    names = default_gain_names(controller) if params is None else tuple(params)
     if names is None:
         raise TypeError(
             f"controller {type(controller).__name__} has no default gains to tune "
-            f"(those of {[c.__name__ for c in GAIN_NAMES]}): pass params=(field names)"
+            f"(those of {[c.__name__ for c in GAIN_NAMES]}, alone or in IntegralAction): "
+            f"pass params=(field names)"
         )
     if not isinstance(controller, ej.AbstractController):
         raise TypeError(f"controller must be an energyjax controller, got "

@@ -9,6 +9,7 @@ from .energy import AbstractSwitch as AbstractSwitch
 from .energy import ControlQuantities as ControlQuantities
 from .energy import ExactSign as ExactSign
 from .energy import FeedbackLinearization as FeedbackLinearization
+from .energy import IntegralAction as IntegralAction
 from .energy import PhasedSign as PhasedSign
 from .energy import SaturationSwitch as SaturationSwitch
 from .energy import SlidingMode as SlidingMode

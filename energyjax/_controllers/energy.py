@@ -8,9 +8,10 @@ to its physical input (`AbstractPlant.energy_to_input`).
 import abc
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
-from .._validation import as_float, check_positive
+from .._validation import as_float, check_nonnegative, check_positive
 from ._base import AbstractController, Tunable
 
 
@@ -185,3 +186,84 @@ class SlidingMode(AbstractEnergyController):
 
     def feedback(self, q):
         return self.M1 * q.error_rate + self.M0 * self.switch(self.sigma(q), q, self.M0)
+
+
+# -- integral action -----------------------------------------------------------
+
+
+class IntegralAction(AbstractEnergyController):
+    r"""An energy law with integral action on the output error.
+
+    The integral $\xi = \int (y^{ref} - y)\,dt$ shifts the output reference that the
+    wrapped `law` designs its energy reference on, to $y^{ref} + K_I\,\xi$: the law
+    then makes $E$ track $E^{ref}(y^{ref} + K_I \xi, P)$, whose rates $p^{ref}$ and
+    $\dot p^{ref}$ include the integral's ($K_I \dot\xi$, $K_I \ddot\xi$ with
+    $\ddot\xi = -\dot y$ along the loop). Where the model differs from the plant the
+    law alone settles with $E = E^{ref}$ at an output off $y^{ref}$; the integral moves
+    the reference until $y = y^{ref}$. With $K_I = 0$ the law is the wrapped law's
+    (to the solver's tolerance: the integral is one more state); the paper's laws are
+    the law without this wrapper.
+
+    **Anti-windup** (conditional integration): under the loop's input limits
+    (`ej.Limits`) the integral's rate is scaled by the slope of the saturation at the
+    commanded input, $\dot\xi = \mathrm{sat}'(u_c)(y^{ref} - y)$: it integrates while
+    the actuator is inside its range (slope 1) and holds while it saturates (slope 0;
+    between them under a smooth saturation, so the cost stays differentiable). The
+    slope is taken at the input the law commands with the integral running, and the
+    reference's rates use the same scaled rate. A rate-limited actuator's slewing is
+    not seen by the anti-windup.
+
+    The controller's state is the wrapped law's followed by $\xi$ (starts at 0).
+
+    **Arguments:** `law`: `FeedbackLinearization` or `SlidingMode` with a boundary
+    layer (the exact sign's two-phase solve assumes the paper's law); `KI` [1/s] ≥ 0.
+    Tuned by name as `law.K1`, `law.K2`, `KI` (`tuning.make_problem`'s default).
+    """
+
+    law: AbstractEnergyController
+    KI: jnp.ndarray
+    tunable = (Tunable("KI", "1/s", (1e-3, 1e3)),)
+
+    def __init__(self, law, KI=1.0):
+        self.law = law
+        self.KI = as_float(KI)
+
+    def __check_init__(self):
+        if not isinstance(self.law, (FeedbackLinearization, SlidingMode)):
+            raise TypeError(f"IntegralAction.law must be FeedbackLinearization or SlidingMode, "
+                            f"got {type(self.law).__name__}")
+        if isinstance(self.law, SlidingMode) and isinstance(self.law.switch, ExactSign):
+            raise NotImplementedError(
+                "IntegralAction around exact-sign SMC: its two-phase solve assumes the "
+                "paper's law; use a boundary layer (TanhSwitch or SaturationSwitch)")
+        check_nonnegative("IntegralAction.KI (integral gain, 1/s)", self.KI)
+
+    def feedback(self, q):
+        return self.law.feedback(q)
+
+    def init_state(self, loop, x0, u0):
+        c = self.law.init_state(loop, x0, u0)
+        return jnp.concatenate([c, jnp.zeros((1,), c.dtype)])
+
+    def input_and_rate(self, t, x, c, loop):
+        c_law, xi = c[:-1], c[-1]
+        err = loop.y_ref - loop.plant.output(x)
+
+        def command(slope):
+            def evaluate(u):
+                q = loop.control_quantities(t, x, u)
+                y_dot = jax.jvp(loop.plant.output, (x,), (q.xdot,))[1]
+                shift = (self.KI * xi, self.KI * slope * err, -self.KI * slope * y_dot)
+                E_ref, p_ref, pdot_ref = loop.reference(t, shift)
+                q = eqx.tree_at(lambda q: (q.E_ref, q.p_ref, q.pdot_ref), q,
+                                (E_ref, p_ref, pdot_ref))
+                return self.law.energy_control(q), q.xdot
+
+            return loop.plant.energy_to_input(x, c_law, evaluate)
+
+        slope = jnp.ones_like(err)
+        if loop.limits is not None:
+            u, _ = command(slope)
+            slope = jax.grad(loop.limits.saturate)(u)
+        u, c_dot = command(slope)
+        return u, jnp.concatenate([c_dot, jnp.reshape(slope * err, (1,))])

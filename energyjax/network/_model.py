@@ -33,7 +33,7 @@ import optimistix as optx
 
 from .._closed_loop import _PASSIVE, ClosedLoop
 from .._controllers import AbstractController
-from .._controllers.energy import ExactSign, SlidingMode
+from .._controllers.energy import ExactSign, IntegralAction, SlidingMode
 from .._energy import PortPower
 from .._loads import AbstractLoad, ConstantLoad, SigmoidStep
 from .._plants import AbstractPlant
@@ -146,6 +146,11 @@ class Source(eqx.Module):
                     "exact-sign SMC at a network's source: its two-phase (reaching, then "
                     "Filippov sliding) integration is built for the single loop; use a "
                     "boundary layer (TanhSwitch or SaturationSwitch)")
+            if isinstance(c, IntegralAction):
+                raise NotImplementedError(
+                    "IntegralAction at a network's source: the networked law's analysis "
+                    "(law_residual, the linearisation) assumes the paper's law; integral "
+                    "action is for the single loop for now")
 
     def u(self, t):
         return self.plant.steady_input(self.v_ref, self.nominal_load) + 0.0 * t
