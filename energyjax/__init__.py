@@ -63,6 +63,7 @@ _EXPORTS = {
         "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
+        "_digital": ("Digital", "MeasurementNoise"),
         "network._model": ("Ideal", "Line", "Network", "NetworkError", "NodeDraw",
                            "Sampled", "Source", "Trip"),
         "network._solve": ("NetworkSolution",),
@@ -182,5 +183,7 @@ if TYPE_CHECKING:
     from ._metrics import metrics as metrics
     from ._metrics import settling_time as settling_time
     from ._limits import Limits as Limits
+    from ._digital import Digital as Digital
+    from ._digital import MeasurementNoise as MeasurementNoise
     from ._linearize import LinearModel as LinearModel
     from ._linearize import linearize as linearize

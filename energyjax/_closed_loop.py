@@ -17,6 +17,7 @@ from ._controllers.energy import (
     ExactSign,
     SlidingMode,
 )
+from ._digital import Digital
 from ._energy import lift, quadratic_form
 from ._limits import Limits
 from ._loads import AbstractLoad, ConstantLoad
@@ -47,6 +48,7 @@ class ClosedLoop(eqx.Module):
     overshoot_band: jnp.ndarray = 0.0
     model: AbstractPlant | None = None
     limits: Limits | None = None
+    digital: Digital | None = None
 
     def __check_init__(self):
         if not isinstance(self.plant, AbstractPlant):
@@ -85,6 +87,18 @@ class ClosedLoop(eqx.Module):
                     "exact-sign SMC with input limits: its sliding phase assumes the "
                     "commanded input is applied; use a boundary layer (TanhSwitch or "
                     "SaturationSwitch)")
+        if self.digital is not None:
+            if not isinstance(self.digital, Digital):
+                raise TypeError(f"digital must be energyjax.Digital or None, got "
+                                f"{type(self.digital).__name__}")
+            if _exact_sign(self.controller):
+                raise NotImplementedError(
+                    "exact-sign SMC with a digital implementation: its two-phase solve "
+                    "assumes the law acts at once; use a boundary layer (TanhSwitch or "
+                    "SaturationSwitch)")
+            if self.has_actuator:
+                raise NotImplementedError("a digital implementation with a rate-limited "
+                                          "actuator (Limits.rate) is not supported yet")
 
     @property
     def quadrature_names(self) -> tuple[str, ...]:
@@ -202,6 +216,8 @@ class ClosedLoop(eqx.Module):
         rate limit (then u = a, u_dot = a_dot); without, the saturated command and its
         rate by `jax.jvp` of the controller."""
         x, c = y["x"], y["c"]
+        if self.digital is not None:
+            return self._digital_rates(t, y, r, m)
         if not self.has_actuator:
             u, c_dot = self.applied_input(t, x, c)
             x_dot = self.plant.vector_field(x, u, r, m)
@@ -215,6 +231,50 @@ class ClosedLoop(eqx.Module):
         u_dot = self.limits.actuator_rate(u_c, u)
         x_dot = self.plant.vector_field(x, u, r, m)
         return u, u_dot, x_dot, {"x": x_dot, "c": c_dot, "a": u_dot}
+
+    def digital_command(self, t, x_measured, c, d):
+        """`(u, (u_c, c_dot))` under the digital implementation: the input the plant
+        receives (the controller's command `u_c` from the measured state, delayed by
+        the delay's states `d`, saturated by the limits) and what it is made of."""
+        u_c, c_dot = self.controller.input_and_rate(t, x_measured, c, self.controller_view)
+        u = self.digital.delayed(u_c, d)
+        if self.limits is not None:
+            u = self.limits.saturate(u)
+        return u, (u_c, c_dot)
+
+    def initial_digital(self, t, x, c):
+        """The digital implementation's initial states: the delay at rest at the initial
+        command, the filtered sensors (if any) at `x`."""
+        dg = self.digital
+        u_c, _ = self.controller.input_and_rate(t, dg.measured(t, x), c, self.controller_view)
+        out = {"d": dg.initial_delay(u_c)}
+        if dg.filtered:
+            out["s"] = x
+        return out
+
+    def _digital_rates(self, t, y, r, m):
+        """`_rates` under the digital implementation (see `Digital`)."""
+        dg, x, c, d = self.digital, y["x"], y["c"], y["d"]
+        t = jnp.asarray(t, dtype=float)
+        if dg.filtered:
+            s = y["s"]
+            s_dot = dg.sensor_rate(t, x, s)
+            u, (u_c, c_dot) = self.digital_command(t, s, c, d)
+            d_dot = dg.delay_rate(u_c, d)
+            u_dot = jax.jvp(lambda t, s, c, d: self.digital_command(t, s, c, d)[0],
+                            (t, s, c, d), (jnp.ones_like(t), s_dot, c_dot, d_dot))[1]
+            x_dot = self.plant.vector_field(x, u, r, m)
+            return u, u_dot, x_dot, {"x": x_dot, "c": c_dot, "d": d_dot, "s": s_dot}
+
+        def command(t, x, c, d):
+            return self.digital_command(t, dg.measured(t, x), c, d)
+
+        u, (u_c, c_dot) = command(t, x, c, d)
+        d_dot = dg.delay_rate(u_c, d)
+        x_dot = self.plant.vector_field(x, u, r, m)
+        u_dot = jax.jvp(lambda t, x, c, d: command(t, x, c, d)[0], (t, x, c, d),
+                        (jnp.ones_like(t), x_dot, c_dot, d_dot))[1]
+        return u, u_dot, x_dot, {"x": x_dot, "c": c_dot, "d": d_dot}
 
     def observe(self, t, y):
         """Everything `Solution` reports at one instant."""
@@ -251,6 +311,12 @@ class ClosedLoop(eqx.Module):
         st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
         if "z" in y:
             out["z"] = jnp.stack([getattr(st, k).as_array() for k in _PORTS])
+        out["q"] = self.running_costs(t, x, u, u_dot, st, r)
+        return out
+
+    def running_costs(self, t, x, u, u_dot, st, r):
+        """The integrands of the quadratures (`quadrature_names`) at one instant: `st`
+        the lifted energy state at `(x, u, u_dot)`, `r` the load power."""
         E_ref, p_ref, _ = self.reference(t)
         u_ss = self.plant.steady_input(self.y_ref, r)
         err = self.plant.output(x) - self.y_ref
@@ -265,8 +331,7 @@ class ClosedLoop(eqx.Module):
         ]
         if len(self.quadrature_names) > len(_QUAD):
             q.append(self.limits.excess(x))
-        out["q"] = jnp.stack(q)
-        return out
+        return jnp.stack(q)
 
 
 _QUAD = ("tracking", "effort", "wear", "energy", "power", "tracking_t", "overshoot")

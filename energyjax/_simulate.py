@@ -27,6 +27,8 @@ from ._closed_loop import (
 from ._controllers import AbstractController
 from ._controllers.energy import PhasedSign, SlidingMode
 from ._fail_fast import fail_fast
+from ._digital import Digital
+from ._sampled import n_periods, solve_sampled
 from ._limits import Limits
 from ._loads import AbstractLoad
 from ._plants import AbstractPlant
@@ -112,6 +114,7 @@ def simulate(
     overshoot_band=0.0,
     model: AbstractPlant | None = None,
     limits: Limits | None = None,
+    digital: Digital | None = None,
     communication=None,
     saves_per_period: int = 1,
     batching: AbstractBatching | None = None,
@@ -159,6 +162,10 @@ def simulate(
       RLC energy laws' integrated voltage in `Solution.c`, is not limited and can
       wind up), and the relative excess over the state ratings is integrated as
       the quadrature `limit`. Default `None`: no limits. Not with exact-sign SMC.
+    - `digital`: the controller as a processor runs it (`Digital`: sampling period,
+      computation delay, sensor filters, measurement noise), averaged into continuous
+      dynamics. Default `None`: the law acts continuously on exact measurements. Not
+      with exact-sign SMC or a rate-limited actuator.
     - `batching`: `None` (default) solves one sample. `Chunks(size, devices)` or
       `Pooled(lanes, devices)` solve a batch: `x0` has shape `(n, n_x)`, an array leaf of
       `plant`, `load`, `controller`, `exogenous`, `model` or `limits` whose leading axis
@@ -197,7 +204,8 @@ def simulate(
     if isinstance(plant, Network):
         from .network._solve import solve_network
 
-        loop_only = dict(y_ref=y_ref, u0=u0, exogenous=exogenous, model=model, limits=limits)
+        loop_only = dict(y_ref=y_ref, u0=u0, exogenous=exogenous, model=model, limits=limits,
+                         digital=digital)
         given = [k for k, v in loop_only.items() if v is not None]
         given += [k for k, v, d in (("interactions", interactions, True),
                                     ("overshoot_band", overshoot_band, 0.0))
@@ -226,8 +234,8 @@ def simulate(
     if batching is not None:
         return _simulate_batched(
             plant, load, controller, x0, t1, batching, y_ref=y_ref, u0=u0,
-            exogenous=exogenous, model=model, limits=limits, overshoot_band=overshoot_band,
-            adjoint=adjoint,
+            exogenous=exogenous, model=model, limits=limits, digital=digital,
+            overshoot_band=overshoot_band, adjoint=adjoint,
             kw=dict(t0=t0, ts=ts, n_save=n_save, solver=solver,
                     stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
                     interactions=interactions, map_tol=map_tol))
@@ -238,12 +246,16 @@ def simulate(
                      overshoot_band=overshoot_band)
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
-        jnp.asarray(overshoot_band, dtype=float), model, limits,
+        jnp.asarray(overshoot_band, dtype=float), model, limits, digital,
     )
+    if digital is not None:
+        digital.check_horizon(t0, t1, plant, x0, _u0_guess(plant, x0, u0, load, t0),
+                              load.power(jnp.asarray(t0, float)))
     args = (loop, x0, t1)
     kwargs = dict(u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
                   stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
-                  interactions=interactions, adjoint=adjoint, map_tol=map_tol)
+                  interactions=interactions, adjoint=adjoint, map_tol=map_tol,
+                  periods=_periods(digital, t0, t1))
     # Called inside a trace (vmap, jit, a gradient) the body is traced in place: through its
     # own jit, vmap would trace it and then batch the traced program a second time (the
     # results are the same bits). Called on concrete values, the compiled program is cached.
@@ -293,8 +305,23 @@ def _check_strategies(solver, stepsize_controller, batching):
                         f"{batching!r}")
 
 
+def _periods(digital, t0, t1):
+    """The number of sampling periods of an exact sampled solve (which integrates no
+    interaction variables), `None` for any other."""
+    if digital is None or not digital.exact:
+        return None
+    return n_periods(digital, t0, t1)
+
+
+def _u0_guess(plant, x0, u0, load, t0):
+    """The initial input a check linearises the plant at: `u0`, else the steady input."""
+    if u0 is not None:
+        return u0
+    return plant.steady_input(plant.output(x0), load.power(jnp.asarray(t0, float)))
+
+
 def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, exogenous,
-                      model, limits, overshoot_band, adjoint, kw):
+                      model, limits, digital, overshoot_band, adjoint, kw):
     """`simulate` over a batch (`x0` of shape `(n, n_x)`) by `batching`."""
     x0 = jnp.asarray(x0, dtype=float)
     if x0.ndim != 2 or x0.shape[0] < 1:
@@ -309,7 +336,7 @@ def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, e
         u0 = jnp.broadcast_to(u0, (n,))
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
-        jnp.asarray(overshoot_band, dtype=float), model, limits,
+        jnp.asarray(overshoot_band, dtype=float), model, limits, digital,
     )
 
     def per_sample(a):
@@ -324,8 +351,15 @@ def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, e
                      u0=None if u0 is None else u0[0], overshoot_band=overshoot_band,
                      batch=n, t1=t1, **{k: kw[k] for k in ("t0", "ts", "n_save", "dt0",
                                                            "max_steps", "map_tol")})
+    if first.digital is not None:
+        first.digital.check_horizon(kw["t0"], t1, first.plant, x0[0], _u0_guess(
+            first.plant, x0[0], None if u0 is None else u0[0], first.load, kw["t0"]),
+            first.load.power(jnp.asarray(kw["t0"], float)))
     per = dict(loop=batched, x0=x0, u0=u0)
-    if isinstance(batching, Pooled) and _exact_sign(controller):
+    periods = _periods(first.digital, kw["t0"], t1)
+    if periods is not None:
+        kw = dict(kw, periods=periods)
+    if isinstance(batching, Pooled) and (_exact_sign(controller) or periods is not None):
         batching = Chunks(devices=batching.devices)
     if isinstance(batching, Pooled):
         if adjoint is not None:
@@ -448,16 +482,23 @@ def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_s
 
 
 def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, dt0,
-                   max_steps, interactions, adjoint, map_tol):
+                   max_steps, interactions, adjoint, map_tol, periods=None):
     controller = loop.controller
     t0, t1, ts = _grid(t0, t1, ts, n_save)
-    y0 = _initial_state(loop, x0, u0, t0, interactions)
     solver = default_solver() if solver is None else solver
     stepsize_controller = fail_fast(
         default_stepsize_controller() if stepsize_controller is None else stepsize_controller
     )
     events = {name: (lambda t, y, args, cond=cond, **kw: cond(loop, t, y))
               for name, cond in _stop_conditions(loop, map_tol).items()}
+    if periods is not None:  # the exact sampled loop (Digital(exact=True))
+        return solve_sampled(
+            loop, x0, t1, u0=u0, t0=t0, ts=ts, solver=solver,
+            stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
+            adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
+            map_tol=map_tol, events=dfx.Event(events), initial_state=_initial_state,
+            periods=periods, rtol=_rtol(stepsize_controller))
+    y0 = _initial_state(loop, x0, u0, t0, interactions)
     kw = dict(
         solver=solver,
         controller=stepsize_controller,
@@ -531,6 +572,8 @@ def _initial_state(loop, x0, u0, t0, interactions):
     y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(loop.quadrature_names))}
     if loop.has_actuator:
         y0["a"] = loop.initial_actuator(t0, x0, c0)
+    if loop.digital is not None:
+        y0.update(loop.initial_digital(jnp.asarray(t0, float), x0, c0))
     if interactions:
         y0["z"] = jnp.zeros((3, 3))
     return y0

@@ -113,6 +113,9 @@ class TuningProblem(eqx.Module):
       (`tuning.Mean()`, the default; `Quantile(q)`, `CVaR(alpha)`). With profiles on
       a spread of plants (`Profiles.with_plants(plant_spread(...))`), `CVaR(0.9)`
       tunes the mean of the worst tenth of the plants and loads.
+    - `digital`: the controller's digital implementation (`ej.Digital`: sampling
+      period, computation delay, sensor filters, noise), averaged into the loop;
+      default `None`, the continuous law on exact measurements.
     """
 
     plant: ej.AbstractPlant
@@ -132,6 +135,7 @@ class TuningProblem(eqx.Module):
     limits: ej.Limits | None = None
     gradient: str = eqx.field(static=True, default="forward")
     risk: AbstractRisk = Mean()
+    digital: ej.Digital | None = None
 
     def __check_init__(self):
         if self.gradient not in GRADIENT_MODES:
@@ -194,6 +198,7 @@ class TuningProblem(eqx.Module):
             overshoot_band=self.weights.overshoot_band * self.scales.y,
             limits=self.limits,
             model=None if own is None else self.plant,
+            digital=self.digital,
         )
 
     def sample_cost(self, theta, profile, adjoint=None):

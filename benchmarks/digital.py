@@ -1,0 +1,151 @@
+"""The digital implementation: what the averaged model costs the solver, where it stops
+matching the exact sampled loop, and where it moves the tuned gains.
+
+    python benchmarks/digital.py            # writes benchmarks/results/digital.json
+
+Part 1 solves the RLC under FBLC at the gains tuned on the continuous model (0.5 s, a
+0.8 V start below the reference, 1 kW) continuously and under `ej.Digital(1e-4)` with
+each option in turn, and records the solver's steps and the output's largest distance
+from the continuous loop's.
+
+Part 2 solves the same loop (0.2 s) at the tuned and at the paper's gains under the
+averaged model and the exact sampled loop over a range of sampling periods, and records
+how far the two are apart (the output, the tracking, effort and energy integrals), with
+the continuous loop beside them. The timings are of a second, compiled call.
+
+Part 3 tunes `energyjax tune`'s default problem (`rlc-constant`, FBLC from the paper's
+gains, 16 training and 16 validation profiles, at most 40 L-BFGS steps) continuously and
+under `Digital(1e-4, sensor_bandwidth=2π·2 kHz)`, with the preset's gain bounds and with
+them widened 100× either way, and records where the gains end against their bounds.
+"""
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import energyjax as ej
+from energyjax import tuning as tn
+from energyjax.experiments.configs import TuneConfig
+from energyjax.experiments.tune import build
+from energyjax.io import provenance, write_json
+
+SENSOR = 2 * math.pi * 2000
+
+
+def steps():
+    plant = ej.InverterRLC()
+    V, P = 80.0, 1000.0
+    x0 = plant.equilibrium(V, P) * jnp.array([1.0, 0.99])
+    u0 = plant.steady_input(V, P)
+    law = ej.FeedbackLinearization(9949.0, 3244.0)
+    configs = {
+        "continuous": None,
+        "pade2": ej.Digital(1e-4),
+        "pade1": ej.Digital(1e-4, pade=1),
+        "pade2_sensors": ej.Digital(1e-4, sensor_bandwidth=SENSOR),
+        "pade2_sensors_noise": ej.Digital(
+            1e-4, sensor_bandwidth=SENSOR,
+            noise=ej.MeasurementNoise([0.05, 0.05], 2 * math.pi * 500, seed=1)),
+    }
+    ts = jnp.linspace(0.0, 0.5, 51)
+    rows, ref = {}, None
+    for name, dg in configs.items():
+        sol = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.5, y_ref=V, u0=u0, ts=ts,
+                          digital=dg)
+        start = time.perf_counter()
+        sol = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.5, y_ref=V, u0=u0, ts=ts,
+                          digital=dg)
+        jax.block_until_ready(sol.y)
+        wall = time.perf_counter() - start
+        y = np.asarray(sol.y)
+        ref = y if ref is None else ref
+        rows[name] = dict(status=ej.status_name(sol.status), steps=int(sol.num_steps),
+                          wall_s=wall, max_dy_from_continuous=float(np.max(np.abs(y - ref))))
+        print(name, rows[name], flush=True)
+    return rows
+
+
+def agreement(periods=(2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3)):
+    """The averaged model against the exact sampled loop, over the sampling period."""
+    plant = ej.InverterRLC()
+    V, P = 80.0, 1000.0
+    x0 = plant.equilibrium(V, P) * jnp.array([1.0, 0.99])
+    u0 = plant.steady_input(V, P)
+    ts = jnp.linspace(0.0, 0.2, 21)
+    rows = []
+    for gains in ((9949.0, 3244.0), (10.0, 10.0)):
+        law = ej.FeedbackLinearization(*gains)
+        cont = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.2, y_ref=V, u0=u0, ts=ts)
+        for Ts in periods:
+            sols = {}
+            for exact in (True, False):
+                for _ in range(2):  # the second call, compiled
+                    start = time.perf_counter()
+                    sols[exact] = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.2,
+                                              y_ref=V, u0=u0, ts=ts,
+                                              digital=ej.Digital(Ts, exact=exact))
+                    jax.block_until_ready(sols[exact].y)
+                    sols[exact, "wall"] = time.perf_counter() - start
+            ex, av = sols[True], sols[False]
+            q = {k: (float(ex.quadratures[k][-1]), float(av.quadratures[k][-1]),
+                     float(cont.quadratures[k][-1])) for k in ("tracking", "effort", "energy")}
+            row = dict(gains=list(gains), period=Ts,
+                       status=[ej.status_name(ex.status), ej.status_name(av.status)],
+                       max_dy_exact_averaged=float(jnp.max(jnp.abs(ex.y - av.y))),
+                       max_dy_exact_continuous=float(jnp.max(jnp.abs(ex.y - cont.y))),
+                       cost_rel_diff={k: abs(a - b) / abs(a) for k, (a, b, _) in q.items()},
+                       costs={k: dict(exact=a, averaged=b, continuous=c)
+                              for k, (a, b, c) in q.items()},
+                       exact_steps=int(ex.num_steps), averaged_steps=int(av.num_steps),
+                       exact_wall_s=sols[True, "wall"], averaged_wall_s=sols[False, "wall"])
+            rows.append(row)
+            print(row, flush=True)
+    return rows
+
+
+def tunings(max_steps):
+    out = []
+    for digital in (None, ej.Digital(1e-4, sensor_bandwidth=SENSOR)):
+        for widen in (1.0, 100.0):
+            cfg = TuneConfig(n_train=16, n_val=16)
+            spec = build(cfg)[0]
+            lo, hi = spec.gain_bounds
+            spec, problem, train, val = build(dataclasses.replace(
+                cfg, bounds=(lo / widen, hi * widen)))
+            problem = dataclasses.replace(problem, digital=digital)
+            start = time.perf_counter()
+            res = tn.tune(problem, train, val, options=tn.TuneOptions(max_steps=max_steps))
+            gains = np.asarray(res.gains)
+            lo, hi = np.asarray(problem.gain_map.lower), np.asarray(problem.gain_map.upper)
+            row = dict(digital=None if digital is None else digital.as_dict(), widen=widen,
+                       bounds=[lo.tolist(), hi.tolist()], gains=gains.tolist(),
+                       near_bound=bool(np.any((gains < 1.05 * lo) | (gains > hi / 1.05))),
+                       val_cost=float(res.history[-1]["val_cost"]),
+                       stop_reason=res.stop_reason, iterations=res.steps,
+                       wall_s=time.perf_counter() - start)
+            out.append(row)
+            print(row, flush=True)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=40, help="L-BFGS steps per tuning")
+    ap.add_argument("--out", default="benchmarks/results/digital.json")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    doc = {"solver": steps(), "agreement": agreement(), "tuning": tunings(args.steps)}
+    doc["meta"] = dict(provenance(), command="python " + " ".join(sys.argv),
+                       max_steps=args.steps)
+    write_json(args.out, doc)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

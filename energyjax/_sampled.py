@@ -1,0 +1,170 @@
+r"""The exact sampled loop: the law at the sampling instants, its output held and delayed.
+
+`simulate(..., digital=Digital(period, exact=True))` integrates the closed loop as the
+processor runs it. At each instant $t_k = t_0 + kT_s$ the law reads the measurement (the
+filtered sensors' state, or the state plus the noise) and computes its command $u_k$ and
+its own state's rate; its own state then advances by one explicit Euler step over the
+period (what the processor computes). The plant receives the previous command until
+$t_k + t_d$ and $u_k$ from then to $t_{k+1}$ (zero-order hold after the computation
+delay $t_d \le T_s$), saturated by the loop's limits. The plant (with the sensors'
+filters and the cost integrals) is integrated by the loop's solver over each piece of a
+period, restarting at every instant and switch, so that with fixed instants the
+solution is smooth in the gains and differentiable.
+
+The cost integrals are the averaged loop's, with the input held: within a hold
+$\dot u = 0$, and the `wear` integral $\int \dot u^2 dt$ takes each switch's jump as a
+rate over the period, $(\Delta u / T_s)^2 T_s$. `Solution.ts` are the sampling instants
+nearest the requested save times.
+"""
+
+import math
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+from ._controllers.energy import SlidingMode
+from ._energy import lift
+from ._solution import Solution, Status, solve_status
+from ._validation import _concrete
+
+_SAVE = dfx.SaveAt(subs=[dfx.SubSaveAt(t1=True), dfx.SubSaveAt(t1=True)])
+_COUNTS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
+
+
+def n_periods(digital, t0, t1) -> int:
+    """The number of sampling periods of the horizon (the last may be cut short); the
+    period, the delay and the horizon must be concrete."""
+    vals = [_concrete(jnp.asarray(v, float)) for v in (digital.period, digital.delay, t0, t1)]
+    if any(v is None for v in vals):
+        raise TypeError("Digital(exact=True): the sampling period, the delay and the horizon "
+                        "must be concrete numbers (the number of periods shapes the solve), "
+                        "not traced values")
+    Ts, td, a, b = (float(v) for v in vals)
+    if td > Ts * (1 + 1e-12):
+        raise ValueError(f"Digital(exact=True): the delay ({td} s) must be at most one "
+                         f"period ({Ts} s); the averaged model takes longer delays")
+    return max(1, math.ceil((b - a) / Ts - 1e-9))
+
+
+def _segment_field(loop):
+    plant, dg = loop.plant, loop.digital
+
+    def field(t, y, u):
+        x = y["x"]
+        r, r_dot, m, m_dot = loop.signals(t)
+        out = {"x": plant.vector_field(x, u, r, m)}
+        st = lift(plant, x, u, r, m, jnp.zeros_like(u), r_dot, m_dot)
+        out["q"] = loop.running_costs(t, x, u, jnp.zeros_like(u), st, r)
+        if "s" in y:
+            out["s"] = dg.sensor_rate(t, x, y["s"])
+        return out
+
+    return field
+
+
+def solve_sampled(loop, x0, t1, *, u0, t0, ts, solver, stepsize_controller, dt0, max_steps,
+                  adjoint, map_tol, events, initial_state, periods, rtol):
+    """The exact sampled solve (see the module docs); returns a `Solution`."""
+    del dt0  # each piece starts with a step of its own length
+    dg, plant, controller = loop.digital, loop.plant, loop.controller
+    view = loop.controller_view
+    t0 = jnp.asarray(t0, float)
+    t1 = jnp.asarray(t1, float)
+    Ts, td = dg.period, dg.delay
+    y0 = initial_state(loop, x0, u0, t0, False)
+    c0 = y0.pop("c")
+    y0.pop("d", None)
+    u_first = controller.input_and_rate(t0, dg.measured(t0, x0), c0, view)[0]
+    term = dfx.ODETerm(_segment_field(loop))
+    wear = loop.quadrature_names.index("wear")
+
+    def applied(u):
+        return u if loop.limits is None else loop.limits.saturate(u)
+
+    def piece(y, a, b, u):
+        sol = dfx.diffeqsolve(term, solver, a, b, b - a, y, args=u, saveat=_SAVE,
+                              stepsize_controller=stepsize_controller, max_steps=max_steps,
+                              event=events, throw=False, adjoint=adjoint)
+        status, t_end = solve_status(sol, {"port": Status.PORT_COLLAPSE,
+                                           "map": Status.SINGULAR_CONTROL_MAP})
+        counts = jnp.stack([sol.stats[k] for k in _COUNTS])
+        return jax.tree.map(lambda v: v[-1], sol.ys[1]), status, t_end, counts
+
+    def period(carry, k):
+        y, c, u_held, status, t_final, steps = carry
+        tk = t0 + k * Ts
+        te = jnp.minimum(tk + Ts, t1)
+        switch = jnp.minimum(tk + td, te)
+        measured = y["s"] if "s" in y else dg.measured(tk, y["x"])
+        u_new, c_dot = controller.input_and_rate(tk, measured, c, view)
+        saved = (tk, y, c, applied(jnp.where(td > 0, u_held, u_new)))
+        y1, s1, e1, n1 = piece(y, tk, switch, applied(u_held))
+        jump = ((applied(u_new) - applied(u_held)) / Ts) ** 2 * Ts
+        # the switch to the new command, inside this period or at its end (td = Ts)
+        y1 = dict(y1, q=y1["q"].at[wear].add(jnp.where(switch < t1, jump, 0.0)))
+        y2, s2, e2, n2 = piece(y1, switch, te, applied(u_new))
+        new_status = jnp.where(s1 != Status.OK, s1, s2)
+        end = jnp.where(s1 != Status.OK, e1, e2)
+        failed_now = (status == Status.OK) & (new_status != Status.OK)
+        ok = (status == Status.OK) & (new_status == Status.OK)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
+        carry = (keep(y2, y), keep(c + (te - tk) * c_dot, c), jnp.where(ok, u_new, u_held),
+                 jnp.where(failed_now, new_status, status),
+                 jnp.where(failed_now, end, t_final), steps + n1 + n2)
+        return carry, saved
+
+    carry0 = (y0, c0, u_first, jnp.asarray(Status.OK), t1, jnp.zeros(3, int))
+    (y_end, c_end, u_end, status, t_final, steps), (tks, ys, cs, us) = jax.lax.scan(
+        period, carry0, jnp.arange(periods))
+    # the instants and the end of the horizon
+    tks = jnp.concatenate([tks, t1[None]])
+    ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), ys, y_end)
+    cs = jnp.concatenate([cs, c_end[None]])
+    us = jnp.concatenate([us, applied(u_end)[None]])
+    idx = jnp.clip(jnp.round((ts - t0) / Ts).astype(int), 0, periods)
+    idx = jnp.where(ts >= t1, periods, idx)
+    return _package(loop, tks[idx], jax.tree.map(lambda a: a[idx], ys), cs[idx], us[idx],
+                    status, t_final, steps, rtol)
+
+
+def _package(loop, ts, ys, cs, us, status, t_final, steps, rtol):
+    plant = loop.plant
+    valid = ts <= t_final + 1e-12 * jnp.maximum(1.0, jnp.abs(t_final))
+
+    def observe(t, x, u):
+        r, r_dot, m, m_dot = loop.signals(t)
+        st = lift(plant, x, u, r, m, jnp.zeros_like(u), r_dot, m_dot)
+        E_ref, p_ref, _ = loop.reference(t)
+        return dict(r=r, y=plant.output(x), st=st, E_ref=E_ref, p_ref=p_ref,
+                    Et_ref=loop.tangent_reference(t))
+
+    x = jnp.where(valid[:, None], ys["x"], ys["x"][:1])
+    o = jax.vmap(observe)(ts, x, jnp.where(valid, us, us[:1]))
+
+    def mask(a):
+        return jnp.where(valid.reshape((-1,) + (1,) * (a.ndim - 1)), a, jnp.nan)
+
+    st = o["st"]
+    finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(jnp.where(valid, v, 0.0)))
+                                for v in (us, st.E, st.p)]))
+    status = jnp.where((status == Status.OK) & ~finite, Status.NONFINITE, status)
+    q = ys["q"][-1]
+    nonneg = jnp.array([k != "tracking_t" for k in loop.quadrature_names])
+    slack = jnp.maximum(rtol, 1e-9) * (1.0 + jnp.sum(jnp.abs(q)))
+    status = jnp.where((status == Status.OK) & jnp.any(nonneg & (q < -slack)),
+                       Status.INACCURATE, status)
+    if isinstance(loop.controller, SlidingMode):
+        sigma = mask((st.p - o["p_ref"]) + loop.controller.M1 * (st.E - o["E_ref"]))
+    else:
+        sigma = jnp.full_like(ts, jnp.nan)
+    return Solution(
+        ts=ts, x=mask(ys["x"]), c=mask(cs), u=mask(us), u_dot=mask(jnp.zeros_like(us)),
+        y=mask(o["y"]), load_power=o["r"], E=mask(st.E), p=mask(st.p), Et=mask(st.Et),
+        E_ref=o["E_ref"], p_ref=o["p_ref"], Et_ref=o["Et_ref"],
+        sigma=sigma, Qdot_m=mask(st.exogenous.Qdot), interactions=None,
+        quadratures={k: mask(ys["q"][:, i]) for i, k in enumerate(loop.quadrature_names)},
+        y_ref=loop.y_ref, status=jnp.asarray(status), t_final=t_final,
+        reaching_time=jnp.asarray(jnp.nan), num_steps=steps[0], num_accepted_steps=steps[1],
+        num_rejected_steps=steps[2], plant_type=type(plant),
+    )
+

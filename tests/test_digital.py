@@ -1,0 +1,173 @@
+"""The averaged digital implementation: delay, hold, sensors and noise in the loop."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import energyjax as ej
+
+PLANT = ej.InverterRLC()
+V, P = 80.0, 1000.0
+X0 = PLANT.equilibrium(V, P) * jnp.array([1.0, 0.99])
+U0 = PLANT.steady_input(V, P)
+FAST = ej.FeedbackLinearization(9949.0, 3244.0)
+TS = jnp.linspace(0.0, 0.2, 5)
+
+
+@pytest.fixture(scope="module")
+def run():
+    @jax.jit
+    def solve(digital, controller=FAST):
+        return ej.simulate(PLANT, ej.ConstantLoad(P), controller, X0, 0.2, y_ref=V, u0=U0,
+                           ts=TS, digital=digital)
+
+    return solve
+
+
+def test_the_averaged_delay_vanishes_with_the_period_and_its_orders_agree(run):
+    cont = run(None)
+    fine = run(ej.Digital(1e-7))
+    first, second = run(ej.Digital(1e-4, pade=1)), run(ej.Digital(1e-4))
+    for sol in (cont, fine, first, second):
+        assert int(sol.status) == ej.Status.OK
+    np.testing.assert_allclose(np.asarray(fine.y), np.asarray(cont.y), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(first.y), np.asarray(second.y), atol=1e-4)
+    # a 150 µs delay moves this loop by millivolts, not more
+    assert 1e-5 < float(jnp.max(jnp.abs(second.y - cont.y))) < 1e-2
+
+
+def _probe(digital, K=(9949.0, 3244.0)):
+    """The loop's eigenvalues at the operating point, delay states included."""
+    from jax.flatten_util import ravel_pytree
+
+    x0, u0 = PLANT.equilibrium(V, P), PLANT.steady_input(V, P)
+    loop = ej.ClosedLoop(PLANT, ej.ConstantLoad(P), ej.FeedbackLinearization(*K),
+                         ej.ConstantLoad(0.0), jnp.asarray(V), digital=digital)
+    c0 = loop.controller.init_state(loop, x0, u0)
+    y = {"x": x0, "c": c0, **loop.initial_digital(jnp.asarray(0.0), x0, c0)}
+    flat, unravel = ravel_pytree(y)
+
+    def f(w):
+        out = loop.vector_field(0.0, {**unravel(w), "q": jnp.zeros(7)}, None)
+        out.pop("q")
+        return ravel_pytree(out)[0]
+
+    return np.linalg.eigvals(np.asarray(jax.jacfwd(f)(flat)))
+
+
+def test_the_delay_adds_its_pade_modes_to_the_loop():
+    T = 1.5e-4  # one period's computation delay and half a period's hold
+    ev = _probe(ej.Digital(1e-4))
+    assert ev.shape == (5,) and np.all(ev.real < 0)
+    # the second-order Padé denominator's roots are (-3 ± i√3)/T; in the loop they move,
+    # but the delay's modes stay at the scale 1/T
+    fast = ev[np.abs(ev) > 2e4]
+    assert fast.size == 2 and np.all(np.abs(fast) < 20 / T)
+
+
+def test_noise_is_band_limited_reproducible_and_of_its_level():
+    noise = ej.MeasurementNoise([0.5, 0.1], bandwidth=2 * math.pi * 1000, seed=7)
+    t = jnp.linspace(0.0, 2.0, 40_001)
+    n = jax.vmap(lambda s: noise(s, 2))(t)
+    assert n.shape == (40_001, 2)
+    np.testing.assert_allclose(np.std(np.asarray(n), axis=0), [0.5, 0.1], rtol=0.25)
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda s: noise(s, 2))(t[:5])),
+                               np.asarray(n[:5]), rtol=1e-13, atol=1e-15)
+    other = ej.MeasurementNoise([0.5, 0.1], bandwidth=2 * math.pi * 1000, seed=8)
+    assert float(jnp.max(jnp.abs(other(t[7], 2) - n[7]))) > 1e-3
+    # no power above the bandwidth (1 kHz): the windowed spectrum is empty beyond it
+    spec = np.abs(np.fft.rfft(np.asarray(n[:, 0]) * np.hanning(n.shape[0])))
+    freq = np.fft.rfftfreq(n.shape[0], d=float(t[1] - t[0]))
+    assert spec[freq > 1010].max() < 1e-4 * spec.max()
+    assert spec[(freq > 100) & (freq < 1000)].max() > 0.1 * spec.max()
+    # one seed per sample of a batch: each sample's noise is its own seed's
+    seeds = jnp.array([7, 8], jnp.uint32)
+    batch = jax.vmap(lambda s: ej.MeasurementNoise([0.5, 0.1], 2 * math.pi * 1000, s)(t[7], 2))(
+        seeds)
+    np.testing.assert_allclose(np.asarray(batch), np.asarray(jnp.stack([n[7], other(t[7], 2)])),
+                               rtol=1e-12)
+
+
+def test_filtered_noisy_sensors_run_reproducibly():
+    def solve(seed):
+        dg = ej.Digital(1e-4, sensor_bandwidth=2 * math.pi * 2000,
+                        noise=ej.MeasurementNoise([0.05, 0.05], 2 * math.pi * 500, seed))
+        return ej.simulate(PLANT, ej.ConstantLoad(P), FAST, X0, 0.02, y_ref=V, u0=U0,
+                           ts=jnp.array([0.0, 0.01, 0.02]), digital=dg)
+
+    a, b, c = (jax.jit(solve)(jnp.uint32(s)) for s in (1, 1, 2))
+    assert int(a.status) == int(c.status) == ej.Status.OK
+    np.testing.assert_array_equal(np.asarray(a.y), np.asarray(b.y))
+    assert float(jnp.max(jnp.abs(a.u - c.u))) > 1e-4  # another seed, another noise
+
+
+def test_bad_digital_implementations_are_refused():
+    for kw, match in ((dict(period=0.0), r"Digital.period \(sampling period, s\) must be"),
+                      (dict(period=float("nan")), "Digital.period"),
+                      (dict(period=1e-4, delay=-1e-4), r"Digital.delay \(computation delay"),
+                      (dict(period=1e-4, sensor_bandwidth=0.0), "Digital.sensor_bandwidth"),
+                      (dict(period=1e-4, pade=3), "Digital.pade")):
+        with pytest.raises(ValueError, match=match):
+            ej.Digital(**kw)
+    with pytest.raises(ValueError, match=r"MeasurementNoise.level"):
+        ej.MeasurementNoise(-0.1, 1e3)
+    with pytest.raises(ValueError, match=r"MeasurementNoise.bandwidth"):
+        ej.MeasurementNoise(0.1, 0.0)
+    with pytest.raises(TypeError, match="Digital.noise must be"):
+        ej.Digital(1e-4, noise=0.1)
+
+    def sim(digital, controller=FAST, t1=0.2):
+        return ej.simulate(PLANT, ej.ConstantLoad(P), controller, X0, t1, y_ref=V, u0=U0,
+                           digital=digital)
+
+    with pytest.raises(ValueError, match=r"Digital.delay \(0.5 s\) must be shorter than the "
+                                         r"horizon \(0.2 s\)"):
+        sim(ej.Digital(1e-4, delay=0.5))
+    with pytest.raises(ValueError, match=r"too coarse for the plant: its fastest open-loop "
+                                         r"mode at x0 is 3\d\d.\d rad/s"):
+        sim(ej.Digital(0.01))
+    with pytest.raises(NotImplementedError, match="exact-sign SMC with a digital"):
+        sim(ej.Digital(1e-4), ej.SlidingMode())
+    with pytest.raises(TypeError, match="digital must be energyjax.Digital"):
+        sim("10 kHz")
+
+
+def _exact_and_averaged(period, controller=FAST, t1=0.2, **kw):
+    ts = jnp.linspace(0.0, t1, 5)
+
+    def one(exact):
+        return ej.simulate(PLANT, ej.ConstantLoad(P), controller, X0, t1, y_ref=V, u0=U0,
+                           ts=ts, digital=ej.Digital(period, exact=exact, **kw))
+
+    return one(True), one(False)
+
+
+def test_the_averaged_model_matches_the_exact_sampled_loop_at_10_kHz():
+    exact, avg = _exact_and_averaged(1e-4)
+    assert int(exact.status) == int(avg.status) == ej.Status.OK
+    np.testing.assert_allclose(np.asarray(exact.ts), np.asarray(avg.ts), atol=1e-12)
+    assert float(jnp.max(jnp.abs(exact.y - avg.y))) < 5e-3  # V
+    for k in ("tracking", "effort", "energy"):
+        a, b = float(exact.quadratures[k][-1]), float(avg.quadratures[k][-1])
+        assert abs(a - b) < 0.02 * abs(b), (k, a, b)
+    # one sampling instant, one step: the held input is smooth within a period
+    assert int(exact.num_steps) == 2000
+
+
+def test_the_exact_loop_holds_and_delays_the_command():
+    ts = jnp.arange(5) * 1e-4
+
+    def run(delay):
+        return ej.simulate(PLANT, ej.ConstantLoad(P), FAST, X0, 4e-4, y_ref=V, u0=U0, ts=ts,
+                           digital=ej.Digital(1e-4, delay=delay, exact=True))
+
+    late, now = run(1e-4), run(0.0)
+    u_late, u_now = np.asarray(late.u), np.asarray(now.u)
+    # a period's delay applies in each period the command of the one before
+    assert u_late[0] == pytest.approx(float(U0)) and u_late[1] == pytest.approx(float(U0))
+    assert not np.allclose(u_now[1:3], u_late[1:3])
+    with pytest.raises(ValueError, match=r"the delay \(0.0002 s\) must be at most one period"):
+        run(2e-4)
