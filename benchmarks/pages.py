@@ -1114,6 +1114,38 @@ def _emitters_rounds(results):
     return str(len({r["round"] for r in results["rows"]}))
 
 
+# ------------------------------------------------------------- robust tuning
+
+def _robust_row(doc, run):
+    """The held-out evaluation of a run's gains under the exact limits."""
+    (row,) = [r for r in doc["rows"] if r["gains_from"] == run and r["limits"] == "exact"]
+    return row
+
+
+# per tuning run (`paper`: the paper's gains, untuned): its gains and its held-out costs
+for _run, _tag in (("paper", "paper"), ("nominal", "nominal"), ("robust", "robust"),
+                   ("robust-from-nominal", "warm")):
+    figure(f"robust_gains_{_tag}")(
+        lambda doc, run=_run: ", ".join(num(g, 3) for g in _robust_row(doc, run)["gains"]))
+    for _field in ("mean_cost", "cvar_cost", "worst_cost"):
+        figure(f"robust_{_field.split('_')[0]}_{_tag}")(
+            lambda doc, run=_run, field=_field: num(_robust_row(doc, run)[field], 3))
+    figure(f"robust_failed_{_tag}")(
+        lambda doc, run=_run: str(_robust_row(doc, run)["failed"]))
+
+
+@figure("robust_n_test")
+def _robust_n_test(doc):
+    return str(doc["meta"]["n_test"])
+
+
+@figure("robust_mean_gain")
+def _robust_mean_gain(doc):
+    """How many times lower the warm-started robust tuning's held-out mean cost is."""
+    return fixed(_robust_row(doc, "nominal")["mean_cost"]
+                 / _robust_row(doc, "robust-from-nominal")["mean_cost"]) + "×"
+
+
 # ------------------------------------------------------------------ the site's copy
 
 #: BENCHMARKS.md (the repository's page) and its copy for the documentation site
