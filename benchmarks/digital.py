@@ -2,6 +2,7 @@
 matching the exact sampled loop, and where it moves the tuned gains.
 
     python benchmarks/digital.py            # writes benchmarks/results/digital.json
+    python benchmarks/digital.py --profiles 16 --steps 40
 
 Part 1 solves the RLC under FBLC at the gains tuned on the continuous model (0.5 s, a
 0.8 V start below the reference, 1 kW) continuously and under `ej.Digital(1e-4)` with
@@ -14,9 +15,12 @@ how far the two are apart (the output, the tracking, effort and energy integrals
 the continuous loop beside them. The timings are of a second, compiled call.
 
 Part 3 tunes `energyjax tune`'s default problem (`rlc-constant`, FBLC from the paper's
-gains, 16 training and 16 validation profiles, at most 40 L-BFGS steps) continuously and
-under `Digital(1e-4, sensor_bandwidth=2π·2 kHz)`, with the preset's gain bounds and with
-them widened 100× either way, and records where the gains end against their bounds.
+gains, `--profiles` training and as many validation profiles, at most `--steps` L-BFGS
+steps), deployable (the default: sampled at 10 kHz with a one-period delay, on ±10 %
+plants) and ideal (`--ideal`), with the preset's gain bounds and with every bound widened
+100× either way, and records where the gains end against their bounds; then runs each
+tuned gain pair on `--exact-profiles` validation profiles in the exact sampled loop at
+10 kHz (and in the averaged model), over the whole horizon.
 """
 
 import argparse
@@ -109,26 +113,47 @@ def agreement(periods=(2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3)):
     return rows
 
 
-def tunings(max_steps):
+def exact_check(problem, gains, val, n):
+    """The tuned gains on the first `n` validation profiles (their own plants, if any)
+    in the exact sampled loop at 10 kHz with a one-period delay and in the averaged
+    model: each sample's status and tracking integral."""
+    controller = problem.controller_with(jnp.asarray(gains, float))
+    ts = jnp.array([0.0, problem.horizon])
     out = []
-    for digital in (None, ej.Digital(1e-4, sensor_bandwidth=SENSOR)):
+    for i in range(n):
+        row = {}
+        for name, exact in (("exact", True), ("averaged", False)):
+            pr = dataclasses.replace(problem, digital=ej.Digital(1e-4, exact=exact))
+            sol = pr.simulate(controller, val[i], ts=ts)
+            row[name] = dict(status=ej.status_name(sol.status),
+                             tracking=float(sol.quadratures["tracking"][-1]))
+        out.append(row)
+    return out
+
+
+def tunings(max_steps, n, n_exact):
+    """`energyjax tune`'s default problem, deployable and ideal, at the preset's bounds
+    and with every bound widened 100× either way."""
+    out = []
+    for ideal in (False, True):
         for widen in (1.0, 100.0):
-            cfg = TuneConfig(n_train=16, n_val=16)
-            spec = build(cfg)[0]
-            lo, hi = spec.gain_bounds
-            spec, problem, train, val = build(dataclasses.replace(
-                cfg, bounds=(lo / widen, hi * widen)))
-            problem = dataclasses.replace(problem, digital=digital)
+            cfg = TuneConfig(n_train=n, n_val=n, ideal=ideal)
+            lo, hi = build(cfg)[0].gain_bounds
+            cfg = dataclasses.replace(cfg, bounds=(lo / widen, hi * widen))
+            spec, problem, train, val = build(cfg)
             start = time.perf_counter()
-            res = tn.tune(problem, train, val, options=tn.TuneOptions(max_steps=max_steps))
+            res = tn.tune(problem, train, val, options=cfg.options())
             gains = np.asarray(res.gains)
             lo, hi = np.asarray(problem.gain_map.lower), np.asarray(problem.gain_map.upper)
-            row = dict(digital=None if digital is None else digital.as_dict(), widen=widen,
-                       bounds=[lo.tolist(), hi.tolist()], gains=gains.tolist(),
+            final = [h for h in res.history if h["accepted"]][-1]
+            checks = exact_check(problem, gains, val, n_exact)
+            row = dict(ideal=ideal, widen=widen, bounds=[lo.tolist(), hi.tolist()],
+                       digital=None if problem.digital is None else problem.digital.as_dict(),
+                       gains=gains.tolist(),
                        near_bound=bool(np.any((gains < 1.05 * lo) | (gains > hi / 1.05))),
-                       val_cost=float(res.history[-1]["val_cost"]),
+                       train_cost=float(final["train_cost"]), val_cost=float(final["val_cost"]),
                        stop_reason=res.stop_reason, iterations=res.steps,
-                       wall_s=time.perf_counter() - start)
+                       wall_s=time.perf_counter() - start, exact_check=checks)
             out.append(row)
             print(row, flush=True)
     return out
@@ -136,13 +161,19 @@ def tunings(max_steps):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=40, help="L-BFGS steps per tuning")
+    ap.add_argument("--steps", type=int, default=100, help="L-BFGS steps per tuning")
+    ap.add_argument("--profiles", type=int, default=32,
+                    help="training and validation profiles each")
+    ap.add_argument("--exact-profiles", type=int, default=4,
+                    help="validation profiles the tuned gains are run on in the exact "
+                         "sampled loop")
     ap.add_argument("--out", default="benchmarks/results/digital.json")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    doc = {"solver": steps(), "agreement": agreement(), "tuning": tunings(args.steps)}
+    doc = {"solver": steps(), "agreement": agreement(),
+           "tuning": tunings(args.steps, args.profiles, args.exact_profiles)}
     doc["meta"] = dict(provenance(), command="python " + " ".join(sys.argv),
-                       max_steps=args.steps)
+                       max_steps=args.steps, profiles=args.profiles)
     write_json(args.out, doc)
     return 0
 

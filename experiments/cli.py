@@ -337,6 +337,16 @@ def paper(out, strict, **options):
 @_option(TuneConfig, "limit_width", type=POSITIVE,
          help="Smoothing of the input saturation while tuning, units of the input "
               "(default: 1 % of its range; evaluated with the exact clip).")
+@_option(TuneConfig, "ideal", "--ideal/--deployable",
+         help="The paper's idealised problem (the continuous law on exact measurements, the "
+              "plant its model), or the deployable one: sampled and delayed (averaged), on "
+              "a spread of plants.")
+@_option(TuneConfig, "period", type=POSITIVE,
+         help="With --deployable: the sampling period [s] (default: the study's, 1e-4 on "
+              "the RLC, 1e-2 on the generator).")
+@_option(TuneConfig, "spread", type=click.FloatRange(min=0.0, max=1.0, max_open=True),
+         help="With --deployable: plant parameters within ±spread of the model's, per "
+              "profile (default: the study's, 0.1; 0 for every profile on the model).")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):
@@ -378,6 +388,9 @@ def tune(out, resume, strict, **options):
          help="L-BFGS (Armijo line search) or Adam.")
 @_option(TuneConfig, "learning_rate", "--lr", type=POSITIVE,
          help="Learning rate (default: L-BFGS 1, Adam 0.2).")
+@_option(TuneConfig, "ideal", "--ideal/--deployable",
+         help="The paper's idealised problem, or the deployable one (sampled, delayed, on "
+              "a spread of plants).")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune_report(out, strict, **overrides):
     """Tune FBLC, SMC and the benchmark on all three experiments; write <out>/report.md."""

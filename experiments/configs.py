@@ -118,7 +118,16 @@ class TuneConfig:
     on the generator 1e-2 .. 1e6; the benchmark's parameters: 1/100 to 100 times the
     paper's, each). `limits`: tune under the study's rated limits
     (default `True`), with the input saturation smoothed over `limit_width` (units of
-    the input; default `None`: 1 % of its range) and evaluated with the exact clip."""
+    the input; default `None`: 1 % of its range) and evaluated with the exact clip.
+
+    `ideal=True` (the default) is the paper's idealised problem: the continuous law,
+    exact measurements, the plant its model. `ideal=False` is the deployable problem:
+    the law runs as the study's `Deployment` says (a sampling `period` [s], default the
+    study's: 100 µs on the RLC, 10 ms on the generator, averaged, with a one-period
+    delay), and every training and validation profile runs on its own plant drawn within
+    ±`spread` of the model (default the study's, 0.1), validation plants held out from
+    training. It is not the default yet: on the RLC its optimum is unstable in the exact
+    sampled loop (the docs' Digital control page)."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -136,12 +145,24 @@ class TuneConfig:
     atol: float = 1e-8
     limits: bool = True
     limit_width: float | None = None
+    ideal: bool = True
+    period: float | None = None
+    spread: float | None = None
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
             raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
-        if not isinstance(self.limits, bool):
-            raise ValueError(f"limits must be True or False, got {self.limits!r}")
+        for name in ("limits", "ideal"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        _check_positive("period", self.period, optional=True)
+        if self.spread is not None and not (isinstance(self.spread, (int, float))
+                                            and 0 <= self.spread < 1):
+            raise ValueError(f"spread (the plants' parameters within ±spread of the model's) "
+                             f"must be a number in [0, 1), got {self.spread!r}")
+        if self.ideal and (self.period is not None or self.spread):
+            raise ValueError("ideal (the continuous law on its model, the default) takes no "
+                             "period and no spread: pass ideal=False (--deployable)")
         if self.controller not in TUNE_CONTROLLERS:
             raise ValueError(f"controller must be one of {TUNE_CONTROLLERS}, "
                              f"got {self.controller!r}")

@@ -10,6 +10,7 @@ law outside a study) is where every study builds its controller, from gains by n
 """
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 
 import equinox as eqx
@@ -61,6 +62,54 @@ def energy_law(law: str, gains, *, switch="exact", width=None):
 
 
 @dataclasses.dataclass(frozen=True)
+class Deployment:
+    """How a study's controller would run on hardware: the deployable problem that
+    `energyjax tune` solves unless told `--ideal`. Each value with where it comes from
+    (`sources`, printed in the report).
+
+    - `period` [s], `delay` [s] (`None`: one period), `pade`: the digital
+      implementation (`ej.Digital`, averaged).
+    - `sensor_bandwidth` [rad/s] or `None`; `noise`: measurement noise level per state
+      (`None`: none).
+    - `spread`: the plant's parameters drawn uniformly within ±`spread` of the model's
+      for every training and validation profile (`tuning.plant_spread`).
+    """
+
+    period: float
+    delay: float | None = None
+    pade: int = 1
+    sensor_bandwidth: float | None = None
+    noise: tuple | None = None
+    spread: float = 0.1
+    sources: tuple = ()
+
+    def digital(self, period=None) -> ej.Digital:
+        """The digital implementation (at `period` instead of the study's, if given)."""
+        noise = None if self.noise is None else ej.MeasurementNoise(self.noise, math.pi / (
+            period or self.period))
+        return ej.Digital(period or self.period, delay=self.delay, pade=self.pade,
+                          sensor_bandwidth=self.sensor_bandwidth, noise=noise)
+
+
+_SPREAD_SOURCE = ("spread ±10 %: the parameters known to about 10 % (component "
+                  "tolerances, a model identified on another unit)")
+_FILTER_SOURCE = ("no sensor filter and no noise by default: with the filter the batched "
+                  "gradient is far dearer than without (not yet understood), and an "
+                  "adaptive solver resolves every tone of the noise (Digital control, in "
+                  "the docs)")
+RLC_DEPLOYMENT = Deployment(period=1e-4, sources=(
+    "period 100 us: a small inverter's control interrupt runs at its PWM rate, 10-20 kHz",
+    "delay one period: the command computed in a period is applied at the next PWM update",
+    "Padé order 1: the averaged delay; the second order moves the RLC's trajectories by "
+    "well under a millivolt at these gains",
+    _FILTER_SOURCE, _SPREAD_SOURCE))
+GENERATOR_DEPLOYMENT = Deployment(period=1e-2, sources=(
+    "period 10 ms: a digital governor's control cycle",
+    "delay one period: the valve command is applied at the next cycle",
+    "Padé order 1: the averaged delay", _FILTER_SOURCE, _SPREAD_SOURCE))
+
+
+@dataclasses.dataclass(frozen=True)
 class Study:
     """One of the paper's experiments.
 
@@ -74,7 +123,9 @@ class Study:
     - `benchmark`: `(label, controller)`, the conventional controller compared with.
     - `nominal_load` [W]: the cost scales' operating point; `family`, `initial`: the
       load profiles and initial states tuning and Monte Carlo draw.
-    - `gain_bounds`: `(lower, upper)` of both tuned gains.
+    - `gain_bounds`: `(lower, upper)` of both tuned gains, wide enough that no bound
+      decides the tuned answer.
+    - `deployment`: how the controller would run on hardware (`Deployment`).
     - `limits`: the plant's rated limits (`plant.rated_limits()`: the RLC's 0–160 V
       DC link and 25 A, the generator's 0–4.84 cm valve travel), which tuning uses
       unless told not to.
@@ -94,8 +145,9 @@ class Study:
     nominal_load: float
     family: tn.LoadFamily
     initial: tn.InitialStates
-    gain_bounds: tuple = (1e-2, 1e4)
+    gain_bounds: tuple = (1e-2, 1e6)
     limits: ej.Limits | None = None
+    deployment: Deployment | None = None
 
     @property
     def cost_scales(self) -> tn.CostScales:
@@ -164,7 +216,7 @@ def _studies():
             family=tn.LoadFamily.constant(base=(500.0, 1500.0)),
             # the paper starts at 79 V with the current of the load and u1(0) = 79 V
             initial=tn.InitialStates(output=(78.0, 80.0), consistent=False, spread=0.02),
-            limits=rlc.rated_limits(),
+            limits=rlc.rated_limits(), deployment=RLC_DEPLOYMENT,
         ),
         Study(
             name="rlc-timevarying", title="RLC, time-varying load", plant=rlc, y_ref=80.0,
@@ -180,7 +232,7 @@ def _studies():
                 n_sines=1, sine_amplitude=(0.0, 150.0), sine_frequency=(0.1, 0.5),
             ),
             initial=tn.InitialStates(output=(78.5, 79.5), consistent=False, spread=0.02),
-            limits=rlc.rated_limits(),
+            limits=rlc.rated_limits(), deployment=RLC_DEPLOYMENT,
         ),
         Study(
             name="generator", title="Generator, sigmoid load step", plant=gen, y_ref=377.0,
@@ -194,9 +246,7 @@ def _studies():
                 step_time=(3.0, 7.0), step_rate=(2.0, 8.0),
             ),
             initial=tn.InitialStates(output=(372.0, 375.0), consistent=True),
-            # |sigma(0)| is ~1e4 W here: M0 must be free to reach that scale
-            gain_bounds=(1e-2, 1e6),
-            limits=gen.rated_limits(),
+            limits=gen.rated_limits(), deployment=GENERATOR_DEPLOYMENT,
         ),
     )
 

@@ -63,16 +63,49 @@ def build(cfg: TuneConfig):
         width = (0.01 * float(limits.u_max - limits.u_min) if cfg.limit_width is None
                  else cfg.limit_width)
         limits = limits.smooth(width)
+    dep = spec.deployment
+    digital = None if cfg.ideal or dep is None else dep.digital(cfg.period)
     problem = tn.make_problem(
         plant, controller, horizon=spec.horizon, y_ref=spec.y_ref, band=spec.band,
         nominal_load=spec.nominal_load, scales=scales,
         bounds=tuple(jnp.asarray(b, float) for b in bounds), params=params,
         rtol=cfg.rtol, atol=cfg.atol,
-        devices="all" if len(jax.devices()) > 1 else None, limits=limits,
+        devices="all" if len(jax.devices()) > 1 else None, limits=limits, digital=digital,
     )
     train, val = tn.train_validation(plant, spec.family, spec.initial, cfg.n_train,
                                      cfg.n_val, seed=cfg.seed)
+    spread = deployed_spread(spec, cfg)
+    if spread:
+        # the validation plants are drawn from other seeds: held out from training
+        train = train.with_plants(tn.plant_spread(plant, cfg.n_train, spread,
+                                                  seed=2 * cfg.seed + 100))
+        val = val.with_plants(tn.plant_spread(plant, cfg.n_val, spread,
+                                              seed=2 * cfg.seed + 101))
     return spec, problem, train, val
+
+
+def deployed_spread(spec, cfg: TuneConfig) -> float:
+    """The plant spread of a run: none for the ideal problem, else the config's or the
+    study's."""
+    if cfg.ideal or spec.deployment is None:
+        return 0.0
+    return spec.deployment.spread if cfg.spread is None else float(cfg.spread)
+
+
+def deployment_lines(spec, problem, cfg: TuneConfig) -> list[str]:
+    """What the run assumes of the hardware, one line each, with where each value
+    comes from (the report prints them)."""
+    if problem.digital is None:
+        return ["the paper's idealised problem (--ideal): the continuous law on exact "
+                "measurements, the plant its model"]
+    d = problem.digital
+    lines = [f"digital implementation: period {float(d.period):g} s, delay "
+             f"{float(d.delay):g} s, averaged (Padé order {d.pade}); sensor filter "
+             + ("none" if d.sensor_bandwidth is None else f"{float(d.sensor_bandwidth):g} rad/s")
+             + "; noise " + ("none" if d.noise is None else "on"),
+             f"plants: every profile on its own plant within ±{100 * deployed_spread(spec, cfg):g} % "
+             f"of the model's parameters (validation plants held out from training)"]
+    return lines + ["where the values come from: " + "; ".join(spec.deployment.sources)]
 
 
 # -- evaluation on the validation profiles ---------------------------------------
@@ -320,9 +353,10 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     for name, controller, gains in runs:
         exact_sign = (isinstance(controller, ej.SlidingMode)
                       and isinstance(controller.switch, ej.ExactSign))
-        if exact_limits is not None and exact_sign:
-            name = f"{name} (without limits)"
-        limited = dataclasses.replace(problem, limits=None if exact_sign else exact_limits)
+        if exact_sign and (exact_limits is not None or problem.digital is not None):
+            name = f"{name} (continuous, without limits)"
+        limited = dataclasses.replace(problem, limits=None if exact_sign else exact_limits,
+                                      digital=None if exact_sign else problem.digital)
         ev = evaluate(limited, controller, val, cfg.n_save)
         evs[name] = ev
         rows[name] = (_gain_str(names, gains) if gains is not None else "paper's", summarise(ev))
@@ -337,7 +371,8 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
              + ("" if problem.limits is None else
                 f"; tuned under limits u in [{float(problem.limits.u_min):g}, "
                 f"{float(problem.limits.u_max):g}]")
-             + ".\n")
+             + ".\n\nThe problem:\n\n"
+             + "".join(f"- {line}\n" for line in deployment_lines(spec, problem, cfg)))
     plot_names = [k for k in evs if "tanh" not in k] if cfg.controller == "smc" else list(evs)
     plot_before_after(spec, {k: evs[k] for k in plot_names}, out / "before_after.png")
     plot_convergence(result.history, names, out / "convergence.png")
@@ -349,6 +384,8 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         paper_gains=dict(zip(names, map(float, result.initial_gains))),
         tuned_gains=dict(zip(names, map(float, result.gains))),
         active_bounds=on_bound,
+        digital=None if problem.digital is None else problem.digital.as_dict(),
+        plant_spread=deployed_spread(spec, cfg),
         limits=None if problem.limits is None else {
             ("tuned_with_width" if k == "width" else k): v
             for k, v in problem.limits.as_dict().items()},

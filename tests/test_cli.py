@@ -67,9 +67,13 @@ def assert_usage_error(result, *needles):
         (("paper", "--rlc-band", "0"), "'--rlc-band'"),
         (("montecarlo", "--gains", "1", "inf"), "'--gains'"),
         (("network", "--no-rates", "--period", "1"), "'--rates'"),
+        (("tune", "--period", "0"), "'--period'"),
+        (("tune", "--spread", "1"), "'--spread'"),
+        (("tune", "--period", "1e-4"), "--deployable"),
     ],
     ids=["steps-0", "samples-0", "out-is-a-file", "out-under-a-file", "tuning-missing",
-         "lr-nan", "lr-inf", "band-0", "gains-inf", "no-rates-sampled"],
+         "lr-nan", "lr-inf", "band-0", "gains-inf", "no-rates-sampled", "period-0",
+         "spread-1", "ideal-with-period"],
 )
 def test_a_bad_option_is_one_line_and_exit_2(tmp_path, args, option):
     (tmp_path / "file").write_text("")

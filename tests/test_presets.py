@@ -3,6 +3,7 @@ tuning, Monte Carlo and the CLI; the CLI's defaults are the configs' defaults.""
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 import energyjax as ej
@@ -106,11 +107,39 @@ def test_tuning_uses_the_studies_rated_limits_and_names_active_bounds():
     assert problem.limits.width == pytest.approx(1.6)  # 1 % of the 0..160 V range
     _, free, _, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2, limits=False))
     assert free.limits is None
-    assert tune.active_bounds(problem, [9999.0, 50.0]) == {"K1": "upper"}
+    assert tune.active_bounds(problem, [999_000.0, 50.0]) == {"K1": "upper"}
     assert tune.active_bounds(problem, [0.0101, 50.0]) == {"K1": "lower"}
     assert tune.active_bounds(problem, [500.0, 50.0]) == {}
     with pytest.raises(ValueError, match="limit_width must be a finite number > 0"):
         tune.TuneConfig(limit_width=0.0)
+
+
+def test_the_deployable_problem_is_one_option_away():
+    _, problem, train, val = tune.build(tune.TuneConfig(n_train=2, n_val=2, ideal=False))
+    dep = STUDIES["rlc-constant"].deployment
+    assert float(problem.digital.period) == dep.period == 1e-4
+    assert float(problem.digital.delay) == 1e-4 and problem.digital.pade == 1
+    lo, hi = STUDIES["rlc-constant"].gain_bounds
+    assert (lo, hi) == (1e-2, 1e6)
+    # every profile on its own plant, the validation plants not the training plants
+    r_train, r_val = np.asarray(train.plant.R), np.asarray(val.plant.R)
+    R = float(problem.plant.R)
+    assert r_train.shape == (2,) and np.all(np.abs(r_train / R - 1) <= 0.1)
+    assert not np.any(np.isin(r_val, r_train))
+    lines = tune.deployment_lines(STUDIES["rlc-constant"], problem,
+                                  tune.TuneConfig(ideal=False))
+    assert "period 0.0001 s" in lines[0] and "±10 %" in lines[1]
+    assert "10-20 kHz" in lines[2]
+    _, ideal, itrain, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2))
+    assert ideal.digital is None and itrain.plant is None  # the default
+    _, coarse, same, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2, ideal=False,
+                                                    period=2e-4, spread=0))
+    assert float(coarse.digital.period) == 2e-4 and same.plant is None
+    for kw, match in ((dict(period=1e-4), "ideal .* takes no period"),
+                      (dict(ideal=False, spread=1.0), r"spread .* must be a number in \[0, 1\)"),
+                      (dict(period=-1e-4), "period must be")):
+        with pytest.raises(ValueError, match=match):
+            tune.TuneConfig(**kw)
 
 
 @pytest.mark.parametrize("experiment, names", [
