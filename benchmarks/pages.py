@@ -1146,6 +1146,81 @@ def _robust_mean_gain(doc):
                  / _robust_row(doc, "robust-from-nominal")["mean_cost"]) + "×"
 
 
+# ------------------------------------------------------------- digital control
+
+_DIGITAL_GAINS = {"tuned": [9949.0, 3244.0], "paper": [10.0, 10.0]}
+
+
+@figure("digital_periods")
+def _digital_periods(doc):
+    return ", ".join(f"{r['period'] * 1e6:g}" for r in doc["agreement"]
+                     if r["gains"] == _DIGITAL_GAINS["tuned"]) + " µs"
+
+
+def _agreement(doc, gains, period):
+    (row,) = [r for r in doc["agreement"]
+              if r["gains"] == _DIGITAL_GAINS[gains] and math.isclose(r["period"], period)]
+    exact, averaged = row["status"]
+    if exact != "ok" or averaged != "ok":
+        return f"exact {exact}, averaged {averaged}"
+    return (f"{num(100 * row['cost_rel_diff']['tracking'], 2)} %, "
+            f"{num(1e3 * row['max_dy_exact_averaged'], 2)} mV")
+
+
+for _gains in _DIGITAL_GAINS:
+    for _period in (2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3):
+        figure(f"digital_agree_{_gains}_{_period * 1e6:g}us")(
+            lambda doc, g=_gains, p=_period: _agreement(doc, g, p))
+
+for _name in ("continuous", "pade1", "pade2", "pade2_sensors", "pade2_sensors_noise"):
+    figure(f"digital_steps_{_name}")(lambda doc, n=_name: count(doc["solver"][n]["steps"]))
+
+
+def _tuning_row(doc, ideal, widen):
+    (row,) = [r for r in doc["tuning"] if r["ideal"] == ideal and r["widen"] == widen]
+    return row
+
+
+for _tag, _ideal in (("deployable", False), ("ideal", True)):
+    for _wtag, _widen in (("x1", 1.0), ("x100", 100.0)):
+        figure(f"digital_tune_{_tag}_{_wtag}_gains")(
+            lambda doc, i=_ideal, w=_widen: ", ".join(
+                num(g, 3) for g in _tuning_row(doc, i, w)["gains"]))
+        figure(f"digital_tune_{_tag}_{_wtag}_bounds")(
+            lambda doc, i=_ideal, w=_widen: "{} .. {}".format(
+                *(sci(b[0], 1) for b in _tuning_row(doc, i, w)["bounds"])))
+        figure(f"digital_tune_{_tag}_{_wtag}_cost")(
+            lambda doc, i=_ideal, w=_widen: num(_tuning_row(doc, i, w)["val_cost"], 4))
+        figure(f"digital_tune_{_tag}_{_wtag}_exact")(
+            lambda doc, i=_ideal, w=_widen: _exact_summary(_tuning_row(doc, i, w)))
+
+
+def _exact_summary(row):
+    """`"4 of 4 ok"`, or how many ended how, of the tuned gains in the exact loop."""
+    checks = [c["exact"]["status"] for c in row["exact_check"]]
+    n_ok = checks.count("ok")
+    bad = sorted({c for c in checks if c != "ok"})
+    return f"{n_ok} of {len(checks)} ok" + (f" ({', '.join(bad)})" if bad else "")
+
+
+@figure("digital_ideal_gain_shift")
+def _digital_ideal_gain_shift(doc):
+    """How far the ideal tuning's gains move when every bound is widened 100×."""
+    a, b = (_tuning_row(doc, True, w)["gains"] for w in (1.0, 100.0))
+    return num(100 * max(abs(y / x - 1) for x, y in zip(a, b)), 1) + " %"
+
+
+@figure("digital_ideal_cost_shift")
+def _digital_ideal_cost_shift(doc):
+    a, b = (_tuning_row(doc, True, w)["val_cost"] for w in (1.0, 100.0))
+    return sci(abs(b / a - 1), 1)
+
+
+@figure("digital_exact_profiles")
+def _digital_exact_profiles(doc):
+    return str(len(doc["tuning"][0]["exact_check"]))
+
+
 # ------------------------------------------------------------------ the site's copy
 
 #: BENCHMARKS.md (the repository's page) and its copy for the documentation site

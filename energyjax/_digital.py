@@ -177,7 +177,6 @@ class Digital(eqx.Module):
 
     def delayed(self, u_c, d):
         """The delayed command (the Padé approximant's output) for command `u_c`."""
-        T = self.total_delay
         if self.pade == 1:
             return 2 * d[0] - u_c
         return u_c - d[1]

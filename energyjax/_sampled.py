@@ -66,7 +66,7 @@ def solve_sampled(loop, x0, t1, *, u0, t0, ts, solver, stepsize_controller, dt0,
                   adjoint, map_tol, events, initial_state, periods, rtol):
     """The exact sampled solve (see the module docs); returns a `Solution`."""
     del dt0  # each piece starts with a step of its own length
-    dg, plant, controller = loop.digital, loop.plant, loop.controller
+    dg, controller = loop.digital, loop.controller
     view = loop.controller_view
     t0 = jnp.asarray(t0, float)
     t1 = jnp.asarray(t1, float)
@@ -107,7 +107,10 @@ def solve_sampled(loop, x0, t1, *, u0, t0, ts, solver, stepsize_controller, dt0,
         end = jnp.where(s1 != Status.OK, e1, e2)
         failed_now = (status == Status.OK) & (new_status != Status.OK)
         ok = (status == Status.OK) & (new_status == Status.OK)
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
+
+        def keep(new, old):
+            return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+
         carry = (keep(y2, y), keep(c + (te - tk) * c_dot, c), jnp.where(ok, u_new, u_held),
                  jnp.where(failed_now, new_status, status),
                  jnp.where(failed_now, end, t_final), steps + n1 + n2)

@@ -126,8 +126,8 @@ class TuneConfig:
     study's: 100 µs on the RLC, 10 ms on the generator, averaged, with a one-period
     delay), and every training and validation profile runs on its own plant drawn within
     ±`spread` of the model (default the study's, 0.1), validation plants held out from
-    training. It is not the default yet: on the RLC its optimum is unstable in the exact
-    sampled loop (the docs' Digital control page)."""
+    training. It is not the default yet: on the RLC it runs the gains to their bounds,
+    where the exact sampled loop fails (the docs' Digital control page)."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"

@@ -171,3 +171,35 @@ def test_the_exact_loop_holds_and_delays_the_command():
     assert not np.allclose(u_now[1:3], u_late[1:3])
     with pytest.raises(ValueError, match=r"the delay \(0.0002 s\) must be at most one period"):
         run(2e-4)
+
+
+def test_a_sample_that_the_sampling_destabilises_fails_alone():
+    """High gains (3.6e5, 3.1e4), stable in the averaged model, collapse in the exact loop
+    at 10 kHz within about a millisecond; (1e5, 1e4) hold. In one batch each keeps its
+    own fate."""
+    digital, ts = ej.Digital(1e-4, exact=True), jnp.array([0.0, 0.005, 0.01])
+    both = ej.FeedbackLinearization(jnp.array([3.616e5, 1e5]), jnp.array([3.062e4, 1e4]))
+    batch = ej.simulate(PLANT, ej.ConstantLoad(P), both, jnp.stack([X0, X0]), 0.01, y_ref=V,
+                        u0=U0, ts=ts, digital=digital, batching=ej.Chunks(2))
+    alone = ej.simulate(PLANT, ej.ConstantLoad(P), ej.FeedbackLinearization(1e5, 1e4), X0, 0.01,
+                        y_ref=V, u0=U0, ts=ts, digital=digital)
+    assert [int(s) for s in batch.status] == [ej.Status.PORT_COLLAPSE, ej.Status.OK]
+    assert float(batch.t_final[0]) < 0.005 and np.isnan(float(batch.y[0, -1]))
+    np.testing.assert_array_equal(np.asarray(batch.y[1]), np.asarray(alone.y))
+
+
+def test_the_exact_loop_is_differentiable_in_the_gains():
+    import diffrax as dfx
+
+    def cost(log_k1):
+        law = ej.FeedbackLinearization(jnp.exp(log_k1), 3244.0)
+        sol = ej.simulate(PLANT, ej.ConstantLoad(P), law, X0, 0.005, y_ref=V, u0=U0,
+                          ts=jnp.array([0.0, 0.005]), digital=ej.Digital(1e-4, exact=True),
+                          adjoint=dfx.ForwardMode())
+        return sol.quadratures["tracking"][-1]
+
+    theta, h = jnp.log(9949.0), 1e-4
+    grad = jax.jacfwd(cost)(theta)
+    fd = (cost(theta + h) - cost(theta - h)) / (2 * h)
+    assert float(grad) != 0.0
+    np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5)
