@@ -64,6 +64,7 @@ _EXPORTS = {
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
         "_digital": ("Digital", "MeasurementNoise"),
+        "_sampled": ("SampledModes", "sampled_modes"),
         "network._model": ("Ideal", "Line", "Network", "NetworkError", "NodeDraw",
                            "Sampled", "Source", "Trip"),
         "network._solve": ("NetworkSolution",),
@@ -185,5 +186,7 @@ if TYPE_CHECKING:
     from ._limits import Limits as Limits
     from ._digital import Digital as Digital
     from ._digital import MeasurementNoise as MeasurementNoise
+    from ._sampled import SampledModes as SampledModes
+    from ._sampled import sampled_modes as sampled_modes
     from ._linearize import LinearModel as LinearModel
     from ._linearize import linearize as linearize

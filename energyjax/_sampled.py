@@ -20,10 +20,13 @@ nearest the requested save times.
 import math
 
 import diffrax as dfx
+import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 from ._controllers.energy import SlidingMode
 from ._energy import lift
+from ._loads import ConstantLoad
 from ._solution import Solution, Status, solve_status
 from ._validation import _concrete
 
@@ -62,58 +65,74 @@ def _segment_field(loop):
     return field
 
 
+def _period_step(loop, term, solve_kw, events, tk, te, y, c, u_held, t1):
+    """One sampling period from the instant `tk` to `te`: the law reads the measurement
+    and commands `u_new`, the plant receives `u_held` until the delay has passed and
+    `u_new` from then on, and the law's state advances by one Euler step.
+
+    **Returns:** `(y, c, u_new, status, t_end, counts)` at `te`."""
+    dg, controller = loop.digital, loop.controller
+    switch = jnp.minimum(tk + dg.delay, te)
+    measured = y["s"] if "s" in y else dg.measured(tk, y["x"])
+    u_new, c_dot = controller.input_and_rate(tk, measured, c, loop.controller_view)
+
+    def piece(y, a, b, u):
+        sol = dfx.diffeqsolve(term, t0=a, t1=b, dt0=b - a, y0=y, args=u, saveat=_SAVE,
+                              event=events, throw=False, **solve_kw)
+        status, t_end = solve_status(sol, {"port": Status.PORT_COLLAPSE,
+                                           "map": Status.SINGULAR_CONTROL_MAP})
+        counts = jnp.stack([sol.stats[k] for k in _COUNTS])
+        return jax.tree.map(lambda v: v[-1], sol.ys[1]), status, t_end, counts
+
+    held, new = _applied(loop, u_held), _applied(loop, u_new)
+    y1, s1, e1, n1 = piece(y, tk, switch, held)
+    if "q" in y:
+        # the switch to the new command, inside this period or at its end (td = Ts)
+        jump = ((new - held) / dg.period) ** 2 * dg.period
+        wear = loop.quadrature_names.index("wear")
+        y1 = dict(y1, q=y1["q"].at[wear].add(jnp.where(switch < t1, jump, 0.0)))
+    y2, s2, e2, n2 = piece(y1, switch, te, new)
+    status = jnp.where(s1 != Status.OK, s1, s2)
+    end = jnp.where(s1 != Status.OK, e1, e2)
+    return y2, c + (te - tk) * c_dot, u_new, status, end, n1 + n2
+
+
+def _applied(loop, u):
+    return u if loop.limits is None else loop.limits.saturate(u)
+
+
 def solve_sampled(loop, x0, t1, *, u0, t0, ts, solver, stepsize_controller, dt0, max_steps,
                   adjoint, map_tol, events, initial_state, periods, rtol):
     """The exact sampled solve (see the module docs); returns a `Solution`."""
-    del dt0  # each piece starts with a step of its own length
+    del dt0, map_tol  # each piece starts with a step of its own length; events hold map_tol
     dg, controller = loop.digital, loop.controller
-    view = loop.controller_view
     t0 = jnp.asarray(t0, float)
     t1 = jnp.asarray(t1, float)
     Ts, td = dg.period, dg.delay
     y0 = initial_state(loop, x0, u0, t0, False)
     c0 = y0.pop("c")
     y0.pop("d", None)
-    u_first = controller.input_and_rate(t0, dg.measured(t0, x0), c0, view)[0]
+    u_first = controller.input_and_rate(t0, dg.measured(t0, x0), c0, loop.controller_view)[0]
     term = dfx.ODETerm(_segment_field(loop))
-    wear = loop.quadrature_names.index("wear")
-
-    def applied(u):
-        return u if loop.limits is None else loop.limits.saturate(u)
-
-    def piece(y, a, b, u):
-        sol = dfx.diffeqsolve(term, solver, a, b, b - a, y, args=u, saveat=_SAVE,
-                              stepsize_controller=stepsize_controller, max_steps=max_steps,
-                              event=events, throw=False, adjoint=adjoint)
-        status, t_end = solve_status(sol, {"port": Status.PORT_COLLAPSE,
-                                           "map": Status.SINGULAR_CONTROL_MAP})
-        counts = jnp.stack([sol.stats[k] for k in _COUNTS])
-        return jax.tree.map(lambda v: v[-1], sol.ys[1]), status, t_end, counts
+    solve_kw = dict(solver=solver, stepsize_controller=stepsize_controller,
+                    max_steps=max_steps, adjoint=adjoint)
 
     def period(carry, k):
         y, c, u_held, status, t_final, steps = carry
         tk = t0 + k * Ts
         te = jnp.minimum(tk + Ts, t1)
-        switch = jnp.minimum(tk + td, te)
-        measured = y["s"] if "s" in y else dg.measured(tk, y["x"])
-        u_new, c_dot = controller.input_and_rate(tk, measured, c, view)
-        saved = (tk, y, c, applied(jnp.where(td > 0, u_held, u_new)))
-        y1, s1, e1, n1 = piece(y, tk, switch, applied(u_held))
-        jump = ((applied(u_new) - applied(u_held)) / Ts) ** 2 * Ts
-        # the switch to the new command, inside this period or at its end (td = Ts)
-        y1 = dict(y1, q=y1["q"].at[wear].add(jnp.where(switch < t1, jump, 0.0)))
-        y2, s2, e2, n2 = piece(y1, switch, te, applied(u_new))
-        new_status = jnp.where(s1 != Status.OK, s1, s2)
-        end = jnp.where(s1 != Status.OK, e1, e2)
+        y2, c2, u_new, new_status, end, n = _period_step(loop, term, solve_kw, events, tk,
+                                                         te, y, c, u_held, t1)
+        saved = (tk, y, c, _applied(loop, jnp.where(td > 0, u_held, u_new)))
         failed_now = (status == Status.OK) & (new_status != Status.OK)
         ok = (status == Status.OK) & (new_status == Status.OK)
 
         def keep(new, old):
             return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
 
-        carry = (keep(y2, y), keep(c + (te - tk) * c_dot, c), jnp.where(ok, u_new, u_held),
+        carry = (keep(y2, y), keep(c2, c), jnp.where(ok, u_new, u_held),
                  jnp.where(failed_now, new_status, status),
-                 jnp.where(failed_now, end, t_final), steps + n1 + n2)
+                 jnp.where(failed_now, end, t_final), steps + n)
         return carry, saved
 
     carry0 = (y0, c0, u_first, jnp.asarray(Status.OK), t1, jnp.zeros(3, int))
@@ -123,7 +142,7 @@ def solve_sampled(loop, x0, t1, *, u0, t0, ts, solver, stepsize_controller, dt0,
     tks = jnp.concatenate([tks, t1[None]])
     ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), ys, y_end)
     cs = jnp.concatenate([cs, c_end[None]])
-    us = jnp.concatenate([us, applied(u_end)[None]])
+    us = jnp.concatenate([us, _applied(loop, u_end)[None]])
     idx = jnp.clip(jnp.round((ts - t0) / Ts).astype(int), 0, periods)
     idx = jnp.where(ts >= t1, periods, idx)
     return _package(loop, tks[idx], jax.tree.map(lambda a: a[idx], ys), cs[idx], us[idx],
@@ -171,3 +190,105 @@ def _package(loop, ts, ys, cs, us, status, t_final, steps, rtol):
         num_rejected_steps=steps[2], plant_type=type(plant),
     )
 
+
+
+class SampledModes(eqx.Module):
+    r"""The exact sampled loop's linearisation over one period at an operating point.
+
+    The sampled loop is a map from one sampling instant to the next, of the plant's
+    state, the sensors' filtered state (if any), the law's own state and the held
+    command. `multipliers` are the eigenvalues of its Jacobian at the operating point:
+    the loop is stable there where every one lies inside the unit circle
+    (`spectral_radius` < 1), which the averaged model's eigenvalues cannot tell where
+    the processor's once-a-period update of the law's state matters. `fixed_point_error`
+    is how far the point is from being a fixed point of the map (the largest change of
+    any state over the period, relative to its magnitude).
+    """
+
+    multipliers: jnp.ndarray
+    fixed_point_error: jnp.ndarray
+
+    @property
+    def spectral_radius(self) -> jnp.ndarray:
+        return jnp.max(jnp.abs(self.multipliers), axis=-1)
+
+    @property
+    def is_stable(self) -> jnp.ndarray:
+        return self.spectral_radius < 1.0
+
+    def slowest_rate(self, period) -> jnp.ndarray:
+        r"""$\ln(\rho)/T_s$ [1/s]: the slowest decay rate over a period, the
+        continuous-time reading of the spectral radius (negative where stable)."""
+        return jnp.log(self.spectral_radius) / period
+
+
+def sampled_modes(plant, load, controller, digital, *, y_ref, x=None, u0=None, t=0.0,
+                  model=None, limits=None, rtol=1e-10, atol=1e-10) -> SampledModes:
+    r"""Linearise the exact sampled loop over one period (`SampledModes`).
+
+    The operating point: the plant state `x` (default `plant.equilibrium(y_ref, P(t))`),
+    the law's state from `u0` (default the steady input), the held command the law's
+    there, the sensors at `x`. The map is the one `simulate(..., digital=Digital(...,
+    exact=True))` iterates, from the instant `t` to `t + period`, its Jacobian by
+    forward-mode AD through the period's solves (tolerances `rtol`, `atol`).
+
+    **Example:** FBLC on the RLC at 10 kHz with a one-period delay:
+
+    ```python
+    modes = ej.sampled_modes(ej.InverterRLC(), ej.ConstantLoad(1000.0),
+                             ej.FeedbackLinearization(3.6e5, 3.1e4), ej.Digital(1e-4),
+                             y_ref=80.0)
+    modes.is_stable  # False: the exact loop collapses at these gains
+    ```
+    """
+    from ._closed_loop import ClosedLoop, default_solver, default_stepsize_controller
+    from ._digital import Digital
+    from ._validation import check_finite, check_scalar
+
+    if not isinstance(digital, Digital):
+        raise TypeError(f"sampled_modes: digital must be energyjax.Digital, got "
+                        f"{type(digital).__name__}")
+    for name, value in (("y_ref", y_ref), ("t", t)):
+        check_scalar(name, value)
+        check_finite(name, value)
+    n_periods(digital, t, jnp.asarray(t, float) + digital.period)  # the delay <= one period
+    loop = ClosedLoop(plant, load, controller, ConstantLoad(0.0), jnp.asarray(y_ref, float),
+                      model=model, limits=limits, digital=digital)
+    t = jnp.asarray(t, float)
+    P = load.power(t)
+    x = plant.equilibrium(loop.y_ref, P) if x is None else plant.check_state(x, "x")
+    u0 = plant.steady_input(plant.output(x), P) if u0 is None else jnp.asarray(u0, float)
+    c = controller.init_state(loop.controller_view, x, u0)
+    u_held = controller.input_and_rate(t, digital.measured(t, x), c, loop.controller_view)[0]
+    z0 = {"x": x, "c": c, "u": u_held}
+    if digital.filtered:
+        z0["s"] = x
+    ssc = default_stepsize_controller(rtol, atol)
+    multipliers, moved = _period_map_modes(loop, z0, t, default_solver(), ssc)
+    return SampledModes(multipliers=multipliers, fixed_point_error=moved)
+
+
+@eqx.filter_jit
+def _period_map_modes(loop, z0, t, solver, stepsize_controller):
+    """The eigenvalues of the one-period map's Jacobian at `z0`, and how far `z0` moves."""
+    digital = loop.digital
+    term = dfx.ODETerm(_segment_field(loop))
+    solve_kw = dict(solver=solver, adjoint=dfx.ForwardMode(), max_steps=10_000,
+                    stepsize_controller=stepsize_controller)
+    flat, unravel = jax.flatten_util.ravel_pytree(z0)
+
+    def step(w):
+        z = unravel(w)
+        y = {"x": z["x"], "q": jnp.zeros(len(loop.quadrature_names))}
+        if "s" in z:
+            y["s"] = z["s"]
+        y2, c2, u_new, _, _, _ = _period_step(loop, term, solve_kw, None, t,
+                                              t + digital.period, y, z["c"], z["u"], jnp.inf)
+        out = {"x": y2["x"], "c": c2, "u": u_new}
+        if "s" in z:
+            out["s"] = y2["s"]
+        return jax.flatten_util.ravel_pytree(out)[0]
+
+    jac = jax.jacfwd(step)(flat)
+    moved = jnp.max(jnp.abs(step(flat) - flat) / (1.0 + jnp.abs(flat)))
+    return jnp.linalg.eigvals(jac), moved

@@ -203,3 +203,21 @@ def test_the_exact_loop_is_differentiable_in_the_gains():
     fd = (cost(theta + h) - cost(theta - h)) / (2 * h)
     assert float(grad) != 0.0
     np.testing.assert_allclose(float(grad), float(fd), rtol=1e-5)
+
+
+def test_the_one_period_map_tells_the_sampled_loops_stability():
+    """Its spectral radius agrees with the exact simulations above: (3.6e5, 3.1e4) is
+    unstable at 10 kHz, (1e5, 1e4) stable, with the continuous loop's slowest mode."""
+    def modes(K1, K2, period=1e-4):
+        law = ej.FeedbackLinearization(K1, K2)
+        return ej.sampled_modes(PLANT, ej.ConstantLoad(P), law, ej.Digital(period), y_ref=V)
+
+    fast, held = modes(3.616e5, 3.062e4), modes(1e5, 1e4)
+    assert not bool(fast.is_stable) and float(fast.spectral_radius) > 2
+    assert bool(held.is_stable) and float(held.fixed_point_error) < 1e-12
+    assert float(held.slowest_rate(1e-4)) == pytest.approx(-1e5 / 1e4, rel=0.01)  # -K1/K2
+    assert not bool(modes(9949.0, 3244.0, 2e-4).is_stable)  # the collapse at 200 µs
+    with pytest.raises(TypeError, match="sampled_modes: digital must be energyjax.Digital"):
+        ej.sampled_modes(PLANT, ej.ConstantLoad(P), FAST, 1e-4, y_ref=V)
+    with pytest.raises(ValueError, match="must be at most one period"):
+        ej.sampled_modes(PLANT, ej.ConstantLoad(P), FAST, ej.Digital(1e-4, delay=2e-4), y_ref=V)
