@@ -1221,6 +1221,33 @@ def _digital_exact_profiles(doc):
     return str(len(doc["tuning"][0]["exact_check"]))
 
 
+# ------------------------------------------------------- the sampled loop's modes
+
+_MODE_GAINS = {"paper": [10.0, 10.0], "tuned": [9949.0, 3244.0], "wide": [19000.0, 5969.0],
+               "high": [1e5, 1e4], "higher": [3.616e5, 3.062e4]}
+
+
+def _mode_cell(doc, gains, period):
+    (row,) = [r for r in doc["rows"]
+              if r["gains"] == _MODE_GAINS[gains] and math.isclose(r["period"], period)]
+    rho = row["spectral_radius"]
+    # next to 1 (the slow energy modes over a period) the digits that tell it from 1
+    return f"{fixed(rho, 6 if abs(rho - 1) < 1e-3 else 4)}, {row['exact_status']}"
+
+
+for _gains in _MODE_GAINS:
+    for _period in (2e-5, 5e-5, 1e-4, 2e-4, 5e-4):
+        figure(f"modes_{_gains}_{_period * 1e6:g}us")(
+            lambda doc, g=_gains, p=_period: _mode_cell(doc, g, p))
+
+
+@figure("modes_agree")
+def _modes_agree(doc):
+    """In how many of the cases the spectral radius and the simulation agree."""
+    agree = sum((r["spectral_radius"] < 1) == (r["exact_status"] == "ok") for r in doc["rows"])
+    return f"{agree} of {len(doc['rows'])}"
+
+
 # ------------------------------------------------------------------ the site's copy
 
 #: BENCHMARKS.md (the repository's page) and its copy for the documentation site
