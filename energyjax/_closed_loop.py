@@ -253,28 +253,25 @@ class ClosedLoop(eqx.Module):
         return out
 
     def _digital_rates(self, t, y, r, m):
-        """`_rates` under the digital implementation (see `Digital`)."""
+        """`_rates` under the digital implementation (see `Digital`): the law reads the
+        filtered sensors `s` where there are filters, else the state plus the noise."""
         dg, x, c, d = self.digital, y["x"], y["c"], y["d"]
         t = jnp.asarray(t, dtype=float)
-        if dg.filtered:
-            s = y["s"]
-            s_dot = dg.sensor_rate(t, x, s)
-            u, (u_c, c_dot) = self.digital_command(t, s, c, d)
-            d_dot = dg.delay_rate(u_c, d)
-            u_dot = jax.jvp(lambda t, s, c, d: self.digital_command(t, s, c, d)[0],
-                            (t, s, c, d), (jnp.ones_like(t), s_dot, c_dot, d_dot))[1]
-            x_dot = self.plant.vector_field(x, u, r, m)
-            return u, u_dot, x_dot, {"x": x_dot, "c": c_dot, "d": d_dot, "s": s_dot}
 
-        def command(t, x, c, d):
-            return self.digital_command(t, dg.measured(t, x), c, d)
+        def command(t, z, c, d):
+            return self.digital_command(t, z if dg.filtered else dg.measured(t, z), c, d)
 
-        u, (u_c, c_dot) = command(t, x, c, d)
+        z = y["s"] if dg.filtered else x
+        u, (u_c, c_dot) = command(t, z, c, d)
         d_dot = dg.delay_rate(u_c, d)
         x_dot = self.plant.vector_field(x, u, r, m)
-        u_dot = jax.jvp(lambda t, x, c, d: command(t, x, c, d)[0], (t, x, c, d),
-                        (jnp.ones_like(t), x_dot, c_dot, d_dot))[1]
-        return u, u_dot, x_dot, {"x": x_dot, "c": c_dot, "d": d_dot}
+        z_dot = dg.sensor_rate(t, x, z) if dg.filtered else x_dot
+        u_dot = jax.jvp(lambda t, z, c, d: command(t, z, c, d)[0], (t, z, c, d),
+                        (jnp.ones_like(t), z_dot, c_dot, d_dot))[1]
+        out = {"x": x_dot, "c": c_dot, "d": d_dot}
+        if dg.filtered:
+            out["s"] = z_dot
+        return u, u_dot, x_dot, out
 
     def observe(self, t, y):
         """Everything `Solution` reports at one instant."""
@@ -298,6 +295,13 @@ class ClosedLoop(eqx.Module):
     def exogenous_rate(self, t, x, c):
         r"""$\dot Q^m$ as the controller's quantities compute it (what `PhasedSign` uses)."""
         return self.controller_quantities(t, x, c).Qdot_m
+
+    def observed_sigma(self, st, p_ref, E_ref):
+        """SMC's sliding surface along saved values (`st` the lifted states, `p_ref`,
+        `E_ref` the references); NaN for any other controller."""
+        if isinstance(self.controller, SlidingMode):
+            return (st.p - p_ref) + self.controller.M1 * (st.E - E_ref)
+        return jnp.full_like(st.E, jnp.nan)
 
     def sigma(self, t, x, c, M1):
         q = self.controller_quantities(t, x, c)

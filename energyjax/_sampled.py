@@ -24,10 +24,9 @@ import equinox as eqx
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
-from ._controllers.energy import SlidingMode
 from ._energy import lift
 from ._loads import ConstantLoad
-from ._solution import Solution, Status, solve_status
+from ._solution import Solution, Status, negative_quadratures, solve_status
 from ._validation import _concrete
 
 _SAVE = dfx.SaveAt(subs=[dfx.SubSaveAt(t1=True), dfx.SubSaveAt(t1=True)])
@@ -170,15 +169,9 @@ def _package(loop, ts, ys, cs, us, status, t_final, steps, rtol):
     finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(jnp.where(valid, v, 0.0)))
                                 for v in (us, st.E, st.p)]))
     status = jnp.where((status == Status.OK) & ~finite, Status.NONFINITE, status)
-    q = ys["q"][-1]
-    nonneg = jnp.array([k != "tracking_t" for k in loop.quadrature_names])
-    slack = jnp.maximum(rtol, 1e-9) * (1.0 + jnp.sum(jnp.abs(q)))
-    status = jnp.where((status == Status.OK) & jnp.any(nonneg & (q < -slack)),
-                       Status.INACCURATE, status)
-    if isinstance(loop.controller, SlidingMode):
-        sigma = mask((st.p - o["p_ref"]) + loop.controller.M1 * (st.E - o["E_ref"]))
-    else:
-        sigma = jnp.full_like(ts, jnp.nan)
+    negative = negative_quadratures(ys["q"][-1], loop.quadrature_names, rtol)
+    status = jnp.where((status == Status.OK) & negative, Status.INACCURATE, status)
+    sigma = mask(loop.observed_sigma(st, o["p_ref"], o["E_ref"]))
     return Solution(
         ts=ts, x=mask(ys["x"]), c=mask(cs), u=mask(us), u_dot=mask(jnp.zeros_like(us)),
         y=mask(o["y"]), load_power=o["r"], E=mask(st.E), p=mask(st.p), Et=mask(st.Et),

@@ -25,14 +25,14 @@ from ._closed_loop import (
     exogenous_input,
 )
 from ._controllers import AbstractController
-from ._controllers.energy import PhasedSign, SlidingMode
+from ._controllers.energy import PhasedSign
 from ._fail_fast import fail_fast
 from ._digital import Digital
 from ._sampled import n_periods, solve_sampled
 from ._limits import Limits
 from ._loads import AbstractLoad
 from ._plants import AbstractPlant
-from ._solution import Solution, Status, solve_status
+from ._solution import Solution, Status, negative_quadratures, solve_status
 from ._validation import _concrete, check_finite, check_positive, check_scalar
 
 
@@ -164,7 +164,9 @@ def simulate(
       the quadrature `limit`. Default `None`: no limits. Not with exact-sign SMC.
     - `digital`: the controller as a processor runs it (`Digital`: sampling period,
       computation delay, sensor filters, measurement noise), averaged into continuous
-      dynamics. Default `None`: the law acts continuously on exact measurements. Not
+      dynamics, or with `Digital(..., exact=True)` the exact sampled loop (the law at the
+      sampling instants, `Solution.ts` the instants nearest `ts`, no interaction
+      variables). Default `None`: the law acts continuously on exact measurements. Not
       with exact-sign SMC or a rate-limited actuator.
     - `batching`: `None` (default) solves one sample. `Chunks(size, devices)` or
       `Pooled(lanes, devices)` solve a batch: `x0` has shape `(n, n_x)`, an array leaf of
@@ -248,9 +250,7 @@ def simulate(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
         jnp.asarray(overshoot_band, dtype=float), model, limits, digital,
     )
-    if digital is not None:
-        digital.check_horizon(t0, t1, plant, x0, _u0_guess(plant, x0, u0, load, t0),
-                              load.power(jnp.asarray(t0, float)))
+    _check_digital(loop, x0, u0, t0, t1)
     args = (loop, x0, t1)
     kwargs = dict(u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
                   stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
@@ -313,11 +313,15 @@ def _periods(digital, t0, t1):
     return n_periods(digital, t0, t1)
 
 
-def _u0_guess(plant, x0, u0, load, t0):
-    """The initial input a check linearises the plant at: `u0`, else the steady input."""
-    if u0 is not None:
-        return u0
-    return plant.steady_input(plant.output(x0), load.power(jnp.asarray(t0, float)))
+def _check_digital(loop, x0, u0, t0, t1):
+    """`Digital.check_horizon` of the loop's digital implementation, if any, with the
+    plant linearised at `x0` and `u0` (default the steady input) under the load at `t0`."""
+    if loop.digital is None:
+        return
+    r0 = loop.load.power(jnp.asarray(t0, float))
+    if u0 is None:
+        u0 = loop.plant.steady_input(loop.plant.output(x0), r0)
+    loop.digital.check_horizon(t0, t1, loop.plant, x0, u0, r0)
 
 
 def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, exogenous,
@@ -351,10 +355,7 @@ def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, e
                      u0=None if u0 is None else u0[0], overshoot_band=overshoot_band,
                      batch=n, t1=t1, **{k: kw[k] for k in ("t0", "ts", "n_save", "dt0",
                                                            "max_steps", "map_tol")})
-    if first.digital is not None:
-        first.digital.check_horizon(kw["t0"], t1, first.plant, x0[0], _u0_guess(
-            first.plant, x0[0], None if u0 is None else u0[0], first.load, kw["t0"]),
-            first.load.power(jnp.asarray(kw["t0"], float)))
+    _check_digital(first, x0[0], None if u0 is None else u0[0], kw["t0"], t1)
     per = dict(loop=batched, x0=x0, u0=u0)
     periods = _periods(first.digital, kw["t0"], t1)
     if periods is not None:
@@ -607,16 +608,13 @@ def _status(sol, rtol=0.0):
     status, t_end = solve_status(sol, {"port": Status.PORT_COLLAPSE,
                                        "map": Status.SINGULAR_CONTROL_MAP,
                                        "sliding": Status.SLIDING_LOST})
-    # Every quadrature but tracking_t (t err^2, negative for t < 0) integrates a
-    # nonnegative quantity: a negative end value beyond what the solve's tolerance
-    # allows (`rtol` of the integrals' scale, the error control being on all states at
-    # once; at least 1e-9 of it) is no solution. (At 1e-9 alone, Rodas5 at rtol 1e-4 and
-    # looser flagged nearly every sample of the benchmark scenario: its overshoot integral,
-    # zero but for kinks, ended at -7e-5 among integrals summing to 3.6e3.)
+    # A negative integral of a nonnegative quantity beyond the solve's tolerance is no
+    # solution. (At 1e-9 alone, without the rtol, Rodas5 at rtol 1e-4 and looser flagged
+    # nearly every sample of the benchmark scenario: its overshoot integral, zero but for
+    # kinks, ended at -7e-5 among integrals summing to 3.6e3.)
     q = sol.ys[1]["q"][-1]
-    nonneg = jnp.array([k != "tracking_t" for k in _QUAD] + [True] * (q.shape[0] - len(_QUAD)))
-    slack = jnp.maximum(rtol, 1e-9) * (1.0 + jnp.sum(jnp.abs(q)))
-    negative = jnp.any(nonneg & (q < -slack))
+    names = _QUAD + ("limit",) * (q.shape[0] - len(_QUAD))
+    negative = negative_quadratures(q, names, rtol)
     status = jnp.where((status == Status.OK) & negative, Status.INACCURATE, status)
     return status, t_end
 
@@ -672,11 +670,7 @@ def _package(loop, ts, sols, y0, t0, *, reaching, switch_time=None, reached=None
         )
     )
     status = jnp.where((status == Status.OK) & ~observed_finite, Status.NONFINITE, status)
-    controller = loop.controller
-    if isinstance(controller, SlidingMode):
-        sigma = (st.p - o["p_ref"]) + controller.M1 * (st.E - o["E_ref"])
-    else:
-        sigma = jnp.full_like(ts, jnp.nan)
+    sigma = loop.observed_sigma(st, o["p_ref"], o["E_ref"])
     n_steps, n_acc, n_rej = (
         sum(sol.stats[k] for sol in sols)
         for k in ("num_steps", "num_accepted_steps", "num_rejected_steps")

@@ -116,6 +116,16 @@ def solve_status(sol, events):
     return jnp.where(finite, status, Status.NONFINITE), sol.ts[1][-1]
 
 
+def negative_quadratures(q, names, rtol):
+    """Whether a quadrature of a nonnegative integrand (every one of `names` but
+    `tracking_t`, t·e², negative for t < 0) ended, at `q`, below zero by more than
+    the solve's tolerance allows: `rtol` of the integrals' scale (at least 1e-9 of it),
+    the error control being on all states at once. Such a solve is `INACCURATE`."""
+    nonneg = jnp.array([k != "tracking_t" for k in names])
+    slack = jnp.maximum(rtol, 1e-9) * (1.0 + jnp.sum(jnp.abs(q)))
+    return jnp.any(nonneg & (q < -slack))
+
+
 def label(name: str, unit: str) -> str:
     """`"name [unit]"`, or `name` alone where the unit is empty (not declared)."""
     return f"{name} [{unit}]" if unit else name

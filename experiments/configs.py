@@ -114,9 +114,8 @@ class TuneConfig:
     quasi-Newton step, 0.2 for Adam; see `options()`); `steps`: the most iterations
     (the loop stops earlier on convergence); `smc_width`: the tanh boundary layer SMC is tuned with [W]
     (default: the cost's power scale s_p, 0.054 W on the RLC, 377 W on the generator);
-    `bounds`: `(lower, upper)` of both gains (default: the study's, 1e-2 .. 1e4,
-    on the generator 1e-2 .. 1e6; the benchmark's parameters: 1/100 to 100 times the
-    paper's, each). `limits`: tune under the study's rated limits
+    `bounds`: `(lower, upper)` of both gains (default: the study's, 1e-2 .. 1e6;
+    the benchmark's parameters: 1/100 to 100 times the paper's, each). `limits`: tune under the study's rated limits
     (default `True`), with the input saturation smoothed over `limit_width` (units of
     the input; default `None`: 1 % of its range) and evaluated with the exact clip.
 

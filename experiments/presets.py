@@ -10,7 +10,6 @@ law outside a study) is where every study builds its controller, from gains by n
 """
 
 import dataclasses
-import math
 from collections.abc import Mapping, Sequence
 
 import equinox as eqx
@@ -64,13 +63,12 @@ def energy_law(law: str, gains, *, switch="exact", width=None):
 @dataclasses.dataclass(frozen=True)
 class Deployment:
     """How a study's controller would run on hardware: the deployable problem that
-    `energyjax tune` solves unless told `--ideal`. Each value with where it comes from
+    `energyjax tune --deployable` solves. Each value with where it comes from
     (`sources`, printed in the report).
 
     - `period` [s], `delay` [s] (`None`: one period), `pade`: the digital
-      implementation (`ej.Digital`, averaged).
-    - `sensor_bandwidth` [rad/s] or `None`; `noise`: measurement noise level per state
-      (`None`: none).
+      implementation (`ej.Digital`, averaged); `sensor_bandwidth` [rad/s] or `None`.
+      No measurement noise (see `sources`).
     - `spread`: the plant's parameters drawn uniformly within ±`spread` of the model's
       for every training and validation profile (`tuning.plant_spread`).
     """
@@ -79,16 +77,13 @@ class Deployment:
     delay: float | None = None
     pade: int = 1
     sensor_bandwidth: float | None = None
-    noise: tuple | None = None
     spread: float = 0.1
     sources: tuple = ()
 
     def digital(self, period=None) -> ej.Digital:
         """The digital implementation (at `period` instead of the study's, if given)."""
-        noise = None if self.noise is None else ej.MeasurementNoise(self.noise, math.pi / (
-            period or self.period))
         return ej.Digital(period or self.period, delay=self.delay, pade=self.pade,
-                          sensor_bandwidth=self.sensor_bandwidth, noise=noise)
+                          sensor_bandwidth=self.sensor_bandwidth)
 
 
 _SPREAD_SOURCE = ("spread ±10 %: the parameters known to about 10 % (component "
