@@ -46,7 +46,7 @@ def main():
     lowered.compile()
     solve_s = time.perf_counter() - start
 
-    _, problem, train, _ = build(TuneConfig(experiment="rlc-constant", controller="fblc",
+    _, problem, train, _ = build(TuneConfig(ideal=True, experiment="rlc-constant", controller="fblc",
                                             n_train=64, n_val=2))
     problem = dataclasses.replace(problem, solver=wp.SOLVERS[name](passive=("q", "z")))
     theta = problem.gain_map.to_theta(problem.gains())

@@ -53,7 +53,7 @@ def main():
     print("| study | gains (K1, K2) | ok | u range | max abs(u_dot) | max abs(x0) | rated |")
     print("|---|---|---|---|---|---|---|")
     for experiment in ("rlc-constant", "rlc-timevarying", "generator"):
-        _, problem, _, val = build(TuneConfig(experiment=experiment, n_train=2, n_val=64,
+        _, problem, _, val = build(TuneConfig(ideal=True, experiment=experiment, n_train=2, n_val=64,
                                               limits=False))  # the free loop
         rated = problem.plant.rated_limits()
         ts = jnp.linspace(0.0, problem.horizon, 20001)

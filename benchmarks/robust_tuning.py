@@ -55,7 +55,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
 
-    spec, problem, train, val = build(TuneConfig(n_train=args.n_train, n_val=args.n_train))
+    spec, problem, train, val = build(TuneConfig(ideal=True, n_train=args.n_train, n_val=args.n_train))
     plant = problem.plant
     n = args.n_train
     robust = dataclasses.replace(problem, risk=tn.CVaR(args.alpha))

@@ -30,7 +30,7 @@ def main():
     ap.add_argument("--slews", default="2000,10000", help="slew limits [V/s], comma-separated")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    cfg = TuneConfig(experiment="rlc-constant", controller="fblc")
+    cfg = TuneConfig(ideal=True, experiment="rlc-constant", controller="fblc")
     spec, problem, train, val = build(cfg)
     problem = dataclasses.replace(problem, devices=None)
     width = problem.limits.width

@@ -320,7 +320,7 @@ def main():
     args = ap.parse_args()
     n_random = args.budget if args.random is None else args.random
 
-    cfg = TuneConfig(experiment=args.experiment, controller=args.controller,
+    cfg = TuneConfig(ideal=True, experiment=args.experiment, controller=args.controller,
                      n_train=args.n, n_val=args.n, limits=not args.no_limits)
     _, problem, train, val = build(cfg)
     problem = dataclasses.replace(problem, devices=None)

@@ -51,7 +51,7 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default="benchmarks/results/tuning_gradient_mode.json")
     args = ap.parse_args()
-    cfg = TuneConfig(experiment="rlc-constant", controller="fblc", n_train=args.n, n_val=2)
+    cfg = TuneConfig(ideal=True, experiment="rlc-constant", controller="fblc", n_train=args.n, n_val=2)
     _, base, train, _ = build(cfg)
     base = dataclasses.replace(base, devices=None)
     rows = []

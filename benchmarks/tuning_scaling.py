@@ -38,7 +38,7 @@ def main():
     from energyjax.experiments.configs import TuneConfig
     from energyjax.experiments.tune import build
 
-    cfg = TuneConfig(experiment="rlc-constant", controller="fblc", n_train=args.n,
+    cfg = TuneConfig(ideal=True, experiment="rlc-constant", controller="fblc", n_train=args.n,
                      n_val=args.n)
     _, problem, train, _ = build(cfg)
     problem = dataclasses.replace(problem, devices=None)

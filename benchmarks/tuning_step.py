@@ -46,7 +46,7 @@ def one_tangent(problem, theta, profiles):
 
 
 def measure(experiment, n, repeats, devices):
-    cfg = TuneConfig(experiment=experiment, controller="fblc", n_train=n, n_val=2)
+    cfg = TuneConfig(ideal=True, experiment=experiment, controller="fblc", n_train=n, n_val=2)
     _, problem, train, _ = build(cfg)
     problem = dataclasses.replace(problem, devices=devices)
     theta = problem.gain_map.to_theta(problem.gains())

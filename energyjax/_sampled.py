@@ -247,17 +247,27 @@ def sampled_modes(plant, load, controller, digital, *, y_ref, x=None, u0=None, t
     n_periods(digital, t, jnp.asarray(t, float) + digital.period)  # the delay <= one period
     loop = ClosedLoop(plant, load, controller, ConstantLoad(0.0), jnp.asarray(y_ref, float),
                       model=model, limits=limits, digital=digital)
+    if x is not None:
+        x = plant.check_state(x, "x")
+    return loop_modes(loop, t, x=x, u0=u0, solver=default_solver(),
+                      stepsize_controller=default_stepsize_controller(rtol, atol))
+
+
+def loop_modes(loop, t, *, x=None, u0=None, solver, stepsize_controller) -> SampledModes:
+    """`sampled_modes` of a `ClosedLoop` with its `digital` set, without the checks of
+    concrete values: every argument may be traced (the tuning's stability guard calls
+    it inside its vmapped, differentiated cost)."""
+    plant, controller, digital = loop.plant, loop.controller, loop.digital
     t = jnp.asarray(t, float)
-    P = load.power(t)
-    x = plant.equilibrium(loop.y_ref, P) if x is None else plant.check_state(x, "x")
+    P = loop.load.power(t)
+    x = plant.equilibrium(loop.y_ref, P) if x is None else x
     u0 = plant.steady_input(plant.output(x), P) if u0 is None else jnp.asarray(u0, float)
     c = controller.init_state(loop.controller_view, x, u0)
     u_held = controller.input_and_rate(t, digital.measured(t, x), c, loop.controller_view)[0]
     z0 = {"x": x, "c": c, "u": u_held}
     if digital.filtered:
         z0["s"] = x
-    ssc = default_stepsize_controller(rtol, atol)
-    multipliers, moved = _period_map_modes(loop, z0, t, default_solver(), ssc)
+    multipliers, moved = _period_map_modes(loop, z0, t, solver, stepsize_controller)
     return SampledModes(multipliers=multipliers, fixed_point_error=moved)
 
 

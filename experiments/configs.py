@@ -119,14 +119,15 @@ class TuneConfig:
     (default `True`), with the input saturation smoothed over `limit_width` (units of
     the input; default `None`: 1 % of its range) and evaluated with the exact clip.
 
-    `ideal=True` (the default) is the paper's idealised problem: the continuous law,
-    exact measurements, the plant its model. `ideal=False` is the deployable problem:
-    the law runs as the study's `Deployment` says (a sampling `period` [s], default the
-    study's: 100 µs on the RLC, 10 ms on the generator, averaged, with a one-period
-    delay), and every training and validation profile runs on its own plant drawn within
-    ±`spread` of the model (default the study's, 0.1), validation plants held out from
-    training. It is not the default yet: on the RLC it runs the gains to their bounds,
-    where the exact sampled loop fails (the docs' Digital control page)."""
+    `ideal=False` (the default) is the deployable problem: the law runs as the study's
+    `Deployment` says (a sampling `period` [s], default the study's: 100 µs on the RLC,
+    10 ms on the generator, averaged, with a one-period delay), every training and
+    validation profile runs on its own plant drawn within ±`spread` of the model
+    (default the study's, 0.1), validation plants held out from training, and each
+    profile's cost carries the guard on the exact sampled loop's modes at its lowest
+    load (`tuning.SampledStability`), which is what bounds the gains. `ideal=True`
+    (`--ideal`) is the paper's idealised problem: the continuous law, exact
+    measurements, the plant its model."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -144,7 +145,7 @@ class TuneConfig:
     atol: float = 1e-8
     limits: bool = True
     limit_width: float | None = None
-    ideal: bool = True
+    ideal: bool = False
     period: float | None = None
     spread: float | None = None
 
@@ -160,8 +161,8 @@ class TuneConfig:
             raise ValueError(f"spread (the plants' parameters within ±spread of the model's) "
                              f"must be a number in [0, 1), got {self.spread!r}")
         if self.ideal and (self.period is not None or self.spread):
-            raise ValueError("ideal (the continuous law on its model, the default) takes no "
-                             "period and no spread: pass ideal=False (--deployable)")
+            raise ValueError("ideal (the continuous law on its model) takes no period and "
+                             "no spread: pass ideal=False (--deployable, the default)")
         if self.controller not in TUNE_CONTROLLERS:
             raise ValueError(f"controller must be one of {TUNE_CONTROLLERS}, "
                              f"got {self.controller!r}")

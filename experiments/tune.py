@@ -71,6 +71,7 @@ def build(cfg: TuneConfig):
         bounds=tuple(jnp.asarray(b, float) for b in bounds), params=params,
         rtol=cfg.rtol, atol=cfg.atol,
         devices="all" if len(jax.devices()) > 1 else None, limits=limits, digital=digital,
+        stability=None if digital is None else tn.SampledStability(),
     )
     train, val = tn.train_validation(plant, spec.family, spec.initial, cfg.n_train,
                                      cfg.n_val, seed=cfg.seed)
@@ -105,6 +106,11 @@ def deployment_lines(spec, problem, cfg: TuneConfig) -> list[str]:
              + "; noise " + ("none" if d.noise is None else "on"),
              f"plants: every profile on its own plant within ±{100 * deployed_spread(spec, cfg):g} % "
              f"of the model's parameters (validation plants held out from training)"]
+    if problem.stability is not None:
+        st = problem.stability
+        lines.append(f"stability guard: the exact sampled loop's modes at each profile's "
+                     f"lowest load kept within |mu| <= {float(st.radius):g} or "
+                     f"|mu - 1/2| <= 1/2 (penalty weight {float(st.weight):g})")
     return lines + ["where the values come from: " + "; ".join(spec.deployment.sources)]
 
 

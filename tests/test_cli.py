@@ -69,7 +69,7 @@ def assert_usage_error(result, *needles):
         (("network", "--no-rates", "--period", "1"), "'--rates'"),
         (("tune", "--period", "0"), "'--period'"),
         (("tune", "--spread", "1"), "'--spread'"),
-        (("tune", "--period", "1e-4"), "--deployable"),
+        (("tune", "--ideal", "--period", "1e-4"), "--deployable"),
     ],
     ids=["steps-0", "samples-0", "out-is-a-file", "out-under-a-file", "tuning-missing",
          "lr-nan", "lr-inf", "band-0", "gains-inf", "no-rates-sampled", "period-0",

@@ -93,7 +93,7 @@ def test_exact_smc_with_a_steep_sliding_surface_reaches_it():
     from energyjax.experiments.tune import TuneConfig, build
 
     # without limits: exact-sign SMC does not run under them
-    spec, problem, _, val = build(TuneConfig(experiment="generator", controller="smc",
+    spec, problem, _, val = build(TuneConfig(ideal=True, experiment="generator", controller="smc",
                                              n_train=2, n_val=64, limits=False))
     profiles = val[jnp.array([1, 8, 10, 22])]
     M0, M1 = 1.698e4, 1.387

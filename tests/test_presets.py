@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import energyjax as ej
+from energyjax import tuning as tn
 from energyjax.experiments import configs, montecarlo, paper, tune
 from energyjax.experiments.cli import main
 from energyjax.experiments.presets import STUDIES, Study, study
@@ -114,8 +115,8 @@ def test_tuning_uses_the_studies_rated_limits_and_names_active_bounds():
         tune.TuneConfig(limit_width=0.0)
 
 
-def test_the_deployable_problem_is_one_option_away():
-    _, problem, train, val = tune.build(tune.TuneConfig(n_train=2, n_val=2, ideal=False))
+def test_the_deployable_problem_is_the_default_and_the_ideal_one_option_away():
+    _, problem, train, val = tune.build(tune.TuneConfig(n_train=2, n_val=2))
     dep = STUDIES["rlc-constant"].deployment
     assert float(problem.digital.period) == dep.period == 1e-4
     assert float(problem.digital.delay) == 1e-4 and problem.digital.pade == 1
@@ -129,13 +130,14 @@ def test_the_deployable_problem_is_one_option_away():
     lines = tune.deployment_lines(STUDIES["rlc-constant"], problem,
                                   tune.TuneConfig(ideal=False))
     assert "period 0.0001 s" in lines[0] and "±10 %" in lines[1]
-    assert "10-20 kHz" in lines[2]
-    _, ideal, itrain, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2))
-    assert ideal.digital is None and itrain.plant is None  # the default
+    assert "stability guard" in lines[2] and "10-20 kHz" in lines[3]
+    assert isinstance(problem.stability, tn.SampledStability)
+    _, ideal, itrain, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2, ideal=True))
+    assert ideal.digital is None and ideal.stability is None and itrain.plant is None
     _, coarse, same, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2, ideal=False,
                                                     period=2e-4, spread=0))
     assert float(coarse.digital.period) == 2e-4 and same.plant is None
-    for kw, match in ((dict(period=1e-4), "ideal .* takes no period"),
+    for kw, match in ((dict(ideal=True, period=1e-4), "ideal .* takes no period"),
                       (dict(ideal=False, spread=1.0), r"spread .* must be a number in \[0, 1\)"),
                       (dict(period=-1e-4), "period must be")):
         with pytest.raises(ValueError, match=match):

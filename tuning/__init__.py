@@ -3,7 +3,8 @@
 - costs: `CostWeights`, `CostScales`, `cost_scales`, `cost_terms`, `trajectory_cost`;
 - batches: `LoadFamily`, `InitialStates`, `Profiles`, `sample_profiles`, `train_validation`;
 - the problem: `TuningProblem`, `make_problem`, `GainMap`, `batch_cost`,
-  `batch_value_and_grad`, `sample_cost`;
+  `batch_value_and_grad`, `sample_cost`; `SampledStability`, the guard on the sampled
+  loop's modes for tuning under a digital implementation;
 - the loop: `TuneOptions` (any optax transformation as `optimizer`; `adam`, `lbfgs`
   build the two the CLI offers), `tune`, `TuneResult`, `CheckpointError`;
   `write_json_atomic`, an alias of `energyjax.io.write_json` (checkpoints are written
@@ -32,6 +33,7 @@ from ._profiles import check_family as check_family
 from ._network import NetworkProfiles as NetworkProfiles
 from ._network import NetworkTuningProblem as NetworkTuningProblem
 from ._network import network_profiles as network_profiles
+from ._stability import SampledStability as SampledStability
 from ._problem import GAIN_NAMES as GAIN_NAMES
 from ._problem import BatchCost as BatchCost
 from ._problem import GainMap as GainMap

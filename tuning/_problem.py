@@ -17,6 +17,8 @@ import energyjax as ej
 
 from ._costs import CostScales, CostWeights, cost_scales, trajectory_cost
 from ._risk import AbstractRisk, Mean
+from ._stability import SampledStability
+from energyjax._validation import _concrete as ej_concrete
 
 
 class GainMap(eqx.Module):
@@ -116,6 +118,10 @@ class TuningProblem(eqx.Module):
     - `digital`: the controller's digital implementation (`ej.Digital`: sampling
       period, computation delay, sensor filters, noise), averaged into the loop;
       default `None`, the continuous law on exact measurements.
+    - `stability`: `tuning.SampledStability()` or `None` (default): with `digital`, a
+      penalty on the exact sampled loop's modes at each profile's lowest load, added
+      to its cost (the averaged model cannot see the processor's once-a-period update
+      of the law's state, which is what bounds the gains; see `SampledStability`).
     """
 
     plant: ej.AbstractPlant
@@ -136,8 +142,21 @@ class TuningProblem(eqx.Module):
     gradient: str = eqx.field(static=True, default="forward")
     risk: AbstractRisk = Mean()
     digital: ej.Digital | None = None
+    stability: SampledStability | None = None
 
     def __check_init__(self):
+        if self.stability is not None and not isinstance(self.stability, SampledStability):
+            raise TypeError(f"TuningProblem.stability must be tuning.SampledStability or "
+                            f"None, got {type(self.stability).__name__}")
+        if self.stability is not None and self.digital is None:
+            raise ValueError("TuningProblem.stability guards the sampled loop: it needs a "
+                             "digital implementation (digital=ej.Digital(...))")
+        if self.stability is not None:
+            Ts, td = ej_concrete(self.digital.period), ej_concrete(self.digital.delay)
+            if Ts is not None and td is not None and float(td) > float(Ts) * (1 + 1e-12):
+                raise ValueError(f"TuningProblem.stability: the sampled loop's delay "
+                                 f"({float(td)} s) must be at most one period ({float(Ts)} "
+                                 f"s); a longer one has no one-period map")
         if self.gradient not in GRADIENT_MODES:
             raise ValueError(f"TuningProblem.gradient must be one of {GRADIENT_MODES}, got "
                              f"{self.gradient!r}")
@@ -209,6 +228,9 @@ class TuningProblem(eqx.Module):
         sol = problem.simulate(problem.controller, profile, ts=ts,
                                adjoint=dfx.ForwardMode() if adjoint is None else adjoint)
         cost, terms = trajectory_cost(sol, self.weights, self.scales)
+        if self.stability is not None:
+            penalty = self.stability(problem, problem.controller, profile)
+            cost, terms = cost + penalty, dict(terms, sampled_stability=penalty)
         return cost, terms, sol.status
 
 
