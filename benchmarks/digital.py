@@ -16,11 +16,13 @@ the continuous loop beside them. The timings are of a second, compiled call.
 
 Part 3 tunes `energyjax tune`'s default problem (`rlc-constant`, FBLC from the paper's
 gains, `--profiles` training and as many validation profiles, at most `--steps` L-BFGS
-steps), deployable (the default: sampled at 10 kHz with a one-period delay, on ±10 %
-plants) and ideal (`--ideal`), with the preset's gain bounds and with every bound widened
-100× either way, and records where the gains end against their bounds; then runs each
-tuned gain pair on `--exact-profiles` validation profiles in the exact sampled loop at
-10 kHz (and in the averaged model), over the whole horizon.
+steps): deployable (the default: averaged at 10 kHz with a one-period delay, on ±10 %
+plants, with the guard on the sampled loop's modes), the same without the guard, and
+ideal (`--ideal`), with the preset's gain bounds and (guarded and ideal) with every
+bound widened 100× either way, and records where the gains end against their bounds;
+then runs each tuned gain pair on `--exact-profiles` validation profiles in the exact
+sampled loop at 10 kHz and in the averaged model, over the whole horizon: each sample's
+status and cost.
 """
 
 import argparse
@@ -113,58 +115,66 @@ def agreement(periods=(2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3)):
     return rows
 
 
-def exact_check(problem, gains, val, n):
+def exact_check(problem, digital, gains, val, n):
     """The tuned gains on the first `n` validation profiles (their own plants, if any)
-    in the exact sampled loop at 10 kHz with a one-period delay and in the averaged
-    model: each sample's status and tracking integral."""
+    in the exact sampled loop and in the averaged model of `digital`: each sample's
+    status, cost (the problem's trajectory cost, without the guard) and tracking
+    integral."""
     controller = problem.controller_with(jnp.asarray(gains, float))
     ts = jnp.array([0.0, problem.horizon])
     out = []
     for i in range(n):
         row = {}
         for name, exact in (("exact", True), ("averaged", False)):
-            pr = dataclasses.replace(problem, digital=ej.Digital(1e-4, exact=exact))
+            pr = dataclasses.replace(problem, stability=None,
+                                     digital=dataclasses.replace(digital, exact=exact))
             sol = pr.simulate(controller, val[i], ts=ts)
-            row[name] = dict(status=ej.status_name(sol.status),
+            cost, _ = tn.trajectory_cost(sol, problem.weights, problem.scales)
+            row[name] = dict(status=ej.status_name(sol.status), cost=float(cost),
                              tracking=float(sol.quadratures["tracking"][-1]))
         out.append(row)
     return out
 
 
 def tunings(max_steps, n, n_exact):
-    """`energyjax tune`'s default problem, deployable and ideal, at the preset's bounds
-    and with every bound widened 100× either way."""
+    """`energyjax tune`'s default problem (deployable, with the sampled-loop guard),
+    the same without the guard, and the ideal one, at the preset's bounds and with
+    every bound widened 100× either way (the unguarded one at the preset's only)."""
     out = []
-    for ideal in (False, True):
-        for widen in (1.0, 100.0):
-            cfg = TuneConfig(n_train=n, n_val=n, ideal=ideal)
-            lo, hi = build(cfg)[0].gain_bounds
-            cfg = dataclasses.replace(cfg, bounds=(lo / widen, hi * widen))
-            spec, problem, train, val = build(cfg)
-            start = time.perf_counter()
-            res = tn.tune(problem, train, val, options=cfg.options())
-            gains = np.asarray(res.gains)
-            lo, hi = np.asarray(problem.gain_map.lower), np.asarray(problem.gain_map.upper)
-            final = [h for h in res.history if h["accepted"]][-1]
-            checks = exact_check(problem, gains, val, n_exact)
-            row = dict(ideal=ideal, widen=widen, bounds=[lo.tolist(), hi.tolist()],
-                       digital=None if problem.digital is None else problem.digital.as_dict(),
-                       gains=gains.tolist(),
-                       near_bound=bool(np.any((gains < 1.05 * lo) | (gains > hi / 1.05))),
-                       train_cost=float(final["train_cost"]), val_cost=float(final["val_cost"]),
-                       stop_reason=res.stop_reason, iterations=res.steps,
-                       wall_s=time.perf_counter() - start, exact_check=checks)
-            out.append(row)
-            print(row, flush=True)
+    for ideal, guard, widen in ((False, True, 1.0), (False, True, 100.0),
+                                (False, False, 1.0), (True, False, 1.0), (True, False, 100.0)):
+        cfg = TuneConfig(n_train=n, n_val=n, ideal=ideal)
+        lo, hi = build(cfg)[0].gain_bounds
+        cfg = dataclasses.replace(cfg, bounds=(lo / widen, hi * widen))
+        spec, problem, train, val = build(cfg)
+        if not guard:
+            problem = dataclasses.replace(problem, stability=None)
+        start = time.perf_counter()
+        res = tn.tune(problem, train, val, options=cfg.options())
+        wall = time.perf_counter() - start
+        gains = np.asarray(res.gains)
+        lo, hi = np.asarray(problem.gain_map.lower), np.asarray(problem.gain_map.upper)
+        final = [h for h in res.history if h["accepted"]][-1]
+        digital = problem.digital if problem.digital is not None else spec.deployment.digital()
+        checks = exact_check(problem, digital, gains, val, n_exact)
+        row = dict(ideal=ideal, guard=guard, widen=widen, bounds=[lo.tolist(), hi.tolist()],
+                   digital=None if problem.digital is None else problem.digital.as_dict(),
+                   gains=gains.tolist(),
+                   near_bound=bool(np.any((gains < 1.05 * lo) | (gains > hi / 1.05))),
+                   train_cost=float(final["train_cost"]), val_cost=float(final["val_cost"]),
+                   stop_reason=res.stop_reason, iterations=res.steps,
+                   wall_s=wall, exact_check=checks)
+        out.append(row)
+        print(row, flush=True)
     return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=100, help="L-BFGS steps per tuning")
-    ap.add_argument("--profiles", type=int, default=32,
-                    help="training and validation profiles each")
-    ap.add_argument("--exact-profiles", type=int, default=4,
+    ap.add_argument("--profiles", type=int, default=64,
+                    help="training and validation profiles each (energyjax tune's default)")
+    ap.add_argument("--exact-profiles", type=int, default=16,
                     help="validation profiles the tuned gains are run on in the exact "
                          "sampled loop")
     ap.add_argument("--out", default="benchmarks/results/digital.json")

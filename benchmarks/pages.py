@@ -1176,49 +1176,97 @@ for _name in ("continuous", "pade1", "pade2", "pade2_sensors", "pade2_sensors_no
     figure(f"digital_steps_{_name}")(lambda doc, n=_name: count(doc["solver"][n]["steps"]))
 
 
-def _tuning_row(doc, ideal, widen):
-    (row,) = [r for r in doc["tuning"] if r["ideal"] == ideal and r["widen"] == widen]
+def _tuning_row(doc, ideal, widen, guard):
+    (row,) = [r for r in doc["tuning"]
+              if r["ideal"] == ideal and r["widen"] == widen and r["guard"] == guard]
     return row
 
 
-for _tag, _ideal in (("deployable", False), ("ideal", True)):
+_TUNINGS = (("deployable", False, True), ("unguarded", False, False), ("ideal", True, False))
+for _tag, _ideal, _guard in _TUNINGS:
     for _wtag, _widen in (("x1", 1.0), ("x100", 100.0)):
+        if _tag == "unguarded" and _widen != 1.0:
+            continue
+
+        def _row(doc, i=_ideal, w=_widen, g=_guard):
+            return _tuning_row(doc, i, w, g)
+
         figure(f"digital_tune_{_tag}_{_wtag}_gains")(
-            lambda doc, i=_ideal, w=_widen: ", ".join(
-                num(g, 3) for g in _tuning_row(doc, i, w)["gains"]))
+            lambda doc, r=_row: ", ".join(num(g, 3) for g in r(doc)["gains"]))
         figure(f"digital_tune_{_tag}_{_wtag}_bounds")(
-            lambda doc, i=_ideal, w=_widen: "{} .. {}".format(
-                *(sci(b[0], 1) for b in _tuning_row(doc, i, w)["bounds"])))
+            lambda doc, r=_row: "{} .. {}".format(*(sci(b[0], 1) for b in r(doc)["bounds"])))
         figure(f"digital_tune_{_tag}_{_wtag}_cost")(
-            lambda doc, i=_ideal, w=_widen: num(_tuning_row(doc, i, w)["val_cost"], 4))
+            lambda doc, r=_row: num(r(doc)["val_cost"], 4))
         figure(f"digital_tune_{_tag}_{_wtag}_exact")(
-            lambda doc, i=_ideal, w=_widen: _exact_summary(_tuning_row(doc, i, w)))
+            lambda doc, r=_row: _exact_summary(r(doc)))
+        figure(f"digital_tune_{_tag}_{_wtag}_wall")(
+            lambda doc, r=_row: num(r(doc)["wall_s"], 3) + " s")
 
 
 def _exact_summary(row):
-    """`"4 of 4 ok"`, or how many ended how, of the tuned gains in the exact loop."""
+    """`"16 of 16 ok"`, or how many ended how, of the tuned gains in the exact loop, and
+    the samples where the exact loop and the averaged model disagree on ending ok."""
     checks = [c["exact"]["status"] for c in row["exact_check"]]
     n_ok = checks.count("ok")
     bad = sorted({c for c in checks if c != "ok"})
-    return f"{n_ok} of {len(checks)} ok" + (f" ({', '.join(bad)})" if bad else "")
+    split = sum((c["exact"]["status"] == "ok") != (c["averaged"]["status"] == "ok")
+                for c in row["exact_check"])
+    out = f"{n_ok} of {len(checks)} ok" + (f" ({', '.join(bad)})" if bad else "")
+    return out + (f"; {split} ok in one and not the other" if split else "")
 
 
-@figure("digital_ideal_gain_shift")
-def _digital_ideal_gain_shift(doc):
-    """How far the ideal tuning's gains move when every bound is widened 100×."""
-    a, b = (_tuning_row(doc, True, w)["gains"] for w in (1.0, 100.0))
-    return num(100 * max(abs(y / x - 1) for x, y in zip(a, b)), 1) + " %"
+def _exact_costs(row):
+    """The exact and averaged mean costs over the samples ok in both."""
+    both = [c for c in row["exact_check"]
+            if c["exact"]["status"] == "ok" and c["averaged"]["status"] == "ok"]
+    return (sum(c["exact"]["cost"] for c in both) / max(len(both), 1),
+            sum(c["averaged"]["cost"] for c in both) / max(len(both), 1), both)
 
 
-@figure("digital_ideal_cost_shift")
-def _digital_ideal_cost_shift(doc):
-    a, b = (_tuning_row(doc, True, w)["val_cost"] for w in (1.0, 100.0))
-    return sci(abs(b / a - 1), 1)
+for _tag, _ideal, _guard in _TUNINGS:
+    figure(f"digital_tune_{_tag}_x1_cost_agreement")(
+        lambda doc, i=_ideal, g=_guard: _cost_agreement(_tuning_row(doc, i, 1.0, g)))
+    figure(f"digital_tune_{_tag}_x1_worst_sample")(
+        lambda doc, i=_ideal, g=_guard: _worst_sample(_tuning_row(doc, i, 1.0, g)))
+
+
+def _cost_agreement(row):
+    exact, averaged, both = _exact_costs(row)
+    if not both:
+        return "no sample ok in both"
+    return num(100 * abs(exact / averaged - 1), 2) + " %"
+
+
+def _worst_sample(row):
+    both = _exact_costs(row)[2]
+    if not both:
+        return "–"
+    return num(100 * max(abs(c["exact"]["cost"] / c["averaged"]["cost"] - 1)
+                         for c in both), 2) + " %"
+
+
+def _shift(doc, ideal, guard, key):
+    a, b = (_tuning_row(doc, ideal, w, guard) for w in (1.0, 100.0))
+    if key == "gains":
+        return num(100 * max(abs(y / x - 1) for x, y in zip(a["gains"], b["gains"])), 2) + " %"
+    return num(100 * abs(b["val_cost"] / a["val_cost"] - 1), 2) + " %"
+
+
+for _tag, _ideal, _guard in (("deployable", False, True), ("ideal", True, False)):
+    figure(f"digital_{_tag}_gain_shift")(
+        lambda doc, i=_ideal, g=_guard: _shift(doc, i, g, "gains"))
+    figure(f"digital_{_tag}_cost_shift")(
+        lambda doc, i=_ideal, g=_guard: _shift(doc, i, g, "cost"))
 
 
 @figure("digital_exact_profiles")
 def _digital_exact_profiles(doc):
     return str(len(doc["tuning"][0]["exact_check"]))
+
+
+@figure("digital_tune_profiles")
+def _digital_tune_profiles(doc):
+    return str(doc["meta"]["profiles"])
 
 
 # ------------------------------------------------------- the sampled loop's modes
