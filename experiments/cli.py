@@ -317,7 +317,8 @@ def paper(out, strict, **options):
          help="The study (`energyjax studies` lists them).")
 @_option(TuneConfig, "controller", type=click.Choice(configs.TUNE_CONTROLLERS))
 @click.option("--out", default=None, type=_OutDir(),
-              help="Results folder (default results/tune/<experiment>-<controller>).")
+              help="Results folder (default results/tune/<experiment>-<controller>, "
+                   "-integral appended with --integral).")
 @_option(TuneConfig, "n_train", "--train", type=click.IntRange(min=2), help="Training profiles.")
 @_option(TuneConfig, "n_val", "--val", type=click.IntRange(min=2), help="Validation profiles.")
 @_option(TuneConfig, "seed", type=SEED, help="Seed of the profile samplers.")
@@ -347,6 +348,9 @@ def paper(out, strict, **options):
 @_option(TuneConfig, "spread", type=click.FloatRange(min=0.0, max=1.0, max_open=True),
          help="With --deployable: plant parameters within ±spread of the model's, per "
               "profile (default: the study's, 0.1; 0 for every profile on the model).")
+@_option(TuneConfig, "integral", "--integral/--no-integral",
+         help="FBLC with integral action on the output error (gains law.K1, law.K2, KI; "
+              "anti-windup under the limits).")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):
@@ -357,7 +361,8 @@ def tune(out, resume, strict, **options):
     with _user_errors(ValueError, TypeError):
         cfg = TuneConfig(**options)
     ctx = click.get_current_context()
-    out = out or _default_out(ctx, f"results/tune/{cfg.experiment}-{cfg.controller}")
+    out = out or _default_out(ctx, f"results/tune/{cfg.experiment}-{cfg.controller}"
+                                   + ("-integral" if cfg.integral else ""))
     if not resume and (Path(out) / "checkpoint.json").exists():
         raise click.UsageError(f"{out} already holds a tuning run ({Path(out) / 'checkpoint.json'}): "
                                "pass '--resume' to continue it, or choose another '--out' (or "

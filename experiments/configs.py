@@ -127,7 +127,12 @@ class TuneConfig:
     profile's cost carries the guard on the exact sampled loop's modes at its lowest
     load (`tuning.SampledStability`), which is what bounds the gains. `ideal=True`
     (`--ideal`) is the paper's idealised problem: the continuous law, exact
-    measurements, the plant its model."""
+    measurements, the plant its model.
+
+    `integral=True` (`--integral`, FBLC only) tunes the law with integral action on the
+    output error (`ej.IntegralAction`, anti-windup under the limits): the gains
+    `law.K1`, `law.K2` and `KI` [1/s], from the paper's K1, K2 and `KI` = 1/s, `KI`
+    within the same bounds as the others."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -148,11 +153,12 @@ class TuneConfig:
     ideal: bool = False
     period: float | None = None
     spread: float | None = None
+    integral: bool = False
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
             raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
-        for name in ("limits", "ideal"):
+        for name in ("limits", "ideal", "integral"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         _check_positive("period", self.period, optional=True)
@@ -166,6 +172,10 @@ class TuneConfig:
         if self.controller not in TUNE_CONTROLLERS:
             raise ValueError(f"controller must be one of {TUNE_CONTROLLERS}, "
                              f"got {self.controller!r}")
+        if self.integral and self.controller != "fblc":
+            raise ValueError(f"integral action is tuned with controller 'fblc' only, got "
+                             f"{self.controller!r} (a benchmark has its own; SMC's report "
+                             f"rows run the exact sign, which IntegralAction does not wrap)")
         for name, lo in (("n_train", 2), ("n_val", 2), ("steps", 1), ("n_save", 2), ("seed", 0),
                          ("checkpoint_every", 1)):
             _check_int("", name, getattr(self, name), lo)

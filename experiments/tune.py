@@ -57,7 +57,10 @@ def build(cfg: TuneConfig):
             cfg.controller, switch="tanh" if cfg.controller == "smc" else "exact",
             width=cfg.smc_width)
         lo, hi = spec.gain_bounds if cfg.bounds is None else cfg.bounds
-        bounds = (np.full(2, lo), np.full(2, hi))
+        if cfg.integral:
+            controller = ej.IntegralAction(controller, KI=1.0)
+        n = 3 if cfg.integral else 2
+        bounds = (np.full(n, lo), np.full(n, hi))
     limits = spec.limits if cfg.limits else None
     if limits is not None:
         width = (0.01 * float(limits.u_max - limits.u_min) if cfg.limit_width is None
@@ -302,6 +305,13 @@ def _gain_str(names, gains):
     return ", ".join(f"{n}={g:.4g}" for n, g in zip(names, gains))
 
 
+def _paper_gains(spec, cfg):
+    """The paper's gains of the law, named (the row of the law without integral)."""
+    law = spec.paper_controller(cfg.controller)
+    names = [t.name for t in type(law).tunable]
+    return _gain_str(names, [float(getattr(law, n)) for n in names]) + " (no integral)"
+
+
 def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progress=None,
         callback=None):
     """Tune, evaluate on the validation profiles, write the results folder.
@@ -347,6 +357,11 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         label = spec.benchmark[0]
         runs = [(f"{label} (benchmark), paper's", paper_c, result.initial_gains),
                 (f"{label} (benchmark), tuned", tuned_c, result.gains)]
+    elif cfg.integral:
+        # the paper's law has no integral: its row is the law alone at the paper's gains
+        paper = spec.paper_controller(cfg.controller)
+        runs = [(f"{label} paper gains", paper, None),
+                (f"{label} with integral action, tuned", tuned_c, result.gains)]
     else:
         runs = [(f"{label} paper gains", paper_c, result.initial_gains),
                 (f"{label} tuned", tuned_c, result.gains)]
@@ -365,8 +380,10 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
                                       digital=None if exact_sign else problem.digital)
         ev = evaluate(limited, controller, val, cfg.n_save)
         evs[name] = ev
-        rows[name] = (_gain_str(names, gains) if gains is not None else "paper's", summarise(ev))
-    title = f"{cfg.experiment}, {label}"
+        rows[name] = (_gain_str(names, gains) if gains is not None else
+                      _paper_gains(spec, cfg) if controller is not bench else "paper's",
+                      summarise(ev))
+    title = f"{cfg.experiment}, {label}" + (" with integral action" if cfg.integral else "")
     table = comparison_table(title, rows, len(val))
     on_bound = active_bounds(problem, result.gains)
     table = (table.rstrip("\n") + f"\n\nTuning stopped: {result.stop_reason}, after "

@@ -70,10 +70,11 @@ def assert_usage_error(result, *needles):
         (("tune", "--period", "0"), "'--period'"),
         (("tune", "--spread", "1"), "'--spread'"),
         (("tune", "--ideal", "--period", "1e-4"), "--deployable"),
+        (("tune", "--controller", "smc", "--integral"), "'--integral'"),
     ],
     ids=["steps-0", "samples-0", "out-is-a-file", "out-under-a-file", "tuning-missing",
          "lr-nan", "lr-inf", "band-0", "gains-inf", "no-rates-sampled", "period-0",
-         "spread-1", "ideal-with-period"],
+         "spread-1", "ideal-with-period", "integral-smc"],
 )
 def test_a_bad_option_is_one_line_and_exit_2(tmp_path, args, option):
     (tmp_path / "file").write_text("")
@@ -194,6 +195,20 @@ def test_tune_writes_strict_json_results_to_stdout_progress_to_stderr(tuned):
     assert saved["step"] == 2 and saved["rejections"] == 1
     assert saved["ev"]["val_terms"] == {"tracking": {"float": "nan"}}
     assert [h["accepted"] for h in saved["history"]] == [True, True, False]
+
+
+def test_tune_with_integral_action_tunes_three_gains_beside_the_paper_law(fakes, tmp_path):
+    out = tmp_path / "run"
+    r = invoke(*TUNE, "--integral", "--out", out)
+    assert r.exit_code == 0, (r.output, r.exception)
+    gains = strict_json((out / "gains.json").read_text())
+    assert gains["names"] == ["law.K1", "law.K2", "KI"]
+    assert gains["config"]["integral"] is True
+    assert set(gains["validation"]) == {"FBLC paper gains",
+                                        "FBLC with integral action, tuned",
+                                        "proportional (benchmark)"}
+    assert "K1=10, K2=10 (no integral)" in r.stdout
+    assert "rlc-constant, FBLC with integral action" in r.stdout
 
 
 def _resume(tuned, tmp_path, *extra, edit=None):

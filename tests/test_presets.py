@@ -144,6 +144,16 @@ def test_the_deployable_problem_is_the_default_and_the_ideal_one_option_away():
             tune.TuneConfig(**kw)
 
 
+def test_integral_action_is_one_option_away():
+    _, problem, _, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2, integral=True))
+    assert isinstance(problem.controller, ej.IntegralAction)
+    assert problem.gain_names == ("law.K1", "law.K2", "KI")
+    np.testing.assert_allclose(problem.gains(), [10.0, 10.0, 1.0])
+    assert problem.gain_map.lower.shape == (3,)
+    with pytest.raises(ValueError, match="integral action is tuned with controller 'fblc'"):
+        tune.TuneConfig(controller="benchmark", integral=True)
+
+
 @pytest.mark.parametrize("experiment, names", [
     ("rlc-constant", ("K_i", "K_v")), ("rlc-timevarying", ("N1", "N2", "N3", "Pi")),
     ("generator", ("r", "T_g"))])
