@@ -1,0 +1,141 @@
+"""Which tuned law meets the specification on the deployable problem: a held-out Monte
+Carlo over loads, initial states and plants, under the digital implementation.
+
+    python benchmarks/deployable_spec.py     # writes benchmarks/results/deployable_spec.json
+    python benchmarks/deployable_spec.py --samples 100 --profiles 8 --steps 5 --out /tmp/d.json
+
+Each law is tuned on `energyjax tune`'s deployable problem for the time-varying RLC
+(`rlc-timevarying`: the law averaged at 10 kHz with a one-period delay, every profile on
+its own plant within ±10 % of the model, the guard on the sampled loop's modes, the
+rated input limits smoothed for tuning), `--profiles` training and as many validation
+profiles, at most `--steps` L-BFGS steps, from the paper's gains: FBLC with integral
+action (`--integral`), FBLC, SMC (its tanh layer), the Brayton–Moser benchmark and the
+proportional controller (its gains within 1/100 to 100 times the paper's).
+
+Every tuned law then runs on the same `--samples` held-out samples (loads and initial
+states from the study's family, seed 1000; plants within ±10 % of the model, seed 1001,
+the controller designed on the model) under the same averaged digital implementation
+and the exact input clip. A sample meets the specification where it ends ok, settles
+into ±0.1 V within 3 s and keeps a steady-state error within the band (the Monte Carlo
+report's rule). The first `--exact` samples of each law also run in the exact sampled
+loop at 10 kHz: how many meet the specification there, and on how many the two models
+disagree.
+"""
+
+import argparse
+import dataclasses
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import energyjax as ej
+from energyjax import tuning as tn
+from energyjax.experiments.configs import TuneConfig
+from energyjax.experiments.tune import build, evaluate
+from energyjax.io import provenance, write_json
+
+EXPERIMENT = "rlc-timevarying"
+LAWS = ("fblc-integral", "fblc", "smc", "brayton-moser", "proportional")
+
+
+def problem_for(law, n, steps):
+    """`(cfg, spec, problem, train, val)` of one law's deployable tuning."""
+    controller = {"fblc-integral": "fblc", "brayton-moser": "benchmark",
+                  "proportional": "benchmark"}.get(law, law)
+    cfg = TuneConfig(experiment=EXPERIMENT, controller=controller, n_train=n, n_val=n,
+                     steps=steps, integral=law == "fblc-integral")
+    spec, problem, train, val = build(cfg)
+    if law == "proportional":
+        pi = ej.Proportional()
+        declared = np.array([t.bounds for t in type(pi).tunable])
+        problem = dataclasses.replace(
+            problem, controller=pi,
+            gain_map=tn.GainMap(type(pi).tunable_names(), jnp.asarray(declared[:, 0]),
+                                jnp.asarray(declared[:, 1])))
+    return cfg, spec, problem, train, val
+
+
+def meets(ev, band, settling=3.0):
+    m = ev["metrics"]
+    return ((ev["status"] == ej.Status.OK) & (np.asarray(m["settling_time"]) <= settling)
+            & (np.asarray(m["steady_state_error"]) <= band))
+
+
+def exact_runs(problem, controller, profiles, n, band):
+    """The first `n` profiles in the exact sampled loop, one at a time (its number of
+    periods must be concrete): each one's status and whether it meets the
+    specification."""
+    ts = jnp.linspace(0.0, problem.horizon, 1001)
+    status, ok = [], []
+    for i in range(n):
+        sol = problem.simulate(controller, profiles[i], ts=ts)
+        m = ej.metrics(sol, problem.band)
+        ev = dict(status=np.asarray([sol.status]),
+                  metrics={k: np.asarray([m[k]]) for k in ("settling_time",
+                                                           "steady_state_error")})
+        status.append(int(sol.status))
+        ok.append(bool(meets(ev, band)[0]))
+    return np.asarray(status), np.asarray(ok)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--samples", type=int, default=1000, help="held-out Monte Carlo samples")
+    ap.add_argument("--profiles", type=int, default=32,
+                    help="training and validation profiles each")
+    ap.add_argument("--steps", type=int, default=100, help="L-BFGS steps per tuning")
+    ap.add_argument("--exact", type=int, default=32,
+                    help="samples of each law also run in the exact sampled loop")
+    ap.add_argument("--laws", nargs="*", default=list(LAWS), choices=LAWS)
+    ap.add_argument("--out", default="benchmarks/results/deployable_spec.json")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+
+    rows = {}
+    for law in args.laws:
+        cfg, spec, problem, train, val = problem_for(law, args.profiles, args.steps)
+        spec_band = float(problem.band)
+        plant = problem.plant
+        if not rows:
+            test = tn.sample_profiles(plant, spec.family, spec.initial, args.samples,
+                                      seed=1000)
+            test = test.with_plants(tn.plant_spread(plant, args.samples, 0.1, seed=1001))
+        start = time.perf_counter()
+        res = tn.tune(problem, train, val, options=cfg.options())
+        wall = time.perf_counter() - start
+        controller = problem.controller_with(jnp.asarray(res.gains))
+        run = dataclasses.replace(problem, stability=None, limits=problem.limits.exact())
+        start = time.perf_counter()
+        ev = evaluate(run, controller, test, n_save=1001)
+        mc_wall = time.perf_counter() - start
+        ok = meets(ev, spec_band)
+        exact = dataclasses.replace(run, digital=dataclasses.replace(run.digital, exact=True))
+        ex_status, ex_ok = exact_runs(exact, controller, test, args.exact, spec_band)
+        statuses = {ej.status_name(s): int(np.sum(ev["status"] == s))
+                    for s in np.unique(ev["status"])}
+        rows[law] = dict(
+            names=list(problem.gain_names), gains=np.asarray(res.gains).tolist(),
+            stop_reason=res.stop_reason, iterations=res.steps, tune_wall_s=wall,
+            samples=args.samples, meets=int(np.sum(ok)), share=float(np.mean(ok)),
+            statuses=statuses,
+            settling_median=float(np.median(np.asarray(ev["metrics"]["settling_time"]))),
+            steady_state_error_p99=float(np.quantile(
+                np.asarray(ev["metrics"]["steady_state_error"]), 0.99)),
+            cost_mean=float(np.mean(np.asarray(ev["cost"])[ev["status"] == ej.Status.OK])),
+            mc_wall_s=mc_wall,
+            exact=dict(samples=args.exact, meets=int(np.sum(ex_ok)),
+                       disagree=int(np.sum(ex_ok != ok[:args.exact])),
+                       ok=int(np.sum(ex_status == ej.Status.OK))))
+        print(law, rows[law], flush=True)
+    doc = dict(experiment=EXPERIMENT, laws=rows, spec=dict(settling_s=3.0, band=spec_band),
+               meta=dict(provenance(), command="python " + " ".join(sys.argv),
+                         profiles=args.profiles, steps=args.steps, samples=args.samples))
+    write_json(args.out, doc)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
