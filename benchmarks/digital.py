@@ -20,6 +20,8 @@ steps): deployable (the default: averaged at 10 kHz with a one-period delay, on 
 plants, with the guard on the sampled loop's modes), the same without the guard, and
 ideal (`--ideal`), with the preset's gain bounds and (guarded and ideal) with every
 bound widened 100× either way, and records where the gains end against their bounds;
+the guarded problem also without the tuner's validation stop (every step that lowers
+the train cost is taken: the train optimum), at both bounds;
 then runs each tuned gain pair on `--exact-profiles` validation profiles in the exact
 sampled loop at 10 kHz and in the averaged model, over the whole horizon: each sample's
 status and cost.
@@ -141,8 +143,10 @@ def tunings(max_steps, n, n_exact):
     the same without the guard, and the ideal one, at the preset's bounds and with
     every bound widened 100× either way (the unguarded one at the preset's only)."""
     out = []
-    for ideal, guard, widen in ((False, True, 1.0), (False, True, 100.0),
-                                (False, False, 1.0), (True, False, 1.0), (True, False, 100.0)):
+    for ideal, guard, widen, val_stop in (
+            (False, True, 1.0, True), (False, True, 100.0, True),
+            (False, True, 1.0, False), (False, True, 100.0, False),
+            (False, False, 1.0, True), (True, False, 1.0, True), (True, False, 100.0, True)):
         cfg = TuneConfig(n_train=n, n_val=n, ideal=ideal)
         lo, hi = build(cfg)[0].gain_bounds
         cfg = dataclasses.replace(cfg, bounds=(lo / widen, hi * widen))
@@ -150,14 +154,18 @@ def tunings(max_steps, n, n_exact):
         if not guard:
             problem = dataclasses.replace(problem, stability=None)
         start = time.perf_counter()
-        res = tn.tune(problem, train, val, options=cfg.options())
+        options = cfg.options()
+        if not val_stop:  # every step that lowers the train cost: its optimum
+            options = dataclasses.replace(options, val_tol=1e9)
+        res = tn.tune(problem, train, val, options=options)
         wall = time.perf_counter() - start
         gains = np.asarray(res.gains)
         lo, hi = np.asarray(problem.gain_map.lower), np.asarray(problem.gain_map.upper)
         final = [h for h in res.history if h["accepted"]][-1]
         digital = problem.digital if problem.digital is not None else spec.deployment.digital()
         checks = exact_check(problem, digital, gains, val, n_exact)
-        row = dict(ideal=ideal, guard=guard, widen=widen, bounds=[lo.tolist(), hi.tolist()],
+        row = dict(ideal=ideal, guard=guard, widen=widen, val_stop=val_stop,
+                   bounds=[lo.tolist(), hi.tolist()],
                    digital=None if problem.digital is None else problem.digital.as_dict(),
                    gains=gains.tolist(),
                    near_bound=bool(np.any((gains < 1.05 * lo) | (gains > hi / 1.05))),

@@ -1176,20 +1176,22 @@ for _name in ("continuous", "pade1", "pade2", "pade2_sensors", "pade2_sensors_no
     figure(f"digital_steps_{_name}")(lambda doc, n=_name: count(doc["solver"][n]["steps"]))
 
 
-def _tuning_row(doc, ideal, widen, guard):
+def _tuning_row(doc, ideal, widen, guard, val_stop=True):
     (row,) = [r for r in doc["tuning"]
-              if r["ideal"] == ideal and r["widen"] == widen and r["guard"] == guard]
+              if r["ideal"] == ideal and r["widen"] == widen and r["guard"] == guard
+              and r.get("val_stop", True) == val_stop]
     return row
 
 
-_TUNINGS = (("deployable", False, True), ("unguarded", False, False), ("ideal", True, False))
+_TUNINGS = (("deployable", False, True), ("unguarded", False, False), ("ideal", True, False),
+            ("trainopt", False, True))
 for _tag, _ideal, _guard in _TUNINGS:
     for _wtag, _widen in (("x1", 1.0), ("x100", 100.0)):
         if _tag == "unguarded" and _widen != 1.0:
             continue
 
-        def _row(doc, i=_ideal, w=_widen, g=_guard):
-            return _tuning_row(doc, i, w, g)
+        def _row(doc, i=_ideal, w=_widen, g=_guard, v=_tag != "trainopt"):
+            return _tuning_row(doc, i, w, g, v)
 
         figure(f"digital_tune_{_tag}_{_wtag}_gains")(
             lambda doc, r=_row: ", ".join(num(g, 3) for g in r(doc)["gains"]))
@@ -1225,9 +1227,11 @@ def _exact_costs(row):
 
 for _tag, _ideal, _guard in _TUNINGS:
     figure(f"digital_tune_{_tag}_x1_cost_agreement")(
-        lambda doc, i=_ideal, g=_guard: _cost_agreement(_tuning_row(doc, i, 1.0, g)))
+        lambda doc, i=_ideal, g=_guard, v=_tag != "trainopt": _cost_agreement(
+            _tuning_row(doc, i, 1.0, g, v)))
     figure(f"digital_tune_{_tag}_x1_worst_sample")(
-        lambda doc, i=_ideal, g=_guard: _worst_sample(_tuning_row(doc, i, 1.0, g)))
+        lambda doc, i=_ideal, g=_guard, v=_tag != "trainopt": _worst_sample(
+            _tuning_row(doc, i, 1.0, g, v)))
 
 
 def _cost_agreement(row):
@@ -1245,18 +1249,19 @@ def _worst_sample(row):
                          for c in both), 2) + " %"
 
 
-def _shift(doc, ideal, guard, key):
-    a, b = (_tuning_row(doc, ideal, w, guard) for w in (1.0, 100.0))
+def _shift(doc, ideal, guard, key, val_stop=True):
+    a, b = (_tuning_row(doc, ideal, w, guard, val_stop) for w in (1.0, 100.0))
     if key == "gains":
         return num(100 * max(abs(y / x - 1) for x, y in zip(a["gains"], b["gains"])), 2) + " %"
     return num(100 * abs(b["val_cost"] / a["val_cost"] - 1), 2) + " %"
 
 
-for _tag, _ideal, _guard in (("deployable", False, True), ("ideal", True, False)):
+for _tag, _ideal, _guard in (("deployable", False, True), ("ideal", True, False),
+                             ("trainopt", False, True)):
     figure(f"digital_{_tag}_gain_shift")(
-        lambda doc, i=_ideal, g=_guard: _shift(doc, i, g, "gains"))
+        lambda doc, i=_ideal, g=_guard, v=_tag != "trainopt": _shift(doc, i, g, "gains", v))
     figure(f"digital_{_tag}_cost_shift")(
-        lambda doc, i=_ideal, g=_guard: _shift(doc, i, g, "cost"))
+        lambda doc, i=_ideal, g=_guard, v=_tag != "trainopt": _shift(doc, i, g, "cost", v))
 
 
 @figure("digital_exact_profiles")
