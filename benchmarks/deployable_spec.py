@@ -2,6 +2,7 @@
 Carlo over loads, initial states and plants, under the digital implementation.
 
     python benchmarks/deployable_spec.py     # writes benchmarks/results/deployable_spec.json
+    python benchmarks/deployable_spec.py --experiment generator   # ..._generator.json
     python benchmarks/deployable_spec.py --samples 100 --profiles 8 --steps 5 --out /tmp/d.json
 
 Each law is tuned on `energyjax tune`'s deployable problem for the time-varying RLC
@@ -10,16 +11,19 @@ its own plant within ±10 % of the model, the guard on the sampled loop's modes,
 rated input limits smoothed for tuning), `--profiles` training and as many validation
 profiles, at most `--steps` L-BFGS steps, from the paper's gains: FBLC with integral
 action (`--integral`), FBLC, SMC (its tanh layer), the Brayton–Moser benchmark and the
-proportional controller (its gains within 1/100 to 100 times the paper's).
+proportional controller (its gains within 1/100 to 100 times the paper's). On the
+generator (`--experiment generator`: sampled at 10 ms, under its valve travel limit,
+with the integral's anti-windup) the laws are FBLC with integral action, FBLC, SMC and
+the droop governor.
 
 Every tuned law then runs on the same `--samples` held-out samples (loads and initial
 states from the study's family, seed 1000; plants within ±10 % of the model, seed 1001,
 the controller designed on the model) under the same averaged digital implementation
 and the exact input clip. A sample meets the specification where it ends ok, settles
-into ±0.1 V within 3 s and keeps a steady-state error within the band (the Monte Carlo
-report's rule). The first `--exact` samples of each law also run in the exact sampled
-loop at 10 kHz: how many meet the specification there, and on how many the two models
-disagree.
+into the study's band (±0.1 V; ±0.1 rad/s on the generator) within 3 s and keeps a
+steady-state error within it (the Monte Carlo report's rule). The first `--exact`
+samples of each law also run in the exact sampled loop at the study's period: how many
+meet the specification there, and on how many the two models disagree.
 """
 
 import argparse
@@ -37,15 +41,15 @@ from energyjax.experiments.configs import TuneConfig
 from energyjax.experiments.tune import build, evaluate
 from energyjax.io import provenance, write_json
 
-EXPERIMENT = "rlc-timevarying"
-LAWS = ("fblc-integral", "fblc", "smc", "brayton-moser", "proportional")
+LAWS = {"rlc-timevarying": ("fblc-integral", "fblc", "smc", "brayton-moser", "proportional"),
+        "generator": ("fblc-integral", "fblc", "smc", "droop")}
 
 
-def problem_for(law, n, steps):
+def problem_for(experiment, law, n, steps):
     """`(cfg, spec, problem, train, val)` of one law's deployable tuning."""
-    controller = {"fblc-integral": "fblc", "brayton-moser": "benchmark",
+    controller = {"fblc-integral": "fblc", "brayton-moser": "benchmark", "droop": "benchmark",
                   "proportional": "benchmark"}.get(law, law)
-    cfg = TuneConfig(experiment=EXPERIMENT, controller=controller, n_train=n, n_val=n,
+    cfg = TuneConfig(experiment=experiment, controller=controller, n_train=n, n_val=n,
                      steps=steps, integral=law == "fblc-integral")
     spec, problem, train, val = build(cfg)
     if law == "proportional":
@@ -89,14 +93,24 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=100, help="L-BFGS steps per tuning")
     ap.add_argument("--exact", type=int, default=32,
                     help="samples of each law also run in the exact sampled loop")
-    ap.add_argument("--laws", nargs="*", default=list(LAWS), choices=LAWS)
-    ap.add_argument("--out", default="benchmarks/results/deployable_spec.json")
+    ap.add_argument("--experiment", default="rlc-timevarying", choices=tuple(LAWS))
+    ap.add_argument("--laws", nargs="*", default=None,
+                    choices=sorted({law for laws in LAWS.values() for law in laws}),
+                    help="default: every law of the experiment")
+    ap.add_argument("--out", default=None,
+                    help="default benchmarks/results/deployable_spec.json, "
+                         "deployable_spec_generator.json for the generator")
     args = ap.parse_args(argv)
+    laws = LAWS[args.experiment] if args.laws is None else args.laws
+    out = args.out or ("benchmarks/results/deployable_spec.json"
+                       if args.experiment == "rlc-timevarying"
+                       else f"benchmarks/results/deployable_spec_{args.experiment}.json")
     jax.config.update("jax_enable_x64", True)
 
     rows = {}
-    for law in args.laws:
-        cfg, spec, problem, train, val = problem_for(law, args.profiles, args.steps)
+    for law in laws:
+        cfg, spec, problem, train, val = problem_for(args.experiment, law, args.profiles,
+                                                     args.steps)
         spec_band = float(problem.band)
         plant = problem.plant
         if not rows:
@@ -130,10 +144,11 @@ def main(argv=None):
                        disagree=int(np.sum(ex_ok != ok[:args.exact])),
                        ok=int(np.sum(ex_status == ej.Status.OK))))
         print(law, rows[law], flush=True)
-    doc = dict(experiment=EXPERIMENT, laws=rows, spec=dict(settling_s=3.0, band=spec_band),
+    doc = dict(experiment=args.experiment, laws=rows,
+               spec=dict(settling_s=3.0, band=spec_band),
                meta=dict(provenance(), command="python " + " ".join(sys.argv),
                          profiles=args.profiles, steps=args.steps, samples=args.samples))
-    write_json(args.out, doc)
+    write_json(out, doc)
     return 0
 
 
