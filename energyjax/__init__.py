@@ -65,6 +65,7 @@ _EXPORTS = {
         "_limits": ("Limits",),
         "_digital": ("Digital", "MeasurementNoise"),
         "_sampled": ("SampledModes", "sampled_modes"),
+        "_loop_gain": ("LoopGain", "loop_gain"),
         "network._model": ("Ideal", "Line", "Network", "NetworkError", "NodeDraw",
                            "Sampled", "Source", "Trip"),
         "network._solve": ("NetworkSolution",),
@@ -188,5 +189,7 @@ if TYPE_CHECKING:
     from ._digital import MeasurementNoise as MeasurementNoise
     from ._sampled import SampledModes as SampledModes
     from ._sampled import sampled_modes as sampled_modes
+    from ._loop_gain import LoopGain as LoopGain
+    from ._loop_gain import loop_gain as loop_gain
     from ._linearize import LinearModel as LinearModel
     from ._linearize import linearize as linearize
