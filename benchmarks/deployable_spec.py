@@ -136,8 +136,10 @@ def main(argv=None):
             samples=args.samples, meets=int(np.sum(ok)), share=float(np.mean(ok)),
             statuses=statuses,
             settling_median=float(np.median(np.asarray(ev["metrics"]["settling_time"]))),
+            # over the samples that ended ok (a failed one has no steady state)
             steady_state_error_p99=float(np.quantile(
-                np.asarray(ev["metrics"]["steady_state_error"]), 0.99)),
+                np.asarray(ev["metrics"]["steady_state_error"])[ev["status"] == ej.Status.OK],
+                0.99)),
             cost_mean=float(np.mean(np.asarray(ev["cost"])[ev["status"] == ej.Status.OK])),
             mc_wall_s=mc_wall,
             exact=dict(samples=args.exact, meets=int(np.sum(ex_ok)),

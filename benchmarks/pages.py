@@ -1274,6 +1274,96 @@ def _digital_tune_profiles(doc):
     return str(doc["meta"]["profiles"])
 
 
+# ----------------------------------------------------- the loop gain's margins
+
+_LM_LAWS = {"paper": "FBLC, paper's gains", "ideal": "FBLC, tuned (ideal)",
+            "deployable": "FBLC, tuned (deployable)",
+            "integral": "FBLC with integral action, tuned (deployable)"}
+
+
+def _lm(doc, law):
+    return doc["laws"][_LM_LAWS[law]]
+
+
+def _lm_gain_margin(doc, law, load):
+    m = _lm(doc, law)["margins"][f"{load} W, continuous"]
+    g = m["gain_margin"]
+    if not math.isfinite(g):
+        return "none"
+    return (fixed(g, 4) if g < 1.01 else fixed2(g)) + (
+        " (DC)" if m["gain_margin_frequency"] == 0 else
+        f" at {num(m['gain_margin_frequency'])} rad/s")
+
+
+def _lm_phase(doc, law):
+    ms = _lm(doc, law)["margins"]
+    a, b = ms["1000 W, continuous"], ms["1000 W, 10 kHz"]
+    return (f"{num(a['phase_margins'][-1])}° → {num(b['phase_margins'][-1])}° at "
+            f"{num(a['gain_crossovers'][-1])} rad/s")
+
+
+def _lm_delay(doc, law):
+    return num(1e6 * _lm(doc, law)["margins"]["1000 W, 10 kHz"]["delay_margin"]) + " µs"
+
+
+def _lm_actuator(doc, law, k):
+    r = _lm(doc, law)["actuator_gain_error"][k]
+    if r["status"] != "ok":
+        return f"{r['status']} at {num(r['t_final'])} s"
+    return num(r["y_end"], 3) + " V"
+
+
+for _law in _LM_LAWS:
+    for _load in ("500", "1000", "1500"):
+        figure(f"lm_gm_{_law}_{_load}")(
+            lambda doc, a=_law, p=_load: _lm_gain_margin(doc, a, p))
+    figure(f"lm_pm_{_law}")(lambda doc, a=_law: _lm_phase(doc, a))
+    figure(f"lm_dm_{_law}")(lambda doc, a=_law: _lm_delay(doc, a))
+    for _k in ("0.98", "1.02", "1.05"):
+        figure(f"lm_act_{_law}_{_k}")(lambda doc, a=_law, k=_k: _lm_actuator(doc, a, k))
+
+
+# ------------------------------------------- the deployable problem's specification
+
+_DS_LAWS = ("fblc-integral", "fblc", "smc", "brayton-moser", "proportional", "droop")
+
+
+def _ds(doc, law):
+    return doc["laws"][law]
+
+
+for _law in _DS_LAWS:
+    figure(f"ds_share_{_law}")(lambda doc, a=_law: "{} % ({} of {})".format(
+        num(100 * _ds(doc, a)["share"], 3), count(_ds(doc, a)["meets"]),
+        count(_ds(doc, a)["samples"])))
+    figure(f"ds_gains_{_law}")(lambda doc, a=_law: ", ".join(
+        f"{n.replace('law.', '')} = {num(g, 3)}"
+        for n, g in zip(_ds(doc, a)["names"], _ds(doc, a)["gains"])))
+    figure(f"ds_settling_{_law}")(
+        lambda doc, a=_law: num(_ds(doc, a)["settling_median"], 2) + " s"
+        if math.isfinite(_ds(doc, a)["settling_median"]) else "not settled")
+    figure(f"ds_sse_{_law}")(lambda doc, a=_law: sci(_ds(doc, a)["steady_state_error_p99"], 2)
+                             if _ds(doc, a)["steady_state_error_p99"] is not None
+                             and math.isfinite(_ds(doc, a)["steady_state_error_p99"])
+                             else "–")
+    figure(f"ds_failed_{_law}")(lambda doc, a=_law: count(
+        _ds(doc, a)["samples"] - _ds(doc, a)["statuses"].get("ok", 0)))
+    figure(f"ds_exact_{_law}")(lambda doc, a=_law: "{} of {} meet{}".format(
+        _ds(doc, a)["exact"]["meets"], _ds(doc, a)["exact"]["samples"],
+        f", {_ds(doc, a)['exact']['disagree']} unlike the averaged model"
+        if _ds(doc, a)["exact"]["disagree"] else ", as in the averaged model"))
+
+
+@figure("ds_samples")
+def _ds_samples(doc):
+    return count(doc["meta"]["samples"])
+
+
+@figure("ds_profiles")
+def _ds_profiles(doc):
+    return count(doc["meta"]["profiles"])
+
+
 # ------------------------------------------------------- the sampled loop's modes
 
 _MODE_GAINS = {"paper": [10.0, 10.0], "tuned": [9949.0, 3244.0], "wide": [19000.0, 5969.0],
