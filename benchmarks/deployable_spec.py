@@ -144,7 +144,10 @@ def main(argv=None):
             mc_wall_s=mc_wall,
             exact=dict(samples=args.exact, meets=int(np.sum(ex_ok)),
                        disagree=int(np.sum(ex_ok != ok[:args.exact])),
-                       ok=int(np.sum(ex_status == ej.Status.OK))))
+                       ok=int(np.sum(ex_status == ej.Status.OK)),
+                       averaged_ok=int(np.sum(ev["status"][:args.exact] == ej.Status.OK)),
+                       ok_disagree=int(np.sum((ex_status == ej.Status.OK)
+                                              != (ev["status"][:args.exact] == ej.Status.OK)))))
         print(law, rows[law], flush=True)
     doc = dict(experiment=args.experiment, laws=rows,
                spec=dict(settling_s=3.0, band=spec_band),
