@@ -1341,17 +1341,18 @@ for _law in _DS_LAWS:
         for n, g in zip(_ds(doc, a)["names"], _ds(doc, a)["gains"])))
     figure(f"ds_settling_{_law}")(
         lambda doc, a=_law: num(_ds(doc, a)["settling_median"], 2) + " s"
-        if math.isfinite(_ds(doc, a)["settling_median"]) else "not settled")
+        if _ds(doc, a)["settling_median"] is not None
+        and math.isfinite(_ds(doc, a)["settling_median"]) else "not settled")
     figure(f"ds_sse_{_law}")(lambda doc, a=_law: sci(_ds(doc, a)["steady_state_error_p99"], 2)
                              if _ds(doc, a)["steady_state_error_p99"] is not None
                              and math.isfinite(_ds(doc, a)["steady_state_error_p99"])
                              else "–")
     figure(f"ds_failed_{_law}")(lambda doc, a=_law: count(
         _ds(doc, a)["samples"] - _ds(doc, a)["statuses"].get("ok", 0)))
-    figure(f"ds_exact_{_law}")(lambda doc, a=_law: "{} of {} meet{}".format(
-        _ds(doc, a)["exact"]["meets"], _ds(doc, a)["exact"]["samples"],
-        f", {_ds(doc, a)['exact']['disagree']} unlike the averaged model"
-        if _ds(doc, a)["exact"]["disagree"] else ", as in the averaged model"))
+    figure(f"ds_exact_{_law}")(lambda doc, a=_law: "{} end ok, {} meet{}".format(
+        _ds(doc, a)["exact"]["ok"], _ds(doc, a)["exact"]["meets"],
+        f" ({_ds(doc, a)['exact']['disagree']} unlike the averaged model)"
+        if _ds(doc, a)["exact"]["disagree"] else " (as in the averaged model)"))
 
 
 @figure("ds_samples")
