@@ -1343,16 +1343,20 @@ for _law in _DS_LAWS:
         lambda doc, a=_law: num(_ds(doc, a)["settling_median"], 2) + " s"
         if _ds(doc, a)["settling_median"] is not None
         and math.isfinite(_ds(doc, a)["settling_median"]) else "not settled")
-    figure(f"ds_sse_{_law}")(lambda doc, a=_law: sci(_ds(doc, a)["steady_state_error_p99"], 2)
-                             if _ds(doc, a)["steady_state_error_p99"] is not None
-                             and math.isfinite(_ds(doc, a)["steady_state_error_p99"])
-                             else "–")
+    figure(f"ds_sse_{_law}")(lambda doc, a=_law: _small(_ds(doc, a)["steady_state_error_p99"]))
     figure(f"ds_failed_{_law}")(lambda doc, a=_law: count(
         _ds(doc, a)["samples"] - _ds(doc, a)["statuses"].get("ok", 0)))
     figure(f"ds_exact_{_law}")(lambda doc, a=_law: "{} end ok, {} meet{}".format(
         _ds(doc, a)["exact"]["ok"], _ds(doc, a)["exact"]["meets"],
         f" ({_ds(doc, a)['exact']['disagree']} unlike the averaged model)"
         if _ds(doc, a)["exact"]["disagree"] else " (as in the averaged model)"))
+
+
+def _small(x):
+    """A number that may be tiny, or missing ("–")."""
+    if x is None or not math.isfinite(x):
+        return "–"
+    return num(x, 2) if abs(x) >= 1e-3 else sci(x, 2)
 
 
 @figure("ds_samples")
