@@ -225,6 +225,11 @@ def sampled_modes(plant, load, controller, digital, *, y_ref, x=None, u0=None, t
     exact=True))` iterates, from the instant `t` to `t + period`, its Jacobian by
     forward-mode AD through the period's solves (tolerances `rtol`, `atol`).
 
+    Every argument may be traced (under `jax.jit`, `vmap` or a derivative in the gains:
+    the tuning's `SampledStability` guard calls it inside its cost); the checks of
+    concrete values (a delay of at most one period, a finite `y_ref` and `t`) are made
+    where the values are concrete.
+
     **Example:** FBLC on the RLC at 10 kHz with a one-period delay:
 
     ```python
@@ -244,7 +249,10 @@ def sampled_modes(plant, load, controller, digital, *, y_ref, x=None, u0=None, t
     for name, value in (("y_ref", y_ref), ("t", t)):
         check_scalar(name, value)
         check_finite(name, value)
-    n_periods(digital, t, jnp.asarray(t, float) + digital.period)  # the delay <= one period
+    Ts, td = _concrete(digital.period), _concrete(digital.delay)
+    if Ts is not None and td is not None and float(td) > float(Ts) * (1 + 1e-12):
+        raise ValueError(f"sampled_modes: the delay ({float(td)} s) must be at most one "
+                         f"period ({float(Ts)} s); the one-period map holds no longer delay")
     loop = ClosedLoop(plant, load, controller, ConstantLoad(0.0), jnp.asarray(y_ref, float),
                       model=model, limits=limits, digital=digital)
     if x is not None:
@@ -254,9 +262,7 @@ def sampled_modes(plant, load, controller, digital, *, y_ref, x=None, u0=None, t
 
 
 def loop_modes(loop, t, *, x=None, u0=None, solver, stepsize_controller) -> SampledModes:
-    """`sampled_modes` of a `ClosedLoop` with its `digital` set, without the checks of
-    concrete values: every argument may be traced (the tuning's stability guard calls
-    it inside its vmapped, differentiated cost)."""
+    """`sampled_modes` of a `ClosedLoop` with its `digital` set."""
     plant, controller, digital = loop.plant, loop.controller, loop.digital
     t = jnp.asarray(t, float)
     P = loop.load.power(t)

@@ -18,7 +18,6 @@ import energyjax as ej
 from ._costs import CostScales, CostWeights, cost_scales, trajectory_cost
 from ._risk import AbstractRisk, Mean
 from ._stability import SampledStability
-from energyjax._validation import _concrete as ej_concrete
 
 
 class GainMap(eqx.Module):
@@ -152,8 +151,9 @@ class TuningProblem(eqx.Module):
             raise ValueError("TuningProblem.stability guards the sampled loop: it needs a "
                              "digital implementation (digital=ej.Digital(...))")
         if self.stability is not None:
-            Ts, td = ej_concrete(self.digital.period), ej_concrete(self.digital.delay)
-            if Ts is not None and td is not None and float(td) > float(Ts) * (1 + 1e-12):
+            Ts, td = self.digital.period, self.digital.delay
+            concrete = not any(isinstance(v, jax.core.Tracer) for v in (Ts, td))
+            if concrete and float(td) > float(Ts) * (1 + 1e-12):
                 raise ValueError(f"TuningProblem.stability: the sampled loop's delay "
                                  f"({float(td)} s) must be at most one period ({float(Ts)} "
                                  f"s); a longer one has no one-period map")

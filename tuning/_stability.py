@@ -32,8 +32,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax._closed_loop import ClosedLoop
-from energyjax._sampled import loop_modes
 
 
 class SampledStability(eqx.Module):
@@ -87,13 +85,11 @@ class SampledStability(eqx.Module):
         """The sampled loop's modes for one profile, at its lowest load."""
         own = getattr(profile, "plant", None)
         plant = problem.plant if own is None else own
-        digital = problem.digital
-        loop = ClosedLoop(plant, profile.load, controller, ej.ConstantLoad(0.0),
-                          jnp.asarray(problem.y_ref, float), model=None if own is None
-                          else problem.plant, limits=problem.limits, digital=digital)
         t = self.worst_instant(profile.load, problem.horizon)
-        return loop_modes(loop, t, solver=ej.default_solver(),
-                          stepsize_controller=ej.default_stepsize_controller(1e-10, 1e-10))
+        return ej.sampled_modes(plant, profile.load, controller, problem.digital,
+                                y_ref=problem.y_ref, t=t,
+                                model=None if own is None else problem.plant,
+                                limits=problem.limits)
 
     def __call__(self, problem, controller, profile):
         """The penalty of one profile at the controller's gains."""
