@@ -45,12 +45,12 @@ LAWS = {"rlc-timevarying": ("fblc-integral", "fblc", "smc", "brayton-moser", "pr
         "generator": ("fblc-integral", "fblc", "smc", "droop")}
 
 
-def problem_for(experiment, law, n, steps):
+def problem_for(experiment, law, n, steps, spec_weight=0.0):
     """`(cfg, spec, problem, train, val)` of one law's deployable tuning."""
     controller = {"fblc-integral": "fblc", "brayton-moser": "benchmark", "droop": "benchmark",
                   "proportional": "benchmark"}.get(law, law)
     cfg = TuneConfig(experiment=experiment, controller=controller, n_train=n, n_val=n,
-                     steps=steps, integral=law == "fblc-integral")
+                     steps=steps, integral=law == "fblc-integral", spec_weight=spec_weight)
     spec, problem, train, val = build(cfg)
     if law == "proportional":
         pi = ej.Proportional()
@@ -94,6 +94,8 @@ def main(argv=None):
     ap.add_argument("--exact", type=int, default=32,
                     help="samples of each law also run in the exact sampled loop")
     ap.add_argument("--experiment", default="rlc-timevarying", choices=tuple(LAWS))
+    ap.add_argument("--spec-weight", type=float, default=0.0,
+                    help="the cost's weight on the miss of the specification (band_excess)")
     ap.add_argument("--laws", nargs="*", default=None,
                     choices=sorted({law for laws in LAWS.values() for law in laws}),
                     help="default: every law of the experiment")
@@ -110,7 +112,7 @@ def main(argv=None):
     rows = {}
     for law in laws:
         cfg, spec, problem, train, val = problem_for(args.experiment, law, args.profiles,
-                                                     args.steps)
+                                                     args.steps, args.spec_weight)
         spec_band = float(problem.band)
         plant = problem.plant
         if not rows:
@@ -152,7 +154,8 @@ def main(argv=None):
     doc = dict(experiment=args.experiment, laws=rows,
                spec=dict(settling_s=3.0, band=spec_band),
                meta=dict(provenance(), command="python " + " ".join(sys.argv),
-                         profiles=args.profiles, steps=args.steps, samples=args.samples))
+                         profiles=args.profiles, steps=args.steps, samples=args.samples,
+                         spec_weight=args.spec_weight))
     write_json(out, doc)
     return 0
 

@@ -1179,7 +1179,7 @@ for _name in ("continuous", "pade1", "pade2", "pade2_sensors", "pade2_sensors_no
 def _tuning_row(doc, ideal, widen, guard, val_stop=True):
     (row,) = [r for r in doc["tuning"]
               if r["ideal"] == ideal and r["widen"] == widen and r["guard"] == guard
-              and r.get("val_stop", True) == val_stop]
+              and r["val_stop"] == val_stop]
     return row
 
 
@@ -1394,6 +1394,31 @@ def _modes_agree(doc):
     """In how many of the cases the spectral radius and the simulation agree."""
     agree = sum((r["spectral_radius"] < 1) == (r["exact_status"] == "ok") for r in doc["rows"])
     return f"{agree} of {len(doc['rows'])}"
+
+
+_LOAD_GAINS = {"paper": [10.0, 10.0], "deployable": [58071.0, 3032.0], "high": [1e5, 1e4],
+               "higher": [3.616e5, 3.062e4]}
+
+
+def _load_cell(doc, gains, load, update):
+    (row,) = [r for r in doc["by_load"] if r["gains"] == _LOAD_GAINS[gains]
+              and r["load"] == load and r["law_update"] == update]
+    rho = row["spectral_radius"]
+    return f"{fixed(rho, 6 if abs(rho - 1) < 1e-3 else 4)}, {row['exact_status']}"
+
+
+for _gains in _LOAD_GAINS:
+    for _load in (1000.0, 300.0, 100.0, 30.0):
+        for _update in ("euler", "implicit"):
+            figure(f"modes_{_gains}_{_load:g}W_{_update}")(
+                lambda doc, g=_gains, p=_load, u=_update: _load_cell(doc, g, p, u))
+
+
+@figure("modes_load_agree")
+def _modes_load_agree(doc):
+    rows = doc["by_load"]
+    agree = sum((r["spectral_radius"] < 1) == (r["exact_status"] == "ok") for r in rows)
+    return f"{agree} of {len(rows)}"
 
 
 # ------------------------------------------------------------------ the site's copy

@@ -60,7 +60,7 @@ _EXPORTS = {
                       "state_labels", "status_name"),
         "_solvers": ("AbstractRosenbrock", "Rodas3P", "Rodas4", "Rodas5"),
         "_sparse": ("JacobianSparsity", "jacobian_sparsity"),
-        "_metrics": ("METRIC_NAMES", "metrics", "settling_time"),
+        "_metrics": ("METRIC_NAMES", "Specification", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
         "_digital": ("Digital", "MeasurementNoise"),
@@ -182,6 +182,7 @@ if TYPE_CHECKING:
     from ._closed_loop import default_stepsize_controller as default_stepsize_controller
     from ._closed_loop import physical_norm as physical_norm
     from ._metrics import METRIC_NAMES as METRIC_NAMES
+    from ._metrics import Specification as Specification
     from ._metrics import metrics as metrics
     from ._metrics import settling_time as settling_time
     from ._limits import Limits as Limits

@@ -21,6 +21,7 @@ from ._digital import Digital
 from ._energy import lift, quadratic_form
 from ._limits import Limits
 from ._loads import AbstractLoad, ConstantLoad
+from ._metrics import Specification
 from ._plants import AbstractPlant
 from ._solvers import Rodas5
 from ._tracing import trace_once
@@ -38,7 +39,9 @@ class ClosedLoop(eqx.Module):
     """Plant, load, exogenous input, controller and output reference `y_ref`;
     `overshoot_band` is the band of the `overshoot` cost integral; `model`, the plant
     the controller is designed on (`None`: the plant itself, a perfect model);
-    `limits`, the actuator and state limits (`Limits`; `None`: none)."""
+    `limits`, the actuator and state limits (`Limits`; `None`: none); `digital`, the
+    controller's digital implementation (`Digital`; `None`: continuous); `specification`
+    (`Specification`; `None`: none), which adds the `band_excess` quadrature."""
 
     plant: AbstractPlant
     load: AbstractLoad
@@ -49,6 +52,7 @@ class ClosedLoop(eqx.Module):
     model: AbstractPlant | None = None
     limits: Limits | None = None
     digital: Digital | None = None
+    specification: Specification | None = None
 
     def __check_init__(self):
         if not isinstance(self.plant, AbstractPlant):
@@ -99,14 +103,22 @@ class ClosedLoop(eqx.Module):
             if self.has_actuator:
                 raise NotImplementedError("a digital implementation with a rate-limited "
                                           "actuator (Limits.rate) is not supported yet")
+        if self.specification is not None and not isinstance(self.specification,
+                                                              Specification):
+            raise TypeError(f"specification must be energyjax.Specification or None, got "
+                            f"{type(self.specification).__name__}")
 
     @property
     def quadrature_names(self) -> tuple[str, ...]:
-        """The running integrals of the loop (`Solution.quadratures`): the cost's, and
-        `limit` where state ratings are given."""
+        """The running integrals of the loop (`Solution.quadratures`): the cost's,
+        `band_excess` where a specification is given and `limit` where state ratings
+        are."""
+        names = _QUAD
+        if self.specification is not None:
+            names += ("band_excess",)
         if self.limits is not None and self.limits.x_max is not None:
-            return _QUAD + ("limit",)
-        return _QUAD
+            names += ("limit",)
+        return names
 
     def applied_input(self, t, x, c):
         """`(u, c_dot)`: the controller's input saturated by `limits` (what the plant
@@ -333,7 +345,9 @@ class ClosedLoop(eqx.Module):
             t * err**2,
             jnp.maximum(err - self.overshoot_band, 0.0) ** 2,
         ]
-        if len(self.quadrature_names) > len(_QUAD):
+        if self.specification is not None:
+            q.append(self.specification.excess(t, err))
+        if self.limits is not None and self.limits.x_max is not None:
             q.append(self.limits.excess(x))
         return jnp.stack(q)
 

@@ -87,6 +87,10 @@ class MeasurementNoise(eqx.Module):
         return level * math.sqrt(2 / self.tones) * jnp.sum(jnp.cos(w * t + phi), axis=-1)
 
 
+#: how the exact sampled loop advances the law's own state over a period (`Digital`)
+LAW_UPDATES = ("euler", "implicit")
+
+
 class Digital(eqx.Module):
     r"""The digital implementation of a closed loop's controller, averaged (see the
     module docs): `simulate(..., digital=Digital(...))`.
@@ -105,6 +109,14 @@ class Digital(eqx.Module):
       sampled loop (`energyjax._sampled`): the law at the instants $kT_s$, its output
       held and applied after the delay ($\le T_s$), the integration restarted at each
       instant. The reference for the averaged model, and far dearer over long horizons.
+    - `law_update`: how the processor advances the law's own state $c$ over a period in
+      the exact sampled loop: `"euler"` (default), $c_{k+1} = c_k + T_s \dot c_k$;
+      or `"implicit"`, the linearly implicit Euler step $c_{k+1} = c_k + T_s (I - T_s
+      J)^{-1} \dot c_k$ with $J = \partial \dot c/\partial c$ at the sample (one small
+      linear solve per period: for the RLC's map back, one division), stable for every
+      decaying mode of the law's state, where the explicit step is stable only for modes
+      slower than $2/T_s$ (the RLC's map back at light load is not). The averaged model
+      is continuous and takes no update rule.
     """
 
     period: jnp.ndarray
@@ -113,9 +125,10 @@ class Digital(eqx.Module):
     sensor_bandwidth: jnp.ndarray | None = None
     noise: MeasurementNoise | None = None
     exact: bool = eqx.field(static=True, default=False)
+    law_update: str = eqx.field(static=True, default="euler")
 
     def __init__(self, period, delay=None, pade=2, sensor_bandwidth=None, noise=None,
-                 exact=False):
+                 exact=False, law_update="euler"):
         self.period = jnp.asarray(period, float)
         self.delay = self.period if delay is None else jnp.asarray(delay, float)
         if pade not in (1, 2):
@@ -131,12 +144,27 @@ class Digital(eqx.Module):
         if not isinstance(exact, bool):
             raise TypeError(f"Digital.exact must be True or False, got {exact!r}")
         self.exact = exact
+        if law_update not in LAW_UPDATES:
+            raise ValueError(f"Digital.law_update (how the processor advances the law's "
+                             f"state) must be one of {LAW_UPDATES}, got {law_update!r}")
+        self.law_update = law_update
 
     def __check_init__(self):
         _check("Digital.period (sampling period, s)", self.period)
         _check("Digital.delay (computation delay, s)", self.delay, allow_zero=True)
         if self.sensor_bandwidth is not None:
             _check("Digital.sensor_bandwidth (rad/s)", self.sensor_bandwidth)
+
+    def check_one_period(self, who):
+        """Refuse a delay longer than one period, where both are concrete: the exact
+        sampled loop and its one-period map hold no longer delay (`who` names the
+        caller in the message)."""
+        Ts, td = _concrete(self.period), _concrete(self.delay)
+        if Ts is not None and td is not None and float(np.max(td)) > float(np.min(Ts)) * (
+                1 + 1e-12):
+            raise ValueError(f"{who}: the delay ({float(np.max(td))} s) must be at most one "
+                             f"period ({float(np.min(Ts))} s); the averaged model takes "
+                             f"longer delays")
 
     @property
     def total_delay(self):
@@ -203,7 +231,7 @@ class Digital(eqx.Module):
     def as_dict(self) -> dict:
         """The implementation as JSON-able numbers."""
         out = dict(period=float(self.period), delay=float(self.delay), pade=self.pade,
-                   exact=self.exact,
+                   exact=self.exact, law_update=self.law_update,
                    total_delay=float(self.total_delay),
                    sensor_bandwidth=None if self.sensor_bandwidth is None
                    else float(self.sensor_bandwidth))

@@ -5,10 +5,11 @@ All are computed on the save grid, so times have its resolution; the integrals
 Written in `jax.numpy` so that they vmap over a batch of solutions.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._validation import check_positive
+from ._validation import check_nonnegative, check_positive
 
 METRIC_NAMES = (
     "settling_time",
@@ -99,3 +100,42 @@ def metrics(sol, band) -> dict:
     if any(isinstance(v, jax.core.Tracer) or jnp.ndim(v) for v in out.values()):
         return out
     return {k: int(v) if k == "num_steps" else float(v) for k, v in out.items()}
+
+
+class Specification(eqx.Module):
+    r"""A settling specification: the output inside $y^{ref} \pm$ `band` from
+    `settling_time` [s] (absolute, from $t = 0$) to the end of the horizon.
+
+    - `met(sol, status=...)`: whether a solution meets it: it ended `ok`, its
+      `settling_time` is at most `settling_time` and its `steady_state_error` (the mean
+      over the last tenth) within `band`: the Monte Carlo report's rule.
+    - `excess(t, err)`: the integrand of the `band_excess` quadrature that `simulate(...,
+      specification=...)` adds, $\mathbb 1[t \ge t_s]\,\max(0, |e| - b)^2$: zero on every
+      trajectory that meets the specification, and a smooth (C¹ in the state) measure of
+      how far one misses it, which a tuning cost can price (`CostWeights.band_excess`).
+    """
+
+    band: jnp.ndarray
+    settling_time: jnp.ndarray
+
+    def __init__(self, band, settling_time):
+        self.band = jnp.asarray(band, float)
+        self.settling_time = jnp.asarray(settling_time, float)
+
+    def __check_init__(self):
+        check_positive("Specification.band (units of y)", self.band)
+        check_nonnegative("Specification.settling_time (s)", self.settling_time)
+
+    def excess(self, t, err):
+        r"""$\mathbb 1[t \ge t_s] \max(0, |e| - b)^2$ at time `t` for output error `err`."""
+        out = jnp.maximum(jnp.abs(err) - self.band, 0.0) ** 2
+        return jnp.where(t >= self.settling_time, out, 0.0)
+
+    def met(self, sol):
+        """Whether `sol` (one solution, or a batch) meets the specification."""
+        from ._solution import Status
+
+        if sol.ts.ndim > 1:
+            return jax.vmap(self.met)(sol)
+        return ((sol.status == Status.OK) & (settling_time(sol, self.band) <= self.settling_time)
+                & (steady_state_error(sol) <= self.band))

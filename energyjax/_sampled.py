@@ -3,8 +3,9 @@ r"""The exact sampled loop: the law at the sampling instants, its output held an
 `simulate(..., digital=Digital(period, exact=True))` integrates the closed loop as the
 processor runs it. At each instant $t_k = t_0 + kT_s$ the law reads the measurement (the
 filtered sensors' state, or the state plus the noise) and computes its command $u_k$ and
-its own state's rate; its own state then advances by one explicit Euler step over the
-period (what the processor computes). The plant receives the previous command until
+its own state's rate; its own state then advances by one step over the period (what
+the processor computes: explicit Euler, or with `Digital(law_update="implicit")` the
+linearly implicit Euler step). The plant receives the previous command until
 $t_k + t_d$ and $u_k$ from then to $t_{k+1}$ (zero-order hold after the computation
 delay $t_d \le T_s$), saturated by the loop's limits. The plant (with the sensors'
 filters and the cost integrals) is integrated by the loop's solver over each piece of a
@@ -41,10 +42,8 @@ def n_periods(digital, t0, t1) -> int:
         raise TypeError("Digital(exact=True): the sampling period, the delay and the horizon "
                         "must be concrete numbers (the number of periods shapes the solve), "
                         "not traced values")
+    digital.check_one_period("Digital(exact=True)")
     Ts, td, a, b = (float(v) for v in vals)
-    if td > Ts * (1 + 1e-12):
-        raise ValueError(f"Digital(exact=True): the delay ({td} s) must be at most one "
-                         f"period ({Ts} s); the averaged model takes longer delays")
     return max(1, math.ceil((b - a) / Ts - 1e-9))
 
 
@@ -93,7 +92,19 @@ def _period_step(loop, term, solve_kw, events, tk, te, y, c, u_held, t1):
     y2, s2, e2, n2 = piece(y1, switch, te, new)
     status = jnp.where(s1 != Status.OK, s1, s2)
     end = jnp.where(s1 != Status.OK, e1, e2)
-    return y2, c + (te - tk) * c_dot, u_new, status, end, n1 + n2
+    return y2, _law_update(loop, tk, measured, c, c_dot, te - tk), u_new, status, end, n1 + n2
+
+
+def _law_update(loop, tk, measured, c, c_dot, h):
+    """The law's state at the end of a period of length `h` (`Digital.law_update`)."""
+    if loop.digital.law_update == "euler" or c.shape[0] == 0:
+        return c + h * c_dot
+
+    def rate(c):
+        return loop.controller.input_and_rate(tk, measured, c, loop.controller_view)[1]
+
+    J = jax.jacfwd(rate)(c)
+    return c + h * jnp.linalg.solve(jnp.eye(c.shape[0]) - h * J, c_dot)
 
 
 def _applied(loop, u):
@@ -249,21 +260,11 @@ def sampled_modes(plant, load, controller, digital, *, y_ref, x=None, u0=None, t
     for name, value in (("y_ref", y_ref), ("t", t)):
         check_scalar(name, value)
         check_finite(name, value)
-    Ts, td = _concrete(digital.period), _concrete(digital.delay)
-    if Ts is not None and td is not None and float(td) > float(Ts) * (1 + 1e-12):
-        raise ValueError(f"sampled_modes: the delay ({float(td)} s) must be at most one "
-                         f"period ({float(Ts)} s); the one-period map holds no longer delay")
+    digital.check_one_period("sampled_modes")
     loop = ClosedLoop(plant, load, controller, ConstantLoad(0.0), jnp.asarray(y_ref, float),
                       model=model, limits=limits, digital=digital)
     if x is not None:
         x = plant.check_state(x, "x")
-    return loop_modes(loop, t, x=x, u0=u0, solver=default_solver(),
-                      stepsize_controller=default_stepsize_controller(rtol, atol))
-
-
-def loop_modes(loop, t, *, x=None, u0=None, solver, stepsize_controller) -> SampledModes:
-    """`sampled_modes` of a `ClosedLoop` with its `digital` set."""
-    plant, controller, digital = loop.plant, loop.controller, loop.digital
     t = jnp.asarray(t, float)
     P = loop.load.power(t)
     x = plant.equilibrium(loop.y_ref, P) if x is None else x
@@ -273,7 +274,8 @@ def loop_modes(loop, t, *, x=None, u0=None, solver, stepsize_controller) -> Samp
     z0 = {"x": x, "c": c, "u": u_held}
     if digital.filtered:
         z0["s"] = x
-    multipliers, moved = _period_map_modes(loop, z0, t, solver, stepsize_controller)
+    multipliers, moved = _period_map_modes(loop, z0, t, default_solver(),
+                                           default_stepsize_controller(rtol, atol))
     return SampledModes(multipliers=multipliers, fixed_point_error=moved)
 
 

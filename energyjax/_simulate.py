@@ -115,6 +115,7 @@ def simulate(
     model: AbstractPlant | None = None,
     limits: Limits | None = None,
     digital: Digital | None = None,
+    specification=None,
     communication=None,
     saves_per_period: int = 1,
     batching: AbstractBatching | None = None,
@@ -168,6 +169,10 @@ def simulate(
       sampling instants, `Solution.ts` the instants nearest `ts`, no interaction
       variables). Default `None`: the law acts continuously on exact measurements. Not
       with exact-sign SMC or a rate-limited actuator.
+    - `specification`: a settling specification (`Specification(band, settling_time)`)
+      whose miss is integrated as the quadrature `band_excess`,
+      $\int_{t \ge t_s} \max(0, |y - y^{ref}| - \text{band})^2 dt$ (what a tuning cost
+      prices with `CostWeights.band_excess`). Default `None`: no such quadrature.
     - `batching`: `None` (default) solves one sample. `Chunks(size, devices)` or
       `Pooled(lanes, devices)` solve a batch: `x0` has shape `(n, n_x)`, an array leaf of
       `plant`, `load`, `controller`, `exogenous`, `model` or `limits` whose leading axis
@@ -207,7 +212,7 @@ def simulate(
         from .network._solve import solve_network
 
         loop_only = dict(y_ref=y_ref, u0=u0, exogenous=exogenous, model=model, limits=limits,
-                         digital=digital)
+                         digital=digital, specification=specification)
         given = [k for k, v in loop_only.items() if v is not None]
         given += [k for k, v, d in (("interactions", interactions, True),
                                     ("overshoot_band", overshoot_band, 0.0))
@@ -237,7 +242,7 @@ def simulate(
         return _simulate_batched(
             plant, load, controller, x0, t1, batching, y_ref=y_ref, u0=u0,
             exogenous=exogenous, model=model, limits=limits, digital=digital,
-            overshoot_band=overshoot_band, adjoint=adjoint,
+            specification=specification, overshoot_band=overshoot_band, adjoint=adjoint,
             kw=dict(t0=t0, ts=ts, n_save=n_save, solver=solver,
                     stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
                     interactions=interactions, map_tol=map_tol))
@@ -248,7 +253,7 @@ def simulate(
                      overshoot_band=overshoot_band)
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
-        jnp.asarray(overshoot_band, dtype=float), model, limits, digital,
+        jnp.asarray(overshoot_band, dtype=float), model, limits, digital, specification,
     )
     _check_digital(loop, x0, u0, t0, t1)
     args = (loop, x0, t1)
@@ -325,7 +330,7 @@ def _check_digital(loop, x0, u0, t0, t1):
 
 
 def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, exogenous,
-                      model, limits, digital, overshoot_band, adjoint, kw):
+                      model, limits, digital, specification, overshoot_band, adjoint, kw):
     """`simulate` over a batch (`x0` of shape `(n, n_x)`) by `batching`."""
     x0 = jnp.asarray(x0, dtype=float)
     if x0.ndim != 2 or x0.shape[0] < 1:
@@ -340,7 +345,7 @@ def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, e
         u0 = jnp.broadcast_to(u0, (n,))
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
-        jnp.asarray(overshoot_band, dtype=float), model, limits, digital,
+        jnp.asarray(overshoot_band, dtype=float), model, limits, digital, specification,
     )
 
     def per_sample(a):
@@ -399,10 +404,10 @@ def _pooled_body(per, shared, t1, *, t0, ts, n_save, solver, stepsize_controller
     y0s = jax.vmap(lambda p: _initial_state(loop_of(p["loop"]), p["x0"], p["u0"], t0,
                                             interactions))(per)
     solver = default_solver() if solver is None else solver
-    stepsize_controller = fail_fast(
-        default_stepsize_controller() if stepsize_controller is None else stepsize_controller
-    )
     template = loop_of(jax.tree.map(lambda a: a[0], per["loop"]))
+    stepsize_controller = fail_fast(_step_to_specification(
+        template, default_stepsize_controller() if stepsize_controller is None
+        else stepsize_controller))
     sols = pooled_solve(
         lambda lp: lp.vector_field, per["loop"], shared, y0s, t0, t1, ts, solver=solver,
         controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
@@ -482,14 +487,25 @@ def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_s
                 f"{jnp.shape(leaf)} (for a batch, vmap simulate over the leading axis)")
 
 
+def _step_to_specification(loop, controller):
+    """An adaptive controller made to step to the specification's settling time, where
+    the `band_excess` integrand switches on (an unresolved jump in a step would be
+    integrated wrong: its embedded error estimate does not see it)."""
+    spec = loop.specification
+    if (spec is None or isinstance(controller, dfx.ClipStepSizeController)
+            or not isinstance(controller, dfx.AbstractAdaptiveStepSizeController)):
+        return controller
+    return dfx.ClipStepSizeController(controller, jump_ts=jnp.reshape(spec.settling_time, (1,)))
+
+
 def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, dt0,
                    max_steps, interactions, adjoint, map_tol, periods=None):
     controller = loop.controller
     t0, t1, ts = _grid(t0, t1, ts, n_save)
     solver = default_solver() if solver is None else solver
-    stepsize_controller = fail_fast(
-        default_stepsize_controller() if stepsize_controller is None else stepsize_controller
-    )
+    stepsize_controller = fail_fast(_step_to_specification(
+        loop, default_stepsize_controller() if stepsize_controller is None
+        else stepsize_controller))
     events = {name: (lambda t, y, args, cond=cond, **kw: cond(loop, t, y))
               for name, cond in _stop_conditions(loop, map_tol).items()}
     if periods is not None:  # the exact sampled loop (Digital(exact=True))

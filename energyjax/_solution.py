@@ -193,6 +193,7 @@ def quantity_units(plant=None) -> dict[str, str]:
         tracking=_times_second(_square(y)), effort=_times_second(_square(u)),
         wear=_times_second(_square(_per_second(u))), energy="J^2 s", power="W^2 s",
         tracking_t=_times_second(_square(y), "^2"), overshoot=_times_second(_square(y)),
+        band_excess=_times_second(_square(y)),
         z_P="J", z_Qdot="W", z_Pt="W/s",
     )
 
@@ -226,7 +227,9 @@ class Solution(eqx.Module):
       $\int (y - y^{ref})^2$, `effort` $\int (u - u_{ss})^2$, `wear` $\int \dot u^2$,
       `energy` $\int (E - E^{ref})^2$, `power` $\int (p - p^{ref})^2$, `tracking_t`
       $\int t\,(y - y^{ref})^2$ (for time-weighted costs) and `overshoot`
-      $\int \max(0, y - y^{ref} - b)^2$ with $b$ = `simulate`'s `overshoot_band`.
+      $\int \max(0, y - y^{ref} - b)^2$ with $b$ = `simulate`'s `overshoot_band`;
+      with a `specification`, `band_excess` $\int_{t \ge t_s} \max(0, |y - y^{ref}| -
+      b)^2$; with state ratings, `limit`.
 
     Scalars: `y_ref`; `status` (see `Status`); `t_final`, where the solve stopped
     (the failure time when `status != 0`); `reaching_time`, when exact-sign SMC first

@@ -132,7 +132,11 @@ class TuneConfig:
     `integral=True` (`--integral`, FBLC only) tunes the law with integral action on the
     output error (`ej.IntegralAction`, anti-windup under the limits): the gains
     `law.K1`, `law.K2` and `KI` [1/s], from the paper's K1, K2 and `KI` = 1/s, `KI`
-    within the same bounds as the others."""
+    within the same bounds as the others.
+
+    `spec_weight` (`--spec-weight`, default 0) prices the miss of the study's settling
+    specification (its band from `spec_settling` [s] on, default 3 s: the Monte Carlo
+    report's) in the cost, as its `band_excess` term (`tuning.CostWeights`)."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -154,6 +158,8 @@ class TuneConfig:
     period: float | None = None
     spread: float | None = None
     integral: bool = False
+    spec_weight: float = 0.0
+    spec_settling: float = 3.0
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
@@ -182,6 +188,11 @@ class TuneConfig:
         for name in ("smc_width", "rtol", "atol", "learning_rate", "limit_width"):
             _check_positive(name, getattr(self, name),
                             optional=name in ("smc_width", "learning_rate", "limit_width"))
+        for name in ("spec_weight", "spec_settling"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.bounds is not None:

@@ -75,6 +75,9 @@ def build(cfg: TuneConfig):
         rtol=cfg.rtol, atol=cfg.atol,
         devices="all" if len(jax.devices()) > 1 else None, limits=limits, digital=digital,
         stability=None if digital is None else tn.SampledStability(),
+        weights=tn.CostWeights(band_excess=float(cfg.spec_weight)),
+        specification=(ej.Specification(spec.band, cfg.spec_settling) if cfg.spec_weight
+                       else None),
     )
     train, val = tn.train_validation(plant, spec.family, spec.initial, cfg.n_train,
                                      cfg.n_val, seed=cfg.seed)
@@ -305,9 +308,8 @@ def _gain_str(names, gains):
     return ", ".join(f"{n}={g:.4g}" for n, g in zip(names, gains))
 
 
-def _paper_gains(spec, cfg):
-    """The paper's gains of the law, named (the row of the law without integral)."""
-    law = spec.paper_controller(cfg.controller)
+def _paper_gains(law):
+    """The paper's gains of `law`, named (the row of the law without integral)."""
     names = [t.name for t in type(law).tunable]
     return _gain_str(names, [float(getattr(law, n)) for n in names]) + " (no integral)"
 
@@ -381,7 +383,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         ev = evaluate(limited, controller, val, cfg.n_save)
         evs[name] = ev
         rows[name] = (_gain_str(names, gains) if gains is not None else
-                      _paper_gains(spec, cfg) if controller is not bench else "paper's",
+                      _paper_gains(controller) if controller is not bench else "paper's",
                       summarise(ev))
     title = f"{cfg.experiment}, {label}" + (" with integral action" if cfg.integral else "")
     table = comparison_table(title, rows, len(val))

@@ -221,3 +221,42 @@ def test_the_one_period_map_tells_the_sampled_loops_stability():
         ej.sampled_modes(PLANT, ej.ConstantLoad(P), FAST, 1e-4, y_ref=V)
     with pytest.raises(ValueError, match="must be at most one period"):
         ej.sampled_modes(PLANT, ej.ConstantLoad(P), FAST, ej.Digital(1e-4, delay=2e-4), y_ref=V)
+
+
+def test_the_implicit_law_update_holds_the_map_back_at_light_load():
+    """The RLC map back's mode grows as the current falls: at 100 W the processor's
+    explicit Euler step of the law's state is unstable at gains the guard tuned at
+    (58 071, 3 032), the linearly implicit step is not, and at 1 kW they agree."""
+    law = ej.FeedbackLinearization(58071.0, 3032.0)
+
+    def radius(power, update):
+        return float(ej.sampled_modes(PLANT, ej.ConstantLoad(power), law,
+                                      ej.Digital(1e-4, law_update=update),
+                                      y_ref=V).spectral_radius)
+
+    assert radius(100.0, "euler") > 2 and radius(100.0, "implicit") < 1
+    assert radius(1000.0, "implicit") == pytest.approx(radius(1000.0, "euler"), abs=1e-3)
+    with pytest.raises(ValueError, match=r"Digital.law_update .* must be one of"):
+        ej.Digital(1e-4, law_update="rk4")
+
+
+def test_the_implicit_update_is_one_linearised_backward_euler_step():
+    """One period of the exact loop from the equilibrium's neighbour: the law's state
+    moves by h (1 - h J)^-1 c_dot, with c_dot and J = dc_dot/dc at the first sample."""
+    from energyjax._closed_loop import ClosedLoop
+
+    Ts = 1e-4
+    dg = ej.Digital(Ts, law_update="implicit", exact=True)
+    sol = ej.simulate(PLANT, ej.ConstantLoad(P), FAST, X0, 2 * Ts, y_ref=V, u0=U0,
+                      ts=jnp.array([0.0, Ts]), digital=dg)
+    loop = ClosedLoop(PLANT, ej.ConstantLoad(P), FAST, ej.ConstantLoad(0.0), jnp.asarray(V),
+                      digital=dg)
+    c0 = FAST.init_state(loop, X0, U0)
+
+    def rate(c):
+        return FAST.input_and_rate(0.0, X0, c, loop)[1]
+
+    c_dot, J = rate(c0), jax.jacfwd(rate)(c0)
+    expect = c0 + Ts * c_dot / (1 - Ts * J[0, 0])
+    np.testing.assert_allclose(np.asarray(sol.c[1]), np.asarray(expect), rtol=1e-12)
+    assert abs(float(sol.c[1, 0] - (c0 + Ts * c_dot)[0])) > 1e-6  # not the Euler step

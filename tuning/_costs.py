@@ -13,6 +13,7 @@ scale, so that it is dimensionless and a weight means the same for the RLC
 | `effort` | $\frac1T\int (u - u_{ss})^2 dt / s_u^2$ | $s_u$ = `u_fraction` (10 %) of the nominal steady input |
 | `wear` | $\frac1T\int \dot u^2 dt / s_{\dot u}^2$ | $s_{\dot u} = s_u / t_c$ |
 | `overshoot` | $\frac1T\int \max(0, y - y^{ref} - b)^2 dt / s_y^2$ (soft: zero inside the band $b$) | $s_y$ |
+| `band_excess` | $\frac1T\int_{t \ge t_s} \max(0, \lvert y - y^{ref}\rvert - b)^2 dt / s_y^2$: how far the output misses a settling specification (`TuningProblem.specification`: band $b$ from $t_s$ on; zero on a trajectory that meets it) | $s_y$ |
 | `limit` | $\frac1T\int \sum_j \max(0, \lvert x_j\rvert / x_{max,j} - 1)^2 dt$: the relative excess over the state ratings of the loop's `Limits` (0 without) | the ratings |
 
 $t_c$ = 1 s is the time scale that turns energies into powers. A weight of 1 on
@@ -27,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 TERMS = ("tracking", "tracking_late", "energy", "power", "effort", "wear", "overshoot",
-         "limit")
+         "band_excess", "limit")
 
 
 class CostWeights(eqx.Module):
@@ -48,6 +49,10 @@ class CostWeights(eqx.Module):
     effort: float = 0.01
     wear: float = 0.01
     overshoot: float = 1.0
+    #: the miss of the problem's settling specification (needs
+    #: `TuningProblem.specification`): 100 prices the output one band outside the band
+    #: for 1 % of the horizon like an RMS output error of one band
+    band_excess: float = 0.0
     #: the excess over the state ratings (a current limit): 1 prices a rating exceeded
     #: by 10 % for 1 % of the horizon (1e-4) like an RMS output error of 1 % of a band
     limit: float = 1.0
@@ -106,6 +111,8 @@ def cost_terms(sol, scales: CostScales) -> dict:
         effort=q["effort"] / (T * scales.u**2),
         wear=q["wear"] / (T * scales.u_dot**2),
         overshoot=q["overshoot"] / (T * sy2),
+        band_excess=(q["band_excess"] / (T * sy2) if "band_excess" in q
+                     else jnp.zeros_like(T)),
         limit=q["limit"] / T if "limit" in q else jnp.zeros_like(T),
     )
 

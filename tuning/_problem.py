@@ -121,6 +121,9 @@ class TuningProblem(eqx.Module):
       penalty on the exact sampled loop's modes at each profile's lowest load, added
       to its cost (the averaged model cannot see the processor's once-a-period update
       of the law's state, which is what bounds the gains; see `SampledStability`).
+    - `specification`: `ej.Specification(band, settling_time)` or `None` (default): the
+      settling specification whose miss the cost's `band_excess` term prices (the
+      integral of the output's excess over the band from the settling time on).
     """
 
     plant: ej.AbstractPlant
@@ -142,8 +145,17 @@ class TuningProblem(eqx.Module):
     risk: AbstractRisk = Mean()
     digital: ej.Digital | None = None
     stability: SampledStability | None = None
+    specification: ej.Specification | None = None
 
     def __check_init__(self):
+        if self.specification is not None and not isinstance(self.specification,
+                                                              ej.Specification):
+            raise TypeError(f"TuningProblem.specification must be ej.Specification or None, "
+                            f"got {type(self.specification).__name__}")
+        if self.weights.band_excess != 0 and self.specification is None:
+            raise ValueError("CostWeights.band_excess prices the miss of a settling "
+                             "specification: give TuningProblem.specification="
+                             "ej.Specification(band, settling_time)")
         if self.stability is not None and not isinstance(self.stability, SampledStability):
             raise TypeError(f"TuningProblem.stability must be tuning.SampledStability or "
                             f"None, got {type(self.stability).__name__}")
@@ -151,12 +163,8 @@ class TuningProblem(eqx.Module):
             raise ValueError("TuningProblem.stability guards the sampled loop: it needs a "
                              "digital implementation (digital=ej.Digital(...))")
         if self.stability is not None:
-            Ts, td = self.digital.period, self.digital.delay
-            concrete = not any(isinstance(v, jax.core.Tracer) for v in (Ts, td))
-            if concrete and float(td) > float(Ts) * (1 + 1e-12):
-                raise ValueError(f"TuningProblem.stability: the sampled loop's delay "
-                                 f"({float(td)} s) must be at most one period ({float(Ts)} "
-                                 f"s); a longer one has no one-period map")
+            self.digital.check_one_period("TuningProblem.stability (the sampled loop's "
+                                          "one-period map)")
         if self.gradient not in GRADIENT_MODES:
             raise ValueError(f"TuningProblem.gradient must be one of {GRADIENT_MODES}, got "
                              f"{self.gradient!r}")
@@ -218,6 +226,7 @@ class TuningProblem(eqx.Module):
             limits=self.limits,
             model=None if own is None else self.plant,
             digital=self.digital,
+            specification=self.specification,
         )
 
     def sample_cost(self, theta, profile, adjoint=None):
