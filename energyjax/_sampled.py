@@ -4,8 +4,8 @@ r"""The exact sampled loop: the law at the sampling instants, its output held an
 processor runs it. At each instant $t_k = t_0 + kT_s$ the law reads the measurement (the
 filtered sensors' state, or the state plus the noise) and computes its command $u_k$ and
 its own state's rate; its own state then advances by one step over the period (what
-the processor computes: explicit Euler, or with `Digital(law_update="implicit")` the
-linearly implicit Euler step). The plant receives the previous command until
+the processor computes: the linearly implicit Euler step by default, explicit Euler with
+`Digital(law_update="euler")`). The plant receives the previous command until
 $t_k + t_d$ and $u_k$ from then to $t_{k+1}$ (zero-order hold after the computation
 delay $t_d \le T_s$), saturated by the loop's limits. The plant (with the sensors'
 filters and the cost integrals) is integrated by the loop's solver over each piece of a
@@ -66,7 +66,7 @@ def _segment_field(loop):
 def _period_step(loop, term, solve_kw, events, tk, te, y, c, u_held, t1):
     """One sampling period from the instant `tk` to `te`: the law reads the measurement
     and commands `u_new`, the plant receives `u_held` until the delay has passed and
-    `u_new` from then on, and the law's state advances by one Euler step.
+    `u_new` from then on, and the law's state advances by one step (`_law_update`).
 
     **Returns:** `(y, c, u_new, status, t_end, counts)` at `te`."""
     dg, controller = loop.digital, loop.controller
@@ -241,13 +241,13 @@ def sampled_modes(plant, load, controller, digital, *, y_ref, x=None, u0=None, t
     concrete values (a delay of at most one period, a finite `y_ref` and `t`) are made
     where the values are concrete.
 
-    **Example:** FBLC on the RLC at 10 kHz with a one-period delay:
+    **Example:** FBLC on the RLC at 10 kHz with a one-period delay, at 300 W:
 
     ```python
-    modes = ej.sampled_modes(ej.InverterRLC(), ej.ConstantLoad(1000.0),
+    modes = ej.sampled_modes(ej.InverterRLC(), ej.ConstantLoad(300.0),
                              ej.FeedbackLinearization(3.6e5, 3.1e4), ej.Digital(1e-4),
                              y_ref=80.0)
-    modes.is_stable  # False: the exact loop collapses at these gains
+    modes.spectral_radius  # 1.19: the exact loop is unstable at these gains
     ```
     """
     from ._closed_loop import ClosedLoop, default_solver, default_stepsize_controller

@@ -175,9 +175,10 @@ def test_the_exact_loop_holds_and_delays_the_command():
 
 def test_a_sample_that_the_sampling_destabilises_fails_alone():
     """High gains (3.6e5, 3.1e4), stable in the averaged model, collapse in the exact loop
-    at 10 kHz within about a millisecond; (1e5, 1e4) hold. In one batch each keeps its
-    own fate."""
-    digital, ts = ej.Digital(1e-4, exact=True), jnp.array([0.0, 0.005, 0.01])
+    at 10 kHz under the processor's explicit Euler update within about a millisecond;
+    (1e5, 1e4) hold. In one batch each keeps its own fate."""
+    digital = ej.Digital(1e-4, exact=True, law_update="euler")
+    ts = jnp.array([0.0, 0.005, 0.01])
     both = ej.FeedbackLinearization(jnp.array([3.616e5, 1e5]), jnp.array([3.062e4, 1e4]))
     batch = ej.simulate(PLANT, ej.ConstantLoad(P), both, jnp.stack([X0, X0]), 0.01, y_ref=V,
                         u0=U0, ts=ts, digital=digital, batching=ej.Chunks(2))
@@ -206,11 +207,13 @@ def test_the_exact_loop_is_differentiable_in_the_gains():
 
 
 def test_the_one_period_map_tells_the_sampled_loops_stability():
-    """Its spectral radius agrees with the exact simulations above: (3.6e5, 3.1e4) is
-    unstable at 10 kHz, (1e5, 1e4) stable, with the continuous loop's slowest mode."""
+    """Its spectral radius agrees with the exact simulations above (the explicit Euler
+    update): (3.6e5, 3.1e4) is unstable at 10 kHz, (1e5, 1e4) stable, with the
+    continuous loop's slowest mode."""
     def modes(K1, K2, period=1e-4):
         law = ej.FeedbackLinearization(K1, K2)
-        return ej.sampled_modes(PLANT, ej.ConstantLoad(P), law, ej.Digital(period), y_ref=V)
+        return ej.sampled_modes(PLANT, ej.ConstantLoad(P), law,
+                                ej.Digital(period, law_update="euler"), y_ref=V)
 
     fast, held = modes(3.616e5, 3.062e4), modes(1e5, 1e4)
     assert not bool(fast.is_stable) and float(fast.spectral_radius) > 2

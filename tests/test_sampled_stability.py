@@ -10,7 +10,8 @@ from energyjax import tuning as tn
 
 PLANT = ej.InverterRLC()
 V = 80.0
-DIGITAL = ej.Digital(1e-4, pade=1)
+# the explicit update of the law's state, whose fast mode the guard is tested on
+DIGITAL = ej.Digital(1e-4, pade=1, law_update="euler")
 GUARD = tn.SampledStability()
 
 
