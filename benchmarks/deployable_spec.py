@@ -11,7 +11,10 @@ its own plant within ±10 % of the model, the guard on the sampled loop's modes,
 rated input limits smoothed for tuning), `--profiles` training and as many validation
 profiles, at most `--steps` L-BFGS steps, from the paper's gains: FBLC with integral
 action (`--integral`), FBLC, SMC (its tanh layer), the Brayton–Moser benchmark and the
-proportional controller (its gains within 1/100 to 100 times the paper's). On the
+proportional controller (its gains within 1/100 to 100 times the paper's); and FBLC with
+integral action once more, its cost pricing the miss of the specification
+(`--spec-weight` on its `band_excess` term: the output's excess over the band from 3 s
+on). On the
 generator (`--experiment generator`: sampled at 10 ms, under its valve travel limit,
 with the integral's anti-windup) the laws are FBLC with integral action, FBLC, SMC and
 the droop governor.
@@ -23,7 +26,10 @@ and the exact input clip. A sample meets the specification where it ends ok, set
 into the study's band (±0.1 V; ±0.1 rad/s on the generator) within 3 s and keeps a
 steady-state error within it (the Monte Carlo report's rule). The first `--exact`
 samples of each law also run in the exact sampled loop at the study's period: how many
-meet the specification there, and on how many the two models disagree.
+meet the specification there, and on how many the two models disagree. Each law's
+`misses` say why the others miss: failed (of those, on a load that goes negative, which
+reverses the inductor current the RLC's map back divides by), left the band after 3 s
+with a steady state inside it (late), or ended off the band.
 """
 
 import argparse
@@ -41,16 +47,21 @@ from energyjax.experiments.configs import TuneConfig
 from energyjax.experiments.tune import build, evaluate
 from energyjax.io import provenance, write_json
 
-LAWS = {"rlc-timevarying": ("fblc-integral", "fblc", "smc", "brayton-moser", "proportional"),
+LAWS = {"rlc-timevarying": ("fblc-integral-spec", "fblc-integral", "fblc", "smc",
+                            "brayton-moser", "proportional"),
         "generator": ("fblc-integral", "fblc", "smc", "droop")}
 
 
 def problem_for(experiment, law, n, steps, spec_weight=0.0):
-    """`(cfg, spec, problem, train, val)` of one law's deployable tuning."""
-    controller = {"fblc-integral": "fblc", "brayton-moser": "benchmark", "droop": "benchmark",
+    """`(cfg, spec, problem, train, val)` of one law's deployable tuning
+    (`fblc-integral-spec`: FBLC with integral action, its cost pricing the miss of the
+    specification with weight `spec_weight`)."""
+    controller = {"fblc-integral": "fblc", "fblc-integral-spec": "fblc",
+                  "brayton-moser": "benchmark", "droop": "benchmark",
                   "proportional": "benchmark"}.get(law, law)
     cfg = TuneConfig(experiment=experiment, controller=controller, n_train=n, n_val=n,
-                     steps=steps, integral=law == "fblc-integral", spec_weight=spec_weight)
+                     steps=steps, integral=law.startswith("fblc-integral"),
+                     spec_weight=spec_weight if law == "fblc-integral-spec" else 0.0)
     spec, problem, train, val = build(cfg)
     if law == "proportional":
         pi = ej.Proportional()
@@ -60,6 +71,25 @@ def problem_for(experiment, law, n, steps, spec_weight=0.0):
             gain_map=tn.GainMap(type(pi).tunable_names(), jnp.asarray(declared[:, 0]),
                                 jnp.asarray(declared[:, 1])))
     return cfg, spec, problem, train, val
+
+
+def lowest_load(profiles, horizon, points=1001):
+    """Each profile's lowest load power over the horizon [W]."""
+    ts = jnp.linspace(0.0, horizon, points)
+    return np.asarray(jax.vmap(lambda load: jnp.min(jax.vmap(load.power)(ts)))(profiles.load))
+
+
+def misses(ev, ok, band, lowest, settling=3.0):
+    """Why the samples that miss the specification miss it: failed (and of those, on a
+    load that goes negative: a regenerating load reverses the inductor current, where
+    the RLC's map back divides by it), ended ok but left the band after the settling
+    time with a steady state inside it (late), or ended off the band."""
+    failed = ev["status"] != ej.Status.OK
+    sse = np.asarray(ev["metrics"]["steady_state_error"])
+    off = ~failed & (sse > band)
+    return dict(failed=int(np.sum(failed)),
+                failed_regenerating=int(np.sum(failed & (lowest < 0))),
+                late=int(np.sum(~failed & ~off & ~ok)), off=int(np.sum(off)))
 
 
 def meets(ev, band, settling=3.0):
@@ -94,8 +124,9 @@ def main(argv=None):
     ap.add_argument("--exact", type=int, default=32,
                     help="samples of each law also run in the exact sampled loop")
     ap.add_argument("--experiment", default="rlc-timevarying", choices=tuple(LAWS))
-    ap.add_argument("--spec-weight", type=float, default=0.0,
-                    help="the cost's weight on the miss of the specification (band_excess)")
+    ap.add_argument("--spec-weight", type=float, default=100.0,
+                    help="fblc-integral-spec's cost weight on the miss of the specification "
+                         "(band_excess)")
     ap.add_argument("--laws", nargs="*", default=None,
                     choices=sorted({law for laws in LAWS.values() for law in laws}),
                     help="default: every law of the experiment")
@@ -119,6 +150,7 @@ def main(argv=None):
             test = tn.sample_profiles(plant, spec.family, spec.initial, args.samples,
                                       seed=1000)
             test = test.with_plants(tn.plant_spread(plant, args.samples, 0.1, seed=1001))
+            lowest = lowest_load(test, problem.horizon)
         start = time.perf_counter()
         res = tn.tune(problem, train, val, options=cfg.options())
         wall = time.perf_counter() - start
@@ -136,7 +168,8 @@ def main(argv=None):
             names=list(problem.gain_names), gains=np.asarray(res.gains).tolist(),
             stop_reason=res.stop_reason, iterations=res.steps, tune_wall_s=wall,
             samples=args.samples, meets=int(np.sum(ok)), share=float(np.mean(ok)),
-            statuses=statuses,
+            statuses=statuses, misses=misses(ev, ok, spec_band, lowest),
+            spec_weight=float(cfg.spec_weight),
             settling_median=float(np.median(np.asarray(ev["metrics"]["settling_time"]))),
             # over the samples that ended ok (a failed one has no steady state)
             steady_state_error_p99=float(np.quantile(
@@ -152,6 +185,7 @@ def main(argv=None):
                                               != (ev["status"][:args.exact] == ej.Status.OK)))))
         print(law, rows[law], flush=True)
     doc = dict(experiment=args.experiment, laws=rows,
+               regenerating_samples=int(np.sum(lowest < 0)),
                spec=dict(settling_s=3.0, band=spec_band),
                meta=dict(provenance(), command="python " + " ".join(sys.argv),
                          profiles=args.profiles, steps=args.steps, samples=args.samples,

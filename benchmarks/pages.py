@@ -1232,6 +1232,19 @@ for _tag, _ideal, _guard in _TUNINGS:
     figure(f"digital_tune_{_tag}_x1_worst_sample")(
         lambda doc, i=_ideal, g=_guard, v=_tag != "trainopt": _worst_sample(
             _tuning_row(doc, i, 1.0, g, v)))
+    figure(f"digital_tune_{_tag}_x1_tracking_agreement")(
+        lambda doc, i=_ideal, g=_guard, v=_tag != "trainopt": _tracking_agreement(
+            _tuning_row(doc, i, 1.0, g, v)))
+
+
+def _tracking_agreement(row):
+    """The mean tracking term's relative difference, exact against averaged."""
+    both = _exact_costs(row)[2]
+    if not both:
+        return "–"
+    exact = sum(c["exact"]["tracking"] for c in both)
+    averaged = sum(c["averaged"]["tracking"] for c in both)
+    return num(100 * abs(exact / averaged - 1), 2) + " %"
 
 
 def _cost_agreement(row):
