@@ -3,6 +3,7 @@ Carlo over loads, initial states and plants, under the digital implementation.
 
     python benchmarks/deployable_spec.py     # writes benchmarks/results/deployable_spec.json
     python benchmarks/deployable_spec.py --experiment generator   # ..._generator.json
+    python benchmarks/deployable_spec.py --laws fblc-integral-spec  # ..._priced.json
     python benchmarks/deployable_spec.py --samples 100 --profiles 8 --steps 5 --out /tmp/d.json
 
 Each law is tuned on `energyjax tune`'s deployable problem for the time-varying RLC
@@ -11,10 +12,11 @@ its own plant within ±10 % of the model, the guard on the sampled loop's modes,
 rated input limits smoothed for tuning), `--profiles` training and as many validation
 profiles, at most `--steps` L-BFGS steps, from the paper's gains: FBLC with integral
 action (`--integral`), FBLC, SMC (its tanh layer), the Brayton–Moser benchmark and the
-proportional controller (its gains within 1/100 to 100 times the paper's); and FBLC with
+proportional controller (its gains within 1/100 to 100 times the paper's).
+`--laws fblc-integral-spec` (written to `deployable_spec_priced.json`) tunes FBLC with
 integral action once more, its cost pricing the miss of the specification
 (`--spec-weight` on its `band_excess` term: the output's excess over the band from 3 s
-on). On the
+on), from the gains the plain cost tuned (this run's, or the committed results'). On the
 generator (`--experiment generator`: sampled at 10 ms, under its valve travel limit,
 with the integral's anti-windup) the laws are FBLC with integral action, FBLC, SMC and
 the droop governor.
@@ -34,8 +36,10 @@ with a steady state inside it (late), or ended off the band.
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -47,8 +51,8 @@ from energyjax.experiments.configs import TuneConfig
 from energyjax.experiments.tune import build, evaluate
 from energyjax.io import provenance, write_json
 
-LAWS = {"rlc-timevarying": ("fblc-integral-spec", "fblc-integral", "fblc", "smc",
-                            "brayton-moser", "proportional"),
+RESULTS = Path(__file__).parent / "results"
+LAWS = {"rlc-timevarying": ("fblc-integral", "fblc", "smc", "brayton-moser", "proportional"),
         "generator": ("fblc-integral", "fblc", "smc", "droop")}
 
 
@@ -71,6 +75,23 @@ def problem_for(experiment, law, n, steps, spec_weight=0.0):
             gain_map=tn.GainMap(type(pi).tunable_names(), jnp.asarray(declared[:, 0]),
                                 jnp.asarray(declared[:, 1])))
     return cfg, spec, problem, train, val
+
+
+#: FBLC with integral action, its cost pricing the specification's miss
+PRICED = "fblc-integral-spec"
+
+
+def priced_start(rows, experiment):
+    """Where the priced tuning starts: the gains of FBLC with integral action tuned on
+    the plain cost, in this run or else in the committed results (from the paper's
+    gains, the priced cost stalls at gains far too low; the plain optimum is a
+    continuation's first stage)."""
+    if "fblc-integral" in rows:
+        return rows["fblc-integral"]["gains"]
+    path = RESULTS / ("deployable_spec.json" if experiment == "rlc-timevarying"
+                      else f"deployable_spec_{experiment}.json")
+    doc = json.loads(path.read_text())
+    return doc["laws"]["fblc-integral"]["gains"]
 
 
 def lowest_load(profiles, horizon, points=1001):
@@ -128,22 +149,28 @@ def main(argv=None):
                     help="fblc-integral-spec's cost weight on the miss of the specification "
                          "(band_excess)")
     ap.add_argument("--laws", nargs="*", default=None,
-                    choices=sorted({law for laws in LAWS.values() for law in laws}),
+                    choices=sorted({law for laws in LAWS.values() for law in laws} | {PRICED}),
                     help="default: every law of the experiment")
     ap.add_argument("--out", default=None,
                     help="default benchmarks/results/deployable_spec.json, "
                          "deployable_spec_generator.json for the generator")
     args = ap.parse_args(argv)
     laws = LAWS[args.experiment] if args.laws is None else args.laws
-    out = args.out or ("benchmarks/results/deployable_spec.json"
-                       if args.experiment == "rlc-timevarying"
-                       else f"benchmarks/results/deployable_spec_{args.experiment}.json")
+    stem = "deployable_spec" + ("" if args.experiment == "rlc-timevarying"
+                                else f"_{args.experiment}")
+    out = args.out or str(RESULTS / (stem + ("_priced" if list(laws) == [PRICED] else "")
+                                     + ".json"))
     jax.config.update("jax_enable_x64", True)
 
     rows = {}
     for law in laws:
         cfg, spec, problem, train, val = problem_for(args.experiment, law, args.profiles,
                                                      args.steps, args.spec_weight)
+        start = None
+        if law == PRICED:
+            start = priced_start(rows, args.experiment)
+            problem = dataclasses.replace(
+                problem, controller=problem.controller_with(jnp.asarray(start)))
         spec_band = float(problem.band)
         plant = problem.plant
         if not rows:
@@ -169,7 +196,7 @@ def main(argv=None):
             stop_reason=res.stop_reason, iterations=res.steps, tune_wall_s=wall,
             samples=args.samples, meets=int(np.sum(ok)), share=float(np.mean(ok)),
             statuses=statuses, misses=misses(ev, ok, spec_band, lowest),
-            spec_weight=float(cfg.spec_weight),
+            spec_weight=float(cfg.spec_weight), start=start,
             settling_median=float(np.median(np.asarray(ev["metrics"]["settling_time"]))),
             # over the samples that ended ok (a failed one has no steady state)
             steady_state_error_p99=float(np.quantile(

@@ -1,11 +1,14 @@
 r"""A guard on the exact sampled loop's stability, for tuning on the averaged model.
 
 The averaged digital model (`ej.Digital`) carries the delay and the hold as continuous
-dynamics, but the law's own state evolves continuously where the processor advances it
-by one Euler step a period. Its fast mode (the RLC's map back, whose rate grows with the
-gains and as the current falls) is stable in the averaged model at any gain and
-unstable in the processor once it passes about $2/T_s$: tuned on the averaged model
-alone, the gains run to their bounds and the sampled loop collapses there.
+dynamics and the law's own state as a continuous state. The processor instead samples
+the state once a period, holds its command and advances the law's state by one step.
+Where the loop is fast against the period, these part: at light load on the RLC (the map
+back's mode grows as the inductor current falls) the sampled loop goes unstable at gains
+the averaged model still finds stable, and more so with the explicit Euler update of the
+law's state (`Digital(law_update="euler")`), whose own mode leaves the unit circle once
+it is faster than $2/T_s$. Tuned on the averaged model alone the gains run past what the
+sampled loop takes.
 
 `SampledStability` adds to every profile's cost a penalty on the sampled loop's modes:
 the eigenvalues $\mu_i$ of the one-period map's Jacobian (`ej.sampled_modes`), at the
@@ -18,7 +21,10 @@ a pole-placement region in the z-plane: modes that shrink by at least $r$ each p
 (fast, whatever their phase), or slow ones in the disc tangent to the unit circle at
 $1$ (a continuous mode $e^{(-\zeta\omega + j\omega)T_s}$ lies there when its damping
 ratio exceeds about $\omega T_s/2$). Its complement holds the multipliers near $-1$
-(the Euler update's instability) and every unstable one. The penalty is
+(the explicit Euler update's instability), the complex pairs that the delay and the
+hold push out of the circle at light load and high gains (at 300 W and 10 kHz, (1e5,
+1e4) has a pair at $|\mu| = 1.02$, at about 5 800 rad/s, which a zero delay puts back
+inside) and every other unstable one. The penalty is
 
 $$w \sum_i \max(0, h_i)^2, \qquad h_i = \min(|\mu_i| - r,\ |\mu_i - \tfrac12| - \tfrac12),$$
 
@@ -42,8 +48,8 @@ class SampledStability(eqx.Module):
     - `weight` $w$ > 0 (default 1e3): the penalty's weight, in units of the cost.
     - `radius` $r$ in (0, 1) (default 0.5): fast modes must shrink by at least this
       factor per period; a multiplier on the negative real axis is admissible down to
-      $-r$, so the default keeps a gain margin of about 3 on the Euler update's mode
-      (which goes unstable at $-1$).
+      $-r$, so the default keeps a gain margin of about 3 on the explicit Euler
+      update's mode (which goes unstable at $-1$).
     - `points` (default 64): the instants of the horizon at which the profile's load
       is read for its lowest power.
     """
