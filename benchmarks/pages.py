@@ -1338,7 +1338,8 @@ for _law in _LM_LAWS:
 
 # ------------------------------------------- the deployable problem's specification
 
-_DS_LAWS = ("fblc-integral", "fblc", "smc", "brayton-moser", "proportional", "droop")
+_DS_LAWS = ("fblc-integral", "fblc", "smc", "brayton-moser", "proportional", "droop",
+            "fblc-integral-spec")
 
 
 def _ds(doc, law):
@@ -1363,6 +1364,28 @@ for _law in _DS_LAWS:
         _ds(doc, a)["exact"]["ok"], _ds(doc, a)["exact"]["meets"],
         f" ({_ds(doc, a)['exact']['disagree']} unlike the averaged model)"
         if _ds(doc, a)["exact"]["disagree"] else " (as in the averaged model)"))
+
+
+def _misses(row):
+    """Why the samples that miss the specification miss it."""
+    m = row["misses"]
+    failed = f"{count(m['failed'])} failed"
+    if m["failed"]:
+        failed += f" ({count(m['failed_regenerating'])} on a regenerating load)"
+    return f"{failed}, {count(m['late'])} late, {count(m['off'])} off the band"
+
+
+for _law in _DS_LAWS:
+    figure(f"ds_misses_{_law}")(lambda doc, a=_law: _misses(_ds(doc, a)))
+    figure(f"ds_weight_{_law}")(lambda doc, a=_law: num(_ds(doc, a)["spec_weight"], 3))
+    figure(f"ds_start_{_law}")(lambda doc, a=_law: ", ".join(
+        f"{n.replace('law.', '')} = {num(g, 3)}"
+        for n, g in zip(_ds(doc, a)["names"], _ds(doc, a)["start"])))
+
+
+@figure("ds_regenerating")
+def _ds_regenerating(doc):
+    return count(doc["regenerating_samples"])
 
 
 def _small(x):
