@@ -145,7 +145,7 @@ def main(argv=None):
     ap.add_argument("--exact", type=int, default=32,
                     help="samples of each law also run in the exact sampled loop")
     ap.add_argument("--experiment", default="rlc-timevarying", choices=tuple(LAWS))
-    ap.add_argument("--spec-weight", type=float, default=100.0,
+    ap.add_argument("--spec-weight", type=float, default=1e4,
                     help="fblc-integral-spec's cost weight on the miss of the specification "
                          "(band_excess)")
     ap.add_argument("--laws", nargs="*", default=None,
