@@ -175,6 +175,23 @@ class _Float(click.FloatRange):
 FINITE = _Float()
 POSITIVE = _Float(min=0.0, min_open=True)
 NONNEGATIVE = _Float(min=0.0)
+
+
+class _Gains(click.ParamType):
+    """Comma-separated positive numbers, as a tuple."""
+
+    name = "GAINS"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        try:
+            out = tuple(float(v) for v in str(value).split(","))
+        except ValueError:
+            self.fail(f"{value!r} is not a comma-separated list of numbers", param, ctx)
+        if not all(math.isfinite(v) and v > 0 for v in out):
+            self.fail(f"{value!r}: every gain must be finite and > 0", param, ctx)
+        return out
 COUNT = click.IntRange(min=1)
 SEED = click.IntRange(min=0)
 
@@ -351,6 +368,13 @@ def paper(out, strict, **options):
 @_option(TuneConfig, "integral", "--integral/--no-integral",
          help="FBLC with integral action on the output error (gains law.K1, law.K2, KI; "
               "anti-windup under the limits).")
+@_option(TuneConfig, "spec_weight", type=NONNEGATIVE,
+         help="Price the miss of the study's settling specification in the cost (the "
+              "weight of its band_excess term; 0: not priced). From the paper's gains it "
+              "can stall low: continue a plain run with --start.")
+@_option(TuneConfig, "start", type=_Gains(),
+         help="The gains to start from, comma-separated in the run's order (e.g. "
+              "'15398,633,1.04' for law.K1, law.K2, KI) (default: the paper's)")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):
@@ -358,8 +382,11 @@ def tune(out, resume, strict, **options):
     from energyjax import tuning as tn
     from .tune import failures, run
 
+    from .tune import check_start
+
     with _user_errors(ValueError, TypeError):
         cfg = TuneConfig(**options)
+        check_start(cfg)
     ctx = click.get_current_context()
     out = out or _default_out(ctx, f"results/tune/{cfg.experiment}-{cfg.controller}"
                                    + ("-integral" if cfg.integral else ""))

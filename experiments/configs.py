@@ -136,7 +136,10 @@ class TuneConfig:
 
     `spec_weight` (`--spec-weight`, default 0) prices the miss of the study's settling
     specification (its band from `spec_settling` [s] on, default 3 s: the Monte Carlo
-    report's) in the cost, as its `band_excess` term (`tuning.CostWeights`)."""
+    report's) in the cost, as its `band_excess` term (`tuning.CostWeights`). From the
+    paper's gains a priced cost can stall at gains far too low: tune without it first and
+    continue from there with `start` (`--start`: the gains to start from, in the run's
+    order, e.g. `law.K1, law.K2, KI`; default the paper's)."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -160,6 +163,7 @@ class TuneConfig:
     integral: bool = False
     spec_weight: float = 0.0
     spec_settling: float = 3.0
+    start: tuple | None = None
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
@@ -195,6 +199,13 @@ class TuneConfig:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.start is not None:
+            start = tuple(self.start)
+            if not start or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                    and math.isfinite(v) and v > 0 for v in start):
+                raise ValueError(f"start (the gains to start from) must be finite positive "
+                                 f"numbers, got {self.start!r}")
+            object.__setattr__(self, "start", tuple(float(v) for v in start))
         if self.bounds is not None:
             lo, hi = self.bounds
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):

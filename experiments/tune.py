@@ -39,11 +39,9 @@ from .report import (METRIC_COLUMNS, NULL_NOTE, fmt, label, markdown_table, nonf
 #: the conventional benchmarks' parameters that `controller="benchmark"` tunes
 
 
-def build(cfg: TuneConfig):
-    """`(spec, problem, train, validation)` for a run."""
-    spec = study(cfg.experiment)
-    plant = spec.plant
-    scales = spec.cost_scales
+def _controller_and_bounds(spec, cfg: TuneConfig):
+    """`(controller, params, bounds)` of a run: the controller from its paper gains, the
+    names it tunes (`None`: the default ones) and `(lower, upper)` of each."""
     params = None
     if cfg.controller == "benchmark":
         controller = spec.benchmark[1]
@@ -61,6 +59,39 @@ def build(cfg: TuneConfig):
             controller = ej.IntegralAction(controller, KI=1.0)
         n = 3 if cfg.integral else 2
         bounds = (np.full(n, lo), np.full(n, hi))
+    return controller, params, bounds
+
+
+def check_start(cfg: TuneConfig, spec=None):
+    """Refuse a `cfg.start` that does not fit the gains the run tunes (their number, their
+    bounds): `ValueError` naming them."""
+    if cfg.start is None:
+        return
+    spec = study(cfg.experiment) if spec is None else spec
+    controller, params, (lo, hi) = _controller_and_bounds(spec, cfg)
+    if params is not None:
+        names = tuple(params)
+    elif isinstance(controller, ej.IntegralAction):
+        names = tuple(f"law.{n}" for n in type(controller.law).tunable_names()) + ("KI",)
+    else:
+        names = type(controller).tunable_names()
+    if len(cfg.start) != len(names):
+        raise ValueError(f"start: {len(names)} gains are tuned ({', '.join(names)}), "
+                         f"got {len(cfg.start)}: {list(cfg.start)}")
+    start = np.asarray(cfg.start)
+    if not np.all((start > np.asarray(lo)) & (start < np.asarray(hi))):
+        raise ValueError(f"start: the gains {', '.join(names)} = {list(cfg.start)} must "
+                         f"lie inside their bounds {np.asarray(lo).tolist()} .. "
+                         f"{np.asarray(hi).tolist()}")
+
+
+def build(cfg: TuneConfig):
+    """`(spec, problem, train, validation)` for a run."""
+    spec = study(cfg.experiment)
+    plant = spec.plant
+    scales = spec.cost_scales
+    controller, params, bounds = _controller_and_bounds(spec, cfg)
+    check_start(cfg, spec)
     limits = spec.limits if cfg.limits else None
     if limits is not None:
         width = (0.01 * float(limits.u_max - limits.u_min) if cfg.limit_width is None
@@ -79,6 +110,9 @@ def build(cfg: TuneConfig):
         specification=(ej.Specification(spec.band, cfg.spec_settling) if cfg.spec_weight
                        else None),
     )
+    if cfg.start is not None:
+        problem = dataclasses.replace(
+            problem, controller=problem.controller_with(jnp.asarray(cfg.start, float)))
     train, val = tn.train_validation(plant, spec.family, spec.initial, cfg.n_train,
                                      cfg.n_val, seed=cfg.seed)
     spread = deployed_spread(spec, cfg)
@@ -367,6 +401,13 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     else:
         runs = [(f"{label} paper gains", paper_c, result.initial_gains),
                 (f"{label} tuned", tuned_c, result.gains)]
+    if cfg.start is not None:
+        # the rows at the initial gains are at the given start, not the paper's
+        runs = [(n.replace("paper gains", "start gains").replace("paper's", "start"), c, g)
+                if g is not None else (n, c, g) for n, c, g in runs]
+        if cfg.integral:
+            runs.insert(1, (f"{label} with integral action, start", paper_c,
+                            result.initial_gains))
     bench_name, bench = spec.benchmark
     if cfg.controller != "benchmark":
         runs.append((f"{bench_name} (benchmark)", bench, None))
@@ -406,7 +447,8 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     payload = dict(
         config=dict(dataclasses.asdict(cfg), learning_rate=cfg.resolved_learning_rate),
         names=list(names),
-        paper_gains=dict(zip(names, map(float, result.initial_gains))),
+        **{"start_gains" if cfg.start is not None else "paper_gains":
+           dict(zip(names, map(float, result.initial_gains)))},
         tuned_gains=dict(zip(names, map(float, result.gains))),
         active_bounds=on_bound,
         digital=None if problem.digital is None else problem.digital.as_dict(),

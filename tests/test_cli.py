@@ -211,6 +211,26 @@ def test_tune_with_integral_action_tunes_three_gains_beside_the_paper_law(fakes,
     assert "rlc-constant, FBLC with integral action" in r.stdout
 
 
+def test_tune_continues_from_a_start_with_the_miss_priced(fakes, tmp_path):
+    out = tmp_path / "run"
+    r = invoke(*TUNE, "--integral", "--start", "200,50,2", "--spec-weight", "100",
+               "--out", out)
+    assert r.exit_code == 0, (r.output, r.exception)
+    gains = strict_json((out / "gains.json").read_text())
+    assert gains["start_gains"] == {"law.K1": 200.0, "law.K2": 50.0, "KI": 2.0}
+    assert gains["config"]["spec_weight"] == 100.0
+    assert gains["weights"]["band_excess"] == 100.0
+    assert {"FBLC paper gains", "FBLC with integral action, start",
+            "FBLC with integral action, tuned"} <= set(gains["validation"])
+    for bad, says in ((("--start", "1,2"), "3 gains are tuned (law.K1, law.K2, KI), got 2"),
+                      (("--start", "1e9,1,1"), "must lie inside their bounds"),
+                      (("--start", "1,x,1"), "is not a comma-separated list of numbers"),
+                      (("--spec-weight", "-1"), "-1")):
+        r = invoke(*TUNE, "--integral", *bad, "--out", tmp_path / "bad")
+        assert r.exit_code == 2, (bad, r.output)
+        assert says in r.stderr and "Traceback" not in r.output
+
+
 def _resume(tuned, tmp_path, *extra, edit=None):
     out = tmp_path / "run"
     shutil.copytree(tuned[0], out)
