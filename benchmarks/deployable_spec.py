@@ -211,13 +211,15 @@ def main(argv=None):
                        ok_disagree=int(np.sum((ex_status == ej.Status.OK)
                                               != (ev["status"][:args.exact] == ej.Status.OK)))))
         print(law, rows[law], flush=True)
-    doc = dict(experiment=args.experiment, laws=rows,
-               regenerating_samples=int(np.sum(lowest < 0)),
-               spec=dict(settling_s=3.0, band=spec_band),
-               meta=dict(provenance(), command="python " + " ".join(sys.argv),
-                         profiles=args.profiles, steps=args.steps, samples=args.samples,
-                         spec_weight=args.spec_weight))
-    write_json(out, doc)
+        # written after every law: a run that is stopped keeps the laws it finished
+        doc = dict(experiment=args.experiment, laws=rows,
+                   regenerating_samples=int(np.sum(lowest < 0)),
+                   spec=dict(settling_s=3.0, band=spec_band),
+                   meta=dict(provenance(), command="python " + " ".join(sys.argv),
+                             profiles=args.profiles, steps=args.steps, samples=args.samples,
+                             spec_weight=args.spec_weight,
+                             complete=len(rows) == len(laws)))
+        write_json(out, doc)
     return 0
 
 
