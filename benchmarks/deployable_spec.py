@@ -161,6 +161,8 @@ def main(argv=None):
     out = args.out or str(RESULTS / (stem + ("_priced" if list(laws) == [PRICED] else "")
                                      + ".json"))
     jax.config.update("jax_enable_x64", True)
+    # the code's state at the start: the results file this run writes is not part of it
+    origin = provenance()
 
     rows = {}
     for law in laws:
@@ -215,7 +217,7 @@ def main(argv=None):
         doc = dict(experiment=args.experiment, laws=rows,
                    regenerating_samples=int(np.sum(lowest < 0)),
                    spec=dict(settling_s=3.0, band=spec_band),
-                   meta=dict(provenance(), command="python " + " ".join(sys.argv),
+                   meta=dict(origin, command="python " + " ".join(sys.argv),
                              profiles=args.profiles, steps=args.steps, samples=args.samples,
                              spec_weight=args.spec_weight,
                              complete=len(rows) == len(laws)))
