@@ -151,6 +151,9 @@ def main(argv=None):
     ap.add_argument("--laws", nargs="*", default=None,
                     choices=sorted({law for laws in LAWS.values() for law in laws} | {PRICED}),
                     help="default: every law of the experiment")
+    ap.add_argument("--keep-others", action="store_true",
+                    help="keep the rows of the laws not run from the results file already "
+                         "there (each row says the commit it was run at)")
     ap.add_argument("--out", default=None,
                     help="default benchmarks/results/deployable_spec.json, "
                          "deployable_spec_generator.json for the generator")
@@ -164,7 +167,11 @@ def main(argv=None):
     # the code's state at the start: the results file this run writes is not part of it
     origin = provenance()
 
-    rows = {}
+    rows, kept = {}, {}
+    if args.keep_others and Path(out).is_file():
+        before = json.loads(Path(out).read_text())
+        kept = {k: dict(v, git_commit=v.get("git_commit", before["meta"]["git_commit"]))
+                for k, v in before["laws"].items() if k not in laws}
     for law in laws:
         cfg, spec, problem, train, val = problem_for(args.experiment, law, args.profiles,
                                                      args.steps, args.spec_weight)
@@ -199,6 +206,7 @@ def main(argv=None):
             samples=args.samples, meets=int(np.sum(ok)), share=float(np.mean(ok)),
             statuses=statuses, misses=misses(ev, ok, spec_band, lowest),
             spec_weight=float(cfg.spec_weight), start=start,
+            git_commit=origin["git_commit"],
             settling_median=float(np.median(np.asarray(ev["metrics"]["settling_time"]))),
             # over the samples that ended ok (a failed one has no steady state)
             steady_state_error_p99=float(np.quantile(
@@ -214,7 +222,7 @@ def main(argv=None):
                                               != (ev["status"][:args.exact] == ej.Status.OK)))))
         print(law, rows[law], flush=True)
         # written after every law: a run that is stopped keeps the laws it finished
-        doc = dict(experiment=args.experiment, laws=rows,
+        doc = dict(experiment=args.experiment, laws=dict(kept, **rows),
                    regenerating_samples=int(np.sum(lowest < 0)),
                    spec=dict(settling_s=3.0, band=spec_band),
                    meta=dict(origin, command="python " + " ".join(sys.argv),
