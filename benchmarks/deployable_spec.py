@@ -175,11 +175,11 @@ def main(argv=None):
     for law in laws:
         cfg, spec, problem, train, val = problem_for(args.experiment, law, args.profiles,
                                                      args.steps, args.spec_weight)
-        start = None
+        initial = None
         if law == PRICED:
-            start = priced_start(rows, args.experiment)
+            initial = priced_start(rows, args.experiment)
             problem = dataclasses.replace(
-                problem, controller=problem.controller_with(jnp.asarray(start)))
+                problem, controller=problem.controller_with(jnp.asarray(initial)))
         spec_band = float(problem.band)
         plant = problem.plant
         if not rows:
@@ -205,7 +205,7 @@ def main(argv=None):
             stop_reason=res.stop_reason, iterations=res.steps, tune_wall_s=wall,
             samples=args.samples, meets=int(np.sum(ok)), share=float(np.mean(ok)),
             statuses=statuses, misses=misses(ev, ok, spec_band, lowest),
-            spec_weight=float(cfg.spec_weight), start=start,
+            spec_weight=float(cfg.spec_weight), start=initial,
             git_commit=origin["git_commit"],
             settling_median=float(np.median(np.asarray(ev["metrics"]["settling_time"]))),
             # over the samples that ended ok (a failed one has no steady state)

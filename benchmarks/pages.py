@@ -1360,14 +1360,17 @@ for _law in _DS_LAWS:
     figure(f"ds_sse_{_law}")(lambda doc, a=_law: _small(_ds(doc, a)["steady_state_error_p99"]))
     figure(f"ds_failed_{_law}")(lambda doc, a=_law: count(
         _ds(doc, a)["samples"] - _ds(doc, a)["statuses"].get("ok", 0)))
-    figure(f"ds_exact_{_law}")(lambda doc, a=_law: "{} end ok, {} meet{}".format(
-        _ds(doc, a)["exact"]["ok"], _ds(doc, a)["exact"]["meets"],
+    figure(f"ds_exact_{_law}")(lambda doc, a=_law: "{} of {} end ok, {} meet{}".format(
+        _ds(doc, a)["exact"]["ok"], _ds(doc, a)["exact"]["samples"],
+        _ds(doc, a)["exact"]["meets"],
         f" ({_ds(doc, a)['exact']['disagree']} unlike the averaged model)"
         if _ds(doc, a)["exact"]["disagree"] else " (as in the averaged model)"))
 
 
 def _misses(row):
     """Why the samples that miss the specification miss it."""
+    if "misses" not in row:  # a row from a run before the misses were counted
+        return "–"
     m = row["misses"]
     failed = f"{count(m['failed'])} failed"
     if m["failed"]:
