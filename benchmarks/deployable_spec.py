@@ -196,6 +196,13 @@ def main(argv=None):
         ev = evaluate(run, controller, test, n_save=1001)
         mc_wall = time.perf_counter() - start
         ok = meets(ev, spec_band)
+        at_start = {}
+        if initial is not None:  # the priced row: where it started, on the same samples
+            ev0 = evaluate(run, problem.controller_with(jnp.asarray(initial)), test,
+                           n_save=1001)
+            ok0 = meets(ev0, spec_band)
+            at_start = dict(start_share=float(np.mean(ok0)), start_meets=int(np.sum(ok0)),
+                            start_misses=misses(ev0, ok0, spec_band, lowest))
         exact = dataclasses.replace(run, digital=dataclasses.replace(run.digital, exact=True))
         ex_status, ex_ok = exact_runs(exact, controller, test, args.exact, spec_band)
         statuses = {ej.status_name(s): int(np.sum(ev["status"] == s))
@@ -205,7 +212,7 @@ def main(argv=None):
             stop_reason=res.stop_reason, iterations=res.steps, tune_wall_s=wall,
             samples=args.samples, meets=int(np.sum(ok)), share=float(np.mean(ok)),
             statuses=statuses, misses=misses(ev, ok, spec_band, lowest),
-            spec_weight=float(cfg.spec_weight), start=initial,
+            spec_weight=float(cfg.spec_weight), start=initial, **at_start,
             git_commit=origin["git_commit"],
             settling_median=float(np.median(np.asarray(ev["metrics"]["settling_time"]))),
             # over the samples that ended ok (a failed one has no steady state)

@@ -1380,6 +1380,11 @@ def _misses(row):
 
 for _law in _DS_LAWS:
     figure(f"ds_misses_{_law}")(lambda doc, a=_law: _misses(_ds(doc, a)))
+    figure(f"ds_start_misses_{_law}")(
+        lambda doc, a=_law: _misses(dict(misses=_ds(doc, a)["start_misses"])))
+    figure(f"ds_start_share_{_law}")(lambda doc, a=_law: "{} % ({} of {})".format(
+        num(100 * _ds(doc, a)["start_share"], 3), count(_ds(doc, a)["start_meets"]),
+        count(_ds(doc, a)["samples"])))
     figure(f"ds_weight_{_law}")(lambda doc, a=_law: num(_ds(doc, a)["spec_weight"], 3))
     figure(f"ds_start_{_law}")(lambda doc, a=_law: ", ".join(
         f"{n.replace('law.', '')} = {num(g, 3)}"

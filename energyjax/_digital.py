@@ -110,13 +110,15 @@ class Digital(eqx.Module):
       held and applied after the delay ($\le T_s$), the integration restarted at each
       instant. The reference for the averaged model, and far dearer over long horizons.
     - `law_update`: how the processor advances the law's own state $c$ over a period in
-      the exact sampled loop: `"implicit"` (default), the linearly implicit Euler step
-      $c_{k+1} = c_k + T_s (I - T_s J)^{-1} \dot c_k$ with $J = \partial \dot c/\partial
-      c$ at the sample (one small linear solve per period: for the RLC's map back, one
-      division), stable for every decaying mode of the law's state; or `"euler"`,
-      $c_{k+1} = c_k + T_s \dot c_k$, stable only for modes slower than $2/T_s$: the
-      RLC's map back, whose mode grows as the current falls, breaks it at light load
-      (below about 300 W at 10 kHz at the deployable gains). The averaged model is
+      the exact sampled loop: `"euler"` (default), $c_{k+1} = c_k + T_s \dot c_k$, stable
+      only for modes slower than $2/T_s$: the RLC's map back, whose mode grows as the
+      current falls, breaks it at light load (below about 300 W at 10 kHz at the
+      deployable gains); or `"implicit"`, the linearly implicit Euler step $c_{k+1} = c_k
+      + T_s (I - T_s J)^{-1} \dot c_k$ with $J = \partial \dot c/\partial c$ at the
+      sample (one small linear solve per period: for the RLC's map back, one division),
+      stable for every decaying mode of the law's state. Not yet the default: with it the
+      tuning's guard no longer holds the gains of FBLC with integral action on the
+      time-varying RLC (see the docs' page on digital control). The averaged model is
       continuous and takes no update rule.
     """
 
@@ -126,10 +128,10 @@ class Digital(eqx.Module):
     sensor_bandwidth: jnp.ndarray | None = None
     noise: MeasurementNoise | None = None
     exact: bool = eqx.field(static=True, default=False)
-    law_update: str = eqx.field(static=True, default="implicit")
+    law_update: str = eqx.field(static=True, default="euler")
 
     def __init__(self, period, delay=None, pade=2, sensor_bandwidth=None, noise=None,
-                 exact=False, law_update="implicit"):
+                 exact=False, law_update="euler"):
         self.period = jnp.asarray(period, float)
         self.delay = self.period if delay is None else jnp.asarray(delay, float)
         if pade not in (1, 2):

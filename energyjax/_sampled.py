@@ -4,8 +4,8 @@ r"""The exact sampled loop: the law at the sampling instants, its output held an
 processor runs it. At each instant $t_k = t_0 + kT_s$ the law reads the measurement (the
 filtered sensors' state, or the state plus the noise) and computes its command $u_k$ and
 its own state's rate; its own state then advances by one step over the period (what
-the processor computes: the linearly implicit Euler step by default, explicit Euler with
-`Digital(law_update="euler")`). The plant receives the previous command until
+the processor computes: explicit Euler by default, the linearly implicit Euler step with
+`Digital(law_update="implicit")`). The plant receives the previous command until
 $t_k + t_d$ and $u_k$ from then to $t_{k+1}$ (zero-order hold after the computation
 delay $t_d \le T_s$), saturated by the loop's limits. The plant (with the sensors'
 filters and the cost integrals) is integrated by the loop's solver over each piece of a
@@ -245,8 +245,8 @@ def sampled_modes(plant, load, controller, digital, *, y_ref, x=None, u0=None, t
 
     ```python
     modes = ej.sampled_modes(ej.InverterRLC(), ej.ConstantLoad(300.0),
-                             ej.FeedbackLinearization(3.6e5, 3.1e4), ej.Digital(1e-4),
-                             y_ref=80.0)
+                             ej.FeedbackLinearization(3.6e5, 3.1e4),
+                             ej.Digital(1e-4, law_update="implicit"), y_ref=80.0)
     modes.spectral_radius  # 1.19: the exact loop is unstable at these gains
     ```
     """
