@@ -106,7 +106,7 @@ class Specification(eqx.Module):
     r"""A settling specification: the output inside $y^{ref} \pm$ `band` from
     `settling_time` [s] (absolute, from $t = 0$) to the end of the horizon.
 
-    - `met(sol, status=...)`: whether a solution meets it: it ended `ok`, its
+    - `met(sol)`: whether a solution meets it: it ended `ok`, its
       `settling_time` is at most `settling_time` and its `steady_state_error` (the mean
       over the last tenth) within `band`: the Monte Carlo report's rule.
     - `excess(t, err)`: the integrand of the `band_excess` quadrature that `simulate(...,
