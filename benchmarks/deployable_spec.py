@@ -4,6 +4,8 @@ Carlo over loads, initial states and plants, under the digital implementation.
     python benchmarks/deployable_spec.py     # writes benchmarks/results/deployable_spec.json
     python benchmarks/deployable_spec.py --experiment generator   # ..._generator.json
     python benchmarks/deployable_spec.py --laws fblc-integral-spec  # ..._priced.json
+    python benchmarks/deployable_spec.py --laws fblc-integral-spec --handover 0.05
+                                                          # ..._priced_handover.json
     python benchmarks/deployable_spec.py --samples 100 --profiles 8 --steps 5 --out /tmp/d.json
 
 Each law is tuned on `energyjax tune`'s deployable problem for the time-varying RLC
@@ -19,7 +21,10 @@ integral action once more, its cost pricing the miss of the specification
 on), from the gains the plain cost tuned (this run's, or the committed results'). On the
 generator (`--experiment generator`: sampled at 10 ms, under its valve travel limit,
 with the integral's anti-windup) the laws are FBLC with integral action, FBLC, SMC and
-the droop governor.
+the droop governor. `--handover WIDTH` (the RLC's FBLC laws) tunes and runs them with
+`ej.Handover(ej.Proportional(), WIDTH)`: below WIDTH [A] of inductor current the
+proportional law steers, so a regenerating load no longer stops the map back
+(`_handover` appended to the file's name).
 
 Every tuned law then runs on the same `--samples` held-out samples (loads and initial
 states from the study's family, seed 1000; plants within ±10 % of the model, seed 1001,
@@ -56,16 +61,18 @@ LAWS = {"rlc-timevarying": ("fblc-integral", "fblc", "smc", "brayton-moser", "pr
         "generator": ("fblc-integral", "fblc", "smc", "droop")}
 
 
-def problem_for(experiment, law, n, steps, spec_weight=0.0):
+def problem_for(experiment, law, n, steps, spec_weight=0.0, handover=None):
     """`(cfg, spec, problem, train, val)` of one law's deployable tuning
     (`fblc-integral-spec`: FBLC with integral action, its cost pricing the miss of the
-    specification with weight `spec_weight`)."""
+    specification with weight `spec_weight`; `handover`: the FBLC laws' hand-over width
+    [A], or `None`)."""
     controller = {"fblc-integral": "fblc", "fblc-integral-spec": "fblc",
                   "brayton-moser": "benchmark", "droop": "benchmark",
                   "proportional": "benchmark"}.get(law, law)
     cfg = TuneConfig(experiment=experiment, controller=controller, n_train=n, n_val=n,
                      steps=steps, integral=law.startswith("fblc-integral"),
-                     spec_weight=spec_weight if law == "fblc-integral-spec" else 0.0)
+                     spec_weight=spec_weight if law == "fblc-integral-spec" else 0.0,
+                     handover=handover if law.startswith("fblc") else None)
     spec, problem, train, val = build(cfg)
     if law == "proportional":
         pi = ej.Proportional()
@@ -151,6 +158,9 @@ def main(argv=None):
     ap.add_argument("--laws", nargs="*", default=None,
                     choices=sorted({law for laws in LAWS.values() for law in laws} | {PRICED}),
                     help="default: every law of the experiment")
+    ap.add_argument("--handover", type=float, default=None, metavar="WIDTH",
+                    help="the FBLC laws with ej.Handover(ej.Proportional(), WIDTH [A]) "
+                         "(RLC only; default: the paper's map back)")
     ap.add_argument("--keep-others", action="store_true",
                     help="keep the rows of the laws not run from the results file already "
                          "there (each row says the commit it was run at)")
@@ -161,7 +171,10 @@ def main(argv=None):
     laws = LAWS[args.experiment] if args.laws is None else args.laws
     stem = "deployable_spec" + ("" if args.experiment == "rlc-timevarying"
                                 else f"_{args.experiment}")
+    if args.handover is not None and args.experiment != "rlc-timevarying":
+        ap.error("--handover serves the RLC's map back only")
     out = args.out or str(RESULTS / (stem + ("_priced" if list(laws) == [PRICED] else "")
+                                     + ("" if args.handover is None else "_handover")
                                      + ".json"))
     jax.config.update("jax_enable_x64", True)
     # the code's state at the start: the results file this run writes is not part of it
@@ -174,7 +187,8 @@ def main(argv=None):
                 for k, v in before["laws"].items() if k not in laws}
     for law in laws:
         cfg, spec, problem, train, val = problem_for(args.experiment, law, args.profiles,
-                                                     args.steps, args.spec_weight)
+                                                     args.steps, args.spec_weight,
+                                                     args.handover)
         initial = None
         if law == PRICED:
             initial = priced_start(rows, args.experiment)
@@ -234,7 +248,7 @@ def main(argv=None):
                    spec=dict(settling_s=3.0, band=spec_band),
                    meta=dict(origin, command="python " + " ".join(sys.argv),
                              profiles=args.profiles, steps=args.steps, samples=args.samples,
-                             spec_weight=args.spec_weight,
+                             spec_weight=args.spec_weight, handover=args.handover,
                              complete=len(rows) == len(laws)))
         write_json(out, doc)
     return 0

@@ -63,6 +63,7 @@ _EXPORTS = {
         "_metrics": ("METRIC_NAMES", "Specification", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
         "_limits": ("Limits",),
+        "_handover": ("Handover",),
         "_digital": ("Digital", "MeasurementNoise"),
         "_sampled": ("SampledModes", "sampled_modes"),
         "_loop_gain": ("LoopGain", "loop_gain"),
@@ -186,6 +187,7 @@ if TYPE_CHECKING:
     from ._metrics import metrics as metrics
     from ._metrics import settling_time as settling_time
     from ._limits import Limits as Limits
+    from ._handover import Handover as Handover
     from ._digital import Digital as Digital
     from ._digital import MeasurementNoise as MeasurementNoise
     from ._sampled import SampledModes as SampledModes

@@ -19,6 +19,7 @@ from ._controllers.energy import (
 )
 from ._digital import Digital
 from ._energy import lift, quadratic_form
+from ._handover import Handover
 from ._limits import Limits
 from ._loads import AbstractLoad, ConstantLoad
 from ._metrics import Specification
@@ -41,7 +42,9 @@ class ClosedLoop(eqx.Module):
     the controller is designed on (`None`: the plant itself, a perfect model);
     `limits`, the actuator and state limits (`Limits`; `None`: none); `digital`, the
     controller's digital implementation (`Digital`; `None`: continuous); `specification`
-    (`Specification`; `None`: none), which adds the `band_excess` quadrature."""
+    (`Specification`; `None`: none), which adds the `band_excess` quadrature; `handover`
+    (`Handover`; `None`: none), the conventional law that steers where the energy law's
+    map back is singular."""
 
     plant: AbstractPlant
     load: AbstractLoad
@@ -53,6 +56,7 @@ class ClosedLoop(eqx.Module):
     limits: Limits | None = None
     digital: Digital | None = None
     specification: Specification | None = None
+    handover: Handover | None = None
 
     def __check_init__(self):
         if not isinstance(self.plant, AbstractPlant):
@@ -107,6 +111,46 @@ class ClosedLoop(eqx.Module):
                                                               Specification):
             raise TypeError(f"specification must be energyjax.Specification or None, got "
                             f"{type(self.specification).__name__}")
+        if self.handover is not None:
+            self._check_handover()
+
+    def _check_handover(self):
+        hand = self.handover
+        if not isinstance(hand, Handover):
+            raise TypeError(f"handover must be energyjax.Handover or None, got "
+                            f"{type(hand).__name__}")
+        if not self.controller.uses_energy_map:
+            raise TypeError(f"handover: {type(self.controller).__name__} has no map back to "
+                            f"hand over (a Handover serves an energy law)")
+        if _exact_sign(self.controller):
+            raise NotImplementedError(
+                "exact-sign SMC with a handover: its two-phase solve assumes the paper's "
+                "map back; use a boundary layer (TanhSwitch or SaturationSwitch)")
+        if type(self.plant).map_back_equation is AbstractPlant.map_back_equation:
+            raise NotImplementedError(
+                f"handover: {type(self.plant).__name__} does not write its map back as "
+                f"a * c_dot = b (AbstractPlant.map_back_equation)")
+        kind = hand.fallback.plant_type
+        if kind is not None and not isinstance(self.plant, kind):
+            raise TypeError(f"Handover.fallback {type(hand.fallback).__name__} is written for "
+                            f"{kind.__name__}, got plant {type(self.plant).__name__}")
+        n_x = len(self.plant.state_names)
+        c_f = hand.fallback.init_state(self, jnp.ones((n_x,)), jnp.ones(()))
+        if jnp.shape(c_f) != (0,):
+            raise TypeError(f"Handover.fallback must be a law without a state of its own, "
+                            f"got {type(hand.fallback).__name__} with a state of shape "
+                            f"{jnp.shape(c_f)}")
+
+    def map_back(self, t, x, c, evaluate):
+        """`(u, c_dot, weight)`: the plant's map back (`energy_to_input`) of the energy
+        control that `evaluate` gives, and the energy law's share of it (1 without a
+        handover; with one, `Handover.weight`)."""
+        if self.handover is None:
+            u, c_dot = self.plant.energy_to_input(x, c, evaluate)
+            return u, c_dot, jnp.ones(())
+        u, a, b = self.plant.map_back_equation(x, c, evaluate)
+        u_f, _ = self.handover.fallback.input_and_rate(t, x, jnp.zeros((0,)), self)
+        return u, self.handover.rate(a, b, u, u_f), self.handover.weight(a)
 
     @property
     def quadrature_names(self) -> tuple[str, ...]:

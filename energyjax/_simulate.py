@@ -116,6 +116,7 @@ def simulate(
     limits: Limits | None = None,
     digital: Digital | None = None,
     specification=None,
+    handover=None,
     communication=None,
     saves_per_period: int = 1,
     batching: AbstractBatching | None = None,
@@ -173,6 +174,10 @@ def simulate(
       whose miss is integrated as the quadrature `band_excess`,
       $\int_{t \ge t_s} \max(0, |y - y^{ref}| - \text{band})^2 dt$ (what a tuning cost
       prices with `CostWeights.band_excess`). Default `None`: no such quadrature.
+    - `handover`: `Handover(fallback, width)`, a conventional law that steers where an
+      energy law's map back is singular (the RLC at zero inductor current: a start-up
+      from rest, a regenerating load); the solve then has no `SINGULAR_CONTROL_MAP`
+      stop. Default `None`: the paper's map back, stopped where it is singular.
     - `batching`: `None` (default) solves one sample. `Chunks(size, devices)` or
       `Pooled(lanes, devices)` solve a batch: `x0` has shape `(n, n_x)`, an array leaf of
       `plant`, `load`, `controller`, `exogenous`, `model` or `limits` whose leading axis
@@ -212,7 +217,7 @@ def simulate(
         from .network._solve import solve_network
 
         loop_only = dict(y_ref=y_ref, u0=u0, exogenous=exogenous, model=model, limits=limits,
-                         digital=digital, specification=specification)
+                         digital=digital, specification=specification, handover=handover)
         given = [k for k, v in loop_only.items() if v is not None]
         given += [k for k, v, d in (("interactions", interactions, True),
                                     ("overshoot_band", overshoot_band, 0.0))
@@ -242,7 +247,8 @@ def simulate(
         return _simulate_batched(
             plant, load, controller, x0, t1, batching, y_ref=y_ref, u0=u0,
             exogenous=exogenous, model=model, limits=limits, digital=digital,
-            specification=specification, overshoot_band=overshoot_band, adjoint=adjoint,
+            specification=specification, handover=handover, overshoot_band=overshoot_band,
+            adjoint=adjoint,
             kw=dict(t0=t0, ts=ts, n_save=n_save, solver=solver,
                     stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
                     interactions=interactions, map_tol=map_tol))
@@ -254,6 +260,7 @@ def simulate(
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
         jnp.asarray(overshoot_band, dtype=float), model, limits, digital, specification,
+        handover,
     )
     _check_digital(loop, x0, u0, t0, t1)
     args = (loop, x0, t1)
@@ -330,7 +337,8 @@ def _check_digital(loop, x0, u0, t0, t1):
 
 
 def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, exogenous,
-                      model, limits, digital, specification, overshoot_band, adjoint, kw):
+                      model, limits, digital, specification, handover, overshoot_band, adjoint,
+                      kw):
     """`simulate` over a batch (`x0` of shape `(n, n_x)`) by `batching`."""
     x0 = jnp.asarray(x0, dtype=float)
     if x0.ndim != 2 or x0.shape[0] < 1:
@@ -346,6 +354,7 @@ def _simulate_batched(plant, load, controller, x0, t1, batching, *, y_ref, u0, e
     loop = ClosedLoop(
         plant, load, controller, exogenous, jnp.asarray(y_ref, dtype=float),
         jnp.asarray(overshoot_band, dtype=float), model, limits, digital, specification,
+        handover,
     )
 
     def per_sample(a):
@@ -601,7 +610,7 @@ def _stop_conditions(loop, map_tol):
     which a margin falls below `map_tol` (a root find on a near-singular condition can
     fail)."""
     conds = {"port": lambda lp, t, y: lp.plant.port_margin(y["x"]) < map_tol}
-    if loop.controller.uses_energy_map:
+    if loop.controller.uses_energy_map and loop.handover is None:
         conds["map"] = lambda lp, t, y: lp.plant.map_margin(y["x"]) < map_tol
     return conds
 

@@ -375,6 +375,11 @@ def paper(out, strict, **options):
 @_option(TuneConfig, "start", type=_Gains(),
          help="The gains to start from, comma-separated in the run's order (e.g. "
               "'15398,633,1.04' for law.K1, law.K2, KI) (default: the paper's)")
+@_option(TuneConfig, "handover", type=POSITIVE,
+         help="FBLC on the RLC: below this inductor current [A] the proportional law "
+              "steers the input, so the loop runs through zero current (a regenerating "
+              "load, a start from rest) instead of stopping (default: none, the paper's "
+              "map back).")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):

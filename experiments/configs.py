@@ -139,7 +139,12 @@ class TuneConfig:
     report's) in the cost, as its `band_excess` term (`tuning.CostWeights`). From the
     paper's gains a priced cost can stall at gains far too low: tune without it first and
     continue from there with `start` (`--start`: the gains to start from, in the run's
-    order, e.g. `law.K1, law.K2, KI`; default the paper's)."""
+    order, e.g. `law.K1, law.K2, KI`; default the paper's).
+
+    `handover` (`--handover`, the RLC's FBLC only; default `None`: the paper's map back)
+    is the width [A] of inductor current below which the proportional controller steers
+    the input (`ej.Handover(ej.Proportional(), handover)`): the loop runs through zero
+    current (a load that regenerates, a start from rest) instead of stopping."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -164,6 +169,7 @@ class TuneConfig:
     spec_weight: float = 0.0
     spec_settling: float = 3.0
     start: tuple | None = None
+    handover: float | None = None
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
@@ -192,6 +198,12 @@ class TuneConfig:
         for name in ("smc_width", "rtol", "atol", "learning_rate", "limit_width"):
             _check_positive(name, getattr(self, name),
                             optional=name in ("smc_width", "learning_rate", "limit_width"))
+        if self.handover is not None:
+            _check_positive("handover", self.handover)
+            if self.controller != "fblc" or not self.experiment.startswith("rlc"):
+                raise ValueError(f"handover (the width of the hand-over to the proportional "
+                                 f"law) serves the RLC's FBLC only, got controller "
+                                 f"{self.controller!r} on {self.experiment!r}")
         for name in ("spec_weight", "spec_settling"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (

@@ -113,6 +113,9 @@ def build(cfg: TuneConfig):
     if cfg.start is not None:
         problem = dataclasses.replace(
             problem, controller=problem.controller_with(jnp.asarray(cfg.start, float)))
+    if cfg.handover is not None:
+        problem = dataclasses.replace(
+            problem, handover=ej.Handover(ej.Proportional(), cfg.handover))
     train, val = tn.train_validation(plant, spec.family, spec.initial, cfg.n_train,
                                      cfg.n_val, seed=cfg.seed)
     spread = deployed_spread(spec, cfg)
@@ -136,9 +139,14 @@ def deployed_spread(spec, cfg: TuneConfig) -> float:
 def deployment_lines(spec, problem, cfg: TuneConfig) -> list[str]:
     """What the run assumes of the hardware, one line each, with where each value
     comes from (the report prints them)."""
+    hand = [] if problem.handover is None else [
+        f"hand-over (--handover): below {float(problem.handover.width):g} A of inductor "
+        f"current the {type(problem.handover.fallback).__name__} law steers the input "
+        f"(followed within {float(problem.handover.tau):g} s), where the paper's map back "
+        f"is singular (an integral action holds meanwhile)"]
     if problem.digital is None:
         return ["the paper's idealised problem (--ideal): the continuous law on exact "
-                "measurements, the plant its model"]
+                "measurements, the plant its model"] + hand
     d = problem.digital
     lines = [f"digital implementation: period {float(d.period):g} s, delay "
              f"{float(d.delay):g} s, averaged (Padé order {d.pade}); sensor filter "
@@ -151,7 +159,8 @@ def deployment_lines(spec, problem, cfg: TuneConfig) -> list[str]:
         lines.append(f"stability guard: the exact sampled loop's modes at each profile's "
                      f"lowest load kept within |mu| <= {float(st.radius):g} or "
                      f"|mu - 1/2| <= 1/2 (penalty weight {float(st.weight):g})")
-    return lines + ["where the values come from: " + "; ".join(spec.deployment.sources)]
+    return lines + hand + ["where the values come from: "
+                           + "; ".join(spec.deployment.sources)]
 
 
 # -- evaluation on the validation profiles ---------------------------------------
@@ -420,7 +429,10 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         if exact_sign and (exact_limits is not None or problem.digital is not None):
             name = f"{name} (continuous, without limits)"
         limited = dataclasses.replace(problem, limits=None if exact_sign else exact_limits,
-                                      digital=None if exact_sign else problem.digital)
+                                      digital=None if exact_sign else problem.digital,
+                                      # a conventional law has no map back to hand over
+                                      handover=(problem.handover
+                                                if controller.uses_energy_map else None))
         ev = evaluate(limited, controller, val, cfg.n_save)
         evs[name] = ev
         rows[name] = (_gain_str(names, gains) if gains is not None else
@@ -452,6 +464,9 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         tuned_gains=dict(zip(names, map(float, result.gains))),
         active_bounds=on_bound,
         digital=None if problem.digital is None else problem.digital.as_dict(),
+        handover=None if problem.handover is None else dict(
+            fallback=type(problem.handover.fallback).__name__,
+            width=float(problem.handover.width), tau=float(problem.handover.tau)),
         plant_spread=deployed_spread(spec, cfg),
         limits=None if problem.limits is None else {
             ("tuned_with_width" if k == "width" else k): v

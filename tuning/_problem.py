@@ -124,6 +124,8 @@ class TuningProblem(eqx.Module):
     - `specification`: `ej.Specification(band, settling_time)` or `None` (default): the
       settling specification whose miss the cost's `band_excess` term prices (the
       integral of the output's excess over the band from the settling time on).
+    - `handover`: `ej.Handover(fallback, width)` or `None` (default): the conventional
+      law that steers where the energy law's map back is singular (see `ej.simulate`).
     """
 
     plant: ej.AbstractPlant
@@ -146,6 +148,7 @@ class TuningProblem(eqx.Module):
     digital: ej.Digital | None = None
     stability: SampledStability | None = None
     specification: ej.Specification | None = None
+    handover: ej.Handover | None = None
 
     def __check_init__(self):
         if self.specification is not None and not isinstance(self.specification,
@@ -227,6 +230,7 @@ class TuningProblem(eqx.Module):
             model=None if own is None else self.plant,
             digital=self.digital,
             specification=self.specification,
+            handover=self.handover,
         )
 
     def sample_cost(self, theta, profile, adjoint=None):

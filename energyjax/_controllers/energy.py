@@ -68,7 +68,8 @@ class AbstractEnergyController(AbstractController):
             q = loop.control_quantities(t, x, u)
             return self.energy_control(q), q.xdot
 
-        return loop.plant.energy_to_input(x, c, evaluate)
+        u, c_dot, _ = loop.map_back(t, x, c, evaluate)
+        return u, c_dot
 
 
 class FeedbackLinearization(AbstractEnergyController):
@@ -211,7 +212,9 @@ class IntegralAction(AbstractEnergyController):
     between them under a smooth saturation, so the cost stays differentiable). The
     slope is taken at the input the law commands with the integral running, and the
     reference's rates use the same scaled rate. A rate-limited actuator's slewing is
-    not seen by the anti-windup.
+    not seen by the anti-windup. Under a `Handover` the rate is scaled as well by the
+    energy law's share of the map back (`Handover.weight`): the integral holds while
+    the fallback law steers.
 
     The controller's state is the wrapped law's followed by $\xi$ (starts at 0).
 
@@ -259,11 +262,13 @@ class IntegralAction(AbstractEnergyController):
                                 (E_ref, p_ref, pdot_ref))
                 return self.law.energy_control(q), q.xdot
 
-            return loop.plant.energy_to_input(x, c_law, evaluate)
+            return loop.map_back(t, x, c_law, evaluate)
 
         slope = jnp.ones_like(err)
         if loop.limits is not None:
-            u, _ = command(slope)
+            u, _, _ = command(slope)
             slope = jax.grad(loop.limits.saturate)(u)
-        u, c_dot = command(slope)
+        if loop.handover is not None:  # the integral holds while the fallback steers
+            slope = slope * command(slope)[2]
+        u, c_dot, _ = command(slope)
         return u, jnp.concatenate([c_dot, jnp.reshape(slope * err, (1,))])

@@ -172,6 +172,18 @@ class AbstractPlant(eqx.Module):
         controllers rely on (eqs. esp1–esp3).
         """
 
+    def map_back_equation(self, x: State, c: State, evaluate) -> tuple[RealScalar, State,
+                                                                       State]:
+        r"""The map back written as the linear equation $a \odot \dot c = b$ that it
+        solves, for a map that integrates its input (`c = (u,)`): returns `(u, a, b)`,
+        with `energy_to_input`'s `c_dot` $= b / a$, singular where $a = 0$ (the RLC's
+        $a = i_1$, $b = u \dot i_1 - u_z$). `Handover` blends its regularised solution
+        with a conventional law near the singularity. Optional: a plant that does not
+        write its map back so raises."""
+        raise NotImplementedError(
+            f"{type(self).__name__} does not write its map back as a * c_dot = b "
+            f"(AbstractPlant.map_back_equation): a Handover needs it")
+
     @abc.abstractmethod
     def energy_map_init(self, x0: State, u0: Scalar) -> State:
         """Initial state of the map back, shape `(n_map_states,)`."""

@@ -115,9 +115,13 @@ class InverterRLC(AbstractPlant):
         return jnp.stack([load_power / y, y])
 
     def energy_to_input(self, x, c, evaluate):
+        u, a, b = self.map_back_equation(x, c, evaluate)
+        return u, b / a
+
+    def map_back_equation(self, x, c, evaluate):
         u = c[0]
         u_z, xdot = evaluate(u)
-        return u, jnp.stack([(u * xdot[0] - u_z) / x[0]])
+        return u, x[0:1], jnp.stack([u * xdot[0] - u_z])
 
     def energy_map_init(self, x0, u0):
         return jnp.reshape(jnp.asarray(u0, dtype=float), (1,))
