@@ -92,6 +92,7 @@ nav:
       - Write a component: guides/write-a-component.md
       - Tune gains: guides/tune-gains.md
       - Digital control: guides/digital.md
+      - Start from rest and regenerating loads: guides/start-up.md
       - Build a DC network: guides/networks.md
       - Run a Monte Carlo: guides/monte-carlo.md
       - Run on GPUs and several hosts: guides/gpus-and-hosts.md

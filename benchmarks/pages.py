@@ -1413,6 +1413,39 @@ def _ds_profiles(doc):
     return count(doc["meta"]["profiles"])
 
 
+# ------------------------------------------------ start-ups from rest (hand-over)
+
+_HO_LAWS = ("fblc-paper", "fblc-tuned", "fblc-integral-priced")
+_HO_STARTS = ("rest-1kW", "rest-30W", "discharged")
+_HO_WIDTHS = {"none": None, "0.05": 0.05, "0.5": 0.5, "2": 2.0}
+
+
+def _ho_rows(doc, law, start):
+    return [r for r in doc["rows"] if r["law"] == law and r["start"] == start]
+
+
+def _ho_cell(doc, law, start, width):
+    """How one start-up ends: its status (and when a stop came), its settling time."""
+    (row,) = [r for r in _ho_rows(doc, law, start) if r["width"] == width]
+    if row["status"] != "ok":
+        where = "at t = 0" if row["t_final"] == 0 else f"at {num(row['t_final'])} s"
+        return f"{row['status'].replace('_', ' ')} {where}"
+    t = row["settling_time"]
+    settled = ("stays in the band" if t == 0 else f"settles in {num(t)} s"
+               if t is not None and math.isfinite(t) else "not settled")
+    return settled + ("" if row["meets"] else " (misses)")
+
+
+for _law in _HO_LAWS:
+    for _start in _HO_STARTS:
+        for _w, _width in _HO_WIDTHS.items():
+            figure(f"ho_{_law}_{_start}_{_w}")(
+                lambda doc, a=_law, b=_start, w=_width: _ho_cell(doc, a, b, w))
+        figure(f"ho_max_i_{_law}_{_start}")(lambda doc, a=_law, b=_start: span(
+            [r["max_i"] for r in _ho_rows(doc, a, b) if r["max_i"] is not None],
+            suffix=" A"))
+
+
 # ------------------------------------------------------- the sampled loop's modes
 
 _MODE_GAINS = {"paper": [10.0, 10.0], "tuned": [9949.0, 3244.0], "wide": [19000.0, 5969.0],
