@@ -298,6 +298,14 @@ class ClosedLoop(eqx.Module):
             u = self.limits.saturate(u)
         return u, (u_c, c_dot)
 
+    def digital_input(self, t, y):
+        """The input the plant receives under the digital implementation, from the
+        loop's states `y` (`"x"`, `"c"`, the delay's `"d"`, the filtered sensors `"s"`
+        where there are filters)."""
+        dg = self.digital
+        z = y["s"] if dg.filtered else dg.measured(t, y["x"])
+        return self.digital_command(t, z, y["c"], y["d"])[0]
+
     def initial_digital(self, t, x, c):
         """The digital implementation's initial states: the delay at rest at the initial
         command, the filtered sensors (if any) at `x`."""

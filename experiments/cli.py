@@ -561,6 +561,9 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
 @_option(NetworkConfig, "horizon", type=POSITIVE, help="Simulated time [s].")
 @_option(NetworkConfig, "period", type=NONNEGATIVE,
          help="Sampled communication: zero-order hold at this period [ms]; 0: ideal.")
+@_option(NetworkConfig, "sampling", type=NONNEGATIVE,
+         help="Every source's law run digitally at this sampling period [us], averaged "
+              "with a one-period delay; 0: continuous.")
 @_option(NetworkConfig, "rates", "--rates/--no-rates",
          help="Ideal communication: the controllers receive the draw's rates too "
               "(--no-rates: the draw alone).")

@@ -361,7 +361,10 @@ class NetworkConfig:
       proportional law with K_v = 5).
     - `horizon` [s]; `period` [ms]: sampled communication (zero-order hold) at this
       period, 0 for ideal; `rates`: with ideal communication, whether the controllers
-      receive the draw's rates too (`False`: the draw alone, `ej.Ideal(rates=False)`).
+      receive the draw's rates too (`False`: the draw alone, `ej.Ideal(rates=False)`);
+      `sampling` [µs]: every source's law run digitally at this sampling period, averaged
+      with a one-period delay (`Network.with_digital(ej.Digital(...))`), 0 (default) for
+      continuous.
     - A load step of `step` W at node `step_node` (default: the case's third node) at
       `step_time` s (a sigmoid of rate 200/s); `unplug`: a node cut off from
       `unplug_start` to `unplug_end` s (`None`: none).
@@ -377,6 +380,7 @@ class NetworkConfig:
     horizon: float = 1.0
     period: float = 0.0
     rates: bool = True
+    sampling: float = 0.0
     K1: float = 10.0
     K2: float = 10.0
     M0: float = 5.4
@@ -409,7 +413,8 @@ class NetworkConfig:
         _check_choice("NetworkConfig", "controller", self.controller, NETWORK_CONTROLLERS)
         for name in ("horizon", "K1", "K2", "M0", "M1", "smc_width", "band"):
             _check_positive(f"NetworkConfig.{name}", getattr(self, name))
-        for name in ("period", "droop_R", "step_time", "unplug_start", "unplug_end"):
+        for name in ("period", "sampling", "droop_R", "step_time", "unplug_start",
+                     "unplug_end"):
             v = getattr(self, name)
             if not (_finite_number(v) and v >= 0):
                 raise ValueError(f"NetworkConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -423,6 +428,9 @@ class NetworkConfig:
         if self.period > 0 and self.controller == "none":
             raise ValueError("NetworkConfig.period: sampled communication needs a controller "
                              "at the sources (controller is 'none')")
+        if self.sampling > 0 and self.controller == "none":
+            raise ValueError("NetworkConfig.sampling: a digital implementation needs a "
+                             "controller at the sources (controller is 'none')")
         if self.unplug is not None and not self.unplug_end > self.unplug_start:
             raise ValueError(f"NetworkConfig.unplug_end must be > unplug_start, got "
                              f"{self.unplug_end!r} <= {self.unplug_start!r}")

@@ -49,13 +49,17 @@ def build(cfg: NetworkConfig):
             raise ValueError(f"unplug {cfg.unplug!r} is not a node of {cfg.case} "
                              f"({', '.join(net.nodes)})")
         net = net.unplug(cfg.unplug, cfg.unplug_start, cfg.unplug_end)
+    if cfg.sampling > 0:
+        net = net.with_digital(ej.Digital(cfg.sampling * 1e-6))
     return net
 
 
 def _communication(cfg):
+    digital = f", sampled at {cfg.sampling:g} µs" if cfg.sampling > 0 else ""
     if cfg.period > 0:
-        return f"T_c = {cfg.period:g} ms"
-    return "ideal communication" + ("" if cfg.rates else ", the draw without its rates")
+        return f"T_c = {cfg.period:g} ms" + digital
+    return ("ideal communication" + ("" if cfg.rates else ", the draw without its rates")
+            + digital)
 
 
 def simulate(cfg: NetworkConfig, net, n_save):

@@ -277,6 +277,58 @@ def test_a_one_node_network_is_the_single_loop():
                                    atol=1e-9)
 
 
+def _one_node(digital):
+    load = ej.ConstantLoad(1000.0) + ej.SigmoidStep(300.0, 1.0, 5.0)
+    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(K1, K2))
+    return ej.Network(("a",), {"a": src}, {}, [], {"a": load}).with_digital(digital), load
+
+
+def test_a_one_node_network_under_a_digital_implementation_is_the_sampled_single_loop():
+    """Every source's law averaged at 10 kHz with a one-period delay: on one node, the
+    single loop's `simulate(..., digital=...)`, delay states included."""
+    dg = ej.Digital(1e-4, pade=1)
+    net, load = _one_node(dg)
+    y0 = net.initial_state()
+    assert y0["d"].shape == (1, 1)
+    y0 = dict(y0, x=y0["x"].at[0, 1].set(79.0))
+    ts = jnp.linspace(0.0, 1.0, 11)
+    sol = ej.simulate(net, y0, 1.0, ts=ts)
+    ref = ej.simulate(ej.InverterRLC(), load, ej.FeedbackLinearization(K1, K2), y0["x"][0],
+                      1.0, y_ref=80.0, u0=y0["c"][0, 0], ts=ts, interactions=False,
+                      digital=dg)
+    cont = ej.simulate(ej.InverterRLC(), load, ej.FeedbackLinearization(K1, K2), y0["x"][0],
+                       1.0, y_ref=80.0, u0=y0["c"][0, 0], ts=ts, interactions=False)
+    assert ej.status_name(ref.status) == "ok" and sol.result == dfx.RESULTS.successful
+    np.testing.assert_allclose(sol.ys["x"][:, 0], ref.x, rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(sol.ys["c"][:, 0], ref.c, rtol=1e-7, atol=1e-7)
+    assert float(jnp.max(jnp.abs(cont.x - ref.x))) > 1e-2  # the delay shows
+
+
+def test_a_digital_implementation_the_network_cannot_take_is_refused():
+    net, _ = _one_node(None)
+    with pytest.raises(NotImplementedError, match="exact sampled loop"):
+        net.with_digital(ej.Digital(1e-4, exact=True))
+    with pytest.raises(NotImplementedError, match="noise"):
+        net.with_digital(ej.Digital(1e-4, noise=ej.MeasurementNoise(0.1, 1e4)))
+    with pytest.raises(TypeError, match="energyjax.Digital"):
+        net.with_digital(1e-4)
+    with pytest.raises(ej.NetworkError, match="no controllers"):
+        ej.ring4().with_digital(ej.Digital(1e-4))
+    dig = net.with_digital(ej.Digital(1e-4))
+    y0 = dig.initial_state()
+    with pytest.raises(ValueError, match="lacks the digital implementation's states"):
+        ej.simulate(dig, {k: v for k, v in y0.items() if k != "d"}, 1.0)
+    coarse = net.with_digital(ej.Digital(1e-2))
+    with pytest.raises(ValueError, match="too coarse"):
+        ej.simulate(coarse, coarse.initial_state(), 1.0)
+    from energyjax.experiments.configs import NetworkConfig
+
+    assert NetworkConfig(sampling=100.0).sampling == 100.0  # `energyjax network --sampling`
+    for bad in (dict(sampling=-1.0), dict(sampling=100.0, controller="none")):
+        with pytest.raises(ValueError, match="sampling"):
+            NetworkConfig(**bad)
+
+
 def _jacobian_eigenvalues(net):
     from jax.flatten_util import ravel_pytree
 

@@ -18,10 +18,13 @@ plant's steady input at its reference (`Source.v_ref`, for `Source.nominal_load`
 
 State `y = {"x": (sources, plant states), "v": (buses,), "i": (lines,)}`, with
 `"c": (sources, controller states)` and `"q": (sources, cost integrals)` where the sources
-run controllers; the node voltages are gathered from the sources' port variables and the
-buses' states.
+run controllers, and `"d": (sources, delay states)` (and `"s": (sources, sensor states)`
+with filtered sensors) where they run under a digital implementation
+(`Network.with_digital`); the node voltages are gathered from the sources' port variables
+and the buses' states.
 """
 
+import copy
 import dataclasses
 from collections.abc import Mapping, Sequence
 
@@ -34,6 +37,7 @@ import optimistix as optx
 from .._closed_loop import _PASSIVE, ClosedLoop
 from .._controllers import AbstractController
 from .._controllers.energy import ExactSign, IntegralAction, SlidingMode
+from .._digital import Digital
 from .._energy import PortPower
 from .._loads import AbstractLoad, ConstantLoad, SigmoidStep
 from .._plants import AbstractPlant
@@ -263,6 +267,7 @@ class Network(eqx.Module):
     trip_end: jnp.ndarray
     trip_factor: jnp.ndarray
     trip_ramp: jnp.ndarray
+    digital: Digital | None = None  # every controlled source's (`with_digital`)
 
     def __init__(self, nodes: Sequence[str], sources: Mapping[str, Source],
                  buses: Mapping[str, float], lines: Sequence[Line],
@@ -326,9 +331,47 @@ class Network(eqx.Module):
 
         def make(s, d):
             return ClosedLoop(s.plant, d, s.controller, ConstantLoad(0.0),
-                              jnp.asarray(s.v_ref, float), jnp.zeros(()))
+                              jnp.asarray(s.v_ref, float), jnp.zeros(()),
+                              digital=self.digital)
 
         return jax.vmap(make, in_axes=(0, NodeDraw(None, 0, 0, 0)))(self.sources, draw)
+
+    def with_digital(self, digital: Digital | None) -> "Network":
+        r"""The network with every source's controller run under `digital` (`Digital`,
+        the averaged model: the delay of its command by $t_d + T_s/2$ as a Padé
+        approximant, and filtered sensors if it has a `sensor_bandwidth`), as
+        `simulate(..., digital=...)` runs a single loop's; `None`: continuous. Each source
+        samples its own state; what it receives from its node is as the communication
+        gives it. `initial_state` then carries the delay's states `"d"` (and the sensors'
+        `"s"`), at rest at each source's initial command.
+
+        Refused: a network without controllers (there is no law to sample), the exact
+        sampled loop (`exact=True`: not implemented at a network's sources; the averaged
+        model is) and measurement noise (one seed would give every source the same
+        noise)."""
+        if digital is not None:
+            if not isinstance(digital, Digital):
+                raise TypeError(f"digital must be energyjax.Digital or None, got "
+                                f"{type(digital).__name__}")
+            if not self.controlled:
+                raise NetworkError("with_digital: the sources run no controllers, so there "
+                                   "is no law to sample")
+            if digital.exact:
+                raise NotImplementedError(
+                    "the exact sampled loop (Digital(exact=True)) at a network's sources is "
+                    "not implemented: use the averaged model (exact=False)")
+            if digital.noise is not None:
+                raise NotImplementedError(
+                    "measurement noise at a network's sources: one seed would give every "
+                    "source the same noise; not implemented")
+        out = copy.copy(self)
+        object.__setattr__(out, "digital", digital)  # a frozen module: set on the copy
+        return out
+
+    def _own_states(self, y):
+        """The sources' own states in `y` (plant, controller, cost integrals, and under
+        a digital implementation the delay's and the sensors'), for their loops."""
+        return {k: y[k] for k in ("x", "c", "q", "d", "s") if k in y}
 
     def line_resistance(self, t):
         r"""The lines' resistances at `t`, their trips (`Trip`) applied [Ω]: a line's
@@ -446,6 +489,9 @@ class Network(eqx.Module):
         else:
             draw = self.received(t, held)
         loops = self._loops(t, draw)
+        if self.digital is not None:
+            own = {k: v for k, v in self._own_states(y).items() if k != "q"}
+            return jax.vmap(lambda lp, ys: lp.digital_input(t, ys))(loops, own)
         return jax.vmap(lambda lp, x, c: lp.applied_input(t, x, c)[0])(loops, y["x"], y["c"])
 
     def physics(self, t, y, u):
@@ -499,9 +545,9 @@ class Network(eqx.Module):
             r = self.draws(t, y)
             draw = NodeDraw(jnp.asarray(t, float), r, jnp.zeros_like(r), jnp.zeros_like(r))
         loops = self._loops(t, draw)
-        rates = jax.vmap(lambda lp, x, c, q: lp.vector_field(t, {"x": x, "c": c, "q": q}, None))(
-            loops, y["x"], y["c"], y["q"])
-        return dict(out, c=rates["c"], q=rates["q"])
+        own = self._own_states(y)
+        rates = jax.vmap(lambda lp, ys: lp.vector_field(t, ys, None))(loops, own)
+        return dict(out, **{k: rates[k] for k in own if k != "x"})
 
     def control_quantities(self, t, y, held=None):
         """Each source's `ControlQuantities` (its energy, the reference from its node's
@@ -662,7 +708,8 @@ class Network(eqx.Module):
 
     def initial_state(self, t=0.0):
         """The network at its steady state for the loads at `t` (`equilibrium`), each
-        source's controller state at its plant's steady input there."""
+        source's controller state at its plant's steady input there (under a digital
+        implementation, its delay at rest at that command)."""
         y, r = self.equilibrium(t)
         if self.controlled:
             u0 = jax.vmap(lambda p, y, r: p.steady_input(y, r))(
@@ -672,6 +719,9 @@ class Network(eqx.Module):
             y["c"] = jax.vmap(lambda lp, x, u: lp.controller.init_state(lp.controller_view, x, u))(
                 loops, y["x"], u0)
             y["q"] = jnp.zeros((len(self.source_nodes), len(loops.quadrature_names)))
+            if self.digital is not None:
+                y.update(jax.vmap(lambda lp, x, c: lp.initial_digital(t, x, c))(
+                    loops, y["x"], y["c"]))
         return y
 
 

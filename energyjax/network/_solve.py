@@ -105,6 +105,7 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
         check_positive("dt0 (initial step) [s]", dt0)
     if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
         raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+    _check_digital(network, y0, t0, t1)
     event = dfx.Event(_events(network, map_tol))
     solver = default_solver() if solver is None else solver
     starts = jnp.concatenate([network.trip_start, network.trip_end])
@@ -157,6 +158,31 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
 
 
 _STATS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
+
+
+def _check_digital(network, y0, t0, t1):
+    """Under a digital implementation: the delay's (and sensors') states in `y0`, and
+    `Digital.check_horizon` at every source (each plant linearised at its own state and
+    input, under the power its node draws at `t0`), where the values are concrete."""
+    dg = network.digital
+    if dg is None:
+        return
+    need = ("d", "s") if dg.filtered else ("d",)
+    missing = [k for k in need if k not in y0]
+    if missing:
+        raise ValueError(f"y0 lacks the digital implementation's states {missing} (the "
+                         f"delay's 'd', the filtered sensors' 's'): start from "
+                         f"Network.initial_state() of the network with_digital")
+    try:
+        u = np.asarray(network.source_inputs(t0, y0))
+        r = np.asarray(network.draws(t0, y0))
+        x = np.asarray(y0["x"])
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return  # inside a trace: checked where it is concrete
+    for k in range(x.shape[0]):
+        plant = jax.tree.map(lambda a, k=k: a[k], network.plant)
+        dg.check_horizon(t0, t1, plant, jnp.asarray(x[k]), jnp.asarray(u[k]),
+                         jnp.asarray(r[k]))
 
 
 def _margins(network, y):
