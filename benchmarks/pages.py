@@ -1446,6 +1446,29 @@ for _law in _HO_LAWS:
             suffix=" A"))
 
 
+# --------------------------------------- the networked law run digitally (ring4)
+
+def _nd(doc, gains, link, digital):
+    (row,) = [r for r in doc["rows"]
+              if (r["gains"], r["link"], r["digital"]) == (gains, link, digital)]
+    return row
+
+
+def _nd_cell(doc, gains, link, digital, key):
+    row = _nd(doc, gains, link, digital)
+    if row["status"] != "ok":
+        return f"{row['status'].replace('_', ' ')} at {num(row['t_end'])} s"
+    return _small(row[key])
+
+
+for _g in ("paper", "fast"):
+    for _link in ("ideal", "sampled-1ms"):
+        for _dig in ("continuous", "10kHz", "10kHz-filtered"):
+            for _key in ("peak_error", "final_error"):
+                figure(f"nd_{_g}_{_link}_{_dig}_{_key}")(
+                    lambda doc, g=_g, a=_link, d=_dig, k=_key: _nd_cell(doc, g, a, d, k))
+
+
 # ------------------------------------------------------- the sampled loop's modes
 
 _MODE_GAINS = {"paper": [10.0, 10.0], "tuned": [9949.0, 3244.0], "wide": [19000.0, 5969.0],
