@@ -780,6 +780,29 @@ def test_network_gains_per_source_or_shared_round_trip():
         tn.NetworkTuningProblem(ej.ring4())
 
 
+def test_network_tuning_gradient_under_a_digital_implementation_matches_differences():
+    """Every source's law averaged at 10 kHz (`Network.with_digital`): the delay breaks
+    the law's exact rejection under ideal communication, so the cost has a gradient in
+    the gains; forward mode against central differences (1e-3)."""
+    import diffrax as dfx
+
+    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(10.0, 10.0))
+    net = ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
+                     {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
+    net = net.with_digital(ej.Digital(1e-4))
+    prob = tn.NetworkTuningProblem(net, horizon=0.01, chunk_size=2, rtol=1e-10, atol=1e-10,
+                                   shared=True, gradient="forward", solver=dfx.Tsit5())
+    prof = tn.network_profiles(net, 2, seed=0, horizon=0.01)
+    theta = prob.gain_map.to_theta(jnp.array([10.0, 10.0]))
+    bg = tn.batch_value_and_grad(prob, theta, prof)
+    assert int(bg.n_failed) == 0
+    h = 3e-2
+    fd = [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), prof).cost)
+           - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)
+          for i in range(2)]
+    np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-3)
+
+
 def test_network_batch_gradient_through_a_sampled_link_matches_central_differences():
     """The network's tuning cost through a zero-order hold (per-period solves in a scan)
     differentiated in forward mode equals central differences of its value. The cost is
