@@ -375,6 +375,9 @@ def paper(out, strict, **options):
 @_option(TuneConfig, "start", type=_Gains(),
          help="The gains to start from, comma-separated in the run's order (e.g. "
               "'15398,633,1.04' for law.K1, law.K2, KI) (default: the paper's)")
+@_option(TuneConfig, "staged", "--staged/--no-staged",
+         help="With --spec-weight: tune the plain cost first from the paper's gains "
+              "(results in <out>/plain), then the priced cost from its optimum.")
 @_option(TuneConfig, "handover", type=POSITIVE,
          help="FBLC on the RLC: below this inductor current [A] the proportional law "
               "steers the input, so the loop runs through zero current (a regenerating "
@@ -385,9 +388,7 @@ def paper(out, strict, **options):
 def tune(out, resume, strict, **options):
     """Tune FBLC or SMC gains on a batch of load profiles (optax, forward-mode gradients)."""
     from energyjax import tuning as tn
-    from .tune import failures, run
-
-    from .tune import check_start
+    from .tune import check_start, failures, run, run_staged
 
     with _user_errors(ValueError, TypeError):
         cfg = TuneConfig(**options)
@@ -395,21 +396,25 @@ def tune(out, resume, strict, **options):
     ctx = click.get_current_context()
     out = out or _default_out(ctx, f"results/tune/{cfg.experiment}-{cfg.controller}"
                                    + ("-integral" if cfg.integral else ""))
-    if not resume and (Path(out) / "checkpoint.json").exists():
-        raise click.UsageError(f"{out} already holds a tuning run ({Path(out) / 'checkpoint.json'}): "
+    held = [p for p in (Path(out) / "checkpoint.json", Path(out) / "plain" / "checkpoint.json")
+            if p.exists()]
+    if not resume and held:
+        raise click.UsageError(f"{out} already holds a tuning run ({held[0]}): "
                                "pass '--resume' to continue it, or choose another '--out' (or "
                                "delete the folder) to start over")
     _info(f"energyjax tune {cfg.experiment} {cfg.controller} -> {out}"
           f"{' (resuming)' if resume else ''}; compiling the batch cost and its gradient ...")
     with (_output_folder(out), _user_errors(tn.CheckpointError, hint="'--resume'"),
-          _progressbar(length=cfg.steps, label="tuning", item_show_func=lambda r: r) as bar):
+          _progressbar(length=cfg.steps * (2 if cfg.staged else 1), label="tuning",
+                       item_show_func=lambda r: r) as bar):
         def progress(row):
             bar.update(0 if row["step"] == 0 else 1,
                        f"cost {row['train_cost']:.4g} val {row['val_cost']:.4g} "
                        f"failed {row['train_failed'] + row['val_failed']}"
                        f"{'' if row['accepted'] else ' (rejected)'}")
 
-        payload, table = run(out, cfg, resume=resume, echo=_info, progress=progress)
+        payload, table = (run_staged if cfg.staged else run)(
+            out, cfg, resume=resume, echo=_info, progress=progress)
     click.echo(table)
     _info(f"wrote {out}/{{gains.json,history.csv,convergence.png,before_after.png,"
           "comparison.md,checkpoint.json}")

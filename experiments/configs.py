@@ -139,7 +139,9 @@ class TuneConfig:
     report's) in the cost, as its `band_excess` term (`tuning.CostWeights`). From the
     paper's gains a priced cost can stall at gains far too low: tune without it first and
     continue from there with `start` (`--start`: the gains to start from, in the run's
-    order, e.g. `law.K1, law.K2, KI`; default the paper's).
+    order, e.g. `law.K1, law.K2, KI`; default the paper's), or let `staged=True`
+    (`--staged`) do both: the plain cost tuned first from the paper's gains (its results
+    in `<out>/plain`), the priced cost from its optimum.
 
     `handover` (`--handover`, the RLC's FBLC only; default `None`: the paper's map back)
     is the width [A] of inductor current below which the proportional controller steers
@@ -170,11 +172,12 @@ class TuneConfig:
     spec_settling: float = 3.0
     start: tuple | None = None
     handover: float | None = None
+    staged: bool = False
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
             raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
-        for name in ("limits", "ideal", "integral"):
+        for name in ("limits", "ideal", "integral", "staged"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         _check_positive("period", self.period, optional=True)
@@ -198,6 +201,10 @@ class TuneConfig:
         for name in ("smc_width", "rtol", "atol", "learning_rate", "limit_width"):
             _check_positive(name, getattr(self, name),
                             optional=name in ("smc_width", "learning_rate", "limit_width"))
+        if self.staged and (not self.spec_weight or self.start is not None):
+            raise ValueError(f"staged (the plain cost tuned first, the priced cost from its "
+                             f"optimum) needs spec_weight > 0 and no start, got spec_weight "
+                             f"{self.spec_weight!r} and start {self.start!r}")
         if self.handover is not None:
             _check_positive("handover", self.handover)
             if self.controller != "fblc" or not self.experiment.startswith("rlc"):

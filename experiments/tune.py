@@ -357,6 +357,28 @@ def _paper_gains(law):
     return _gain_str(names, [float(getattr(law, n)) for n in names]) + " (no integral)"
 
 
+def run_staged(out, cfg: TuneConfig, *, resume=False, echo=print, progress=None,
+               callback=None):
+    """`cfg.staged`: `run` on the plain cost from the paper's gains into `<out>/plain`
+    (skipped where its `gains.json` is there already), then on the priced cost from its
+    tuned gains into `out`. `resume` continues whichever stage was stopped."""
+    out = Path(out)
+    plain_out = out / "plain"
+    done = plain_out / "gains.json"
+    if not done.is_file():
+        plain = dataclasses.replace(cfg, spec_weight=0.0, staged=False)
+        echo(f"stage 1 of 2: the plain cost, from the paper's gains -> {plain_out}")
+        run(plain_out, plain, resume=resume and (plain_out / "checkpoint.json").is_file(),
+            echo=echo, progress=progress, callback=callback)
+    payload = json.loads(done.read_text())
+    start = tuple(payload["tuned_gains"].values())
+    priced = dataclasses.replace(cfg, start=start, staged=False)
+    echo(f"stage 2 of 2: the specification's miss priced (weight {cfg.spec_weight:g}), "
+         f"from {', '.join(f'{g:.5g}' for g in start)} -> {out}")
+    return run(out, priced, resume=resume and (out / "checkpoint.json").is_file(),
+               echo=echo, progress=progress, callback=callback)
+
+
 def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progress=None,
         callback=None):
     """Tune, evaluate on the validation profiles, write the results folder.

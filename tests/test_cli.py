@@ -231,6 +231,27 @@ def test_tune_continues_from_a_start_with_the_miss_priced(fakes, tmp_path):
         assert says in r.stderr and "Traceback" not in r.output
 
 
+def test_staged_tune_prices_the_miss_from_the_plain_optimum_and_resumes(fakes, tmp_path):
+    out = tmp_path / "run"
+    r = invoke(*TUNE, "--integral", "--spec-weight", "100", "--staged", "--out", out)
+    assert r.exit_code == 0, (r.output, r.exception)
+    plain = strict_json((out / "plain" / "gains.json").read_text())
+    priced = strict_json((out / "gains.json").read_text())
+    assert plain["config"]["spec_weight"] == 0.0 and plain["weights"]["band_excess"] == 0.0
+    assert priced["config"]["spec_weight"] == 100.0
+    assert priced["start_gains"] == plain["tuned_gains"]
+    assert "stage 1 of 2" in r.stderr and "stage 2 of 2" in r.stderr
+    again = invoke(*TUNE, "--integral", "--spec-weight", "100", "--staged", "--out", out)
+    assert again.exit_code == 2 and "--resume" in again.stderr  # not replaced unasked
+    again = invoke(*TUNE, "--integral", "--spec-weight", "100", "--staged", "--resume",
+                   "--out", out)
+    assert again.exit_code == 0, (again.output, again.exception)
+    assert "stage 1 of 2" not in again.stderr and "stage 2 of 2" in again.stderr
+    for bad in (("--staged",), ("--staged", "--spec-weight", "100", "--start", "200,50,2")):
+        r = invoke(*TUNE, "--integral", *bad, "--out", tmp_path / "bad")
+        assert r.exit_code == 2 and "staged" in r.stderr and "Traceback" not in r.output
+
+
 def _resume(tuned, tmp_path, *extra, edit=None):
     out = tmp_path / "run"
     shutil.copytree(tuned[0], out)
