@@ -1469,6 +1469,30 @@ for _g in ("paper", "fast"):
                     lambda doc, g=_g, a=_link, d=_dig, k=_key: _nd_cell(doc, g, a, d, k))
 
 
+# ------------------------------------------------- what sensor filters cost a gradient
+
+@figure("sg_grad_ratio")
+def _sg_grad_ratio(doc):
+    return fixed(doc["ratios"]["grad"], 1) + "×"
+
+
+@figure("sg_value_ratio")
+def _sg_value_ratio(doc):
+    return fixed2(doc["ratios"]["value"]) + "×"
+
+
+@figure("sg_steps")
+def _sg_steps(doc):
+    r = doc["rows"]
+    return f"{count(r['no filter']['steps'])} and {count(r['filters at 2 kHz']['steps'])}"
+
+
+@figure("sg_states")
+def _sg_states(doc):
+    r = doc["rows"]
+    return f"{r['no filter']['state_dimension']} to {r['filters at 2 kHz']['state_dimension']}"
+
+
 # ------------------------------------------------------- the sampled loop's modes
 
 _MODE_GAINS = {"paper": [10.0, 10.0], "tuned": [9949.0, 3244.0], "wide": [19000.0, 5969.0],
