@@ -89,8 +89,8 @@ class Deployment:
 _SPREAD_SOURCE = ("spread ±10 %: the parameters known to about 10 % (component "
                   "tolerances, a model identified on another unit)")
 _FILTER_SOURCE = ("no sensor filter and no noise by default: the filter's states make "
-                  "the batched gradient several times dearer than the value "
-                  "(benchmarks/sensor_gradient.py), and an adaptive solver resolves every "
+                  "the batched gradient far dearer, the value barely (measured by "
+                  "benchmarks/sensor_gradient.py), and an adaptive solver resolves every "
                   "tone of the noise (Digital control, in the docs)")
 RLC_DEPLOYMENT = Deployment(period=1e-4, sources=(
     "period 100 us: a small inverter's control interrupt runs at its PWM rate, 10-20 kHz",
