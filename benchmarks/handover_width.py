@@ -31,8 +31,8 @@ from energyjax import tuning as tn
 from energyjax.experiments.tune import evaluate
 from energyjax.io import provenance, write_json
 
-sys.path.insert(0, str(Path(__file__).parent))
-from deployable_spec import PRICED, exact_runs, lowest_load, meets, misses, problem_for  # noqa: E402
+# run as a script, its folder is on the import path
+from deployable_spec import PRICED, exact_runs, lowest_load, meets, misses, problem_for
 
 RESULTS = Path(__file__).parent / "results"
 
