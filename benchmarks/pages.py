@@ -1469,6 +1469,23 @@ for _g in ("paper", "fast"):
                     lambda doc, g=_g, a=_link, d=_dig, k=_key: _nd_cell(doc, g, a, d, k))
 
 
+# ------------------------------------------------------ how wide a hand-over
+
+def _hw(doc, width):
+    (row,) = [r for r in doc["rows"] if math.isclose(r["width"], width)]
+    return row
+
+
+for _w in (0.05, 0.5, 1.0, 2.0):
+    figure(f"hw_share_{_w:g}")(lambda doc, w=_w: "{} % ({} of {})".format(
+        num(100 * _hw(doc, w)["share"], 3), count(_hw(doc, w)["meets"]),
+        count(_hw(doc, w)["samples"])))
+    figure(f"hw_misses_{_w:g}")(lambda doc, w=_w: _misses(_hw(doc, w)))
+    figure(f"hw_exact_{_w:g}")(lambda doc, w=_w: "{} of {} end ok, {} meet".format(
+        _hw(doc, w)["exact"]["ok"], _hw(doc, w)["exact"]["samples"],
+        _hw(doc, w)["exact"]["meets"]))
+
+
 # ------------------------------------------------- what sensor filters cost a gradient
 
 @figure("sg_grad_ratio")
