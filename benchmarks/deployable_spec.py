@@ -33,7 +33,8 @@ and the exact input clip. A sample meets the specification where it ends ok, set
 into the study's band (±0.1 V; ±0.1 rad/s on the generator) within 3 s and keeps a
 steady-state error within it (the Monte Carlo report's rule). The first `--exact`
 samples of each law also run in the exact sampled loop at the study's period: how many
-meet the specification there, and on how many the two models disagree. Each law's
+meet the specification there, on how many the two models disagree, and how far apart
+their costs are on the samples that end ok in both. Each law's
 `misses` say why the others miss: failed (of those, on a load that goes negative, which
 reverses the inductor current the RLC's map back divides by), left the band after 3 s
 with a steady state inside it (late), or ended off the band.
@@ -126,12 +127,13 @@ def meets(ev, band, settling=3.0):
             & (np.asarray(m["steady_state_error"]) <= band))
 
 
-def exact_runs(problem, controller, profiles, n, band):
+def exact_runs(problem, controller, profiles, n, band, with_cost=False):
     """The first `n` profiles in the exact sampled loop, one at a time (its number of
     periods must be concrete): each one's status and whether it meets the
-    specification."""
+    specification (`with_cost`: and its trajectory cost, as the averaged evaluation
+    computes it)."""
     ts = jnp.linspace(0.0, problem.horizon, 1001)
-    status, ok = [], []
+    status, ok, cost = [], [], []
     for i in range(n):
         sol = problem.simulate(controller, profiles[i], ts=ts)
         m = ej.metrics(sol, problem.band)
@@ -140,7 +142,21 @@ def exact_runs(problem, controller, profiles, n, band):
                                                            "steady_state_error")})
         status.append(int(sol.status))
         ok.append(bool(meets(ev, band)[0]))
-    return np.asarray(status), np.asarray(ok)
+        cost.append(float(tn.trajectory_cost(sol, problem.weights, problem.scales)[0]))
+    out = np.asarray(status), np.asarray(ok)
+    return out + (np.asarray(cost),) if with_cost else out
+
+
+def cost_agreement(ex_status, ex_cost, ev, n):
+    """The exact loop's cost against the averaged model's on the first `n` samples that
+    end ok in both: the median and largest relative difference, and how many."""
+    both = (ex_status == ej.Status.OK) & (np.asarray(ev["status"][:n]) == ej.Status.OK)
+    if not np.any(both):
+        return dict(samples=0, median=None, max=None)
+    avg = np.asarray(ev["cost"])[:n][both]
+    rel = np.abs(ex_cost[both] - avg) / np.abs(avg)
+    return dict(samples=int(np.sum(both)), median=float(np.median(rel)),
+                max=float(np.max(rel)))
 
 
 def main(argv=None):
@@ -218,7 +234,8 @@ def main(argv=None):
             at_start = dict(start_share=float(np.mean(ok0)), start_meets=int(np.sum(ok0)),
                             start_misses=misses(ev0, ok0, spec_band, lowest))
         exact = dataclasses.replace(run, digital=dataclasses.replace(run.digital, exact=True))
-        ex_status, ex_ok = exact_runs(exact, controller, test, args.exact, spec_band)
+        ex_status, ex_ok, ex_cost = exact_runs(exact, controller, test, args.exact, spec_band,
+                                               with_cost=True)
         statuses = {ej.status_name(s): int(np.sum(ev["status"] == s))
                     for s in np.unique(ev["status"])}
         rows[law] = dict(
@@ -240,7 +257,8 @@ def main(argv=None):
                        ok=int(np.sum(ex_status == ej.Status.OK)),
                        averaged_ok=int(np.sum(ev["status"][:args.exact] == ej.Status.OK)),
                        ok_disagree=int(np.sum((ex_status == ej.Status.OK)
-                                              != (ev["status"][:args.exact] == ej.Status.OK)))))
+                                              != (ev["status"][:args.exact] == ej.Status.OK))),
+                       cost=cost_agreement(ex_status, ex_cost, ev, args.exact)))
         print(law, rows[law], flush=True)
         # written after every law: a run that is stopped keeps the laws it finished
         doc = dict(experiment=args.experiment, laws=dict(kept, **rows),
