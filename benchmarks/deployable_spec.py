@@ -6,6 +6,8 @@ Carlo over loads, initial states and plants, under the digital implementation.
     python benchmarks/deployable_spec.py --laws fblc-integral-spec  # ..._priced.json
     python benchmarks/deployable_spec.py --laws fblc-integral-spec --handover 0.05
                                                           # ..._priced_handover.json
+    python benchmarks/deployable_spec.py --laws fblc-integral-spec --handover 2 --exact 100
+                                                          # ..._priced_handover_2A.json
     python benchmarks/deployable_spec.py --samples 100 --profiles 8 --steps 5 --out /tmp/d.json
 
 Each law is tuned on `energyjax tune`'s deployable problem for the time-varying RLC
@@ -24,7 +26,8 @@ with the integral's anti-windup) the laws are FBLC with integral action, FBLC, S
 the droop governor. `--handover WIDTH` (the RLC's FBLC laws) tunes and runs them with
 `ej.Handover(ej.Proportional(), WIDTH)`: below WIDTH [A] of inductor current the
 proportional law steers, so a regenerating load no longer stops the map back
-(`_handover` appended to the file's name).
+(`_handover` appended to the file's name; `_handover_<WIDTH>A` for a width other than
+0.05 A).
 
 Every tuned law then runs on the same `--samples` held-out samples (loads and initial
 states from the study's family, seed 1000; plants within ±10 % of the model, seed 1001,
@@ -190,7 +193,9 @@ def main(argv=None):
     if args.handover is not None and args.experiment != "rlc-timevarying":
         ap.error("--handover serves the RLC's map back only")
     out = args.out or str(RESULTS / (stem + ("_priced" if list(laws) == [PRICED] else "")
-                                     + ("" if args.handover is None else "_handover")
+                                     + ("" if args.handover is None else "_handover"
+                                        if args.handover == 0.05
+                                        else f"_handover_{args.handover:g}A")
                                      + ".json"))
     jax.config.update("jax_enable_x64", True)
     # the code's state at the start: the results file this run writes is not part of it
