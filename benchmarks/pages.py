@@ -1391,6 +1391,16 @@ for _law in _DS_LAWS:
         for n, g in zip(_ds(doc, a)["names"], _ds(doc, a)["start"])))
 
 
+def _ds_exact_cost(row):
+    c = row["exact"]["cost"]
+    return "{} % (median), {} % at most, over {} samples".format(
+        num(100 * c["median"], 2), num(100 * c["max"], 2), count(c["samples"]))
+
+
+for _law in _DS_LAWS:
+    figure(f"ds_exact_cost_{_law}")(lambda doc, a=_law: _ds_exact_cost(_ds(doc, a)))
+
+
 @figure("ds_regenerating")
 def _ds_regenerating(doc):
     return count(doc["regenerating_samples"])
