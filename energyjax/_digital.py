@@ -181,7 +181,9 @@ class Digital(eqx.Module):
 
     def check_horizon(self, t0, t1, plant, x0, u0, r0):
         """Refuse a delay beyond the horizon and a period too coarse for the plant's
-        fastest open-loop mode, where the values are concrete."""
+        fastest open-loop mode, where the values are concrete. With `x0` of shape
+        `(n, n_x)`, `plant`'s leaves, `u0` and `r0` are stacked over `n` plants (a
+        network's sources), each linearised at its own point: the fastest mode of all."""
         span = _concrete(jnp.asarray(t1, float) - jnp.asarray(t0, float))
         d = _concrete(self.delay)
         if span is not None and d is not None and not float(np.max(d)) < float(span):
@@ -191,7 +193,12 @@ class Digital(eqx.Module):
         xs, us, rs = (_concrete(jnp.asarray(v, float)) for v in (x0, u0, r0))
         if Ts is None or xs is None or us is None or rs is None:
             return
-        jac = jax.jacfwd(lambda x: plant.vector_field(x, us, rs, 0.0))(jnp.asarray(xs))
+        def jacobian(p, x, u, r):
+            return jax.jacfwd(lambda x: p.vector_field(x, u, r, 0.0))(x)
+
+        xs, us, rs = jnp.asarray(xs), jnp.asarray(us), jnp.asarray(rs)
+        jac = jacobian(plant, xs, us, rs) if xs.ndim == 1 else jax.vmap(jacobian)(
+            plant, xs, us, rs)
         fastest = float(np.max(np.abs(np.linalg.eigvals(np.asarray(jac)))))
         if fastest > 0 and float(np.max(Ts)) * fastest > 1.0:
             raise ValueError(

@@ -265,10 +265,13 @@ class IntegralAction(AbstractEnergyController):
             return loop.map_back(t, x, c_law, evaluate)
 
         slope = jnp.ones_like(err)
-        if loop.limits is not None:
-            u, _, _ = command(slope)
-            slope = jax.grad(loop.limits.saturate)(u)
-        if loop.handover is not None:  # the integral holds while the fallback steers
-            slope = slope * command(slope)[2]
+        if loop.limits is not None or loop.handover is not None:
+            # the commanded input (for the saturation's slope) and the energy law's share
+            # of the map back (which does not depend on the slope), from one evaluation
+            u, _, weight = command(slope)
+            if loop.limits is not None:
+                slope = jax.grad(loop.limits.saturate)(u)
+            if loop.handover is not None:  # the integral holds while the fallback steers
+                slope = slope * weight
         u, c_dot, _ = command(slope)
         return u, jnp.concatenate([c_dot, jnp.reshape(slope * err, (1,))])

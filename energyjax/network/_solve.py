@@ -173,16 +173,10 @@ def _check_digital(network, y0, t0, t1):
         raise ValueError(f"y0 lacks the digital implementation's states {missing} (the "
                          f"delay's 'd', the filtered sensors' 's'): start from "
                          f"Network.initial_state() of the network with_digital")
-    try:
-        u = np.asarray(network.source_inputs(t0, y0))
-        r = np.asarray(network.draws(t0, y0))
-        x = np.asarray(y0["x"])
-    except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
-        return  # inside a trace: checked where it is concrete
-    for k in range(x.shape[0]):
-        plant = jax.tree.map(lambda a, k=k: a[k], network.plant)
-        dg.check_horizon(t0, t1, plant, jnp.asarray(x[k]), jnp.asarray(u[k]),
-                         jnp.asarray(r[k]))
+    # every source at once (`check_horizon` takes them stacked); inside a trace it
+    # checks only what is concrete
+    dg.check_horizon(t0, t1, network.plant, y0["x"], network.source_inputs(t0, y0),
+                     network.draws(t0, y0))
 
 
 def _margins(network, y):
