@@ -130,11 +130,10 @@ def meets(ev, band, settling=3.0):
             & (np.asarray(m["steady_state_error"]) <= band))
 
 
-def exact_runs(problem, controller, profiles, n, band, with_cost=False):
+def exact_runs(problem, controller, profiles, n, band):
     """The first `n` profiles in the exact sampled loop, one at a time (its number of
-    periods must be concrete): each one's status and whether it meets the
-    specification (`with_cost`: and its trajectory cost, as the averaged evaluation
-    computes it)."""
+    periods must be concrete): each one's status, whether it meets the specification,
+    and its trajectory cost (as the averaged evaluation computes it)."""
     ts = jnp.linspace(0.0, problem.horizon, 1001)
     status, ok, cost = [], [], []
     for i in range(n):
@@ -146,8 +145,7 @@ def exact_runs(problem, controller, profiles, n, band, with_cost=False):
         status.append(int(sol.status))
         ok.append(bool(meets(ev, band)[0]))
         cost.append(float(tn.trajectory_cost(sol, problem.weights, problem.scales)[0]))
-    out = np.asarray(status), np.asarray(ok)
-    return out + (np.asarray(cost),) if with_cost else out
+    return np.asarray(status), np.asarray(ok), np.asarray(cost)
 
 
 def cost_agreement(ex_status, ex_cost, ev, n):
@@ -239,8 +237,7 @@ def main(argv=None):
             at_start = dict(start_share=float(np.mean(ok0)), start_meets=int(np.sum(ok0)),
                             start_misses=misses(ev0, ok0, spec_band, lowest))
         exact = dataclasses.replace(run, digital=dataclasses.replace(run.digital, exact=True))
-        ex_status, ex_ok, ex_cost = exact_runs(exact, controller, test, args.exact, spec_band,
-                                               with_cost=True)
+        ex_status, ex_ok, ex_cost = exact_runs(exact, controller, test, args.exact, spec_band)
         statuses = {ej.status_name(s): int(np.sum(ev["status"] == s))
                     for s in np.unique(ev["status"])}
         rows[law] = dict(

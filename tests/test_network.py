@@ -256,12 +256,16 @@ def test_from_half_a_volt_below_the_map_back_of_a_source_turns_singular():
                                plant.energy_reference(jnp.asarray(y), jnp.asarray(r)), rtol=1e-12)
 
 
+def _one_node(digital):
+    load = ej.ConstantLoad(1000.0) + ej.SigmoidStep(300.0, 1.0, 5.0)
+    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(K1, K2))
+    return ej.Network(("a",), {"a": src}, {}, [], {"a": load}).with_digital(digital), load
+
+
 def test_a_one_node_network_is_the_single_loop():
     """A source with its load at its own node and no lines: the network's closed loop is
     `simulate`'s, state and cost integrals."""
-    load = ej.ConstantLoad(1000.0) + ej.SigmoidStep(300.0, 1.0, 5.0)
-    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(K1, K2))
-    net = ej.Network(("a",), {"a": src}, {}, [], {"a": load})
+    net, load = _one_node(None)
     y0 = net.initial_state()
     y0 = dict(y0, x=y0["x"].at[0, 1].set(79.0))
     ts = jnp.linspace(0.0, 3.0, 31)
@@ -275,12 +279,6 @@ def test_a_one_node_network_is_the_single_loop():
     for j, name in enumerate(names):
         np.testing.assert_allclose(sol.ys["q"][:, 0, j], ref.quadratures[name], rtol=1e-6,
                                    atol=1e-9)
-
-
-def _one_node(digital):
-    load = ej.ConstantLoad(1000.0) + ej.SigmoidStep(300.0, 1.0, 5.0)
-    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(K1, K2))
-    return ej.Network(("a",), {"a": src}, {}, [], {"a": load}).with_digital(digital), load
 
 
 def test_a_one_node_network_under_a_digital_implementation_is_the_sampled_single_loop():
