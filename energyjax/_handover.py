@@ -66,6 +66,9 @@ class Handover(eqx.Module):
             raise TypeError(f"Handover.fallback must be a conventional law, not an energy "
                             f"law ({type(self.fallback).__name__} maps back through the same "
                             f"singular map)")
+        if not isinstance(self.one_sided, bool):
+            raise TypeError(f"Handover.one_sided must be True or False, got "
+                            f"{self.one_sided!r}")
         check_positive("Handover.width (the map back's hand-over width)", self.width)
         check_positive("Handover.tau (time constant of following the fallback) [s]",
                        self.tau)

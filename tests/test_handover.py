@@ -94,6 +94,7 @@ class _Stateful(ej.AbstractController):
     (lambda: ej.Handover(ej.Proportional(), 0.0), ValueError, "width"),
     (lambda: ej.Handover(ej.Proportional(), float("nan")), ValueError, "width"),
     (lambda: ej.Handover(ej.Proportional(), 0.05, tau=-1.0), ValueError, "tau"),
+    (lambda: ej.Handover(ej.Proportional(), 0.05, one_sided="yes"), TypeError, "one_sided"),
 ])
 def test_a_bad_handover_is_refused(make, error, match):
     with pytest.raises(error, match=match):
