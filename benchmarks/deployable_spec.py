@@ -65,17 +65,18 @@ LAWS = {"rlc-timevarying": ("fblc-integral", "fblc", "smc", "brayton-moser", "pr
         "generator": ("fblc-integral", "fblc", "smc", "droop")}
 
 
-def problem_for(experiment, law, n, steps, spec_weight=0.0, handover=None):
+def problem_for(experiment, law, n, steps, spec_weight=0.0, handover=None, spec_margin=0.5):
     """`(cfg, spec, problem, train, val)` of one law's deployable tuning
     (`fblc-integral-spec`: FBLC with integral action, its cost pricing the miss of the
-    specification with weight `spec_weight`; `handover`: the FBLC laws' hand-over width
-    [A], or `None`)."""
+    specification with weight `spec_weight`, over the band tightened by `spec_margin`;
+    `handover`: the FBLC laws' hand-over width [A], or `None`)."""
     controller = {"fblc-integral": "fblc", "fblc-integral-spec": "fblc",
                   "brayton-moser": "benchmark", "droop": "benchmark",
                   "proportional": "benchmark"}.get(law, law)
     cfg = TuneConfig(experiment=experiment, controller=controller, n_train=n, n_val=n,
                      steps=steps, integral=law.startswith("fblc-integral"),
                      spec_weight=spec_weight if law == "fblc-integral-spec" else 0.0,
+                     spec_margin=spec_margin,
                      handover=handover if law.startswith("fblc") else None)
     spec, problem, train, val = build(cfg)
     if law == "proportional":
@@ -172,6 +173,10 @@ def main(argv=None):
     ap.add_argument("--spec-weight", type=float, default=1e4,
                     help="fblc-integral-spec's cost weight on the miss of the specification "
                          "(band_excess)")
+    ap.add_argument("--spec-margin", type=float, default=0.5,
+                    help="fblc-integral-spec: the fraction of the band kept as margin, the "
+                         "excess over band x (1 - margin) priced (default 0.5, the CLI's; "
+                         "files of another margin get _margin<M> in their name)")
     ap.add_argument("--laws", nargs="*", default=None,
                     choices=sorted({law for laws in LAWS.values() for law in laws} | {PRICED}),
                     help="default: every law of the experiment")
@@ -194,6 +199,8 @@ def main(argv=None):
                                      + ("" if args.handover is None else "_handover"
                                         if args.handover == 0.05
                                         else f"_handover_{args.handover:g}A")
+                                     + ("" if PRICED not in laws or args.spec_margin == 0.5
+                                        else f"_margin{args.spec_margin:g}")
                                      + ".json"))
     jax.config.update("jax_enable_x64", True)
     # the code's state at the start: the results file this run writes is not part of it
@@ -207,7 +214,7 @@ def main(argv=None):
     for law in laws:
         cfg, spec, problem, train, val = problem_for(args.experiment, law, args.profiles,
                                                      args.steps, args.spec_weight,
-                                                     args.handover)
+                                                     args.handover, args.spec_margin)
         initial = None
         if law == PRICED:
             initial = priced_start(rows, args.experiment)
@@ -245,7 +252,8 @@ def main(argv=None):
             stop_reason=res.stop_reason, iterations=res.steps, tune_wall_s=wall,
             samples=args.samples, meets=int(np.sum(ok)), share=float(np.mean(ok)),
             statuses=statuses, misses=misses(ev, ok, spec_band, lowest),
-            spec_weight=float(cfg.spec_weight), start=initial, **at_start,
+            spec_weight=float(cfg.spec_weight), start=initial,
+            spec_margin=float(cfg.spec_margin) if law == PRICED else None, **at_start,
             git_commit=origin["git_commit"],
             settling_median=float(np.median(np.asarray(ev["metrics"]["settling_time"]))),
             # over the samples that ended ok (a failed one has no steady state)
@@ -269,6 +277,7 @@ def main(argv=None):
                    meta=dict(origin, command="python " + " ".join(sys.argv),
                              profiles=args.profiles, steps=args.steps, samples=args.samples,
                              spec_weight=args.spec_weight, handover=args.handover,
+                             spec_margin=args.spec_margin,
                              complete=len(rows) == len(laws)))
         write_json(out, doc)
     return 0

@@ -372,6 +372,10 @@ def paper(out, strict, **options):
          help="Price the miss of the study's settling specification in the cost (the "
               "weight of its band_excess term; 0: not priced). From the paper's gains it "
               "can stall low: continue a plain run with --start.")
+@_option(TuneConfig, "spec_margin", type=click.FloatRange(min=0.0, max=1.0, max_open=True),
+         help="With --spec-weight: the fraction of the band kept as margin, the excess "
+              "over band x (1 - margin) priced (default 0.5; 0: the band itself, which "
+              "the training profiles meet at gains that miss it on others).")
 @_option(TuneConfig, "start", type=_Gains(),
          help="The gains to start from, comma-separated in the run's order (e.g. "
               "'15398,633,1.04' for law.K1, law.K2, KI) (default: the paper's)")

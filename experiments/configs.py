@@ -141,7 +141,11 @@ class TuneConfig:
     continue from there with `start` (`--start`: the gains to start from, in the run's
     order, e.g. `law.K1, law.K2, KI`; default the paper's), or let `staged=True`
     (`--staged`) do both: the plain cost tuned first from the paper's gains (its results
-    in `<out>/plain`), the priced cost from its optimum.
+    in `<out>/plain`), the priced cost from its optimum. The band priced is the
+    specification's tightened by `spec_margin` (`--spec-margin`, a fraction in [0, 1),
+    default 0.5: the excess over half the band is priced), so the tuned gains keep a
+    margin on the loads and plants no tuning saw; 0 prices the band itself, which the
+    training profiles meet at gains that miss it on held-out ones.
 
     `handover` (`--handover`, the RLC's FBLC only; default `None`: the paper's map back)
     is the width [A] of inductor current below which the proportional controller steers
@@ -170,6 +174,7 @@ class TuneConfig:
     integral: bool = False
     spec_weight: float = 0.0
     spec_settling: float = 3.0
+    spec_margin: float = 0.5
     start: tuple | None = None
     handover: float | None = None
     staged: bool = False
@@ -216,6 +221,11 @@ class TuneConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
                     math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        m = self.spec_margin
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not 0 <= m < 1:
+            raise ValueError(f"spec_margin (the fraction of the specification's band kept "
+                             f"as margin in the priced cost) must be a number in [0, 1), "
+                             f"got {m!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.start is not None:

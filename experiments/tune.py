@@ -107,8 +107,8 @@ def build(cfg: TuneConfig):
         devices="all" if len(jax.devices()) > 1 else None, limits=limits, digital=digital,
         stability=None if digital is None else tn.SampledStability(),
         weights=tn.CostWeights(band_excess=float(cfg.spec_weight)),
-        specification=(ej.Specification(spec.band, cfg.spec_settling) if cfg.spec_weight
-                       else None),
+        specification=(ej.Specification(spec.band * (1.0 - cfg.spec_margin),
+                                        cfg.spec_settling) if cfg.spec_weight else None),
     )
     if cfg.start is not None:
         problem = dataclasses.replace(
@@ -144,6 +144,13 @@ def deployment_lines(spec, problem, cfg: TuneConfig) -> list[str]:
         f"current the {type(problem.handover.fallback).__name__} law steers the input "
         f"(followed within {float(problem.handover.tau):g} s), where the paper's map back "
         f"is singular (an integral action holds meanwhile)"]
+    if problem.specification is not None:
+        sp = problem.specification
+        hand = hand + [
+            f"specification priced (--spec-weight {float(problem.weights.band_excess):g}): "
+            f"the output's excess over ±{float(sp.band):g} from "
+            f"{float(sp.settling_time):g} s on (the study's band ±{spec.band:g} tightened by --spec-margin "
+            f"{cfg.spec_margin:g})"]
     if problem.digital is None:
         return ["the paper's idealised problem (--ideal): the continuous law on exact "
                 "measurements, the plant its model"] + hand

@@ -219,13 +219,14 @@ def test_tune_continues_from_a_start_with_the_miss_priced(fakes, tmp_path):
     gains = strict_json((out / "gains.json").read_text())
     assert gains["start_gains"] == {"law.K1": 200.0, "law.K2": 50.0, "KI": 2.0}
     assert gains["config"]["spec_weight"] == 100.0
-    assert gains["weights"]["band_excess"] == 100.0
+    assert gains["weights"]["band_excess"] == 100.0 and gains["config"]["spec_margin"] == 0.5
     assert {"FBLC paper gains", "FBLC with integral action, start",
             "FBLC with integral action, tuned"} <= set(gains["validation"])
     for bad, says in ((("--start", "1,2"), "3 gains are tuned (law.K1, law.K2, KI), got 2"),
                       (("--start", "1e9,1,1"), "must lie inside their bounds"),
                       (("--start", "1,x,1"), "is not a comma-separated list of numbers"),
-                      (("--spec-weight", "-1"), "-1")):
+                      (("--spec-weight", "-1"), "-1"),
+                      (("--spec-weight", "100", "--spec-margin", "1"), "0<=x<1")):
         r = invoke(*TUNE, "--integral", *bad, "--out", tmp_path / "bad")
         assert r.exit_code == 2, (bad, r.output)
         assert says in r.stderr and "Traceback" not in r.output

@@ -144,6 +144,25 @@ def test_the_deployable_problem_is_the_default_and_the_ideal_one_option_away():
             tune.TuneConfig(**kw)
 
 
+def test_the_priced_band_keeps_the_margin():
+    # the priced band is the study's tightened by spec_margin (default half), and the
+    # report says so; no pricing, no specification
+    spec = STUDIES["rlc-constant"]
+    cfg = tune.TuneConfig(n_train=2, n_val=2, spec_weight=100.0)
+    _, problem, _, _ = tune.build(cfg)
+    assert float(problem.specification.band) == pytest.approx(0.5 * spec.band)
+    assert float(problem.specification.settling_time) == 3.0
+    line = [x for x in tune.deployment_lines(spec, problem, cfg) if "priced" in x]
+    assert line and "±0.05 from 3 s" in line[0] and "--spec-margin 0.5" in line[0]
+    _, exact, _, _ = tune.build(dataclasses.replace(cfg, spec_margin=0.0))
+    assert float(exact.specification.band) == pytest.approx(spec.band)
+    _, plain, _, _ = tune.build(dataclasses.replace(cfg, spec_weight=0.0))
+    assert plain.specification is None
+    for bad in (1.0, -0.1, float("nan"), True, "0.5"):
+        with pytest.raises(ValueError, match=r"spec_margin .* must be a number in \[0, 1\)"):
+            tune.TuneConfig(spec_margin=bad)
+
+
 def test_integral_action_is_one_option_away():
     _, problem, _, _ = tune.build(tune.TuneConfig(n_train=2, n_val=2, integral=True))
     assert isinstance(problem.controller, ej.IntegralAction)
