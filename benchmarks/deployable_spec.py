@@ -8,6 +8,8 @@ Carlo over loads, initial states and plants, under the digital implementation.
                                                           # ..._priced_handover.json
     python benchmarks/deployable_spec.py --laws fblc-integral-spec --handover 2 --exact 100
                                                           # ..._priced_handover_2A.json
+    python benchmarks/deployable_spec.py --laws fblc-integral-spec --spec-margin 0
+                                                          # ..._priced_margin0.json
     python benchmarks/deployable_spec.py --samples 100 --profiles 8 --steps 5 --out /tmp/d.json
 
 Each law is tuned on `energyjax tune`'s deployable problem for the time-varying RLC
@@ -19,8 +21,9 @@ action (`--integral`), FBLC, SMC (its tanh layer), the Brayton–Moser benchmark
 proportional controller (its gains within 1/100 to 100 times the paper's).
 `--laws fblc-integral-spec` (written to `deployable_spec_priced.json`) tunes FBLC with
 integral action once more, its cost pricing the miss of the specification
-(`--spec-weight` on its `band_excess` term: the output's excess over the band from 3 s
-on), from the gains the plain cost tuned (this run's, or the committed results'). On the
+(`--spec-weight` on its `band_excess` term: the output's excess from 3 s on over the
+band tightened by `--spec-margin`, default half the band, as `energyjax tune`'s), from
+the gains the plain cost tuned (this run's, or the committed results'). On the
 generator (`--experiment generator`: sampled at 10 ms, under its valve travel limit,
 with the integral's anti-windup) the laws are FBLC with integral action, FBLC, SMC and
 the droop governor. `--handover WIDTH` (the RLC's FBLC laws) tunes and runs them with

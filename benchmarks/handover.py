@@ -13,7 +13,7 @@ delay, the rated input clip), from one of:
 
 under FBLC at the paper's gains (10, 10), at the gains tuned on the deployable problem
 (the `fblc` row of `deployable_spec.json`), and FBLC with integral action at the gains
-tuned with the specification's miss priced (`deployable_spec_priced.json`), each without a
+tuned with the specification's miss priced (`deployable_spec_priced_margin0.json`), each without a
 hand-over and with `ej.Handover(ej.Proportional(), width)` at widths 0.05, 0.5 and 2 A.
 Each row records the status, the settling time into ±0.1 V, whether the run meets the
 3 s / ±0.1 V specification (ends ok, settles by 3 s, steady-state error within the
@@ -43,7 +43,7 @@ def laws():
     """`{name: controller}`: the paper's FBLC and the tuned laws, their gains read from
     the committed results of the deployable Monte Carlo."""
     plain = json.loads((RESULTS / "deployable_spec.json").read_text())["laws"]["fblc"]
-    priced = json.loads((RESULTS / "deployable_spec_priced.json").read_text())
+    priced = json.loads((RESULTS / "deployable_spec_priced_margin0.json").read_text())
     k1, k2, ki = priced["laws"]["fblc-integral-spec"]["gains"]
     return {"fblc-paper": ej.FeedbackLinearization(10.0, 10.0),
             "fblc-tuned": ej.FeedbackLinearization(*plain["gains"]),

@@ -4,7 +4,7 @@ sampled loop at several widths, at the same gains.
     python benchmarks/handover_width.py      # writes benchmarks/results/handover_width.json
 
 FBLC with integral action at the gains tuned with the specification's miss priced and
-the 0.05 A hand-over (`deployable_spec_priced_handover.json`) runs on the same held-out
+the 0.05 A hand-over (`deployable_spec_priced_handover_margin0.json`) runs on the same held-out
 samples as `deployable_spec.py` (1 000 loads and initial states of the time-varying
 RLC's family, seed 1000, on plants within ±10 % of the model, seed 1001), averaged at
 10 kHz with a one-period delay and the exact input clip, with
@@ -46,7 +46,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     origin = provenance()
-    source = json.loads((RESULTS / "deployable_spec_priced_handover.json").read_text())
+    source = json.loads((RESULTS / "deployable_spec_priced_handover_margin0.json").read_text())
     gains = source["laws"][PRICED]["gains"]
     rows, test, lowest = [], None, None
     for width in args.widths:
