@@ -40,7 +40,12 @@ into the study's band (±0.1 V; ±0.1 rad/s on the generator) within 3 s and kee
 steady-state error within it (the Monte Carlo report's rule). The first `--exact`
 samples of each law also run in the exact sampled loop at the study's period: how many
 meet the specification there, on how many the two models disagree, and how far apart
-their costs are on the samples that end ok in both. Each law's
+their costs are on the samples that end ok in both, over the horizon and from 10 ms on
+(the start's first periods excite the map back's fast mode, which no averaged model
+follows); `--law-update` is how the exact loop's processor advances the law's state
+(`ej.Digital.law_update`: explicit Euler by default; `exponential` integrates the law's
+linearised state equation over each period, as the continuous law the averaged model
+runs does). Each law's
 `misses` say why the others miss: failed (of those, on a load that goes negative, which
 reverses the inductor current the RLC's map back divides by), left the band after 3 s
 with a steady state inside it (late), or ended off the band.
@@ -53,6 +58,7 @@ import sys
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -134,12 +140,27 @@ def meets(ev, band, settling=3.0):
             & (np.asarray(m["steady_state_error"]) <= band))
 
 
-def exact_runs(problem, controller, profiles, n, band):
+#: from when the cost after the start is counted [s] (the save point at 10 ms): the
+#: start's first periods excite the map back's fast mode, which no averaged model follows
+AFTER_START = 0.01
+
+
+def cost_from(sol, problem, j):
+    """The trajectory cost accrued from the save point `j` on (the running quadratures
+    less their values there, over the rest of the horizon)."""
+    later = eqx.tree_at(lambda s: (s.ts, s.quadratures), sol,
+                        (sol.ts[j:], {k: v[j:] - v[j] for k, v in sol.quadratures.items()}))
+    return float(tn.trajectory_cost(later, problem.weights, problem.scales)[0])
+
+
+def exact_runs(problem, controller, profiles, n, band, averaged=None):
     """The first `n` profiles in the exact sampled loop, one at a time (its number of
     periods must be concrete): each one's status, whether it meets the specification,
-    and its trajectory cost (as the averaged evaluation computes it)."""
+    its trajectory cost (as the averaged evaluation computes it) and the cost from
+    `AFTER_START` on, the last also of the `averaged` problem's run (else `nan`)."""
     ts = jnp.linspace(0.0, problem.horizon, 1001)
-    status, ok, cost = [], [], []
+    j = int(np.searchsorted(np.asarray(ts), AFTER_START))
+    status, ok, cost, after, avg_after = [], [], [], [], []
     for i in range(n):
         sol = problem.simulate(controller, profiles[i], ts=ts)
         m = ej.metrics(sol, problem.band)
@@ -149,19 +170,25 @@ def exact_runs(problem, controller, profiles, n, band):
         status.append(int(sol.status))
         ok.append(bool(meets(ev, band)[0]))
         cost.append(float(tn.trajectory_cost(sol, problem.weights, problem.scales)[0]))
-    return np.asarray(status), np.asarray(ok), np.asarray(cost)
+        after.append(cost_from(sol, problem, j))
+        avg_after.append(np.nan if averaged is None else
+                         cost_from(averaged.simulate(controller, profiles[i], ts=ts),
+                                   problem, j))
+    return (np.asarray(status), np.asarray(ok), np.asarray(cost), np.asarray(after),
+            np.asarray(avg_after))
 
 
-def cost_agreement(ex_status, ex_cost, ev, n):
+def cost_agreement(ex_status, ex_cost, ev, n, avg_cost=None):
     """The exact loop's cost against the averaged model's on the first `n` samples that
-    end ok in both: the median and largest relative difference, and how many."""
+    end ok in both: the median and largest relative difference, and how many (against
+    `avg_cost` where given, else the averaged evaluation's)."""
     both = (ex_status == ej.Status.OK) & (np.asarray(ev["status"][:n]) == ej.Status.OK)
     if not np.any(both):
-        return dict(samples=0, median=None, max=None)
-    avg = np.asarray(ev["cost"])[:n][both]
+        return dict(samples=0, median=None, max=None, over_2pct=None)
+    avg = (np.asarray(ev["cost"])[:n] if avg_cost is None else avg_cost)[both]
     rel = np.abs(ex_cost[both] - avg) / np.abs(avg)
     return dict(samples=int(np.sum(both)), median=float(np.median(rel)),
-                max=float(np.max(rel)))
+                max=float(np.max(rel)), over_2pct=int(np.sum(rel > 0.02)))
 
 
 def main(argv=None):
@@ -186,6 +213,10 @@ def main(argv=None):
     ap.add_argument("--handover", type=float, default=None, metavar="WIDTH",
                     help="the FBLC laws with ej.Handover(ej.Proportional(), WIDTH [A]) "
                          "(RLC only; default: the paper's map back)")
+    ap.add_argument("--law-update", default="euler", choices=("euler", "implicit", "exponential"),
+                    help="how the exact sampled loop's processor advances the law's state "
+                         "(ej.Digital.law_update; default euler; files of another get "
+                         "_<update> in their name)")
     ap.add_argument("--keep-others", action="store_true",
                     help="keep the rows of the laws not run from the results file already "
                          "there (each row says the commit it was run at)")
@@ -204,6 +235,8 @@ def main(argv=None):
                                         else f"_handover_{args.handover:g}A")
                                      + ("" if PRICED not in laws or args.spec_margin == 0.5
                                         else f"_margin{args.spec_margin:g}")
+                                     + ("" if args.law_update == "euler"
+                                        else f"_{args.law_update}")
                                      + ".json"))
     jax.config.update("jax_enable_x64", True)
     # the code's state at the start: the results file this run writes is not part of it
@@ -246,8 +279,10 @@ def main(argv=None):
             ok0 = meets(ev0, spec_band)
             at_start = dict(start_share=float(np.mean(ok0)), start_meets=int(np.sum(ok0)),
                             start_misses=misses(ev0, ok0, spec_band, lowest))
-        exact = dataclasses.replace(run, digital=dataclasses.replace(run.digital, exact=True))
-        ex_status, ex_ok, ex_cost = exact_runs(exact, controller, test, args.exact, spec_band)
+        exact = dataclasses.replace(run, digital=dataclasses.replace(
+            run.digital, exact=True, law_update=args.law_update))
+        ex_status, ex_ok, ex_cost, ex_after, avg_after = exact_runs(
+            exact, controller, test, args.exact, spec_band, averaged=run)
         statuses = {ej.status_name(s): int(np.sum(ev["status"] == s))
                     for s in np.unique(ev["status"])}
         rows[law] = dict(
@@ -271,7 +306,12 @@ def main(argv=None):
                        averaged_ok=int(np.sum(ev["status"][:args.exact] == ej.Status.OK)),
                        ok_disagree=int(np.sum((ex_status == ej.Status.OK)
                                               != (ev["status"][:args.exact] == ej.Status.OK))),
-                       cost=cost_agreement(ex_status, ex_cost, ev, args.exact)))
+                       law_update=args.law_update,
+                       cost=cost_agreement(ex_status, ex_cost, ev, args.exact),
+                       # the start's first periods left out (AFTER_START)
+                       cost_after_start=dict(
+                           cost_agreement(ex_status, ex_after, ev, args.exact, avg_after),
+                           from_s=AFTER_START)))
         print(law, rows[law], flush=True)
         # written after every law: a run that is stopped keeps the laws it finished
         doc = dict(experiment=args.experiment, laws=dict(kept, **rows),

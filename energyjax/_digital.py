@@ -88,7 +88,7 @@ class MeasurementNoise(eqx.Module):
 
 
 #: how the exact sampled loop advances the law's own state over a period (`Digital`)
-LAW_UPDATES = ("euler", "implicit")
+LAW_UPDATES = ("euler", "implicit", "exponential")
 
 
 class Digital(eqx.Module):
@@ -116,10 +116,16 @@ class Digital(eqx.Module):
       deployable gains); or `"implicit"`, the linearly implicit Euler step $c_{k+1} = c_k
       + T_s (I - T_s J)^{-1} \dot c_k$ with $J = \partial \dot c/\partial c$ at the
       sample (one small linear solve per period: for the RLC's map back, one division),
-      stable for every decaying mode of the law's state. Not yet the default: with it the
-      tuning's guard no longer holds the gains of FBLC with integral action on the
-      time-varying RLC (see the docs' page on digital control). The averaged model is
-      continuous and takes no update rule.
+      stable for every decaying mode of the law's state; or `"exponential"`, the
+      exponential Euler step $c_{k+1} = c_k + T_s \varphi_1(T_s J) \dot c_k$,
+      $\varphi_1(z) = (e^z - 1)/z$ (for the RLC's map back, one exponential per
+      period): the law's state ODE, linearised at the sample, integrated exactly over
+      the period from the sampled measurements, so that the processor's law follows the
+      continuous one the averaged model runs (its cost closest to the averaged model's,
+      see the docs' page on digital control). Neither is yet the default: with the
+      implicit step the tuning's guard no longer holds the gains of FBLC with integral
+      action on the time-varying RLC. The averaged model is continuous and takes no
+      update rule.
     """
 
     period: jnp.ndarray

@@ -104,7 +104,13 @@ def _law_update(loop, tk, measured, c, c_dot, h):
         return loop.controller.input_and_rate(tk, measured, c, loop.controller_view)[1]
 
     J = jax.jacfwd(rate)(c)
-    return c + h * jnp.linalg.solve(jnp.eye(c.shape[0]) - h * J, c_dot)
+    if loop.digital.law_update == "implicit":
+        return c + h * jnp.linalg.solve(jnp.eye(c.shape[0]) - h * J, c_dot)
+    # exponential: the law's ODE linearised at the sample, integrated exactly over the
+    # period, c + h phi1(h J) c_dot, from the exponential of the augmented matrix
+    n = c.shape[0]
+    m = jnp.zeros((n + 1, n + 1), c.dtype).at[:n, :n].set(h * J).at[:n, n].set(h * c_dot)
+    return c + jax.scipy.linalg.expm(m)[:n, n]
 
 
 def _applied(loop, u):

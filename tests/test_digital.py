@@ -263,3 +263,31 @@ def test_the_implicit_update_is_one_linearised_backward_euler_step():
     expect = c0 + Ts * c_dot / (1 - Ts * J[0, 0])
     np.testing.assert_allclose(np.asarray(sol.c[1]), np.asarray(expect), rtol=1e-12)
     assert abs(float(sol.c[1, 0] - (c0 + Ts * c_dot)[0])) > 1e-6  # not the Euler step
+
+
+def test_the_exponential_update_integrates_the_linearised_law_over_the_period():
+    """One period of the exact loop: the law's state moves by (e^{hJ} - 1)/J c_dot, the
+    exact solution of its rate linearised at the sample with the measurement held; at
+    100 W it holds the map back where explicit Euler does not."""
+    from energyjax._closed_loop import ClosedLoop
+
+    Ts = 1e-4
+    dg = ej.Digital(Ts, law_update="exponential", exact=True)
+    sol = ej.simulate(PLANT, ej.ConstantLoad(P), FAST, X0, 2 * Ts, y_ref=V, u0=U0,
+                      ts=jnp.array([0.0, Ts]), digital=dg)
+    loop = ClosedLoop(PLANT, ej.ConstantLoad(P), FAST, ej.ConstantLoad(0.0), jnp.asarray(V),
+                      digital=dg)
+    c0 = FAST.init_state(loop, X0, U0)
+
+    def rate(c):
+        return FAST.input_and_rate(0.0, X0, c, loop)[1]
+
+    c_dot, J = rate(c0), float(jax.jacfwd(rate)(c0)[0, 0])
+    expect = c0 + np.expm1(Ts * J) / J * c_dot
+    np.testing.assert_allclose(np.asarray(sol.c[1]), np.asarray(expect), rtol=1e-12)
+    assert abs(float(sol.c[1, 0] - (c0 + Ts * c_dot)[0])) > 1e-6  # not the Euler step
+    law = ej.FeedbackLinearization(58071.0, 3032.0)
+    radius = float(ej.sampled_modes(PLANT, ej.ConstantLoad(100.0), law,
+                                    ej.Digital(1e-4, law_update="exponential"),
+                                    y_ref=V).spectral_radius)
+    assert radius < 1
