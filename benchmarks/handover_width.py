@@ -65,7 +65,7 @@ def main(argv=None):
         mc_wall = time.perf_counter() - start
         exact = dataclasses.replace(run, digital=dataclasses.replace(run.digital, exact=True))
         start = time.perf_counter()
-        ex_status, ex_ok, _ = exact_runs(exact, controller, test, args.exact,
+        ex_status, ex_ok, *_ = exact_runs(exact, controller, test, args.exact,
                                          float(problem.band))
         row = dict(width=width, samples=args.samples, meets=int(np.sum(ok)),
                    share=float(np.mean(ok)),
