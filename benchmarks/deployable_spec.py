@@ -42,7 +42,8 @@ samples of each law also run in the exact sampled loop at the study's period: ho
 meet the specification there, on how many the two models disagree, and how far apart
 their costs are on the samples that end ok in both, over the horizon and from 10 ms on
 (the start's first periods excite the map back's fast mode, which no averaged model
-follows); `--law-update` is how the exact loop's processor advances the law's state
+follows: on each sample more than 2 % apart, how far the averaged cost moves with half a
+period more delay); `--law-update` is how the exact loop's processor advances the law's state
 (`ej.Digital.law_update`: explicit Euler by default; `exponential` integrates the law's
 linearised state equation over each period, as the continuous law the averaged model
 runs does). Each law's
@@ -191,6 +192,27 @@ def cost_agreement(ex_status, ex_cost, ev, n, avg_cost=None):
                 max=float(np.max(rel)), over_2pct=int(np.sum(rel > 0.02)))
 
 
+def delay_sensitivity(run, controller, profiles, ex_status, ex_cost, ev, n):
+    """On each of the first `n` samples that end ok in both models with costs more than
+    2 % apart: the exact loop's cost against the averaged model's, and how far the
+    averaged model's own cost moves when its delay is lengthened by half a period (a
+    sample whose averaged cost moves by more than the disagreement has no averaged
+    delay that would match it)."""
+    cost = np.asarray(ev["cost"])[:n]
+    both = (ex_status == ej.Status.OK) & (np.asarray(ev["status"][:n]) == ej.Status.OK)
+    d = run.digital
+    longer = dataclasses.replace(run, digital=dataclasses.replace(
+        d, delay=d.delay + 0.5 * d.period))
+    ts = jnp.linspace(0.0, run.horizon, 1001)
+    out = []
+    for i in np.flatnonzero(both & (np.abs(ex_cost / cost - 1) > 0.02)):
+        sol = longer.simulate(controller, profiles[int(i)], ts=ts)
+        c = float(tn.trajectory_cost(sol, run.weights, run.scales)[0])
+        out.append(dict(sample=int(i), exact_vs_averaged=float(ex_cost[i] / cost[i] - 1),
+                        half_period_more_delay=float(c / cost[i] - 1)))
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=1000, help="held-out Monte Carlo samples")
@@ -311,7 +333,9 @@ def main(argv=None):
                        # the start's first periods left out (AFTER_START)
                        cost_after_start=dict(
                            cost_agreement(ex_status, ex_after, ev, args.exact, avg_after),
-                           from_s=AFTER_START)))
+                           from_s=AFTER_START),
+                       start_sensitivity=delay_sensitivity(run, controller, test, ex_status,
+                                                           ex_cost, ev, args.exact)))
         print(law, rows[law], flush=True)
         # written after every law: a run that is stopped keeps the laws it finished
         doc = dict(experiment=args.experiment, laws=dict(kept, **rows),

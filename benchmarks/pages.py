@@ -1391,14 +1391,20 @@ for _law in _DS_LAWS:
         for n, g in zip(_ds(doc, a)["names"], _ds(doc, a)["start"])))
 
 
-def _ds_exact_cost(row):
-    c = row["exact"]["cost"]
-    return "{} % (median), {} % at most, over {} samples".format(
-        num(100 * c["median"], 2), num(100 * c["max"], 2), count(c["samples"]))
+def _ds_exact_cost(row, key="cost"):
+    c = row["exact"][key]
+    over = "" if c.get("over_2pct") is None else f", {count(c['over_2pct'])} over 2 %"
+    return "{} % (median), {} % at most, over {} samples{}".format(
+        num(100 * c["median"], 2), num(100 * c["max"], 2), count(c["samples"]), over)
 
 
 for _law in _DS_LAWS:
     figure(f"ds_exact_cost_{_law}")(lambda doc, a=_law: _ds_exact_cost(_ds(doc, a)))
+    # the cost from 10 ms on: the start's first periods left out
+    figure(f"ds_exact_cost_after_{_law}")(
+        lambda doc, a=_law: _ds_exact_cost(_ds(doc, a), "cost_after_start"))
+    figure(f"ds_margin_{_law}")(lambda doc, a=_law: num(100 * _ds(doc, a)["spec_margin"], 2)
+                                + " %")
 
 
 @figure("ds_regenerating")
@@ -1494,6 +1500,11 @@ for _w in (0.05, 0.5, 1.0, 2.0):
     figure(f"hw_exact_{_w:g}")(lambda doc, w=_w: "{} of {} end ok, {} meet".format(
         _hw(doc, w)["exact"]["ok"], _hw(doc, w)["exact"]["samples"],
         _hw(doc, w)["exact"]["meets"]))
+
+
+@figure("hw_gains")
+def _hw_gains(doc):
+    return ", ".join(f"{n} = {num(g, 3)}" for n, g in zip(("K1", "K2", "KI"), doc["gains"]))
 
 
 # ------------------------------------------------- what sensor filters cost a gradient
