@@ -7,6 +7,8 @@
   loop's modes for tuning under a digital implementation;
 - the loop: `TuneOptions` (any optax transformation as `optimizer`; `adam`, `lbfgs`
   build the two the CLI offers), `tune`, `TuneResult`, `CheckpointError`;
+  `tune_global` (`GlobalStart`, `GlobalResult`): `tune` from the best of a batched
+  space-filling design, evaluated by `candidate_costs`;
   `write_json_atomic`, an alias of `energyjax.io.write_json` (checkpoints are written
   with it, `encode=energyjax.io.encode_floats`).
 """
@@ -48,6 +50,10 @@ from ._optimise import TuneResult as TuneResult
 from ._optimise import adam as adam
 from ._optimise import lbfgs as lbfgs
 from ._optimise import tune as tune
+from ._search import GlobalResult as GlobalResult
+from ._search import GlobalStart as GlobalStart
+from ._search import candidate_costs as candidate_costs
+from ._search import tune_global as tune_global
 from energyjax.io import write_json as _write_json
 
 #: `energyjax.io.write_json` under its former name here (the tuning checkpoints are

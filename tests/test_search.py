@@ -1,0 +1,198 @@
+"""The global start (`tuning.tune_global`): a batched space-filling design, then gradient
+polish from the best candidates."""
+
+import json
+import shutil
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import energyjax as ej
+from energyjax import tuning as tn
+
+PLANT = ej.InverterRLC()
+FAMILY = tn.LoadFamily.constant(base=(700.0, 1300.0))
+INITIAL = tn.InitialStates(output=(78.5, 79.5), consistent=False, spread=0.01)
+BOUNDS = (jnp.full(2, 1e-3), jnp.full(2, 1e3))
+
+
+def _problem(**kw):
+    kw.setdefault("bounds", BOUNDS)
+    return tn.make_problem(PLANT, ej.FeedbackLinearization(10.0, 10.0), horizon=1.0,
+                           y_ref=80.0, band=0.1, nominal_load=1000.0, rtol=1e-8,
+                           atol=1e-8, **kw)
+
+
+def _profiles(n=2, seed=0):
+    return tn.sample_profiles(PLANT, FAMILY, INITIAL, n, seed)
+
+
+def test_the_design_fills_the_log_box_one_point_per_stratum():
+    start = tn.GlobalStart(candidates=8, seed=3)
+    lo, hi = np.array([1e-2, 1.0]), np.array([1e4, 1e2])
+    g = start.design(lo, hi)
+    assert g.shape == (8, 2) and np.all((g > lo) & (g < hi))
+    u = (np.log(g) - np.log(lo)) / (np.log(hi) - np.log(lo))
+    for j in range(2):  # a Latin hypercube: each eighth of each log-range once
+        assert sorted(np.floor(8 * u[:, j]).astype(int).tolist()) == list(range(8))
+    np.testing.assert_array_equal(g, tn.GlobalStart(candidates=8, seed=3).design(lo, hi))
+    assert not np.allclose(g, tn.GlobalStart(candidates=8, seed=4).design(lo, hi))
+
+
+def test_candidate_costs_are_each_candidates_batch_cost():
+    problem, train = _problem(), _profiles()
+    gains = np.array([[10.0, 10.0], [300.0, 40.0], [2.0, 0.5]])
+    thetas = jnp.stack([problem.gain_map.to_theta(g) for g in gains])
+    bc = tn.candidate_costs(problem, thetas, train)
+    assert bc.costs.shape == (3, 2)
+    for i in range(3):
+        one = tn.batch_cost(problem, thetas[i], train)
+        np.testing.assert_allclose(float(bc.cost[i]), float(one.cost), rtol=1e-10)
+        assert int(bc.n_failed[i]) == int(one.n_failed)
+
+
+def _two_wells(theta):
+    """A deeper well at θ = (3, 3) and a shallower one at (-3, -3): from θ = -3 a local
+    method stays in the shallow one."""
+    a = jnp.sum((theta - 3.0) ** 2)
+    b = jnp.sum((theta + 3.0) ** 2)
+    return -jnp.log(jnp.exp(-a / 4) + 0.5 * jnp.exp(-b / 4)) + 1.0
+
+
+def _fakes(monkeypatch, calls, failed_best=False):
+    """`tune`'s evaluation and the design's batch replaced by the two wells (train
+    cost; validation the same), recording what is evaluated."""
+    import energyjax.tuning._optimise as opt
+    import energyjax.tuning._search as search
+
+    def evaluate(problem, theta, train, validation, grad=True):
+        t = jnp.asarray(theta)
+        c, g = jax.value_and_grad(_two_wells)(t)
+        calls.append(("polish", np.asarray(t)))
+        return dict(train_cost=float(c), grad=[float(x) for x in g], train_failed=0,
+                    val_cost=float(c), val_failed=0, train_terms={}, val_terms={})
+
+    def candidates(problem, thetas, profiles):
+        calls.append(("design", np.asarray(thetas)))
+        cost = np.asarray(jax.vmap(_two_wells)(jnp.asarray(thetas)))
+        n_failed = np.zeros(len(cost), int)
+        if failed_best:
+            n_failed[int(np.argmin(cost))] = 1
+        return types.SimpleNamespace(cost=cost, n_failed=n_failed)
+
+    monkeypatch.setattr(opt, "_evaluate", evaluate)
+    monkeypatch.setattr(search, "candidate_costs", candidates)
+
+
+OPTIONS = tn.TuneOptions(max_steps=40, gtol=1e-6, ftol=0.0, checkpoint_every=1)
+
+
+def _start_gains(problem, theta):
+    return np.asarray(problem.gain_map.to_gains(jnp.full(2, theta)))
+
+
+def test_the_global_start_finds_the_deeper_well_a_local_start_misses(monkeypatch):
+    calls = []
+    _fakes(monkeypatch, calls)
+    problem = _problem()
+    g0 = _start_gains(problem, -3.0)
+    local = tn.tune(problem, _profiles(), _profiles(seed=1), initial_gains=g0,
+                    options=OPTIONS)
+    theta_local = np.asarray(problem.gain_map.to_theta(local.gains))
+    np.testing.assert_allclose(theta_local, -3.0, atol=0.05)  # stays in the shallow well
+    calls.clear()
+    res = tn.tune_global(problem, _profiles(), _profiles(seed=1), initial_gains=g0,
+                         start=tn.GlobalStart(candidates=12, polish=2), options=OPTIONS)
+    theta = np.asarray(problem.gain_map.to_theta(res.gains))
+    np.testing.assert_allclose(theta, 3.0, atol=0.05)
+    # one batch for the design (the start and 12 candidates), then the polishes
+    assert calls[0][0] == "design" and calls[0][1].shape == (13, 2)
+    assert [c[0] for c in calls[1:]] == ["polish"] * (len(calls) - 1)
+    assert len(res.design) == 13 and res.design[0]["start"]
+    assert [p["chosen"] for p in res.polished].count(True) == 1
+    costs = [p["train_cost"] for p in res.polished]
+    assert res.polished[int(np.argmin(costs))]["chosen"]
+    # the polishes start from the two best candidates, best first
+    ranked = sorted(res.design, key=lambda d: d["train_cost"])
+    assert [p["start"] for p in res.polished] == [d["gains"] for d in ranked[:2]]
+    # the phases count every batch pass each polish's history records
+    assert res.phases["design"] == 13
+    assert res.phases["polish 0"]["grad_evals"] >= 1
+
+
+def test_a_candidate_with_failed_samples_ranks_after_those_without(monkeypatch):
+    calls = []
+    _fakes(monkeypatch, calls, failed_best=True)
+    problem = _problem()
+    res = tn.tune_global(problem, _profiles(), _profiles(seed=1),
+                         start=tn.GlobalStart(candidates=6, polish=1), options=OPTIONS)
+    failed = [d for d in res.design if d["failed"]]
+    assert len(failed) == 1 and failed[0]["train_cost"] is not None  # costed, not dropped
+    ok = [d for d in res.design if not d["failed"]]
+    best_ok = min(ok, key=lambda d: d["train_cost"])
+    assert res.polished[0]["start"] == best_ok["gains"]
+
+
+def test_a_stopped_global_run_resumes_to_the_uninterrupted_result(monkeypatch, tmp_path):
+    calls = []
+    _fakes(monkeypatch, calls)
+    problem = _problem()
+    start = tn.GlobalStart(candidates=6, polish=2)
+    full = tn.tune_global(problem, _profiles(), _profiles(seed=1), start=start,
+                          options=OPTIONS, checkpoint=tmp_path / "a")
+
+    class Stop(Exception):
+        pass
+
+    def stop(row):
+        if row["polish"] == 1 and row["step"] == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        tn.tune_global(problem, _profiles(), _profiles(seed=1), start=start,
+                       options=OPTIONS, checkpoint=tmp_path / "b", callback=stop)
+    assert (tmp_path / "b.design.json").is_file() and (tmp_path / "b.polish1.json").is_file()
+    calls.clear()
+    again = tn.tune_global(problem, _profiles(), _profiles(seed=1), start=start,
+                           options=OPTIONS, checkpoint=tmp_path / "b", resume=True)
+    assert not [c for c in calls if c[0] == "design"]  # the design is read back
+    assert json.dumps(again.polished) == json.dumps(full.polished)
+    assert json.dumps(again.result.history) == json.dumps(full.result.history)
+    assert again.design == full.design
+    # a design of another seed is evaluated afresh, not read back
+    shutil.copy(tmp_path / "b.design.json", tmp_path / "c.design.json")
+    calls.clear()
+    tn.tune_global(problem, _profiles(), _profiles(seed=1),
+                   start=tn.GlobalStart(candidates=6, polish=1, seed=1), options=OPTIONS,
+                   checkpoint=tmp_path / "c", resume=True)
+    assert [c for c in calls if c[0] == "design"]
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(candidates=1), r"candidates must be an int >= 2 \(a population of one"),
+    (dict(candidates=0), "candidates must be an int >= 2"),
+    (dict(polish=0), "polish must be an int >= 1"),
+    (dict(candidates=4, polish=6), r"polish \(6\) must be at most candidates \+ 1 = 5"),
+    (dict(seed=-1), "seed must be an int >= 0"),
+    (dict(candidates=2.5), "candidates must be an int"),
+    (dict(include_start="yes"), "include_start must be True or False"),
+])
+def test_a_bad_global_start_is_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        tn.GlobalStart(**kw)
+
+
+def test_a_start_outside_the_bounds_or_no_bounds_is_refused():
+    problem = _problem()
+    with pytest.raises(ValueError, match=r"initial_gains: the gains K1, K2 = \[5000.0, 1.0\] "
+                                         r"must lie strictly inside their bounds"):
+        tn.tune_global(problem, _profiles(), _profiles(seed=1), initial_gains=[5e3, 1.0])
+    unbounded = tn.make_problem(PLANT, ej.FeedbackLinearization(10.0, 10.0), horizon=1.0,
+                                y_ref=80.0, band=0.1, nominal_load=1000.0)
+    with pytest.raises(ValueError, match="tune_global needs gain bounds"):
+        tn.tune_global(unbounded, _profiles(), _profiles(seed=1))
+    with pytest.raises(TypeError, match="start must be a tuning.GlobalStart"):
+        tn.tune_global(problem, _profiles(), _profiles(seed=1), start=16)
