@@ -13,7 +13,9 @@ cost at every trial point (charged as 1 more; the others do not need it), and a
 backtracked trial by value first (its gradient only once it is accepted).
 
 Methods: energyjax's `tune` with L-BFGS (`tuning.lbfgs`, backtracking with Armijo
-descent) and with Adam (as the CLI runs it); SciPy's L-BFGS-B with energyjax's gradient;
+descent) and with Adam (as the CLI runs it); `tuning.tune_global` (a Latin hypercube of
+16 candidates and the start in one batch, each charged one forward pass when the batch
+returns, then L-BFGS polish from the best two); SciPy's L-BFGS-B with energyjax's gradient;
 SciPy's Nelder–Mead (initial simplex: θ0 plus a unit step per coordinate); CMA-ES
 (`cma`, σ0 = 1, seeds 0 and 1; skipped if `cma` is not installed, extra `bench`);
 random search (θ uniform in the box where the gains span their bounds, seed 0).
@@ -32,7 +34,6 @@ every parameter. Methods: SciPy L-BFGS-B with that gradient, CMA-ES, Nelder–Me
 
 import argparse
 import dataclasses
-import json
 import math
 import os
 import platform
@@ -171,6 +172,32 @@ def run_tune(problem, train, val, optimizer, require_descent, budget_steps, grad
                           max_steps=budget_steps, checkpoint_every=budget_steps)
     result = tn.tune(problem, train, val, options=opts, callback=cb)
     return trace, result.stop_reason
+
+
+def run_global(problem, train, val, grad_cost, budget_steps, candidates=16, polish=2):
+    """`tuning.tune_global`: its design (the start and `candidates` points, one batch)
+    charged one forward pass per candidate, all at once when the batch returns; then
+    each polish's rows as `run_tune` charges them."""
+    start = time.perf_counter()
+    trace, ev = [], {"n": 0.0}
+    gs = tn.GlobalStart(candidates=candidates, polish=polish)
+    opts = tn.TuneOptions(max_steps=budget_steps, checkpoint_every=budget_steps)
+
+    def cb(row):
+        if not trace:  # the first polish row: the design's batch has returned
+            ev["n"] = float(candidates + 1)
+        ev["n"] += row["value_evals"] + grad_cost * row["grad_evals"]
+        if row["accepted"]:
+            trace.append((ev["n"], time.perf_counter() - start, row["train_cost"],
+                          [row[n] for n in problem.gain_names]))
+
+    res = tn.tune_global(problem, train, val, start=gs, options=opts, callback=cb)
+    # the design's candidates, each known once the batch returned
+    design_wall = trace[0][1] if trace else time.perf_counter() - start
+    first = [(float(candidates + 1), design_wall, d["train_cost"], d["gains"])
+             for d in res.design if d["train_cost"] is not None]
+    note = "; ".join(f"polish {p['candidate']}: {p['stop_reason']}" for p in res.polished)
+    return first + trace, f"{candidates} candidates + start, {polish} polishes ({note})"
 
 
 def lbfgsb(c, theta0, budget, maxiter):
@@ -340,6 +367,11 @@ def main():
         steps = max(5, int(args.budget / (ratio + 1)))
         traces[name], notes[name] = run_tune(problem, train, val, opt, descent, steps, ratio)
         print(name, "done", traces[name][-1][2], notes[name], flush=True)
+
+    name = "energyjax tune_global (16 candidates, 2 polishes)"
+    traces[name], notes[name] = run_global(problem, train, val, ratio,
+                                           max(5, int(args.budget / (ratio + 1))))
+    print(name, "done", min(t[2] for t in traces[name]), flush=True)
 
     name = "SciPy Nelder-Mead"
     traces[name], notes[name] = nelder_mead(Counted(problem, train, ratio), theta0,

@@ -387,6 +387,10 @@ def paper(out, strict, **options):
               "steers the input, so the loop runs through zero current (a regenerating "
               "load, a start from rest) instead of stopping (default: none, the paper's "
               "map back).")
+@_option(TuneConfig, "global_start", type=click.IntRange(min=2), metavar="N",
+         help="First evaluate N candidate gains (a Latin hypercube in log-gain space "
+              "within the bounds, and the start) as one batch, then polish the best two "
+              "(default: from the start only).")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):
@@ -400,7 +404,9 @@ def tune(out, resume, strict, **options):
     ctx = click.get_current_context()
     out = out or _default_out(ctx, f"results/tune/{cfg.experiment}-{cfg.controller}"
                                    + ("-integral" if cfg.integral else ""))
-    held = [p for p in (Path(out) / "checkpoint.json", Path(out) / "plain" / "checkpoint.json")
+    held = [p for p in (Path(out) / "checkpoint.json", Path(out) / "plain" / "checkpoint.json",
+                        Path(out) / "checkpoint.design.json",
+                        Path(out) / "plain" / "checkpoint.design.json")
             if p.exists()]
     if not resume and held:
         raise click.UsageError(f"{out} already holds a tuning run ({held[0]}): "
@@ -409,7 +415,8 @@ def tune(out, resume, strict, **options):
     _info(f"energyjax tune {cfg.experiment} {cfg.controller} -> {out}"
           f"{' (resuming)' if resume else ''}; compiling the batch cost and its gradient ...")
     with (_output_folder(out), _user_errors(tn.CheckpointError, hint="'--resume'"),
-          _progressbar(length=cfg.steps * (2 if cfg.staged else 1), label="tuning",
+          _progressbar(length=cfg.steps * (2 if cfg.staged else 1)
+                       * (2 if cfg.global_start else 1), label="tuning",
                        item_show_func=lambda r: r) as bar):
         def progress(row):
             bar.update(0 if row["step"] == 0 else 1,

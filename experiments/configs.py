@@ -150,7 +150,12 @@ class TuneConfig:
     `handover` (`--handover`, the RLC's FBLC only; default `None`: the paper's map back)
     is the width [A] of inductor current below which the proportional controller steers
     the input (`ej.Handover(ej.Proportional(), handover)`): the loop runs through zero
-    current (a load that regenerates, a start from rest) instead of stopping."""
+    current (a load that regenerates, a start from rest) instead of stopping.
+
+    `global_start` (`--global-start N`; default `None`: from the paper's gains, or
+    `start`, only) first evaluates N candidate gains of a Latin hypercube in log-gain
+    space within the bounds, with the starting gains, as one batch, and polishes the
+    best two (`tuning.tune_global`); with `staged`, the plain stage."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -178,6 +183,7 @@ class TuneConfig:
     start: tuple | None = None
     handover: float | None = None
     staged: bool = False
+    global_start: int | None = None
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
@@ -210,6 +216,12 @@ class TuneConfig:
             raise ValueError(f"staged (the plain cost tuned first, the priced cost from its "
                              f"optimum) needs spec_weight > 0 and no start, got spec_weight "
                              f"{self.spec_weight!r} and start {self.start!r}")
+        if self.global_start is not None and (
+                isinstance(self.global_start, bool) or not isinstance(self.global_start, int)
+                or self.global_start < 2):
+            raise ValueError(f"global_start (the candidates of the batched start) must be "
+                             f"an int >= 2 (a population of one is no search), got "
+                             f"{self.global_start!r}")
         if self.handover is not None:
             _check_positive("handover", self.handover)
             if self.controller != "fblc" or not self.experiment.startswith("rlc"):

@@ -364,6 +364,30 @@ def _paper_gains(law):
     return _gain_str(names, [float(getattr(law, n)) for n in names]) + " (no integral)"
 
 
+def _held(out, cfg: TuneConfig) -> Path:
+    """The file that says a run into `out` was started: its checkpoint, or with a global
+    start its design."""
+    return Path(out) / ("checkpoint.design.json" if cfg.global_start else "checkpoint.json")
+
+
+def global_line(searched, names) -> str:
+    """The report's line on a global start: the design, each polish, the budget."""
+    design = searched.design
+    failed = sum(d["failed"] > 0 for d in design)
+    polishes = "; ".join(
+        f"polish {k} from {_gain_str(names, p['start'])} to {_gain_str(names, p['end'])}, "
+        f"train cost {p['train_cost']:.5g} ({p['stop_reason']})"
+        + (" [chosen]" if p["chosen"] else "")
+        for k, p in enumerate(searched.polished))
+    phases = ", ".join(f"{k}: {v} forward passes" if isinstance(v, int) else
+                       f"{k}: {v['value_evals']} values and {v['grad_evals']} gradients"
+                       for k, v in searched.phases.items())
+    return (f"Global start: {len(design)} candidates (the start and a Latin hypercube in "
+            f"log-gain space) in one batch"
+            + (f", {failed} with failed training samples (ranked last)" if failed else "")
+            + f"; {polishes}. Batch passes: {phases}")
+
+
 def run_staged(out, cfg: TuneConfig, *, resume=False, echo=print, progress=None,
                callback=None):
     """`cfg.staged`: `run` on the plain cost from the paper's gains into `<out>/plain`
@@ -373,16 +397,16 @@ def run_staged(out, cfg: TuneConfig, *, resume=False, echo=print, progress=None,
     plain_out = out / "plain"
     done = plain_out / "gains.json"
     if not done.is_file():
-        plain = dataclasses.replace(cfg, spec_weight=0.0, staged=False)
+        plain = dataclasses.replace(cfg, spec_weight=0.0, staged=False)  # global if asked
         echo(f"stage 1 of 2: the plain cost, from the paper's gains -> {plain_out}")
-        run(plain_out, plain, resume=resume and (plain_out / "checkpoint.json").is_file(),
+        run(plain_out, plain, resume=resume and _held(plain_out, plain).is_file(),
             echo=echo, progress=progress, callback=callback)
     payload = json.loads(done.read_text())
     start = tuple(payload["tuned_gains"].values())
-    priced = dataclasses.replace(cfg, start=start, staged=False)
+    priced = dataclasses.replace(cfg, start=start, staged=False, global_start=None)
     echo(f"stage 2 of 2: the specification's miss priced (weight {cfg.spec_weight:g}), "
          f"from {', '.join(f'{g:.5g}' for g in start)} -> {out}")
-    return run(out, priced, resume=resume and (out / "checkpoint.json").is_file(),
+    return run(out, priced, resume=resume and _held(out, priced).is_file(),
                echo=echo, progress=progress, callback=callback)
 
 
@@ -395,8 +419,9 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     there is none or it does not fit this run)."""
     out = Path(out)
     checkpoint = out / "checkpoint.json"
-    if resume and not checkpoint.is_file():
-        raise tn.CheckpointError(f"no checkpoint to resume from: {checkpoint} does not exist")
+    held = _held(out, cfg)
+    if resume and not held.is_file():
+        raise tn.CheckpointError(f"no checkpoint to resume from: {held} does not exist")
     start = time.perf_counter()
     spec, problem, train, val = build(cfg)
     options = cfg.options()
@@ -407,14 +432,26 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         if callback is not None:
             callback(row)
 
-    result = tn.tune(problem, train, val, options=options, checkpoint=checkpoint,
-                     resume=resume, callback=cb,
-                     # chunks split over another device count move results at round-off
-                     fingerprint=dict(dataclasses.asdict(cfg), devices=len(jax.devices())))
+    # chunks split over another device count move results at round-off
+    fingerprint = dict(dataclasses.asdict(cfg), devices=len(jax.devices()))
+    searched = None
+    if cfg.global_start:
+        # the design in checkpoint.design.json, each polish in checkpoint.polish<k>.json
+        searched = tn.tune_global(problem, train, val,
+                                  start=tn.GlobalStart(candidates=cfg.global_start),
+                                  options=options, checkpoint=out / "checkpoint",
+                                  resume=resume, callback=cb, fingerprint=fingerprint)
+        result = searched.result
+        # the run's start (the design's first candidate), not the winning polish's
+        initial_gains = np.asarray(searched.design[0]["gains"])
+    else:
+        result = tn.tune(problem, train, val, options=options, checkpoint=checkpoint,
+                         resume=resume, callback=cb, fingerprint=fingerprint)
+        initial_gains = result.initial_gains
     t_tune = time.perf_counter() - start
     out.mkdir(parents=True, exist_ok=True)
     names = problem.gain_names
-    paper_c = problem.controller_with(jnp.asarray(result.initial_gains))
+    paper_c = problem.controller_with(jnp.asarray(initial_gains))
     tuned_c = problem.controller_with(jnp.asarray(result.gains))
     label = cfg.controller.upper()
     evs, rows = {}, {}
@@ -422,14 +459,14 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         w = float(problem.controller.switch.width)
         exact = lambda c: eqx.tree_at(lambda s: s.switch, c, ej.ExactSign())  # noqa: E731
         runs = [
-            ("SMC paper gains, exact sign", exact(paper_c), result.initial_gains),
-            (f"SMC paper gains, tanh w={w:.3g}", paper_c, result.initial_gains),
+            ("SMC paper gains, exact sign", exact(paper_c), initial_gains),
+            (f"SMC paper gains, tanh w={w:.3g}", paper_c, initial_gains),
             (f"SMC tuned, tanh w={w:.3g} (as tuned)", tuned_c, result.gains),
             ("SMC tuned, exact sign", exact(tuned_c), result.gains),
         ]
     elif cfg.controller == "benchmark":
         label = spec.benchmark[0]
-        runs = [(f"{label} (benchmark), paper's", paper_c, result.initial_gains),
+        runs = [(f"{label} (benchmark), paper's", paper_c, initial_gains),
                 (f"{label} (benchmark), tuned", tuned_c, result.gains)]
     elif cfg.integral:
         # the paper's law has no integral: its row is the law alone at the paper's gains
@@ -437,7 +474,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         runs = [(f"{label} paper gains", paper, None),
                 (f"{label} with integral action, tuned", tuned_c, result.gains)]
     else:
-        runs = [(f"{label} paper gains", paper_c, result.initial_gains),
+        runs = [(f"{label} paper gains", paper_c, initial_gains),
                 (f"{label} tuned", tuned_c, result.gains)]
     if cfg.start is not None:
         # the rows at the initial gains are at the given start, not the paper's
@@ -445,7 +482,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
                 if g is not None else (n, c, g) for n, c, g in runs]
         if cfg.integral:
             runs.insert(1, (f"{label} with integral action, start", paper_c,
-                            result.initial_gains))
+                            initial_gains))
     bench_name, bench = spec.benchmark
     if cfg.controller != "benchmark":
         runs.append((f"{bench_name} (benchmark)", bench, None))
@@ -478,6 +515,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
              + ("" if problem.limits is None else
                 f"; tuned under limits u in [{float(problem.limits.u_min):g}, "
                 f"{float(problem.limits.u_max):g}]")
+             + ("" if searched is None else ".\n\n" + global_line(searched, names))
              + ".\n\nThe problem:\n\n"
              + "".join(f"- {line}\n" for line in deployment_lines(spec, problem, cfg)))
     plot_names = [k for k in evs if "tanh" not in k] if cfg.controller == "smc" else list(evs)
@@ -489,7 +527,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         config=dict(dataclasses.asdict(cfg), learning_rate=cfg.resolved_learning_rate),
         names=list(names),
         **{"start_gains" if cfg.start is not None else "paper_gains":
-           dict(zip(names, map(float, result.initial_gains)))},
+           dict(zip(names, map(float, initial_gains)))},
         tuned_gains=dict(zip(names, map(float, result.gains))),
         active_bounds=on_bound,
         digital=None if problem.digital is None else problem.digital.as_dict(),
@@ -514,11 +552,14 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         validation={k: nonfinite(v[1]) for k, v in rows.items()},
         tune_wall_s=t_tune,
         total_wall_s=time.perf_counter() - start,
+        global_start=None if searched is None else dict(
+            candidates=cfg.global_start, design=searched.design,
+            polished=searched.polished, phases=searched.phases),
     )
     write_json(out / "gains.json", payload)
     write_json(out / "provenance.json", provenance())
     write_text(out / "comparison.md", table)
-    echo(f"  {title}: {_gain_str(names, result.initial_gains)} -> "
+    echo(f"  {title}: {_gain_str(names, initial_gains)} -> "
          f"{_gain_str(names, result.gains)} ({result.stop_reason}; "
          f"tuning {t_tune:.0f} s, total {payload['total_wall_s']:.0f} s)")
     return payload, table

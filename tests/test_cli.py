@@ -253,6 +253,39 @@ def test_staged_tune_prices_the_miss_from_the_plain_optimum_and_resumes(fakes, t
         assert r.exit_code == 2 and "staged" in r.stderr and "Traceback" not in r.output
 
 
+def test_tune_with_a_global_start_reports_the_design_and_each_polish(fakes, monkeypatch,
+                                                                      tmp_path):
+    import types
+
+    import energyjax.tuning._search as search
+
+    def candidates(problem, thetas, profiles):
+        d = np.asarray(thetas) - np.asarray(problem.gain_map.to_theta(problem.gains()))
+        return types.SimpleNamespace(cost=np.sum((d - 10.0) ** 2, axis=1),
+                                     n_failed=np.zeros(len(d), int))
+
+    monkeypatch.setattr(search, "candidate_costs", candidates)
+    out = tmp_path / "run"
+    r = invoke(*TUNE, "--global-start", "4", "--out", out)
+    assert r.exit_code == 0, (r.output, r.exception)
+    gains = strict_json((out / "gains.json").read_text())
+    g = gains["global_start"]
+    assert g["candidates"] == 4 and len(g["design"]) == 5 and g["design"][0]["start"]
+    assert len(g["polished"]) == 2 and sum(p["chosen"] for p in g["polished"]) == 1
+    assert g["phases"]["design"] == 5 and set(g["phases"]) == {"design", "polish 0",
+                                                               "polish 1"}
+    assert gains["paper_gains"] == {"K1": 10.0, "K2": 10.0}  # the run's start, not a polish's
+    assert "Global start: 5 candidates" in r.stdout and "[chosen]" in r.stdout
+    assert (out / "checkpoint.design.json").is_file()
+    again = invoke(*TUNE, "--global-start", "4", "--out", out)
+    assert again.exit_code == 2 and "--resume" in again.stderr
+    again = invoke(*TUNE, "--global-start", "4", "--resume", "--out", out)
+    assert again.exit_code == 0, (again.output, again.exception)
+    assert strict_json((out / "gains.json").read_text())["tuned_gains"] == gains["tuned_gains"]
+    r = invoke(*TUNE, "--global-start", "1", "--out", tmp_path / "bad")
+    assert r.exit_code == 2 and "--global-start" in r.stderr and "Traceback" not in r.output
+
+
 def _resume(tuned, tmp_path, *extra, edit=None):
     out = tmp_path / "run"
     shutil.copytree(tuned[0], out)
