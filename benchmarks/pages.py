@@ -616,6 +616,7 @@ METHODS = {
     "lbfgsb": ("SciPy L-BFGS-B (energyjax gradient)",),
     "energyjax_lbfgs": ("energyjax tune, L-BFGS",),
     "cmaes": ("CMA-ES (cma, sigma0 1, seed 0)", "CMA-ES (cma, sigma0 1, seed 1)"),
+    "energyjax_global": ("energyjax tune_global (16 candidates, 2 polishes)",),
 }
 
 
@@ -626,14 +627,30 @@ def _evals(method):
             for m in METHODS[method]
             if m in doc["methods"] and doc["methods"][m]["within_1pct"]
         ]
-        return span(found)
+        return span(found) if found else "not reached"
 
     fn.__doc__ = f"Forward-equivalent evaluations to 1 % of the best cost: {method}."
     return fn
 
 
+def _best(method):
+    def fn(doc):
+        return span([doc["methods"][m]["best"] for m in METHODS[method]
+                     if m in doc["methods"]], fmt=lambda x: num(x, 4))
+
+    fn.__doc__ = f"The lowest training cost each run of {method} found."
+    return fn
+
+
 for _m in METHODS:
     figure(f"evals_{_m}")(_evals(_m))
+    figure(f"best_{_m}")(_best(_m))
+
+
+@figure("best_any")
+def _best_any(doc):
+    """The lowest training cost any method found."""
+    return num(doc["best"], 4)
 
 
 @figure("cmaes_over_gradient")
@@ -1398,11 +1415,30 @@ def _ds_exact_cost(row, key="cost"):
         num(100 * c["median"], 2), num(100 * c["max"], 2), count(c["samples"]), over)
 
 
+def _ds_start_sensitivity(row):
+    """On the samples whose exact and averaged costs are more than 2 % apart: the range
+    of the disagreement and of the averaged cost's move under half a period more delay."""
+    rows = row["exact"]["start_sensitivity"]
+    if not rows:
+        return "no sample more than 2 % apart"
+
+    def span(key):
+        v = sorted(abs(r[key]) for r in rows)
+        return (f"{num(100 * v[0], 2)} %" if len(v) == 1
+                else f"{num(100 * v[0], 2)}–{num(100 * v[-1], 2)} %")
+
+    return (f"on the {count(len(rows))} samples more than 2 % apart ({span('exact_vs_averaged')}), "
+            f"half a period more delay moves the averaged cost by "
+            f"{span('half_period_more_delay')}")
+
+
 for _law in _DS_LAWS:
     figure(f"ds_exact_cost_{_law}")(lambda doc, a=_law: _ds_exact_cost(_ds(doc, a)))
     # the cost from 10 ms on: the start's first periods left out
     figure(f"ds_exact_cost_after_{_law}")(
         lambda doc, a=_law: _ds_exact_cost(_ds(doc, a), "cost_after_start"))
+    figure(f"ds_start_sensitivity_{_law}")(
+        lambda doc, a=_law: _ds_start_sensitivity(_ds(doc, a)))
     figure(f"ds_margin_{_law}")(lambda doc, a=_law: num(100 * _ds(doc, a)["spec_margin"], 2)
                                 + " %")
 
