@@ -647,6 +647,17 @@ for _m in METHODS:
     figure(f"best_{_m}")(_best(_m))
 
 
+@figure("cmaes_reached")
+def _cmaes_reached(doc):
+    """How many of the CMA-ES seeds came within 1 % of the best cost."""
+    ran = [m for m in METHODS["cmaes"] if m in doc["methods"]]
+    hit = sum(1 for m in ran if doc["methods"][m]["within_1pct"])
+    words = {1: "one", 2: "two", 3: "three"}
+    if hit == len(ran):
+        return f"{words.get(hit, hit)} seeds" if hit > 1 else "one seed"
+    return f"{words.get(hit, hit)} of {words.get(len(ran), len(ran))} seeds"
+
+
 @figure("best_any")
 def _best_any(doc):
     """The lowest training cost any method found."""
