@@ -15,7 +15,9 @@ method may spend `--evals` forward-pass equivalents: SciPy's Nelder-Mead and CMA
 (`cma`, sigma0 = 1, seed 0, if installed) on the value; `tuning.tune` (L-BFGS) charged
 the batch passes its history rows count (values, train and validation, plus
 value-and-gradient passes times their measured cost ratio; its iterations are capped to
-fit the budget). Reported: the best cost each found, and the evaluations each needed to come within
+fit the budget); `tuning.tune_global` (16 candidates and the start in one batch, charged
+17 when it returns, then one L-BFGS polish from the best within the rest of the budget).
+Reported: the best cost each found, and the evaluations each needed to come within
 1 % of the best cost any of them found.
 """
 
@@ -126,7 +128,21 @@ def compare(k, args):
     for row in res.history:
         spent += row.get("value_evals", 0) + ratio * row.get("grad_evals", 0)
         lbfgs.append((spent, row["train_cost"]))
-    best = min([min(t) for n, t in traces.items() if n != "warm-up"] + [c for _, c in lbfgs])
+    # the global start: its design (the start and 16 candidates, one batch) charged when
+    # the batch returns, then one L-BFGS polish from the best within the rest of the budget
+    n_design = 17
+    gsteps = max(1, int((args.evals - n_design) / (ratio + 1.0)))
+    glob = tn.tune_global(prob, train, val, start=tn.GlobalStart(candidates=16, polish=1),
+                          options=tn.TuneOptions(max_steps=gsteps))
+    design_best = min((d["train_cost"] for d in glob.design if d["train_cost"] is not None),
+                      default=float("inf"))
+    spent = float(n_design)
+    global_trace = [(spent, design_best)]
+    for row in glob.result.history:
+        spent += row.get("value_evals", 0) + ratio * row.get("grad_evals", 0)
+        global_trace.append((spent, min(global_trace[-1][1], row["train_cost"])))
+    best = min([min(t) for n, t in traces.items() if n != "warm-up"] + [c for _, c in lbfgs]
+               + [c for _, c in global_trace])
     rows = []
     for name, trace in traces.items():
         if name == "warm-up":
@@ -142,6 +158,12 @@ def compare(k, args):
                      best=float(min(c for _, c in lbfgs)),
                      evals_to_1pct=round(hit[0], 1) if hit else None,
                      gains=np.asarray(res.gains).tolist(), stop=res.stop_reason))
+    hit = [s for s, c in global_trace if c <= best * 1.01]
+    rows.append(dict(method="energyjax global start (16 candidates, 1 polish)",
+                     evals=round(global_trace[-1][0], 1), best=float(global_trace[-1][1]),
+                     evals_to_1pct=round(hit[0], 1) if hit else None,
+                     gains=np.asarray(glob.gains).tolist(), stop=glob.result.stop_reason,
+                     design_best=design_best))
     return dict(meta=dict(provenance(), cpus=os.cpu_count(),
                           command="python " + " ".join(sys.argv)),
                 sources=k, parameters=len(theta0), start_cost=traces["warm-up"][0],

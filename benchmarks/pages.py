@@ -953,6 +953,19 @@ def _baseline(method):
 
 figure("net_cmaes_factor")(_baseline("CMA-ES"))
 figure("net_nelder_mead_factor")(_baseline("Nelder-Mead"))
+figure("net_global_factor")(_baseline("energyjax global start (16 candidates, 1 polish)"))
+
+
+@figure("net_evals_to_1pct")
+def _net_evals_to_1pct(doc):
+    """Forward-pass equivalents to 1 % of the best, per method (ring4, one shared pair)."""
+    names = {"CMA-ES": "CMA-ES", "Nelder-Mead": "Nelder–Mead",
+             "energyjax L-BFGS": "L-BFGS",
+             "energyjax global start (16 candidates, 1 polish)": "the global start"}
+    return ", ".join(f"{names.get(r['method'], r['method'])} "
+                     + ("not reached" if r["evals_to_1pct"] is None
+                        else num(r["evals_to_1pct"]))
+                     for r in doc["rows"])
 
 
 @figure("net_lbfgs_change")

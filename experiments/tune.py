@@ -507,8 +507,11 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     title = f"{cfg.experiment}, {label}" + (" with integral action" if cfg.integral else "")
     table = comparison_table(title, rows, len(val))
     on_bound = active_bounds(problem, result.gains)
+    passes = (sum(h["value_evals"] for h in result.history),
+              sum(h["grad_evals"] for h in result.history))
     table = (table.rstrip("\n") + f"\n\nTuning stopped: {result.stop_reason}, after "
-             f"{result.steps} iterations; "
+             f"{result.steps} iterations ({passes[0]} batch values and {passes[1]} values "
+             f"with gradients); "
              + (", ".join(f"{k} on its {v} bound" for k, v in on_bound.items())
                 + " (the cost would take it further)" if on_bound
                 else "every tuned gain inside its bounds")
