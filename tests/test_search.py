@@ -43,7 +43,9 @@ def test_the_design_fills_the_log_box_one_point_per_stratum():
 
 
 def test_candidate_costs_are_each_candidates_batch_cost():
-    problem, train = _problem(), _profiles()
+    import diffrax as dfx
+
+    problem, train = _problem(solver=dfx.Tsit5()), _profiles()  # the cheaper compile
     gains = np.array([[10.0, 10.0], [300.0, 40.0], [2.0, 0.5]])
     thetas = jnp.stack([problem.gain_map.to_theta(g) for g in gains])
     bc = tn.candidate_costs(problem, thetas, train)
@@ -52,6 +54,27 @@ def test_candidate_costs_are_each_candidates_batch_cost():
         one = tn.batch_cost(problem, thetas[i], train)
         np.testing.assert_allclose(float(bc.cost[i]), float(one.cost), rtol=1e-10)
         assert int(bc.n_failed[i]) == int(one.n_failed)
+
+
+def test_candidate_costs_take_a_network_problem():
+    """A network's tuning problem and profiles (whose rate is a static field) batch the
+    same way: each candidate's cost is its batch_cost."""
+    src = ej.Source(ej.InverterRLC(), v_ref=80.0,
+                    controller=ej.FeedbackLinearization(10.0, 10.0))
+    net = ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
+                     {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
+    import diffrax as dfx
+
+    # an explicit solver: half the compile of the Rosenbrock default
+    prob = tn.NetworkTuningProblem(net, horizon=0.01, chunk_size=4, shared=True,
+                                   solver=dfx.Tsit5())
+    prof = tn.network_profiles(net, 2, seed=0, horizon=0.01)
+    thetas = jnp.stack([prob.gain_map.to_theta(jnp.array(g)) for g in ([10.0, 10.0],
+                                                                       [200.0, 30.0])])
+    bc = tn.candidate_costs(prob, thetas, prof)
+    for i in range(2):
+        np.testing.assert_allclose(float(bc.cost[i]),
+                                   float(tn.batch_cost(prob, thetas[i], prof).cost), rtol=1e-9)
 
 
 def _two_wells(theta):

@@ -115,7 +115,9 @@ def candidate_costs(problem, thetas, profiles) -> BatchCost:
     k = thetas.shape[0]
     n = len(profiles)
     pairs_theta = jnp.repeat(thetas, n, axis=0)
-    pairs_profile = jax.tree.map(lambda a: jnp.tile(a, (k,) + (1,) * (a.ndim - 1)), profiles)
+    # the batched leaves repeated per candidate; static ones (a profile's rate) kept
+    pairs_profile = jax.tree.map(
+        lambda a: jnp.tile(a, (k,) + (1,) * (a.ndim - 1)) if eqx.is_array(a) else a, profiles)
 
     def one(theta, profile):
         return problem.sample_cost(theta, profile)
