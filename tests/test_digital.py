@@ -243,13 +243,13 @@ def test_the_implicit_law_update_holds_the_map_back_at_light_load():
         ej.Digital(1e-4, law_update="rk4")
 
 
-def test_the_implicit_update_is_one_linearised_backward_euler_step():
-    """One period of the exact loop from the equilibrium's neighbour: the law's state
-    moves by h (1 - h J)^-1 c_dot, with c_dot and J = dc_dot/dc at the first sample."""
+def _one_period(update, Ts=1e-4):
+    """The exact loop's first period under `law_update=update`, from the equilibrium's
+    neighbour: the law's state after it, and its state, rate and Jacobian
+    J = dc_dot/dc at the first sample."""
     from energyjax._closed_loop import ClosedLoop
 
-    Ts = 1e-4
-    dg = ej.Digital(Ts, law_update="implicit", exact=True)
+    dg = ej.Digital(Ts, law_update=update, exact=True)
     sol = ej.simulate(PLANT, ej.ConstantLoad(P), FAST, X0, 2 * Ts, y_ref=V, u0=U0,
                       ts=jnp.array([0.0, Ts]), digital=dg)
     loop = ClosedLoop(PLANT, ej.ConstantLoad(P), FAST, ej.ConstantLoad(0.0), jnp.asarray(V),
@@ -259,33 +259,26 @@ def test_the_implicit_update_is_one_linearised_backward_euler_step():
     def rate(c):
         return FAST.input_and_rate(0.0, X0, c, loop)[1]
 
-    c_dot, J = rate(c0), jax.jacfwd(rate)(c0)
-    expect = c0 + Ts * c_dot / (1 - Ts * J[0, 0])
-    np.testing.assert_allclose(np.asarray(sol.c[1]), np.asarray(expect), rtol=1e-12)
-    assert abs(float(sol.c[1, 0] - (c0 + Ts * c_dot)[0])) > 1e-6  # not the Euler step
+    after = np.asarray(sol.c[1])
+    assert abs(float(after[0] - (c0 + Ts * rate(c0))[0])) > 1e-6  # not the Euler step
+    return after, c0, rate(c0), float(jax.jacfwd(rate)(c0)[0, 0])
+
+
+def test_the_implicit_update_is_one_linearised_backward_euler_step():
+    """The law's state moves by h (1 - h J)^-1 c_dot over the first period."""
+    Ts = 1e-4
+    after, c0, c_dot, J = _one_period("implicit", Ts)
+    np.testing.assert_allclose(after, np.asarray(c0 + Ts * c_dot / (1 - Ts * J)), rtol=1e-12)
 
 
 def test_the_exponential_update_integrates_the_linearised_law_over_the_period():
-    """One period of the exact loop: the law's state moves by (e^{hJ} - 1)/J c_dot, the
-    exact solution of its rate linearised at the sample with the measurement held; at
-    100 W it holds the map back where explicit Euler does not."""
-    from energyjax._closed_loop import ClosedLoop
-
+    """The law's state moves by (e^{hJ} - 1)/J c_dot over the first period, the exact
+    solution of its rate linearised at the sample with the measurement held; at 100 W
+    it holds the map back where explicit Euler does not."""
     Ts = 1e-4
-    dg = ej.Digital(Ts, law_update="exponential", exact=True)
-    sol = ej.simulate(PLANT, ej.ConstantLoad(P), FAST, X0, 2 * Ts, y_ref=V, u0=U0,
-                      ts=jnp.array([0.0, Ts]), digital=dg)
-    loop = ClosedLoop(PLANT, ej.ConstantLoad(P), FAST, ej.ConstantLoad(0.0), jnp.asarray(V),
-                      digital=dg)
-    c0 = FAST.init_state(loop, X0, U0)
-
-    def rate(c):
-        return FAST.input_and_rate(0.0, X0, c, loop)[1]
-
-    c_dot, J = rate(c0), float(jax.jacfwd(rate)(c0)[0, 0])
-    expect = c0 + np.expm1(Ts * J) / J * c_dot
-    np.testing.assert_allclose(np.asarray(sol.c[1]), np.asarray(expect), rtol=1e-12)
-    assert abs(float(sol.c[1, 0] - (c0 + Ts * c_dot)[0])) > 1e-6  # not the Euler step
+    after, c0, c_dot, J = _one_period("exponential", Ts)
+    np.testing.assert_allclose(after, np.asarray(c0 + np.expm1(Ts * J) / J * c_dot),
+                               rtol=1e-12)
     law = ej.FeedbackLinearization(58071.0, 3032.0)
     radius = float(ej.sampled_modes(PLANT, ej.ConstantLoad(100.0), law,
                                     ej.Digital(1e-4, law_update="exponential"),
