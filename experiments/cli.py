@@ -391,6 +391,9 @@ def paper(out, strict, **options):
          help="First evaluate N candidate gains (a Latin hypercube in log-gain space "
               "within the bounds, and the start) as one batch, then polish the best two "
               "(default: from the start only).")
+@_option(TuneConfig, "projected_bounds", "--projected-bounds/--sigmoid-bounds",
+         help="Hold the gains in their bounds by projection (slope 1 up to them) instead "
+              "of the sigmoid map, whose slope vanishes towards them (default: sigmoid).")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in the results folder.")
 @click.option("--strict", is_flag=True, help=_STRICT_HELP)
 def tune(out, resume, strict, **options):

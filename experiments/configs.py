@@ -155,7 +155,10 @@ class TuneConfig:
     `global_start` (`--global-start N`; default `None`: from the paper's gains, or
     `start`, only) first evaluates N candidate gains of a Latin hypercube in log-gain
     space within the bounds, with the starting gains, as one batch, and polishes the
-    best two (`tuning.tune_global`); with `staged`, the plain stage."""
+    best two (`tuning.tune_global`); with `staged`, the plain stage.
+    `projected_bounds=True` (`--projected-bounds`) holds the gains in their bounds by
+    projection, with slope 1 up to them, instead of the sigmoid map whose slope vanishes
+    towards them (`tuning.GainMap`)."""
 
     experiment: str = "rlc-constant"
     controller: str = "fblc"
@@ -184,11 +187,12 @@ class TuneConfig:
     handover: float | None = None
     staged: bool = False
     global_start: int | None = None
+    projected_bounds: bool = False
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
             raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
-        for name in ("limits", "ideal", "integral", "staged"):
+        for name in ("limits", "ideal", "integral", "staged", "projected_bounds"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         _check_positive("period", self.period, optional=True)

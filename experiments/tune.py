@@ -103,6 +103,7 @@ def build(cfg: TuneConfig):
         plant, controller, horizon=spec.horizon, y_ref=spec.y_ref, band=spec.band,
         nominal_load=spec.nominal_load, scales=scales,
         bounds=tuple(jnp.asarray(b, float) for b in bounds), params=params,
+        projected_bounds=cfg.projected_bounds,
         rtol=cfg.rtol, atol=cfg.atol,
         devices="all" if len(jax.devices()) > 1 else None, limits=limits, digital=digital,
         stability=None if digital is None else tn.SampledStability(),

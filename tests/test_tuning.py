@@ -258,6 +258,41 @@ def test_gain_map_round_trip_and_errors():
                         nominal_load=1e3)
 
 
+def test_projected_bounds_keep_the_slope_and_end_a_gain_on_its_bound(monkeypatch):
+    """On J = |θ - 3|²/3 (optimum at gains e³ ≈ 20) with the first gain bounded by 5:
+    with projected bounds every step stays in the box, the run ends with that gain on
+    its bound, the other at its optimum, and stops on the gradient that is left (the
+    component pushing out of the box does not count); the sigmoid map's slope at the
+    same point is nearly gone."""
+    import energyjax.tuning._optimise as opt
+
+    monkeypatch.setattr(opt, "_evaluate", _quadratic)
+    bounds = (jnp.array([1e-2, 1e-2]), jnp.array([5.0, 1e4]))
+    problem = _problem(ej.FeedbackLinearization(1.0, 1.0), bounds=bounds,
+                       projected_bounds=True)
+    gm = problem.gain_map
+    assert gm.projected and float(jax.jacfwd(lambda t: jnp.log(gm.to_gains(t))[0])(
+        jnp.log(jnp.array([4.9, 1.0])))[0]) == 1.0  # slope 1 up to the bound
+    res = tn.tune(problem, _profiles(2), _profiles(2),
+                  options=tn.TuneOptions(optimizer=tn.lbfgs(1.0), max_steps=30))
+    np.testing.assert_allclose(res.gains, [5.0, np.exp(3.0)], rtol=1e-9)
+    assert res.stop_reason.startswith("relative gradient")
+    assert all(h["K1"] <= 5.0 for h in res.history)  # never out of the box
+    sig = tn.GainMap(("K1", "K2"), *bounds)
+    slope = jax.jacfwd(lambda t: jnp.log(sig.to_gains(t))[0])(
+        sig.to_theta(jnp.array([4.99, 1.0])))[0]
+    assert float(slope) < 0.01
+    # the box: clipped in θ, gains on a bound accepted, outside refused
+    np.testing.assert_allclose(gm.project(jnp.array([10.0, -10.0])),
+                               np.log([5.0, 1e-2]), rtol=1e-14)
+    np.testing.assert_allclose(gm.to_theta(jnp.array([5.0, 1.0])), np.log([5.0, 1.0]))
+    with pytest.raises(ValueError, match="within the bounds"):
+        gm.to_theta(jnp.array([6.0, 1.0]))
+    with pytest.raises(ValueError, match="GainMap.projected holds the gains in their "
+                                         "bounds: give lower and upper"):
+        tn.GainMap(("K1", "K2"), projected=True)
+
+
 def test_samplers_are_seeded_and_share_one_structure():
     fam = tn.LoadFamily.sums()
     a = tn.sample_profiles(PLANT, fam, INITIAL, 5, seed=3)

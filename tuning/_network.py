@@ -93,7 +93,7 @@ class NetworkTuningProblem(eqx.Module):
     def __init__(self, network, *, horizon=1.0, band=0.8, effort_weight=0.01, shared=False,
                  bounds=(1e-2, 1e4), rtol=1e-8, atol=1e-8, max_steps=20_000,
                  chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None, gradient="reverse",
-                 communication=None, solver=None):
+                 communication=None, solver=None, projected_bounds=False):
         if not isinstance(network, ej.Network) or not network.controlled:
             raise TypeError("NetworkTuningProblem needs an energyjax Network whose sources run "
                             "controllers")
@@ -113,7 +113,7 @@ class NetworkTuningProblem(eqx.Module):
         self.network, self.horizon, self.band = network, float(horizon), float(band)
         self.effort_weight, self.shared = float(effort_weight), bool(shared)
         self.gain_map = GainMap(names, jnp.full(len(names), float(lo)),
-                                jnp.full(len(names), float(hi)))
+                                jnp.full(len(names), float(hi)), projected=projected_bounds)
         self.rtol, self.atol, self.max_steps = rtol, atol, max_steps
         self.chunk_size, self.devices, self.gradient = chunk_size, devices, gradient
         if communication is not None and not isinstance(communication, ej.Sampled):

@@ -585,6 +585,8 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         gains0=np.asarray(gains0).tolist(), names=list(problem.gain_names),
         n_train=len(train), n_val=len(validation),
     )
+    if getattr(problem.gain_map, "projected", False):  # other runs' fingerprints unchanged
+        fp["projected_bounds"] = True
     fp = json.loads(dumps(fp, encode=encode_floats))  # as the checkpoint holds it
     resumed_from = None
     if resume and checkpoint is not None and Path(checkpoint).exists():
@@ -606,7 +608,8 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
                     stop_reason=stop_reason)
 
     while stop_reason is None:
-        stop_reason = _should_stop(options, step, ev, history, rejections)
+        stop_reason = _should_stop(options, step, ev, history, rejections,
+                                   problem.gain_map, theta)
         if stop_reason is not None:
             break
         step += 1
@@ -618,7 +621,7 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
             opt_state, fresh = opt.init(theta), True
             updates, new_opt_state = opt.update(jnp.asarray(ev["grad"]), opt_state, theta,
                                                 value=jnp.asarray(ev["train_cost"]))
-        trial = theta + scale * updates
+        trial = problem.gain_map.project(theta + scale * updates)
         slope = float(np.dot(ev["grad"], np.asarray(trial - theta)))
         backtrack = rejections > 0
         # a backtrack is evaluated by value first, its gradient only once accepted
@@ -677,13 +680,17 @@ def _largest_change(problem, theta, trial):
     return float(jnp.max(jnp.abs(jnp.log(to(jnp.asarray(trial))) - jnp.log(to(theta)))))
 
 
-def _should_stop(options, step, ev, history, rejections):
+def _should_stop(options, step, ev, history, rejections, gain_map=None, theta=None):
     if step >= options.max_steps:
         return f"max_steps ({options.max_steps})"
     if rejections >= options.max_backtracks:
         return f"{rejections} rejected steps in a row"
     J = ev["train_cost"]
-    gnorm = float(np.linalg.norm(ev["grad"]))
+    grad = np.asarray(ev["grad"], float)
+    if gain_map is not None and np.all(np.isfinite(grad)):
+        # with projected bounds, what pushes a gain out of its box does not count
+        grad = np.asarray(gain_map.free_gradient(theta, grad))
+    gnorm = float(np.linalg.norm(grad))
     if np.isfinite(J) and J > 0 and gnorm / J < options.gtol:
         return f"relative gradient {gnorm / J:.2e} < gtol"
     key = "val_cost" if options.improvement_on == "validation" else "train_cost"

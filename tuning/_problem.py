@@ -27,11 +27,19 @@ class GainMap(eqx.Module):
     $\Delta = \log h - \log l$, $\log g = \log l + \Delta\,\mathrm{sigmoid}(4\theta/\Delta)$,
     whose slope $d\log g/d\theta$ is 1 mid-range. Either way a step in $\theta$ is
     a relative change of the gain, so one learning rate suits gains of any size.
+
+    The sigmoid's slope vanishes towards the bounds, so a gain the cost drives there
+    loses its gradient on the way. `projected=True` (with bounds) keeps $g = e^\theta$,
+    slope 1 everywhere, and holds $\theta$ in the box $[\log l, \log h]$ instead: `tune`
+    projects each step onto it (`project`) and its gradient test leaves out the
+    components that point out of the box at a bound (`free_gradient`), so a gain can
+    end on its bound with the gradient that pushes it there.
     """
 
     names: tuple[str, ...] = eqx.field(static=True)
     lower: jnp.ndarray | None = None
     upper: jnp.ndarray | None = None
+    projected: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if (self.lower is None) != (self.upper is None):
@@ -47,9 +55,15 @@ class GainMap(eqx.Module):
                 raise ValueError(
                     f"GainMap bounds must satisfy 0 < lower < upper < inf, got {lo} and {hi}"
                 )
+        if not isinstance(self.projected, bool):
+            raise ValueError(f"GainMap.projected must be True or False, got "
+                             f"{self.projected!r}")
+        if self.projected and self.lower is None:
+            raise ValueError("GainMap.projected holds the gains in their bounds: give "
+                             "lower and upper bounds")
 
     def to_gains(self, theta):
-        if self.lower is None:
+        if self.lower is None or self.projected:
             return jnp.exp(theta)
         lo, hi = jnp.log(self.lower), jnp.log(self.upper)
         return jnp.exp(lo + (hi - lo) * jax.nn.sigmoid(4 * theta / (hi - lo)))
@@ -62,6 +76,13 @@ class GainMap(eqx.Module):
             )
         if self.lower is None:
             return jnp.log(gains)
+        if self.projected:
+            if not bool(jnp.all((gains >= self.lower) & (gains <= self.upper))):
+                raise ValueError(
+                    f"gains {self.names} = {gains} must lie within the bounds "
+                    f"{np.asarray(self.lower)} .. {np.asarray(self.upper)}"
+                )
+            return jnp.log(gains)
         lo, hi = jnp.log(self.lower), jnp.log(self.upper)
         if not bool(jnp.all((gains > self.lower) & (gains < self.upper))):
             raise ValueError(
@@ -70,6 +91,22 @@ class GainMap(eqx.Module):
             )
         s = (jnp.log(gains) - lo) / (hi - lo)
         return (hi - lo) / 4 * (jnp.log(s) - jnp.log1p(-s))
+
+    def project(self, theta):
+        """`theta` held in the box of the bounds (`projected`); otherwise unchanged."""
+        if not self.projected:
+            return theta
+        return jnp.clip(theta, jnp.log(self.lower), jnp.log(self.upper))
+
+    def free_gradient(self, theta, grad):
+        """`grad` less its components that point out of the box at a bound (a descent
+        step would leave it there; `projected` only, otherwise unchanged)."""
+        if not self.projected:
+            return grad
+        theta, grad = jnp.asarray(theta), jnp.asarray(grad)
+        lo, hi = jnp.log(self.lower), jnp.log(self.upper)
+        out = ((theta >= hi) & (grad < 0)) | ((theta <= lo) & (grad > 0))
+        return jnp.where(out, 0.0, grad)
 
 
 #: the energy laws' gains, as their classes declare them (`AbstractController.tunable`)
@@ -301,9 +338,12 @@ def _selected_names(plant, controller, where):
 
 
 def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weights=None,
-                 scales=None, bounds=None, params=None, **kw) -> TuningProblem:
+                 scales=None, bounds=None, params=None, projected_bounds=False,
+                 **kw) -> TuningProblem:
     """A `TuningProblem` with scales from `cost_scales(plant, y_ref, nominal_load, band)`.
-    `bounds`: `None` or `(lower, upper)` arrays of the gains. `params`: the names of the
+    `bounds`: `None` or `(lower, upper)` arrays of the gains; `projected_bounds=True`
+    holds the gains in them by projection rather than the sigmoid map (`GainMap`).
+    `params`: the names of the
     controller's fields to tune, each a positive scalar (default: the energy laws'
     gains, `GAIN_NAMES`, and around `ej.IntegralAction` `law.K1`, `law.K2`, `KI`; give
     them to tune another controller, such as a benchmark's `("K_i", "K_v")` for a fair
@@ -346,7 +386,8 @@ def make_problem(plant, controller, *, horizon, y_ref, band, nominal_load, weigh
         elif not (np.isfinite(float(value)) and float(value) > 0):
             raise ValueError(f"make_problem: {name} must be finite and > 0, got {value!r}")
     gain_map = GainMap(names) if bounds is None else GainMap(
-        names, jnp.asarray(bounds[0], float), jnp.asarray(bounds[1], float)
+        names, jnp.asarray(bounds[0], float), jnp.asarray(bounds[1], float),
+        projected=projected_bounds,
     )
     return TuningProblem(
         plant=plant,
