@@ -16,7 +16,9 @@ method may spend `--evals` forward-pass equivalents: SciPy's Nelder-Mead and CMA
 the batch passes its history rows count (values, train and validation, plus
 value-and-gradient passes times their measured cost ratio; its iterations are capped to
 fit the budget); `tuning.tune_global` (16 candidates and the start in one batch, charged
-17 when it returns, then one L-BFGS polish from the best within the rest of the budget).
+17 when it returns, then one L-BFGS polish from the best within the rest of the budget);
+with `--projected`, L-BFGS also with projected bounds (`NetworkTuningProblem(...,
+projected_bounds=True)`: slope 1 up to the bounds; `on_bound` counts the gains there).
 Reported: the best cost each found, and the evaluations each needed to come within
 1 % of the best cost any of them found.
 """
@@ -57,6 +59,9 @@ def main():
     ap.add_argument("--horizon", type=float, default=0.3)
     ap.add_argument("--sources", default="4")
     ap.add_argument("--per-source", action="store_true")
+    ap.add_argument("--projected", action="store_true",
+                    help="also run L-BFGS with projected bounds (slope 1 up to the bounds) "
+                         "beside the sigmoid map's")
     ap.add_argument("--out", default="benchmarks/results/network_tuning_baselines.json")
     args = ap.parse_args()
     results = [compare(int(k), args) for k in args.sources.split(",")]
@@ -158,12 +163,33 @@ def compare(k, args):
                      best=float(min(c for _, c in lbfgs)),
                      evals_to_1pct=round(hit[0], 1) if hit else None,
                      gains=np.asarray(res.gains).tolist(), stop=res.stop_reason))
+    projected = []
+    if args.projected:
+        pprob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=not args.per_source,
+                                        chunk_size=8, communication=ej.Sampled(args.period * 1e-3),
+                                        projected_bounds=True)
+        pres = tn.tune(pprob, train, val, options=tn.TuneOptions(max_steps=steps))
+        spent = 0.0
+        for row in pres.history:
+            spent += row.get("value_evals", 0) + ratio * row.get("grad_evals", 0)
+            projected.append((spent, row["train_cost"]))
+        best = min(best, min(c for _, c in projected))
     hit = [s for s, c in global_trace if c <= best * 1.01]
     rows.append(dict(method="energyjax global start (16 candidates, 1 polish)",
                      evals=round(global_trace[-1][0], 1), best=float(global_trace[-1][1]),
                      evals_to_1pct=round(hit[0], 1) if hit else None,
                      gains=np.asarray(glob.gains).tolist(), stop=glob.result.stop_reason,
                      design_best=design_best))
+    if projected:
+        hit = [s for s, c in projected if c <= best * 1.01]
+        lo, hi = np.log(np.asarray(pprob.gain_map.lower)), np.log(np.asarray(pprob.gain_map.upper))
+        th = np.log(np.asarray(pres.gains))
+        rows.append(dict(method="energyjax L-BFGS, projected bounds",
+                         evals=round(projected[-1][0], 1),
+                         best=float(min(c for _, c in projected)),
+                         evals_to_1pct=round(hit[0], 1) if hit else None,
+                         gains=np.asarray(pres.gains).tolist(), stop=pres.stop_reason,
+                         on_bound=int(np.sum((th <= lo) | (th >= hi)))))
     return dict(meta=dict(provenance(), cpus=os.cpu_count(),
                           command="python " + " ".join(sys.argv)),
                 sources=k, parameters=len(theta0), start_cost=traces["warm-up"][0],
