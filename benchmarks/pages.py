@@ -968,10 +968,17 @@ def _net_evals_to_1pct(doc):
                      for r in doc["rows"])
 
 
-@figure("net_lbfgs_change")
-def _net_lbfgs_change(doc):
-    best = next(r["best"] for r in doc["rows"] if r["method"] == "energyjax L-BFGS")
-    return num(100 * (1 - best / doc["start_cost"]), 1) + " %"
+def _net_change(method):
+    def fn(doc):
+        best = next(r["best"] for r in doc["rows"] if r["method"] == method)
+        return num(100 * (1 - best / doc["start_cost"]), 1) + " %"
+
+    fn.__doc__ = f"How far {method} lowered the start cost."
+    return fn
+
+
+figure("net_lbfgs_change")(_net_change("energyjax L-BFGS"))
+figure("net_projected_change")(_net_change("energyjax L-BFGS, projected bounds"))
 
 
 @figure("net_cmaes_gains")
