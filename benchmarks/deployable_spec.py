@@ -235,7 +235,8 @@ def main(argv=None):
     ap.add_argument("--handover", type=float, default=None, metavar="WIDTH",
                     help="the FBLC laws with ej.Handover(ej.Proportional(), WIDTH [A]) "
                          "(RLC only; default: the paper's map back)")
-    ap.add_argument("--law-update", default="euler", choices=("euler", "implicit", "exponential"),
+    ap.add_argument("--law-update", default="euler",
+                    choices=("euler", "implicit", "exponential"),
                     help="how the exact sampled loop's processor advances the law's state "
                          "(ej.Digital.law_update; default euler; files of another get "
                          "_<update> in their name)")

@@ -1453,14 +1453,12 @@ def _ds_start_sensitivity(row):
     if not rows:
         return "no sample more than 2 % apart"
 
-    def span(key):
-        v = sorted(abs(r[key]) for r in rows)
-        return (f"{num(100 * v[0], 2)} %" if len(v) == 1
-                else f"{num(100 * v[0], 2)}–{num(100 * v[-1], 2)} %")
+    def percent(key):
+        return span([100 * abs(r[key]) for r in rows], fmt=lambda x: num(x, 2), suffix=" %")
 
-    return (f"on the {count(len(rows))} samples more than 2 % apart ({span('exact_vs_averaged')}), "
-            f"half a period more delay moves the averaged cost by "
-            f"{span('half_period_more_delay')}")
+    return (f"on the {count(len(rows))} samples more than 2 % apart "
+            f"({percent('exact_vs_averaged')}), half a period more delay moves the "
+            f"averaged cost by {percent('half_period_more_delay')}")
 
 
 for _law in _DS_LAWS:

@@ -150,8 +150,8 @@ def deployment_lines(spec, problem, cfg: TuneConfig) -> list[str]:
         hand = hand + [
             f"specification priced (--spec-weight {float(problem.weights.band_excess):g}): "
             f"the output's excess over ±{float(sp.band):g} from "
-            f"{float(sp.settling_time):g} s on (the study's band ±{spec.band:g} tightened by --spec-margin "
-            f"{cfg.spec_margin:g})"]
+            f"{float(sp.settling_time):g} s on (the study's band ±{spec.band:g} "
+            f"tightened by --spec-margin {cfg.spec_margin:g})"]
     if problem.digital is None:
         return ["the paper's idealised problem (--ideal): the continuous law on exact "
                 "measurements, the plant its model"] + hand
@@ -508,11 +508,10 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     title = f"{cfg.experiment}, {label}" + (" with integral action" if cfg.integral else "")
     table = comparison_table(title, rows, len(val))
     on_bound = active_bounds(problem, result.gains)
-    passes = (sum(h["value_evals"] for h in result.history),
-              sum(h["grad_evals"] for h in result.history))
+    passes = result.passes
     table = (table.rstrip("\n") + f"\n\nTuning stopped: {result.stop_reason}, after "
-             f"{result.steps} iterations ({passes[0]} batch values and {passes[1]} values "
-             f"with gradients); "
+             f"{result.steps} iterations ({passes['value_evals']} batch values and "
+             f"{passes['grad_evals']} values with gradients); "
              + (", ".join(f"{k} on its {v} bound" for k, v in on_bound.items())
                 + " (the cost would take it further)" if on_bound
                 else "every tuned gain inside its bounds")

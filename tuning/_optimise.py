@@ -227,6 +227,13 @@ class TuneResult:
     resumed_from: int | None = None
     grad: np.ndarray | None = None
 
+    @property
+    def passes(self) -> dict:
+        """The batch passes the run took, as its history rows count them: `value_evals`
+        (values, train or validation) and `grad_evals` (values with gradients)."""
+        return dict(value_evals=int(sum(h["value_evals"] for h in self.history)),
+                    grad_evals=int(sum(h["grad_evals"] for h in self.history)))
+
 
 def _evaluate(problem, theta, train, validation, grad=True):
     """Train cost (and, with `grad`, its gradient; else NaN) and, unless `validation`
@@ -585,7 +592,7 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         gains0=np.asarray(gains0).tolist(), names=list(problem.gain_names),
         n_train=len(train), n_val=len(validation),
     )
-    if getattr(problem.gain_map, "projected", False):  # other runs' fingerprints unchanged
+    if problem.gain_map.projected:  # other runs' fingerprints unchanged
         fp["projected_bounds"] = True
     fp = json.loads(dumps(fp, encode=encode_floats))  # as the checkpoint holds it
     resumed_from = None
@@ -680,17 +687,14 @@ def _largest_change(problem, theta, trial):
     return float(jnp.max(jnp.abs(jnp.log(to(jnp.asarray(trial))) - jnp.log(to(theta)))))
 
 
-def _should_stop(options, step, ev, history, rejections, gain_map=None, theta=None):
+def _should_stop(options, step, ev, history, rejections, gain_map, theta):
     if step >= options.max_steps:
         return f"max_steps ({options.max_steps})"
     if rejections >= options.max_backtracks:
         return f"{rejections} rejected steps in a row"
     J = ev["train_cost"]
-    grad = np.asarray(ev["grad"], float)
-    if gain_map is not None and np.all(np.isfinite(grad)):
-        # with projected bounds, what pushes a gain out of its box does not count
-        grad = np.asarray(gain_map.free_gradient(theta, grad))
-    gnorm = float(np.linalg.norm(grad))
+    # with projected bounds, what pushes a gain out of its box does not count
+    gnorm = float(np.linalg.norm(gain_map.free_gradient(theta, np.asarray(ev["grad"]))))
     if np.isfinite(J) and J > 0 and gnorm / J < options.gtol:
         return f"relative gradient {gnorm / J:.2e} < gtol"
     key = "val_cost" if options.improvement_on == "validation" else "train_cost"

@@ -165,7 +165,6 @@ def tune_global(problem, train, validation, initial_gains=None,
     design = start.design(gm.lower, gm.upper)
     if start.include_start:
         design = np.vstack([gains0[None], design])
-    thetas = jnp.stack([gm.to_theta(g) for g in design])
     meta = dict(candidates=start.candidates, seed=start.seed,
                 include_start=start.include_start, gains0=gains0.tolist(),
                 names=list(problem.gain_names), n_train=len(train), user=fingerprint)
@@ -177,7 +176,7 @@ def tune_global(problem, train, validation, initial_gains=None,
         if doc.get("meta") == meta:
             saved = doc["design"]
     if saved is None:
-        bc = candidate_costs(problem, thetas, train)
+        bc = candidate_costs(problem, jnp.stack([gm.to_theta(g) for g in design]), train)
         costs = np.asarray(bc.cost, float)
         failed = np.asarray(bc.n_failed, int)
         saved = [dict(gains=g.tolist(), train_cost=float(c) if math.isfinite(c) else None,
@@ -201,9 +200,7 @@ def tune_global(problem, train, validation, initial_gains=None,
                    resume=resume and path is not None and path.is_file(),
                    fingerprint=dict(user=fingerprint, polish=rank), callback=cb)
         last = [h for h in res.history if h["accepted"]][-1]
-        phases[f"polish {rank}"] = dict(
-            value_evals=int(sum(h["value_evals"] for h in res.history)),
-            grad_evals=int(sum(h["grad_evals"] for h in res.history)))
+        phases[f"polish {rank}"] = res.passes
         polished.append(dict(candidate=i, start=saved[i]["gains"],
                              end=np.asarray(res.gains).tolist(),
                              train_cost=float(last["train_cost"]),
