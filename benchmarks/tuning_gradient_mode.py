@@ -1,17 +1,20 @@
-"""Forward against reverse mode for the tuning gradient, as the parameters grow.
+"""Forward, sensitivity and reverse mode for the tuning gradient, as the parameters grow.
 
-    python benchmarks/tuning_gradient_mode.py [--n 64] [--repeats 3]
+    python benchmarks/tuning_gradient_mode.py [--n 64] [--repeats 7]
         [--out benchmarks/results/tuning_gradient_mode.json]
 
 The RLC constant-load FBLC preset of `energyjax tune` (its training profiles, seed 0, the
 rated limits smoothed as in tuning), one device. The tuned parameters grow from the two
 gains to the gains and the plant's R, L and C (`make_problem(params=...)`); every sample
 depends on every parameter. For each set and each `TuningProblem.gradient` mode: the
-first call (compile and run) and the median wall time of `tuning.batch_value_and_grad`
-over the batch, against the value alone (`tuning.batch_cost`), and the largest relative
-difference between the two modes' gradients. Forward mode carries one tangent per
-parameter through each solve; reverse mode runs the solve, then a backward pass through
-its checkpoints (`diffrax.RecursiveCheckpointAdjoint`).
+first call (compile and run) and the wall time of `tuning.batch_value_and_grad` over the
+batch against the value alone (`tuning.batch_cost`): the functions are timed in
+interleaved rounds, and the ratio is the median of the rounds' ratios; and the largest relative
+difference of each mode's gradient from forward mode's. Forward mode carries one tangent
+per parameter through each solve (`diffrax.ForwardMode`, differentiating the solver's
+internals); sensitivity mode integrates the sensitivities with the state in the same
+steps (`ej.ForwardSensitivity`); reverse mode runs the solve, then a backward pass
+through its checkpoints (`diffrax.RecursiveCheckpointAdjoint`).
 """
 
 import argparse
@@ -33,22 +36,31 @@ from energyjax.experiments.tune import build
 SETS = (("K1", "K2"), ("K1", "K2", "plant.C"), ("K1", "K2", "plant.R", "plant.L", "plant.C"))
 
 
-def timed(fn, repeats):
+MODES = ("forward", "sensitivity", "reverse")
+
+
+def first_call(fn):
     start = time.perf_counter()
     out = jax.block_until_ready(fn())
-    first = time.perf_counter() - start
-    ts = []
+    return out, time.perf_counter() - start
+
+
+def rounds(fns, repeats):
+    """Each function's wall times over `repeats` rounds, the functions interleaved in
+    each round (so that a ratio is taken within a round, on the same machine state)."""
+    ts = {k: [] for k in fns}
     for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - start)
-    return out, first, float(np.median(ts))
+        for k, fn in fns.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            ts[k].append(time.perf_counter() - start)
+    return {k: np.asarray(v) for k, v in ts.items()}
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--out", default="benchmarks/results/tuning_gradient_mode.json")
     args = ap.parse_args()
     cfg = TuneConfig(ideal=True, experiment="rlc-constant", controller="fblc", n_train=args.n, n_val=2)
@@ -58,26 +70,32 @@ def main():
     for names in SETS:
         problem = dataclasses.replace(base, gain_map=tn.GainMap(names))
         theta = problem.gain_map.to_theta(problem.gains())
-        value, v_first, v_wall = timed(lambda: tn.batch_cost(problem, theta, train),
-                                       args.repeats)
-        grads = {}
-        for mode in ("forward", "reverse"):
+        fns = {"value": lambda: tn.batch_cost(problem, theta, train)}
+        for mode in MODES:
             p = dataclasses.replace(problem, gradient=mode)
-            out, first, wall = timed(lambda: tn.batch_value_and_grad(p, theta, train),
-                                     args.repeats)
-            grads[mode] = np.asarray(out.grad)
-            row = dict(params=list(names), n_params=len(names), mode=mode, first_call_s=first,
-                       wall_s=wall, value_wall_s=v_wall, ratio_to_value=wall / v_wall,
-                       cost=float(out.cost), value_cost=float(value.cost),
-                       failed=int(out.n_failed))
+            fns[mode] = lambda p=p: tn.batch_value_and_grad(p, theta, train)
+        outs, firsts = {}, {}
+        for k, fn in fns.items():
+            outs[k], firsts[k] = first_call(fn)
+        ts = rounds(fns, args.repeats)
+        v_wall = float(np.median(ts["value"]))
+        forward = np.asarray(outs["forward"].grad)
+        for mode in MODES:
+            grad = np.asarray(outs[mode].grad)
+            ratio = ts[mode] / ts["value"]  # per round
+            row = dict(params=list(names), n_params=len(names), mode=mode,
+                       first_call_s=firsts[mode], wall_s=float(np.median(ts[mode])),
+                       value_wall_s=v_wall, ratio_to_value=float(np.median(ratio)),
+                       ratio_range=[float(ratio.min()), float(ratio.max())],
+                       cost=float(outs[mode].cost), value_cost=float(outs["value"].cost),
+                       failed=int(outs[mode].n_failed),
+                       max_rel_grad_difference=float(np.max(
+                           np.abs(grad - forward) / np.maximum(np.abs(forward), 1e-300))))
             rows.append(row)
-            print(f"{len(names)} params, {mode}: first call {first:.1f} s, {wall:.3f} s "
-                  f"({wall / v_wall:.2f}x the value, {v_wall:.3f} s)", flush=True)
-        diff = float(np.max(np.abs(grads["reverse"] - grads["forward"])
-                            / np.maximum(np.abs(grads["forward"]), 1e-300)))
-        for row in rows[-2:]:
-            row["max_rel_grad_difference"] = diff
-        print(f"  gradients agree to {diff:.1e} (relative)", flush=True)
+            print(f"{len(names)} params, {mode}: first call {row['first_call_s']:.1f} s, "
+                  f"{row['wall_s']:.3f} s ({row['ratio_to_value']:.2f}x the value, rounds "
+                  f"{ratio.min():.2f}-{ratio.max():.2f}); gradient agrees with forward mode's "
+                  f"to {row['max_rel_grad_difference']:.1e}", flush=True)
     meta = dict(machine=platform.platform(), cpus=os.cpu_count(), n=args.n,
                 repeats=args.repeats, jax=jax.__version__,
                 command="python " + " ".join(sys.argv))
@@ -85,7 +103,7 @@ def main():
     with open(args.out, "w") as f:
         f.write(dumps(dict(meta=meta, rows=rows)))
     lines = ["| parameters | mode | value+grad [s] | × value | first call [s] | "
-             "modes agree to |", "|---|---|---|---|---|---|"]
+             "agrees with forward to |", "|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['n_params']} ({', '.join(r['params'])}) | {r['mode']} | "
                      f"{r['wall_s']:.3f} | {r['ratio_to_value']:.2f} | {r['first_call_s']:.0f} | "

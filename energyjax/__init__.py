@@ -59,6 +59,7 @@ _EXPORTS = {
         "_solution": ("STATUS_NAMES", "Solution", "Status", "quantity_units",
                       "state_labels", "status_name"),
         "_solvers": ("AbstractRosenbrock", "Rodas3P", "Rodas4", "Rodas5"),
+        "_sensitivity": ("ForwardSensitivity",),
         "_sparse": ("JacobianSparsity", "jacobian_sparsity"),
         "_metrics": ("METRIC_NAMES", "Specification", "metrics", "settling_time"),
         "_linearize": ("LinearModel", "linearize"),
@@ -178,6 +179,7 @@ if TYPE_CHECKING:
     from ._solvers import Rodas3P as Rodas3P
     from ._solvers import Rodas4 as Rodas4
     from ._solvers import Rodas5 as Rodas5
+    from ._sensitivity import ForwardSensitivity as ForwardSensitivity
     from ._sparse import JacobianSparsity as JacobianSparsity
     from ._sparse import jacobian_sparsity as jacobian_sparsity
     from ._closed_loop import default_stepsize_controller as default_stepsize_controller

@@ -32,6 +32,7 @@ from ._sampled import n_periods, solve_sampled
 from ._limits import Limits
 from ._loads import AbstractLoad
 from ._plants import AbstractPlant
+from ._sensitivity import ForwardSensitivity, SolveRun, sensitive_solve
 from ._solution import Solution, Status, negative_quadratures, solve_status
 from ._validation import _concrete, check_finite, check_positive, check_scalar
 
@@ -517,6 +518,11 @@ def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_control
         else stepsize_controller))
     events = {name: (lambda t, y, args, cond=cond, **kw: cond(loop, t, y))
               for name, cond in _stop_conditions(loop, map_tol).items()}
+    if isinstance(adjoint, ForwardSensitivity):
+        why = ForwardSensitivity.refusal(solver=solver, controller=controller,
+                                         digital=loop.digital)
+        if why is not None:
+            raise TypeError(f"adjoint=ForwardSensitivity() cannot take this solve: {why}")
     if periods is not None:  # the exact sampled loop (Digital(exact=True))
         return solve_sampled(
             loop, x0, t1, u0=u0, t0=t0, ts=ts, solver=solver,
@@ -534,6 +540,13 @@ def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_control
     )
 
     exact_smc = _exact_sign(controller)
+    if isinstance(adjoint, ForwardSensitivity):
+        run = SolveRun(solver=solver, controller=stepsize_controller, t0=t0, t1=t1, dt0=dt0,
+                       saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)]),
+                       max_steps=max_steps, conds=_stop_conditions(loop, map_tol))
+        sol = sensitive_solve(loop, y0, run=run)
+        return _package(loop, ts, [sol], y0, t0, reaching=jnp.nan,
+                        rtol=_rtol(stepsize_controller))
     if not exact_smc:
         sol = _solve(loop, y0, t0, t1, ts, events=events, **kw)
         return _package(loop, ts, [sol], y0, t0, reaching=jnp.nan,

@@ -44,6 +44,7 @@ from ._sparse import (
     sparse_matvec,
     sparse_solve,
 )
+from ._sensitivity import Sens
 from ._tracing import trace_once
 
 
@@ -343,7 +344,109 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
+        if isinstance(y0, Sens):
+            return self._sens_step(terms, t0, t1, y0, args)
         return self._step(terms, t0, t1, y0, args)
+
+    @trace_once
+    def _sens_step(self, terms, t0, t1, z0, args):
+        """A step of the state and its sensitivities (`ForwardSensitivity`; the tangent's
+        leaves carry a leading axis, one entry per direction). The state's part is
+        `_step`'s; the tangents' stages solve with the same factors of W, the augmented
+        Jacobian's lower block M = d(J s + f_theta)/dy coming from the same jvps as J.
+        The state and the tangents are kept in separate arrays, so that the state's part
+        is computed once for all directions."""
+        if self.sparsity is not None:
+            raise TypeError("ForwardSensitivity needs a dense Rosenbrock solver")
+        tab = self.tableau
+        zero_step = (t1 - t0) == 0
+        h = jnp.where(zero_step, 1.0, t1 - t0)
+        s0_tree, p0_tree = self._split(z0.y)
+        s0, unravel_s = ravel_pytree(s0_tree)
+        p0, unravel_p = ravel_pytree(p0_tree)
+        n_s = s0.shape[0]
+
+        def tree(s, p):
+            y = unravel_s(s)
+            return {**y, **unravel_p(p)} if self.passive else y
+
+        def flat(tr):
+            fs, fp = self._split(tr)
+            return ravel_pytree(fs)[0], ravel_pytree(fp)[0]
+
+        def flat_t(tr):  # tangents: (directions, n)
+            return jax.vmap(flat)(tr)
+
+        def tree_t(a, b):
+            return jax.vmap(tree)(a, b)
+
+        a0, b0 = flat_t(z0.s)
+
+        def rates(t, s, p, a, b):
+            F = terms.vf(t, Sens(tree(s, p), tree_t(a, b)), args)
+            return (*flat(F.y), *flat_t(F.s))
+
+        hg = h * tab.gamma
+        # f, the tangents' rates and their derivatives in t and in the stiff state at
+        # (t0, y0): J, J_ps and the lower blocks M_s, M_p, from n_s + 1 jvps.
+        v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
+        (fs0, fp0, fa0, fb0), tan = jax.vmap(
+            lambda dv: jax.jvp(lambda v: rates(v[0], v[1:], p0, a0, b0), (v0,), (dv,)),
+            out_axes=(None, 0))(jnp.eye(n_s + 1, dtype=s0.dtype))
+        slopes = tuple(x[0] for x in tan)
+        # (n_s, rows) -> (rows, n_s); the tangents' (n_s, P, rows) -> (P, rows, n_s)
+        J, J_ps = (jnp.moveaxis(x[1:], 0, -1) for x in tan[:2])
+        M_s, M_p = (jnp.moveaxis(x[1:], 0, -1) for x in tan[2:])
+        factors = _factor(jnp.eye(n_s, dtype=s0.dtype) / hg - J)
+
+        def matvec(A, x):  # A @ x over the last axes, written out (see `_wsum`)
+            out = x[..., 0, None] * A[..., :, 0]
+            for j in range(1, A.shape[-1]):
+                out = out + x[..., j, None] * A[..., :, j]
+            return out
+
+        def solve_t(r):
+            return jax.vmap(lambda rr: _solve(factors, rr))(r)
+
+        S = len(tab.c)
+        a, C = jnp.asarray(tab.a, s0.dtype), jnp.asarray(tab.C, s0.dtype)
+        c, d = jnp.asarray(tab.c, s0.dtype), jnp.asarray(tab.d, s0.dtype)
+        parts = (s0, p0, a0, b0)
+
+        def stage(i, f, K):
+            r = [fx + (d[i] * h) * ft + _wsum(C[i], Kx) / h
+                 for fx, ft, Kx in zip(f, slopes, K)]
+            ks = _solve(factors, r[0])
+            kp = hg * (r[1] + matvec(J_ps, ks))
+            ka = solve_t(r[2] + matvec(M_s, ks))
+            kb = hg * (r[3] + matvec(M_p, ks) + matvec(J_ps, ka))
+            return tuple(Kx.at[i].set(k) for Kx, k in zip(K, (ks, kp, ka, kb)))
+
+        def body(i, K):
+            f = rates(t0 + c[i] * h, *(x0 + _wsum(a[i], Kx) for x0, Kx in zip(parts, K)))
+            return stage(i, f, K)
+
+        K = tuple(jnp.zeros((S,) + x.shape, s0.dtype) for x in parts)
+        K = stage(0, (fs0, fp0, fa0, fb0), K)
+        K = jax.lax.fori_loop(1, S, body, K)
+
+        def combine(weights, base=None):
+            w = jnp.asarray(weights, s0.dtype)
+            out = [_wsum(w, Kx) for Kx in K]
+            return out if base is None else [x0 + o for x0, o in zip(base, out)]
+
+        def sens(x):
+            return Sens(tree(x[0], x[1]), tree_t(x[2], x[3]))
+
+        new = [jnp.where(zero_step, x0, x1) for x0, x1 in zip(parts, combine(tab.b, parts))]
+        errs = [jnp.where(zero_step, 0.0, e) for e in combine(tab.b_error)]
+        # Accepted or rejected on the state's part alone (so the steps are the state's).
+        ok = jnp.all(jnp.isfinite(errs[0])) & jnp.all(jnp.isfinite(new[0])) & jnp.all(
+            jnp.isfinite(new[1]))
+        errs[0], errs[1] = jnp.where(ok, errs[0], jnp.inf), jnp.where(ok, errs[1], jnp.inf)
+        z1 = sens(new)
+        dense = dict(y0=z0, y1=z1, k=tuple(sens(combine(row)) for row in tab.H))
+        return z1, sens(errs), dense, None, dfx.RESULTS.successful
 
     @trace_once  # diffrax traces a step several times per solve
     def _step(self, terms, t0, t1, y0, args):

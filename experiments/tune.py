@@ -39,6 +39,15 @@ from .report import (METRIC_COLUMNS, NULL_NOTE, fmt, label, markdown_table, nonf
 #: the conventional benchmarks' parameters that `controller="benchmark"` tunes
 
 
+
+#: how the report names each gradient mode
+_GRADIENT_WORDS = {
+    "sensitivity": "gradients from sensitivities integrated with the state",
+    "forward": "forward-mode gradients through the solver",
+    "reverse": "reverse-mode gradients",
+}
+
+
 def _controller_and_bounds(spec, cfg: TuneConfig):
     """`(controller, params, bounds)` of a run: the controller from its paper gains, the
     names it tunes (`None`: the default ones) and `(lower, upper)` of each."""
@@ -511,7 +520,8 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     passes = result.passes
     table = (table.rstrip("\n") + f"\n\nTuning stopped: {result.stop_reason}, after "
              f"{result.steps} iterations ({passes['value_evals']} batch values and "
-             f"{passes['grad_evals']} values with gradients); "
+             f"{passes['grad_evals']} values with gradients, "
+             f"{_GRADIENT_WORDS[problem.gradient_mode]}); "
              + (", ".join(f"{k} on its {v} bound" for k, v in on_bound.items())
                 + " (the cost would take it further)" if on_bound
                 else "every tuned gain inside its bounds")

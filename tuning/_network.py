@@ -21,7 +21,10 @@ import numpy as np
 
 import energyjax as ej
 
-from ._problem import GAIN_NAMES, GRADIENT_MODES, GainMap
+from ._problem import GAIN_NAMES, GainMap
+
+#: a network's solve takes diffrax's modes (not `ej.ForwardSensitivity`)
+NETWORK_GRADIENT_MODES = ("forward", "reverse")
 
 
 class NetworkProfiles(eqx.Module):
@@ -101,9 +104,9 @@ class NetworkTuningProblem(eqx.Module):
         if law not in GAIN_NAMES:
             raise TypeError(f"NetworkTuningProblem tunes FBLC or SMC at the sources, got "
                             f"{law.__name__}")
-        if gradient not in GRADIENT_MODES:
-            raise ValueError(f"NetworkTuningProblem.gradient must be one of {GRADIENT_MODES}, "
-                             f"got {gradient!r}")
+        if gradient not in NETWORK_GRADIENT_MODES:
+            raise ValueError(f"NetworkTuningProblem.gradient must be one of "
+                             f"{NETWORK_GRADIENT_MODES}, got {gradient!r}")
         for name, v in (("horizon", horizon), ("band", band)):
             ej.check_positive(f"NetworkTuningProblem.{name}", v)
         ej.check_nonnegative("NetworkTuningProblem.effort_weight", effort_weight)
@@ -121,6 +124,10 @@ class NetworkTuningProblem(eqx.Module):
                             f"{type(communication).__name__}")
         self.communication = communication
         self.solver = solver
+
+    @property
+    def gradient_mode(self):
+        return self.gradient
 
     @property
     def gain_names(self):

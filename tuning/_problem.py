@@ -1,6 +1,7 @@
 r"""A tuning problem: plant, controller, horizon, cost; batch costs and gradients.
 
-Gradients are forward-mode (`diffrax.ForwardMode`, one tangent per gain): for the
+Gradients are forward-mode (one tangent per gain, by default integrated as
+sensitivities with the state, `ej.ForwardSensitivity`): for the
 two gains of FBLC or SMC that is cheaper than reverse mode (BENCHMARKS.md) and
 it runs on every device. A sample is *failed* when its solve did not end `ok`
 or its cost or gradient is not finite; failed samples are left out of the batch
@@ -121,7 +122,7 @@ def default_gain_names(controller) -> tuple[str, ...] | None:
         inner = GAIN_NAMES.get(type(controller.law))
         return None if inner is None else tuple(f"law.{n}" for n in inner) + ("KI",)
     return GAIN_NAMES.get(type(controller))
-GRADIENT_MODES = ("forward", "reverse")
+GRADIENT_MODES = ("auto", "forward", "sensitivity", "reverse")
 
 
 class TuningProblem(eqx.Module):
@@ -137,12 +138,16 @@ class TuningProblem(eqx.Module):
     - `gain_map`: `GainMap` (default: exp, no bounds).
     - `rtol`, `atol`, `max_steps`, `solver` (default `simulate`'s): the solve.
     - `chunk_size`, `devices`: passed to `ej.chunked_vmap`.
-    - `gradient`: how `batch_value_and_grad` differentiates each sample: `"forward"`
-      (the default: one solve carrying one tangent per parameter, `diffrax.ForwardMode`;
-      the cost grows with the number of parameters) or `"reverse"` (a backward pass
-      through the solve, `diffrax.RecursiveCheckpointAdjoint`: a cost about independent
-      of the number of parameters, against a longer compile and memory for the
-      checkpoints). `benchmarks/tuning_gradient_mode.py` measures where they cross.
+    - `gradient`: how `batch_value_and_grad` differentiates each sample:
+      `"sensitivity"` (the sensitivities integrated with the state in the same
+      Rosenbrock steps, one direction per parameter in one solve, `ej.ForwardSensitivity`),
+      `"forward"` (`diffrax.ForwardMode`, differentiating the solver's internals: the
+      same gradient to round-off, its cost repeating the state's solve for each
+      parameter), `"reverse"` (a backward pass through the solve,
+      `diffrax.RecursiveCheckpointAdjoint`: a cost about independent of the number of
+      parameters, against a longer compile and memory for the checkpoints) or `"auto"`
+      (the default: `"sensitivity"` where the solve can take it, else `"forward"`; see
+      `gradient_mode`). `benchmarks/tuning_gradient_mode.py` measures them.
     - `limits`: actuator and state limits of the loop (`ej.Limits`, e.g.
       `plant.rated_limits(width=...)`; default `None`). Tune with a smooth saturation
       (`width > 0`: the cost is differentiable) and evaluate with `limits.exact()`;
@@ -180,7 +185,7 @@ class TuningProblem(eqx.Module):
     chunk_size: int = eqx.field(static=True, default=ej.DEFAULT_CHUNK_SIZE)
     devices: str | None = eqx.field(static=True, default=None)
     limits: ej.Limits | None = None
-    gradient: str = eqx.field(static=True, default="forward")
+    gradient: str = eqx.field(static=True, default="auto")
     risk: AbstractRisk = Mean()
     digital: ej.Digital | None = None
     stability: SampledStability | None = None
@@ -208,9 +213,26 @@ class TuningProblem(eqx.Module):
         if self.gradient not in GRADIENT_MODES:
             raise ValueError(f"TuningProblem.gradient must be one of {GRADIENT_MODES}, got "
                              f"{self.gradient!r}")
+        why = self._sensitivity_refusal()
+        if self.gradient == "sensitivity" and why is not None:
+            raise ValueError(f"TuningProblem.gradient='sensitivity' cannot differentiate this "
+                             f"problem's solve: {why}")
         if not isinstance(self.risk, AbstractRisk):
             raise TypeError(f"TuningProblem.risk must be tuning.Mean(), Quantile(q) or "
                             f"CVaR(alpha), got {self.risk!r}")
+
+    def _sensitivity_refusal(self):
+        return ej.ForwardSensitivity.refusal(solver=self.solver, controller=self.controller,
+                                             digital=self.digital)
+
+    @property
+    def gradient_mode(self) -> str:
+        """The mode `batch_value_and_grad` runs: `gradient`, with `"auto"` resolved to
+        `"sensitivity"` where the solve can take it (a dense Rosenbrock solver, one solve
+        phase: not exact-sign SMC, not `Digital(exact=True)`), else `"forward"`."""
+        if self.gradient != "auto":
+            return self.gradient
+        return "forward" if self._sensitivity_refusal() is not None else "sensitivity"
 
     @property
     def gain_names(self):
@@ -488,17 +510,19 @@ def batch_cost(problem: TuningProblem, theta, profiles) -> BatchCost:
 
 @eqx.filter_jit
 def batch_value_and_grad(problem: TuningProblem, theta, profiles) -> BatchCost:
-    """The batch cost and its gradient in `theta`, per sample by `problem.gradient`:
-    forward mode (each sample's cost and Jacobian row from one solve with `len(theta)`
-    tangents) or reverse mode (a backward pass through each sample's solve); failed
-    samples are masked out of both."""
-    if problem.gradient == "reverse":
+    """The batch cost and its gradient in `theta`, per sample by `problem.gradient_mode`:
+    sensitivity or forward mode (each sample's cost and Jacobian row from one solve with
+    `len(theta)` tangents) or reverse mode (a backward pass through each sample's solve);
+    failed samples are masked out of both."""
+    mode = problem.gradient_mode
+    if mode == "reverse":
         return _reverse(problem, theta, profiles)
     basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+    adjoint = ej.ForwardSensitivity() if mode == "sensitivity" else None
 
     def one(profile):
         def f(th):
-            c, terms, status = problem.sample_cost(th, profile)
+            c, terms, status = problem.sample_cost(th, profile, adjoint=adjoint)
             return c, (terms, status)
 
         def along(v):

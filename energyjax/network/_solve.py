@@ -11,6 +11,7 @@ import numpy as np
 from .._batch import Chunks
 from .._closed_loop import default_solver, default_stepsize_controller
 from .._fail_fast import fail_fast
+from .._sensitivity import ForwardSensitivity
 from .._solution import Status, solve_status, status_name
 from .._validation import check_positive, check_scalar
 from ._model import Ideal, Network, NodeDraw, Sampled
@@ -127,6 +128,10 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
             term = dfx.ODETerm(_PowerOnly(network))
         communication = None
     adjoint = dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    if isinstance(adjoint, ForwardSensitivity):
+        raise TypeError("adjoint=ForwardSensitivity() integrates a closed loop's "
+                        "sensitivities; a network's solve takes diffrax.ForwardMode() or "
+                        "RecursiveCheckpointAdjoint()")
     if communication is not None:
         if not isinstance(communication, Sampled):
             raise TypeError(f"communication must be None or Ideal (ideal) or Sampled, got "
