@@ -3,10 +3,14 @@
     python benchmarks/tuning_gradient_mode.py [--n 64] [--repeats 7]
         [--out benchmarks/results/tuning_gradient_mode.json]
 
-The RLC constant-load FBLC preset of `energyjax tune` (its training profiles, seed 0, the
-rated limits smoothed as in tuning), one device. The tuned parameters grow from the two
-gains to the gains and the plant's R, L and C (`make_problem(params=...)`); every sample
-depends on every parameter. For each set and each `TuningProblem.gradient` mode: the
+`--preset rlc-fblc` (the default): the RLC constant-load FBLC preset of `energyjax tune`
+(its training profiles, seed 0, the rated limits smoothed as in tuning), one device. The
+tuned parameters grow from the two gains to the gains and the plant's R, L and C
+(`make_problem(params=...)`); every sample depends on every parameter. `--preset
+deployable` (the time-varying RLC's deployable problem: FBLC with integral action
+averaged at 10 kHz with its delay, the rated limits, the priced specification, the 2 A
+hand-over and the sampled-stability guard; its three gains) and `--preset generator-fblc`
+(two gains) write `tuning_gradient_mode_<preset>.json`; `--modes` picks the modes. For each set and each `TuningProblem.gradient` mode: the
 first call (compile and run) and the wall time of `tuning.batch_value_and_grad` over the
 batch against the value alone (`tuning.batch_cost`): the functions are timed in
 interleaved rounds, and the ratio is the median of the rounds' ratios; and the largest relative
@@ -57,21 +61,45 @@ def rounds(fns, repeats):
     return {k: np.asarray(v) for k, v in ts.items()}
 
 
+#: the problems: `energyjax tune` configurations (the parameter sets grow on the first)
+PRESETS = {
+    "rlc-fblc": dict(ideal=True, experiment="rlc-constant", controller="fblc"),
+    # the deployable problem: averaged 10 kHz law with delay, rated limits, integral
+    # action, the priced specification, the 2 A hand-over, the sampled-stability guard
+    "deployable": dict(experiment="rlc-timevarying", controller="fblc", integral=True,
+                       spec_weight=100.0, handover=2.0),
+    "generator-fblc": dict(ideal=True, experiment="generator", controller="fblc"),
+}
+
+
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", choices=tuple(PRESETS), default="rlc-fblc")
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--out", default="benchmarks/results/tuning_gradient_mode.json")
+    ap.add_argument("--modes", default=",".join(MODES),
+                    help="comma-separated, from forward,sensitivity,reverse")
+    ap.add_argument("--out", default=None,
+                    help="default benchmarks/results/tuning_gradient_mode[_PRESET].json")
     args = ap.parse_args()
-    cfg = TuneConfig(ideal=True, experiment="rlc-constant", controller="fblc", n_train=args.n, n_val=2)
+    modes = tuple(m for m in args.modes.split(",") if m)
+    if "forward" not in modes:  # the reference every other mode is compared with
+        modes = ("forward",) + modes
+    if args.out is None:
+        suffix = "" if args.preset == "rlc-fblc" else f"_{args.preset}"
+        args.out = f"benchmarks/results/tuning_gradient_mode{suffix}.json"
+    cfg = TuneConfig(n_train=args.n, n_val=2, **PRESETS[args.preset])
     _, base, train, _ = build(cfg)
     base = dataclasses.replace(base, devices=None)
     rows = []
-    for names in SETS:
+    sets = SETS if args.preset == "rlc-fblc" else (base.gain_names,)
+    for names in sets:
         problem = dataclasses.replace(base, gain_map=tn.GainMap(names))
+        if args.preset != "rlc-fblc":
+            problem = base  # its own gain map (bounds)
         theta = problem.gain_map.to_theta(problem.gains())
         fns = {"value": lambda: tn.batch_cost(problem, theta, train)}
-        for mode in MODES:
+        for mode in modes:
             p = dataclasses.replace(problem, gradient=mode)
             fns[mode] = lambda p=p: tn.batch_value_and_grad(p, theta, train)
         outs, firsts = {}, {}
@@ -80,7 +108,7 @@ def main():
         ts = rounds(fns, args.repeats)
         v_wall = float(np.median(ts["value"]))
         forward = np.asarray(outs["forward"].grad)
-        for mode in MODES:
+        for mode in modes:
             grad = np.asarray(outs[mode].grad)
             ratio = ts[mode] / ts["value"]  # per round
             row = dict(params=list(names), n_params=len(names), mode=mode,
@@ -97,6 +125,7 @@ def main():
                   f"{ratio.min():.2f}-{ratio.max():.2f}); gradient agrees with forward mode's "
                   f"to {row['max_rel_grad_difference']:.1e}", flush=True)
     meta = dict(machine=platform.platform(), cpus=os.cpu_count(), n=args.n,
+                preset=args.preset, config=PRESETS[args.preset],
                 repeats=args.repeats, jax=jax.__version__,
                 command="python " + " ".join(sys.argv))
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
