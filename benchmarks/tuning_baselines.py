@@ -7,8 +7,8 @@ One preset of `energyjax tune` (its training profiles, seed 0, the default weigh
 gain bounds, the same parametrisation θ of the gains), one device. Every method
 minimises the *training* batch cost J(θ) (`tuning.batch_cost`); each is charged in
 forward-equivalent evaluations: one value is 1, one value and gradient
-(`tuning.batch_value_and_grad`, forward mode, one tangent per gain) is the ratio of
-their wall times measured here. energyjax's own loop also evaluates the validation
+(`tuning.batch_value_and_grad` in the problem's default gradient mode, recorded as
+`gradient_mode`) is the ratio of their wall times measured here, in interleaved rounds. energyjax's own loop also evaluates the validation
 cost at every trial point (charged as 1 more; the others do not need it), and a
 backtracked trial by value first (its gradient only once it is accepted).
 
@@ -140,18 +140,20 @@ class Counted:
         return J, np.asarray(out.grad, float)
 
 
-def wall_ratio(problem, theta, train, repeats=3):
-    """Median wall time of value+gradient over value, both compiled."""
-    def timed(fn):
+def wall_ratio(problem, theta, train, repeats=7):
+    """Wall time of value+gradient over value, both compiled: timed in interleaved
+    rounds, the median of the rounds' ratios (and the median times)."""
+    fns = (tn.batch_cost, tn.batch_value_and_grad)
+    for fn in fns:
         jax.block_until_ready(fn(problem, theta, train))  # compile
-        ts = []
-        for _ in range(repeats):
+    ts = [[], []]
+    for _ in range(repeats):
+        for k, fn in enumerate(fns):
             t = time.perf_counter()
             jax.block_until_ready(fn(problem, theta, train))
-            ts.append(time.perf_counter() - t)
-        return float(np.median(ts))
-    fwd, vg = timed(tn.batch_cost), timed(tn.batch_value_and_grad)
-    return vg / fwd, fwd, vg
+            ts[k].append(time.perf_counter() - t)
+    fwd, vg = np.asarray(ts[0]), np.asarray(ts[1])
+    return float(np.median(vg / fwd)), float(np.median(fwd)), float(np.median(vg))
 
 
 def run_tune(problem, train, val, optimizer, require_descent, budget_steps, grad_cost):
@@ -395,7 +397,8 @@ def main():
     notes["random search (log-uniform gains)"] = f"{n_random} samples"
 
     report(traces, notes, problem.gain_names, args,
-           dict(value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio))
+           dict(value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio,
+                gradient_mode=problem.gradient_mode))
 
 
 if __name__ == "__main__":

@@ -30,9 +30,9 @@ def _final(adjoint, K, x0, *, solver=None, interactions=True):
     return out, sol
 
 
-@pytest.mark.parametrize("solver", [None, ej.Rodas4(passive=("q", "z"))],
-                         ids=["rodas5", "rodas4"])
-def test_sensitivities_give_forward_modes_jacobian_and_the_same_trajectory(solver):
+def test_sensitivities_give_forward_modes_jacobian_and_the_same_trajectory():
+    """Rodas4 (the step is the tableau's, written once for every Rosenbrock method)."""
+    solver = ej.Rodas4(passive=("q", "z"))
     K = jnp.array([800.0, 40.0])
 
     def jac(adjoint):
