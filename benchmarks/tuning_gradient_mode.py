@@ -10,7 +10,12 @@ tuned parameters grow from the two gains to the gains and the plant's R, L and C
 deployable` (the time-varying RLC's deployable problem: FBLC with integral action
 averaged at 10 kHz with its delay, the rated limits, the priced specification, the 2 A
 hand-over and the sampled-stability guard; its three gains) and `--preset generator-fblc`
-(two gains) write `tuning_gradient_mode_<preset>.json`; `--modes` picks the modes. For each set and each `TuningProblem.gradient` mode: the
+(two gains) write `tuning_gradient_mode_<preset>.json`; `--modes` picks the modes. The
+deployable problem's solves are long: its committed run is `--n 8 --repeats 3 --gains
+benchmarks/results/deployable_spec_priced_handover_2A_exponential.json`, at the tuned
+gains (at the paper's, six of its eight samples fail and the one left is so close to
+collapse that its cost differs by 1e-6 between compiled programs and its derivative is
+noise). For each set and each `TuningProblem.gradient` mode: the
 first call (compile and run) and the wall time of `tuning.batch_value_and_grad` over the
 batch against the value alone (`tuning.batch_cost`): the functions are timed in
 interleaved rounds, and the ratio is the median of the rounds' ratios; and the largest relative
@@ -30,6 +35,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from energyjax import tuning as tn
@@ -79,6 +85,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--modes", default=",".join(MODES),
                     help="comma-separated, from forward,sensitivity,reverse")
+    ap.add_argument("--gains", default=None,
+                    help="a results file of deployable_spec.py: time at its tuned gains "
+                         "(the deployable preset), not the paper's")
     ap.add_argument("--out", default=None,
                     help="default benchmarks/results/tuning_gradient_mode[_PRESET].json")
     args = ap.parse_args()
@@ -97,6 +106,10 @@ def main():
         problem = dataclasses.replace(base, gain_map=tn.GainMap(names))
         if args.preset != "rlc-fblc":
             problem = base  # its own gain map (bounds)
+        if args.gains:
+            doc = json.loads(open(args.gains).read())
+            gains = jnp.asarray(doc["laws"]["fblc-integral-spec"]["gains"], float)
+            problem = problem.with_gains(gains)
         theta = problem.gain_map.to_theta(problem.gains())
         fns = {"value": lambda: tn.batch_cost(problem, theta, train)}
         for mode in modes:
@@ -125,7 +138,7 @@ def main():
                   f"{ratio.min():.2f}-{ratio.max():.2f}); gradient agrees with forward mode's "
                   f"to {row['max_rel_grad_difference']:.1e}", flush=True)
     meta = dict(machine=platform.platform(), cpus=os.cpu_count(), n=args.n,
-                preset=args.preset, config=PRESETS[args.preset],
+                preset=args.preset, config=PRESETS[args.preset], gains_from=args.gains,
                 repeats=args.repeats, jax=jax.__version__,
                 command="python " + " ".join(sys.argv))
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
