@@ -597,6 +597,60 @@ def _forward_per_parameter(doc):
     )
 
 
+@figure("sensitivity_ratio_2")
+def _sensitivity_ratio_2(doc):
+    """Sensitivity mode's value and gradient over a value at the fewest parameters."""
+    return num(_mode_rows(doc, "sensitivity")[0]["ratio_to_value"]) + "×"
+
+
+@figure("sensitivity_ratios")
+def _sensitivity_ratios(doc):
+    """Sensitivity mode's value and gradient over a value, each parameter count."""
+    return listing([f"{num(r['ratio_to_value'])}× at {r['n_params']}"
+                    for r in _mode_rows(doc, "sensitivity")])
+
+
+@figure("forward_ratios")
+def _forward_ratios(doc):
+    """Forward mode's value and gradient over a value, each parameter count."""
+    return listing([f"{num(r['ratio_to_value'])}× at {r['n_params']}"
+                    for r in _mode_rows(doc, "forward")])
+
+
+@figure("sensitivity_per_parameter")
+def _sensitivity_per_parameter(doc):
+    """The forward passes each parameter adds in sensitivity mode (first to last count)."""
+    rows = _mode_rows(doc, "sensitivity")
+    a, b = rows[0], rows[-1]
+    return num(
+        (b["ratio_to_value"] - a["ratio_to_value"]) / (b["n_params"] - a["n_params"])
+    )
+
+
+@figure("sensitivity_speedup")
+def _sensitivity_speedup(doc):
+    """Forward mode's wall time over sensitivity mode's, over the parameter counts."""
+    fwd = {r["n_params"]: r["wall_s"] for r in _mode_rows(doc, "forward")}
+    return span([fwd[r["n_params"]] / r["wall_s"] for r in _mode_rows(doc, "sensitivity")],
+                suffix="×")
+
+
+@figure("sensitivity_agreement")
+def _sensitivity_agreement(doc):
+    """The largest relative difference of sensitivity mode's gradient from forward's."""
+    worst = max(r["max_rel_grad_difference"] for r in _mode_rows(doc, "sensitivity"))
+    return f"{worst:.0e}"
+
+
+@figure("sensitivity_compile")
+def _sensitivity_compile(doc):
+    """First calls [s]: sensitivity mode's, then forward mode's."""
+    first = {m: [r["first_call_s"] for r in _mode_rows(doc, m)]
+             for m in ("sensitivity", "forward")}
+    return (f"{span(first['sensitivity'], fmt=lambda x: num(x))} s against "
+            f"{span(first['forward'], fmt=lambda x: num(x))} s")
+
+
 @figure("gradient_modes_compile")
 def _gradient_modes_compile(doc):
     """First calls [s]: reverse mode's, then forward mode's."""
@@ -645,6 +699,12 @@ def _best(method):
 for _m in METHODS:
     figure(f"evals_{_m}")(_evals(_m))
     figure(f"best_{_m}")(_best(_m))
+
+
+@figure("baseline_grad_ratio")
+def _baseline_grad_ratio(doc):
+    """The value and gradient's cost in forward passes in a baseline run."""
+    return num(doc["ratio"])
 
 
 @figure("cmaes_reached")

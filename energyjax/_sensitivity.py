@@ -24,7 +24,8 @@ the step sizes' tangents at zero), so the two agree to round-off; what differs i
 the cost. Under `jax.vmap` over tangents (`jax.jacfwd`, a vmapped `jax.jvp`: one
 direction per parameter) every direction is integrated in one solve whose state's
 part, the Jacobian and the factorisation are computed once; differentiating the
-solver's internals repeats them for each direction.
+solver's internals also carries each direction through the factorisation, the stage
+solves and the step-size control.
 
 Used through `ej.simulate(..., adjoint=ej.ForwardSensitivity())`: the solve is a
 `jax.custom_jvp` in the closed loop and its initial state, so `jax.jvp` and

@@ -142,8 +142,8 @@ class TuningProblem(eqx.Module):
       `"sensitivity"` (the sensitivities integrated with the state in the same
       Rosenbrock steps, one direction per parameter in one solve, `ej.ForwardSensitivity`),
       `"forward"` (`diffrax.ForwardMode`, differentiating the solver's internals: the
-      same gradient to round-off, its cost repeating the state's solve for each
-      parameter), `"reverse"` (a backward pass through the solve,
+      same gradient to round-off, at a higher cost: each parameter's tangent goes through
+      the steps' Jacobians and factorisations), `"reverse"` (a backward pass through the solve,
       `diffrax.RecursiveCheckpointAdjoint`: a cost about independent of the number of
       parameters, against a longer compile and memory for the checkpoints) or `"auto"`
       (the default: `"sensitivity"` where the solve can take it, else `"forward"`; see
