@@ -1,9 +1,9 @@
 """`ej.ForwardSensitivity`: sensitivities integrated with the state in the Rosenbrock
 steps give the derivative `diffrax.ForwardMode` gives (both the derivative of the
 discrete solution at the steps taken), with the same trajectory, and refuse the solves
-they cannot take."""
+they cannot take. The tuning gradient runs in this mode by default, so tests/test_tuning.py
+checks it against central differences and its failed samples' masking."""
 
-import dataclasses
 
 import diffrax as dfx
 import equinox as eqx
@@ -53,42 +53,6 @@ def test_sensitivities_give_forward_modes_jacobian_and_the_same_trajectory():
     np.testing.assert_allclose(sol.x, ref.x, rtol=1e-12)
 
 
-def test_sensitivities_match_central_differences():
-    """To 1e-4: the differences re-adapt the steps, the sensitivities differentiate the
-    solution at the steps taken (the input's wear integral, whose integrand peaks in the
-    start's fast transient, is the furthest apart: 5e-5 seen)."""
-    K = jnp.array([800.0, 40.0])
-    f = eqx.filter_jit(lambda K: _final(ej.ForwardSensitivity(), K, X0)[0])
-    J = np.asarray(jax.jacfwd(f)(K))
-    for j, h in ((0, 1e-3), (1, 1e-4)):
-        e = jnp.zeros(2).at[j].set(h)
-        fd = (np.asarray(f(K + e)) - np.asarray(f(K - e))) / (2 * h)
-        np.testing.assert_allclose(J[:, j], fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(fd)))
-
-
-def test_the_tuning_gradient_in_sensitivity_mode_is_forward_modes():
-    problem = tn.make_problem(PLANT, ej.FeedbackLinearization(10.0, 10.0), horizon=0.3,
-                              y_ref=80.0, band=0.1, nominal_load=1000.0, rtol=1e-10,
-                              atol=1e-10, params=("K1", "K2", "plant.C"))
-    profiles = tn.sample_profiles(PLANT, tn.LoadFamily.constant(base=(700.0, 1300.0)),
-                                  tn.InitialStates(output=(78.5, 79.5), consistent=False,
-                                                   spread=0.01), 2, 0)
-    # the second profile made unstable (3 kW at 12.8 A, 79 V: the voltage collapses):
-    # masked in both, never poisoning the batch
-    bad = eqx.tree_at(lambda p: p.load.terms[0].power0, profiles,
-                      profiles.load.terms[0].power0.at[1].set(3000.0))
-    bad = eqx.tree_at(lambda p: p.x0, bad, bad.x0.at[1].set(jnp.array([12.8, 79.0])))
-    bad = eqx.tree_at(lambda p: p.u0, bad, bad.u0.at[1].set(79.0))
-    theta = problem.gain_map.to_theta(problem.gains())
-    out = {m: tn.batch_value_and_grad(dataclasses.replace(problem, gradient=m), theta, bad)
-           for m in ("forward", "sensitivity")}
-    assert [bool(f) for f in out["sensitivity"].failed] == [False, True]
-    assert [bool(f) for f in out["forward"].failed] == [False, True]
-    np.testing.assert_allclose(out["sensitivity"].cost, out["forward"].cost, rtol=1e-12)
-    np.testing.assert_allclose(out["sensitivity"].grad, out["forward"].grad, rtol=1e-9)
-    assert np.all(np.isfinite(np.asarray(out["sensitivity"].grad)))
-
-
 def test_solves_it_cannot_take_are_refused_with_the_reason():
     args = (PLANT, ej.ConstantLoad(1000.0))
     kw = dict(y_ref=80.0, n_save=3, adjoint=ej.ForwardSensitivity())
@@ -122,3 +86,22 @@ def test_a_tuning_problem_refuses_a_sensitivity_gradient_its_solve_cannot_take()
         tn.NetworkTuningProblem(net, gradient="sensitivity")
     with pytest.raises(TypeError, match="a network's solve"):
         ej.simulate(net, net.initial_state(), 0.001, adjoint=ej.ForwardSensitivity())
+
+
+def test_directions_outside_a_batch_of_samples_take_the_batched_path():
+    """`jax.jacfwd` around a `vmap` over samples: the solve's state is batched there,
+    so the directions are batched with it (no sharing); the same Jacobians as with the
+    samples outside."""
+    x0s = jnp.array([[12.0, 79.0], [12.5, 79.5]])
+    K = jnp.array([800.0, 40.0])
+
+    def final(K, x0):
+        sol = ej.simulate(PLANT, ej.ConstantLoad(1000.0), ej.FeedbackLinearization(*K), x0,
+                          0.01, y_ref=80.0, ts=jnp.array([0.0, 0.01]), interactions=False,
+                          adjoint=ej.ForwardSensitivity())
+        return sol.x[-1]
+
+    outside = jax.jit(jax.jacfwd(lambda K: jax.vmap(lambda x0: final(K, x0))(x0s)))(K)
+    inside = jax.jit(jax.vmap(lambda x0: jax.jacfwd(lambda K: final(K, x0))(K)))(x0s)
+    np.testing.assert_allclose(outside, inside, rtol=1e-12, atol=1e-18)
+    assert np.all(np.abs(np.asarray(inside)) > 0)
