@@ -66,9 +66,8 @@ class FailFast(dfx.AbstractStepSizeController):
         return keep, next_t0, next_t1, made_jump, (inner_state, count), result
 
 
-class AdaptiveFailFast(FailFast, dfx.AbstractAdaptiveStepSizeController):
-    """`FailFast` around an adaptive controller: still adaptive to diffrax, so that an
-    implicit solver's root finder takes its tolerances (Kvaerno5)."""
+class InnerTolerances:
+    """`rtol`, `atol` and `norm` of the adaptive controller a wrapper holds as `inner`."""
 
     @property
     def rtol(self):
@@ -81,6 +80,11 @@ class AdaptiveFailFast(FailFast, dfx.AbstractAdaptiveStepSizeController):
     @property
     def norm(self):
         return self.inner.norm
+
+
+class AdaptiveFailFast(InnerTolerances, FailFast, dfx.AbstractAdaptiveStepSizeController):
+    """`FailFast` around an adaptive controller: still adaptive to diffrax, so that an
+    implicit solver's root finder takes its tolerances (Kvaerno5)."""
 
 
 def fail_fast(controller, patience: int = 10):

@@ -38,6 +38,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._fail_fast import InnerTolerances
+
 
 class Sens(eqx.Module):
     """The augmented state: `y` and its tangent `s` (the same structure)."""
@@ -104,23 +106,11 @@ class _SensTerm(dfx.AbstractTerm):
         return jax.tree.map(lambda v: v * control, vf)
 
 
-class _OnPrimal(dfx.AbstractAdaptiveStepSizeController):
+class _OnPrimal(InnerTolerances, dfx.AbstractAdaptiveStepSizeController):
     """`inner`, deciding on the state's part of an augmented state alone."""
 
     inner: dfx.AbstractStepSizeController
     term: dfx.AbstractTerm  # the state's own vector field, for the first step's choice
-
-    @property
-    def rtol(self):
-        return self.inner.rtol
-
-    @property
-    def atol(self):
-        return self.inner.atol
-
-    @property
-    def norm(self):
-        return self.inner.norm
 
     def wrap(self, direction):
         return _OnPrimal(self.inner.wrap(direction), self.term)
