@@ -52,7 +52,10 @@ class ForwardSensitivity(dfx.AbstractAdjoint):
     """Forward-mode derivatives of `ej.simulate` from sensitivity equations integrated
     with the state in the same Rosenbrock steps (see the module docs). Needs a dense
     Rosenbrock solver (`Rodas3P`, `Rodas4`, `Rodas5`: the default) and one solve phase
-    (not exact-sign SMC, not the exact sampled loop `Digital(exact=True)`)."""
+    (not exact-sign SMC, not the exact sampled loop `Digital(exact=True)`). Forward mode
+    only (`jax.jvp`, `jax.jacfwd`): `jax.grad` through it fails, JAX saying that
+    "linearization failed to produce known values" (the tangent solve is a loop it cannot
+    transpose); reverse mode takes `diffrax.RecursiveCheckpointAdjoint()`."""
 
     def loop(self, **kwargs):
         raise TypeError("ForwardSensitivity is energyjax's: pass it to ej.simulate(..., "
