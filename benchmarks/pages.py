@@ -582,39 +582,22 @@ def _reverse_ratio(doc):
     return span([r["ratio_to_value"] for r in _mode_rows(doc, "reverse")], suffix="×")
 
 
-@figure("forward_mode_ratio_2")
-def _forward_ratio_2(doc):
-    return num(_mode_rows(doc, "forward")[0]["ratio_to_value"]) + "×"
-
-
-@figure("forward_mode_per_parameter")
-def _forward_per_parameter(doc):
-    """The forward passes each parameter adds in forward mode (first to last count)."""
-    rows = _mode_rows(doc, "forward")
-    a, b = rows[0], rows[-1]
-    return num(
-        (b["ratio_to_value"] - a["ratio_to_value"]) / (b["n_params"] - a["n_params"])
-    )
-
-
 @figure("sensitivity_ratio_2")
 def _sensitivity_ratio_2(doc):
     """Sensitivity mode's value and gradient over a value at the fewest parameters."""
     return num(_mode_rows(doc, "sensitivity")[0]["ratio_to_value"]) + "×"
 
 
-@figure("sensitivity_ratios")
-def _sensitivity_ratios(doc):
-    """Sensitivity mode's value and gradient over a value, each parameter count."""
-    return listing([f"{num(r['ratio_to_value'])}× at {r['n_params']}"
-                    for r in _mode_rows(doc, "sensitivity")])
+def _ratios(mode):
+    def fn(doc):
+        """A mode's value and gradient over a value, at each parameter count."""
+        return listing([f"{num(r['ratio_to_value'])}× at {r['n_params']}"
+                        for r in _mode_rows(doc, mode)])
+    return fn
 
 
-@figure("forward_ratios")
-def _forward_ratios(doc):
-    """Forward mode's value and gradient over a value, each parameter count."""
-    return listing([f"{num(r['ratio_to_value'])}× at {r['n_params']}"
-                    for r in _mode_rows(doc, "forward")])
+for _mode in ("sensitivity", "forward"):
+    figure(f"{_mode}_ratios")(_ratios(_mode))
 
 
 @figure("sensitivity_per_parameter")
@@ -640,15 +623,6 @@ def _sensitivity_agreement(doc):
     """The largest relative difference of sensitivity mode's gradient from forward's."""
     worst = max(r["max_rel_grad_difference"] for r in _mode_rows(doc, "sensitivity"))
     return f"{worst:.0e}"
-
-
-@figure("sensitivity_compile")
-def _sensitivity_compile(doc):
-    """First calls [s]: sensitivity mode's, then forward mode's."""
-    first = {m: [r["first_call_s"] for r in _mode_rows(doc, m)]
-             for m in ("sensitivity", "forward")}
-    return (f"{span(first['sensitivity'], fmt=lambda x: num(x))} s against "
-            f"{span(first['forward'], fmt=lambda x: num(x))} s")
 
 
 @figure("gradient_modes_compile")

@@ -356,9 +356,7 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
         Jacobian's lower block M = d(J s + f_theta)/dy coming from the same jvps as J.
         The state and the tangents are kept in separate arrays, so that the state's part
         is computed once for all directions."""
-        if self.sparsity is not None:
-            raise TypeError("ForwardSensitivity needs a dense Rosenbrock solver")
-        tab = self.tableau
+        tab = self.tableau  # dense: simulate refuses a sparse solver (`refusal`)
         zero_step = (t1 - t0) == 0
         h = jnp.where(zero_step, 1.0, t1 - t0)
         s0_tree, p0_tree = self._split(z0.y)
@@ -389,10 +387,8 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
         hg = h * tab.gamma
         # f, the tangents' rates and their derivatives in t and in the stiff state at
         # (t0, y0): J, J_ps and the lower blocks M_s, M_p, from n_s + 1 jvps.
-        v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
-        (fs0, fp0, fa0, fb0), tan = jax.vmap(
-            lambda dv: jax.jvp(lambda v: rates(v[0], v[1:], p0, a0, b0), (v0,), (dv,)),
-            out_axes=(None, 0))(jnp.eye(n_s + 1, dtype=s0.dtype))
+        (fs0, fp0, fa0, fb0), tan = jvps(lambda t, s: rates(t, s, p0, a0, b0), t0, s0,
+                                         np.eye(n_s + 1))
         slopes = tuple(x[0] for x in tan)
         # (n_s, rows) -> (rows, n_s); the tangents' (n_s, P, rows) -> (P, rows, n_s)
         J, J_ps = (jnp.moveaxis(x[1:], 0, -1) for x in tan[:2])
@@ -400,6 +396,8 @@ class AbstractRosenbrock(dfx.AbstractAdaptiveSolver):
         factors = _factor(jnp.eye(n_s, dtype=s0.dtype) / hg - J)
 
         def matvec(A, x):  # A @ x over the last axes, written out (see `_wsum`)
+            if n_s > _UNROLL_MAX:
+                return jnp.einsum("...ij,...j->...i", A, x)
             out = x[..., 0, None] * A[..., :, 0]
             for j in range(1, A.shape[-1]):
                 out = out + x[..., j, None] * A[..., :, j]

@@ -220,8 +220,9 @@ def jacobian_sparsity(vector_field, t, y, args=None, *, passive=(), probes=3, sp
 
 
 def jvps(f_t, t0, s0, seeds):
-    """`f(t0, s0)` and the jvps of `f_t(t, s)` (flat rates) at `(t0, s0)` along the rows of
-    `seeds` (`(k, 1 + n_stiff)`: the time's tangent, then the state's), as `(k, n_rates)`."""
+    """`f(t0, s0)` and the jvps of `f_t(t, s)` (flat rates, or a tuple of them) at
+    `(t0, s0)` along the rows of `seeds` (`(k, 1 + n_stiff)`: the time's tangent, then the
+    state's), as `(k, n_rates)` (each with a leading `k`)."""
     v0 = jnp.concatenate([jnp.reshape(t0, (1,)).astype(s0.dtype), s0])
     return jax.vmap(lambda dv: jax.jvp(lambda v: f_t(v[0], v[1:]), (v0,), (dv,)),
                     out_axes=(None, 0))(jnp.asarray(seeds, s0.dtype))
