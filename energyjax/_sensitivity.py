@@ -137,8 +137,7 @@ def _zeros_where_none(tangent, primal):
 
 class SolveRun(eqx.Module):
     """One diffrax solve of a closed loop, every argument but the loop and its initial
-    state fixed: `conds` are the stop conditions `cond(loop, t, y)`, `root_finder` the
-    event's."""
+    state fixed: `conds` are the (boolean) stop conditions `cond(loop, t, y)`."""
 
     solver: dfx.AbstractSolver
     controller: dfx.AbstractStepSizeController
@@ -148,11 +147,12 @@ class SolveRun(eqx.Module):
     saveat: dfx.SaveAt
     max_steps: int = eqx.field(static=True)
     conds: dict = eqx.field(static=True)
-    root_finder: object = None
 
-    def __call__(self, loop, term, y0, primal_term=None):
-        sens = primal_term is not None
-        controller = _OnPrimal(self.controller, primal_term) if sens else self.controller
+    def __call__(self, loop, term, y0, sens=False):
+        """`term` from `y0` (with `sens`, the augmented `Sens` state, its steps chosen on
+        the state's part by the loop's own vector field)."""
+        controller = (_OnPrimal(self.controller, dfx.ODETerm(loop.vector_field)) if sens
+                      else self.controller)
 
         def state(y):
             return y.y if sens else y
@@ -160,7 +160,7 @@ class SolveRun(eqx.Module):
         event = None
         if self.conds:
             event = dfx.Event({k: (lambda t, y, args, c=c, **kw: c(loop, t, state(y)))
-                               for k, c in self.conds.items()}, root_finder=self.root_finder)
+                               for k, c in self.conds.items()})
         return dfx.diffeqsolve(term, self.solver, self.t0, self.t1, self.dt0, y0,
                                saveat=self.saveat, stepsize_controller=controller,
                                max_steps=self.max_steps, event=event, throw=False,
@@ -178,8 +178,7 @@ def _augmented(loop, loop_dot, y0, y0_dot, run):
     """The solve of the state and `P` tangents (leading axis of every leaf of `loop_dot`
     and `y0_dot`): `(primal solution, tangents of its saved states)`, the tangents with
     the direction's axis first."""
-    sol = run(loop, _SensTerm(loop, loop_dot), Sens(y0, y0_dot),
-              dfx.ODETerm(loop.vector_field))
+    sol = run(loop, _SensTerm(loop, loop_dot), Sens(y0, y0_dot), sens=True)
     is_sens = lambda x: isinstance(x, Sens)  # noqa: E731
     primal = eqx.tree_at(lambda s: s.ys, sol,
                          jax.tree.map(lambda z: z.y, sol.ys, is_leaf=is_sens))

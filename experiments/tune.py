@@ -36,10 +36,6 @@ from .report import (METRIC_COLUMNS, NULL_NOTE, fmt, label, markdown_table, nonf
                      save_figure, subplots, write_csv)
 
 
-#: the conventional benchmarks' parameters that `controller="benchmark"` tunes
-
-
-
 #: how the report names each gradient mode
 _GRADIENT_WORDS = {
     "sensitivity": "gradients from sensitivities integrated with the state",

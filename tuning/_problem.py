@@ -213,8 +213,8 @@ class TuningProblem(eqx.Module):
         if self.gradient not in GRADIENT_MODES:
             raise ValueError(f"TuningProblem.gradient must be one of {GRADIENT_MODES}, got "
                              f"{self.gradient!r}")
-        why = self._sensitivity_refusal()
-        if self.gradient == "sensitivity" and why is not None:
+        why = self._sensitivity_refusal() if self.gradient == "sensitivity" else None
+        if why is not None:
             raise ValueError(f"TuningProblem.gradient='sensitivity' cannot differentiate this "
                              f"problem's solve: {why}")
         if not isinstance(self.risk, AbstractRisk):
