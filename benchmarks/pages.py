@@ -644,7 +644,9 @@ METHODS = {
     "lbfgsb": ("SciPy L-BFGS-B (energyjax gradient)",),
     "energyjax_lbfgs": ("energyjax tune, L-BFGS",),
     "cmaes": ("CMA-ES (cma, sigma0 1, seed 0)", "CMA-ES (cma, sigma0 1, seed 1)"),
-    "energyjax_global": ("energyjax tune_global (16 candidates, 2 polishes)",),
+    "energyjax_global": ("energyjax tune_global (default, design seed 0)",
+                         "energyjax tune_global (default, design seed 1)",
+                         "energyjax tune_global (16 candidates, 2 polishes)"),
 }
 
 
@@ -681,15 +683,21 @@ def _baseline_grad_ratio(doc):
     return num(doc["ratio"])
 
 
-@figure("cmaes_reached")
-def _cmaes_reached(doc):
-    """How many of the CMA-ES seeds came within 1 % of the best cost."""
-    ran = [m for m in METHODS["cmaes"] if m in doc["methods"]]
-    hit = sum(1 for m in ran if doc["methods"][m]["within_1pct"])
-    words = {1: "one", 2: "two", 3: "three"}
-    if hit == len(ran):
-        return f"{words.get(hit, hit)} seeds" if hit > 1 else "one seed"
-    return f"{words.get(hit, hit)} of {words.get(len(ran), len(ran))} seeds"
+def _reached(method):
+    def fn(doc):
+        ran = [m for m in METHODS[method] if m in doc["methods"]]
+        hit = sum(1 for m in ran if doc["methods"][m]["within_1pct"])
+        words = {1: "one", 2: "two", 3: "three"}
+        if hit == len(ran):
+            return f"{words.get(hit, hit)} seeds" if hit > 1 else "one seed"
+        return f"{words.get(hit, hit)} of {words.get(len(ran), len(ran))} seeds"
+
+    fn.__doc__ = f"How many of the seeds of {method} came within 1 % of the best cost."
+    return fn
+
+
+figure("cmaes_reached")(_reached("cmaes"))
+figure("global_reached")(_reached("energyjax_global"))
 
 
 @figure("best_any")

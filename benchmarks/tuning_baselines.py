@@ -13,9 +13,10 @@ cost at every trial point (charged as 1 more; the others do not need it), and a
 backtracked trial by value first (its gradient only once it is accepted).
 
 Methods: energyjax's `tune` with L-BFGS (`tuning.lbfgs`, backtracking with Armijo
-descent) and with Adam (as the CLI runs it); `tuning.tune_global` (a Latin hypercube of
-16 candidates and the start in one batch, each charged one forward pass when the batch
-returns, then L-BFGS polish from the best two); SciPy's L-BFGS-B with energyjax's gradient;
+descent) and with Adam (as the CLI runs it); `tuning.tune_global` with its defaults
+(design seeds 0 and 1: the start and a Latin hypercube of 4 candidates per gain, at least
+8, each charged one forward pass; the best two screened by three L-BFGS iterations each,
+the lower one refined to convergence, each polish validated once where it ends); SciPy's L-BFGS-B with energyjax's gradient;
 SciPy's Nelder–Mead (initial simplex: θ0 plus a unit step per coordinate); CMA-ES
 (`cma`, σ0 = 1, seeds 0 and 1; skipped if `cma` is not installed, extra `bench`);
 random search (θ uniform in the box where the gains span their bounds, seed 0).
@@ -176,30 +177,35 @@ def run_tune(problem, train, val, optimizer, require_descent, budget_steps, grad
     return trace, result.stop_reason
 
 
-def run_global(problem, train, val, grad_cost, budget_steps, candidates=16, polish=2):
-    """`tuning.tune_global`: its design (the start and `candidates` points, one batch)
-    charged one forward pass per candidate, all at once when the batch returns; then
-    each polish's rows as `run_tune` charges them."""
+def run_global(problem, train, val, grad_cost, seed):
+    """`tuning.tune_global` with its defaults (design `seed`): its design (the start and
+    the candidates) charged one forward pass per candidate, all at once when the design
+    returns; then each screen's and the refine's rows as `run_tune` charges them."""
     start = time.perf_counter()
     trace, ev = [], {"n": 0.0}
-    gs = tn.GlobalStart(candidates=candidates, polish=polish)
-    opts = tn.TuneOptions(max_steps=budget_steps, checkpoint_every=budget_steps)
+    gs = tn.GlobalStart(seed=seed)
+    n_design = gs.size(len(problem.gain_names)) + gs.include_start
 
     def cb(row):
-        if not trace:  # the first polish row: the design's batch has returned
-            ev["n"] = float(candidates + 1)
+        if not trace:  # the first polish row: the design has returned
+            ev["n"] = float(n_design)
         ev["n"] += row["value_evals"] + grad_cost * row["grad_evals"]
         if row["accepted"]:
             trace.append((ev["n"], time.perf_counter() - start, row["train_cost"],
                           [row[n] for n in problem.gain_names]))
 
-    res = tn.tune_global(problem, train, val, start=gs, options=opts, callback=cb)
-    # the design's candidates, each known once the batch returned
+    res = tn.tune_global(problem, train, val, start=gs, callback=cb)
+    # the design's candidates, each known once the design returned
     design_wall = trace[0][1] if trace else time.perf_counter() - start
-    first = [(float(candidates + 1), design_wall, d["train_cost"], d["gains"])
+    first = [(float(n_design), design_wall, d["train_cost"], d["gains"])
              for d in res.design if d["train_cost"] is not None]
-    note = "; ".join(f"polish {p['candidate']}: {p['stop_reason']}" for p in res.polished)
-    return first + trace, f"{candidates} candidates + start, {polish} polishes ({note})"
+    note = "; ".join(f"{p['phase']} (candidate {p['candidate']}): {p['stop_reason']}"
+                     for p in res.polished)
+    phases = ", ".join(f"{k} {v if isinstance(v, int) else v['value_evals'] + grad_cost * v['grad_evals']:.1f}"
+                       for k, v in res.phases.items())
+    return first + trace, (f"{n_design - 1} candidates + start, {gs.polish} screens of "
+                           f"{gs.screen_steps} iterations, then the refine ({note}); "
+                           f"forward-pass equivalents per phase: {phases}")
 
 
 def lbfgsb(c, theta0, budget, maxiter):
@@ -370,10 +376,10 @@ def main():
         traces[name], notes[name] = run_tune(problem, train, val, opt, descent, steps, ratio)
         print(name, "done", traces[name][-1][2], notes[name], flush=True)
 
-    name = "energyjax tune_global (16 candidates, 2 polishes)"
-    traces[name], notes[name] = run_global(problem, train, val, ratio,
-                                           max(5, int(args.budget / (ratio + 1))))
-    print(name, "done", min(t[2] for t in traces[name]), flush=True)
+    for seed in (0, 1):
+        name = f"energyjax tune_global (default, design seed {seed})"
+        traces[name], notes[name] = run_global(problem, train, val, ratio, seed)
+        print(name, "done", min(t[2] for t in traces[name]), notes[name], flush=True)
 
     name = "SciPy Nelder-Mead"
     traces[name], notes[name] = nelder_mead(Counted(problem, train, ratio), theta0,

@@ -381,15 +381,15 @@ def global_line(searched, names) -> str:
     design = searched.design
     failed = sum(d["failed"] > 0 for d in design)
     polishes = "; ".join(
-        f"polish {k} from {_gain_str(names, p['start'])} to {_gain_str(names, p['end'])}, "
+        f"{p['phase']} from {_gain_str(names, p['start'])} to {_gain_str(names, p['end'])}, "
         f"train cost {p['train_cost']:.5g} ({p['stop_reason']})"
         + (" [chosen]" if p["chosen"] else "")
-        for k, p in enumerate(searched.polished))
+        for p in searched.polished)
     phases = ", ".join(f"{k}: {v} forward passes" if isinstance(v, int) else
                        f"{k}: {v['value_evals']} values and {v['grad_evals']} gradients"
                        for k, v in searched.phases.items())
     return (f"Global start: {len(design)} candidates (the start and a Latin hypercube in "
-            f"log-gain space) in one batch"
+            f"log-gain space)"
             + (f", {failed} with failed training samples (ranked last)" if failed else "")
             + f"; {polishes}. Batch passes: {phases}")
 

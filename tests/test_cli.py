@@ -264,16 +264,22 @@ def test_tune_with_a_global_start_reports_the_design_and_each_polish(fakes, monk
         return types.SimpleNamespace(cost=np.sum((d - 10.0) ** 2, axis=1),
                                      n_failed=np.zeros(len(d), int))
 
+    def each(problem, theta, profiles):  # the design on CPU, one candidate at a time
+        c = candidates(problem, np.asarray(theta)[None], profiles)
+        return types.SimpleNamespace(cost=float(c.cost[0]), n_failed=0)
+
     monkeypatch.setattr(search, "candidate_costs", candidates)
+    monkeypatch.setattr(search, "batch_cost", each)
     out = tmp_path / "run"
     r = invoke(*TUNE, "--global-start", "4", "--out", out)
     assert r.exit_code == 0, (r.output, r.exception)
     gains = strict_json((out / "gains.json").read_text())
     g = gains["global_start"]
     assert g["candidates"] == 4 and len(g["design"]) == 5 and g["design"][0]["start"]
-    assert len(g["polished"]) == 2 and sum(p["chosen"] for p in g["polished"]) == 1
-    assert g["phases"]["design"] == 5 and set(g["phases"]) == {"design", "polish 0",
-                                                               "polish 1"}
+    assert [p["phase"] for p in g["polished"]] == ["screen 0", "screen 1", "refine"]
+    assert [p["chosen"] for p in g["polished"]] == [False, False, True]
+    assert g["phases"]["design"] == 5 and set(g["phases"]) == {"design", "screen 0",
+                                                               "screen 1", "refine"}
     assert gains["paper_gains"] == {"K1": 10.0, "K2": 10.0}  # the run's start, not a polish's
     assert "Global start: 5 candidates" in r.stdout and "[chosen]" in r.stdout
     assert (out / "checkpoint.design.json").is_file()

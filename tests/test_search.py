@@ -106,8 +106,13 @@ def _fakes(monkeypatch, calls, failed_best=False):
             n_failed[int(np.argmin(cost))] = 1
         return types.SimpleNamespace(cost=cost, n_failed=n_failed)
 
+    def each(problem, theta, profiles):  # the design on CPU: one candidate at a time
+        calls.append(("design", np.asarray(theta)[None]))
+        return types.SimpleNamespace(cost=float(_two_wells(jnp.asarray(theta))), n_failed=0)
+
     monkeypatch.setattr(opt, "_evaluate", evaluate)
     monkeypatch.setattr(search, "candidate_costs", candidates)
+    monkeypatch.setattr(search, "batch_cost", each)
 
 
 OPTIONS = tn.TuneOptions(max_steps=40, gtol=1e-6, ftol=0.0, checkpoint_every=1)
@@ -126,24 +131,56 @@ def test_the_global_start_finds_the_deeper_well_a_local_start_misses(monkeypatch
                     options=OPTIONS)
     theta_local = np.asarray(problem.gain_map.to_theta(local.gains))
     np.testing.assert_allclose(theta_local, -3.0, atol=0.05)  # stays in the shallow well
-    calls.clear()
-    res = tn.tune_global(problem, _profiles(), _profiles(seed=1), initial_gains=g0,
-                         start=tn.GlobalStart(candidates=12, polish=2), options=OPTIONS)
-    theta = np.asarray(problem.gain_map.to_theta(res.gains))
-    np.testing.assert_allclose(theta, 3.0, atol=0.05)
-    # one batch for the design (the start and 12 candidates), then the polishes
-    assert calls[0][0] == "design" and calls[0][1].shape == (13, 2)
-    assert [c[0] for c in calls[1:]] == ["polish"] * (len(calls) - 1)
-    assert len(res.design) == 13 and res.design[0]["start"]
-    assert [p["chosen"] for p in res.polished].count(True) == 1
+    for one_batch in (True, False):
+        calls.clear()
+        res = tn.tune_global(problem, _profiles(), _profiles(seed=1), initial_gains=g0,
+                             start=tn.GlobalStart(candidates=12, polish=2, one_batch=one_batch,
+                                                  screen_steps=1),
+                             options=OPTIONS)
+        theta = np.asarray(problem.gain_map.to_theta(res.gains))
+        np.testing.assert_allclose(theta, 3.0, atol=0.05)
+        # the design (the start and 12 candidates: one batch, or one call each), then
+        # the polishes
+        design = [c for c in calls if c[0] == "design"]
+        assert calls[:len(design)] == design
+        assert [c[1].shape for c in design] == ([(13, 2)] if one_batch else [(1, 2)] * 13)
+        assert len(res.design) == 13 and res.design[0]["start"]
+        # two screens of one iteration, best first, then the lower one refined
+        assert [p["phase"] for p in res.polished] == ["screen 0", "screen 1", "refine"]
+        ranked = sorted(res.design, key=lambda d: d["train_cost"])
+        assert [p["start"] for p in res.polished[:2]] == [d["gains"] for d in ranked[:2]]
+        screens = res.polished[:2]
+        won = min(screens, key=lambda p: p["train_cost"])
+        assert res.polished[2]["start"] == won["end"] and res.polished[2]["chosen"]
+        assert [p["chosen"] for p in res.polished] == [False, False, True]
+        assert won["stop_reason"] == "max_steps (1)"  # so it is refined
+        assert res.polished[2]["train_cost"] <= won["train_cost"]
+        # the phases count every batch pass each polish's history records
+        assert res.phases["design"] == 13
+        assert res.phases["screen 0"]["grad_evals"] >= 1 and "refine" in res.phases
+        # the refine continues its screen: the same steps as one polish from its start
+        plain = tn.tune(problem, _profiles(), _profiles(seed=1), initial_gains=won["start"],
+                        options=OPTIONS)
+        assert json.dumps(plain.history) == json.dumps(res.result.history)
+        screen = f"screen {res.polished.index(won)}"
+        assert {k: res.phases["refine"][k] + res.phases[screen][k]
+                for k in ("value_evals", "grad_evals")} == plain.passes
+
+
+def test_without_screens_each_polish_runs_to_convergence(monkeypatch):
+    calls = []
+    _fakes(monkeypatch, calls)
+    problem = _problem()
+    res = tn.tune_global(problem, _profiles(), _profiles(seed=1),
+                         initial_gains=_start_gains(problem, -3.0),
+                         start=tn.GlobalStart(candidates=12, polish=2, screen_steps=None),
+                         options=OPTIONS)
+    assert [p["phase"] for p in res.polished] == ["polish 0", "polish 1"]
+    assert not any(p["stop_reason"].startswith("max_steps") for p in res.polished)
     costs = [p["train_cost"] for p in res.polished]
     assert res.polished[int(np.argmin(costs))]["chosen"]
-    # the polishes start from the two best candidates, best first
-    ranked = sorted(res.design, key=lambda d: d["train_cost"])
-    assert [p["start"] for p in res.polished] == [d["gains"] for d in ranked[:2]]
-    # the phases count every batch pass each polish's history records
-    assert res.phases["design"] == 13
-    assert res.phases["polish 0"]["grad_evals"] >= 1
+    np.testing.assert_allclose(np.asarray(problem.gain_map.to_theta(res.gains)), 3.0,
+                               atol=0.05)
 
 
 def test_a_candidate_with_failed_samples_ranks_after_those_without(monkeypatch):
@@ -151,7 +188,8 @@ def test_a_candidate_with_failed_samples_ranks_after_those_without(monkeypatch):
     _fakes(monkeypatch, calls, failed_best=True)
     problem = _problem()
     res = tn.tune_global(problem, _profiles(), _profiles(seed=1),
-                         start=tn.GlobalStart(candidates=6, polish=1), options=OPTIONS)
+                         start=tn.GlobalStart(candidates=6, polish=1, one_batch=True),
+                         options=OPTIONS)
     failed = [d for d in res.design if d["failed"]]
     assert len(failed) == 1 and failed[0]["train_cost"] is not None  # costed, not dropped
     ok = [d for d in res.design if not d["failed"]]
@@ -163,7 +201,7 @@ def test_a_stopped_global_run_resumes_to_the_uninterrupted_result(monkeypatch, t
     calls = []
     _fakes(monkeypatch, calls)
     problem = _problem()
-    start = tn.GlobalStart(candidates=6, polish=2)
+    start = tn.GlobalStart(candidates=6, polish=2, screen_steps=1)
     full = tn.tune_global(problem, _profiles(), _profiles(seed=1), start=start,
                           options=OPTIONS, checkpoint=tmp_path / "a")
 
@@ -171,13 +209,14 @@ def test_a_stopped_global_run_resumes_to_the_uninterrupted_result(monkeypatch, t
         pass
 
     def stop(row):
-        if row["polish"] == 1 and row["step"] == 2:
+        if row["phase"] == "refine" and row["step"] == 2:
             raise Stop
 
     with pytest.raises(Stop):
         tn.tune_global(problem, _profiles(), _profiles(seed=1), start=start,
                        options=OPTIONS, checkpoint=tmp_path / "b", callback=stop)
-    assert (tmp_path / "b.design.json").is_file() and (tmp_path / "b.polish1.json").is_file()
+    assert (tmp_path / "b.design.json").is_file() and (tmp_path / "b.screen1.json").is_file()
+    assert (tmp_path / "b.refine.json").is_file()
     calls.clear()
     again = tn.tune_global(problem, _profiles(), _profiles(seed=1), start=start,
                            options=OPTIONS, checkpoint=tmp_path / "b", resume=True)
@@ -202,6 +241,9 @@ def test_a_stopped_global_run_resumes_to_the_uninterrupted_result(monkeypatch, t
     (dict(seed=-1), "seed must be an int >= 0"),
     (dict(candidates=2.5), "candidates must be an int"),
     (dict(include_start="yes"), "include_start must be True or False"),
+    (dict(screen_steps=0), "screen_steps must be an int >= 1"),
+    (dict(screen_ftol=-1.0), "screen_ftol must be a finite number >= 0"),
+    (dict(one_batch=1), "one_batch must be True, False or None"),
 ])
 def test_a_bad_global_start_is_refused(kw, match):
     with pytest.raises(ValueError, match=match):

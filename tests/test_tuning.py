@@ -882,3 +882,29 @@ def test_a_load_family_that_does_not_fit_the_run_is_named():
     with pytest.warns(UserWarning, match="does not fit the run"):
         tn.train_validation(ej.InverterRLC(), fam, tn.InitialStates(output=(79.0, 80.0)), 2, 2,
                             horizon=0.05, nominal_load=50.0)
+
+
+def test_validation_at_the_end_only_evaluates_it_once_at_the_tuned_gains(monkeypatch,
+                                                                        tmp_path):
+    """`validation="end"`: no trial is evaluated on (or rejected for) the validation set,
+    which the valley's edge would stop; the run goes to the train optimum, then adds one
+    row with the validation cost there. A finished run resumed adds nothing."""
+    path = tmp_path / "ck.json"
+    res, calls = _valley_run(monkeypatch, checkpoint=path,
+                             options=dict(validation="end", gtol=1e-6))
+    assert [v for _, _, v in calls] == [False] * (len(calls) - 1) + [True]
+    last = res.history[-1]
+    assert last["reason"] == "the validation cost at the tuned gains" and last["accepted"]
+    assert (last["value_evals"], last["grad_evals"]) == (1, 0) and last["step"] == res.steps
+    np.testing.assert_allclose(np.log(res.gains), 3.0, atol=1e-2)  # past the edge
+    assert last["val_cost"] > last["train_cost"] + 100  # the edge's rise, read at the end
+    assert "validation" not in res.stop_reason
+    again, calls2 = _valley_run(monkeypatch, checkpoint=path, resume=True,
+                                options=dict(validation="end", gtol=1e-6))
+    key = [(r["step"], r["train_cost"], r["val_cost"], r["K1"]) for r in res.history]
+    assert calls2 == [] and [(r["step"], r["train_cost"], r["val_cost"], r["K1"])
+                             for r in again.history] == key
+    with pytest.raises(ValueError, match="improvement_on='validation' needs the validation"):
+        tn.TuneOptions(validation="end", improvement_on="validation")
+    with pytest.raises(ValueError, match="validation must be 'steps' or 'end'"):
+        tn.TuneOptions(validation="every")

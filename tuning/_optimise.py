@@ -27,7 +27,8 @@ Stops at the first of: `max_steps` iterations; $\lVert\nabla_\theta J\rVert / J$
 `gtol` on the train set (θ is the log-gain, so that is the relative change of J per
 relative change of the gains); a relative improvement of the *validation* cost below
 `ftol` over the last `patience` accepted steps (`improvement_on="train"` measures it on
-the train cost instead); convergence in the gains (`xtol`, above); `max_backtracks`
+the train cost instead, as does `validation="end"`, which evaluates the validation cost
+only once, at the tuned gains); convergence in the gains (`xtol`, above); `max_backtracks`
 rejections in a row (a safety net: with the defaults `xtol` ends a line search first).
 
 The gradient test stays on the train set: at the train optimum the validation gradient
@@ -115,8 +116,15 @@ class TuneOptions:
       backtracking is then an Armijo line search.
     - `max_steps`, `gtol`, `ftol`, `patience`, `xtol`, `max_backtracks`: stopping (module
       docs).
+    - `validation`: when the validation cost is evaluated: `"steps"` (default) at the
+      start and at every trial point, where it guards each step; `"end"` only once, at
+      the tuned gains, which saves a forward pass over the validation set per
+      iteration. With `"end"` nothing is rejected for the validation cost and `ftol`
+      tests the train cost.
     - `improvement_on`: the cost whose relative improvement `ftol` tests,
-      `"validation"` (default) or `"train"`.
+      `"validation"` or `"train"` (default `None`: the validation cost where it is
+      evaluated at every step, else the train cost; `"validation"` with
+      `validation="end"` is refused).
     - `val_tol`: relative rise of the validation cost still accepted (default 0).
     - `checkpoint_every`: iterations between checkpoints (and one at the end).
     """
@@ -133,7 +141,8 @@ class TuneOptions:
     val_tol: float = 0.0
     checkpoint_every: int = 5
     armijo: float = 1e-4
-    improvement_on: str = "validation"
+    improvement_on: str | None = None
+    validation: str = "steps"
 
     def __post_init__(self):
         if not isinstance(self.optimizer, optax.GradientTransformation):
@@ -150,9 +159,16 @@ class TuneOptions:
         if self.optimizer_name is not None and not isinstance(self.optimizer_name, str):
             raise TypeError(f"TuneOptions.optimizer_name must be a string or None, got "
                             f"{self.optimizer_name!r}")
-        if self.improvement_on not in ("validation", "train"):
+        if self.validation not in ("steps", "end"):
+            raise ValueError(f"TuneOptions.validation must be 'steps' or 'end', got "
+                             f"{_short(self.validation)}")
+        if self.improvement_on not in (None, "validation", "train"):
             raise ValueError(f"TuneOptions.improvement_on must be 'validation' or 'train', "
                              f"got {_short(self.improvement_on)}")
+        if self.improvement_on == "validation" and self.validation == "end":
+            raise ValueError("TuneOptions.improvement_on='validation' needs the validation "
+                             "cost at every step: with validation='end' it is evaluated "
+                             "only at the tuned gains (use improvement_on='train')")
         for name in ("max_steps", "patience", "max_backtracks", "checkpoint_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -161,6 +177,14 @@ class TuneOptions:
             v = getattr(self, name)
             if not (_is_number(v) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"TuneOptions.{name} must be a finite number >= 0, got {v!r}")
+
+    @property
+    def improvement(self) -> str:
+        """The cost `ftol` tests: `improvement_on`, or by default the validation cost
+        where it is evaluated at every step and the train cost otherwise."""
+        if self.improvement_on is not None:
+            return self.improvement_on
+        return "validation" if self.validation == "steps" else "train"
 
 
 _N_PROBES = 3
@@ -215,7 +239,8 @@ def _with_value(optimizer):
 class TuneResult:
     """`gains` (tuned), `initial_gains`, `names`, `history` (one dict per
     iteration, the first for the starting point), `stop_reason`, `steps`
-    (iterations run), `resumed_from` (the checkpoint's step, or `None`), `grad`: the
+    (iterations run; with `validation="end"` its last row, the validation cost at the
+    tuned gains, counts as one), `resumed_from` (the checkpoint's step, or `None`), `grad`: the
     gradient of the train cost in θ at the tuned gains."""
 
     gains: np.ndarray
@@ -226,6 +251,8 @@ class TuneResult:
     steps: int
     resumed_from: int | None = None
     grad: np.ndarray | None = None
+    # the loop's state at the end, from which `tune_global` continues a screen
+    _state: dict | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def passes(self) -> dict:
@@ -237,17 +264,17 @@ class TuneResult:
 
 def _evaluate(problem, theta, train, validation, grad=True):
     """Train cost (and, with `grad`, its gradient; else NaN) and, unless `validation`
-    is `None` (then NaN), the validation cost at `theta`."""
+    is `None` (then NaN), the validation cost at `theta`; `train=None`: the validation
+    cost alone (the train fields NaN)."""
     nan = float("nan")
-    if grad:
-        tr = batch_value_and_grad(problem, theta, train)
-        g = [float(x) for x in tr.grad]
-    else:
-        tr = batch_cost(problem, theta, train)
-        g = [nan] * int(np.size(theta))
-    out = dict(train_cost=float(tr.cost), grad=g, train_failed=int(tr.n_failed),
-               val_cost=nan, val_failed=0,
-               train_terms={k: float(v) for k, v in tr.terms.items()}, val_terms={})
+    out = dict(train_cost=nan, grad=[nan] * int(np.size(theta)), train_failed=0,
+               val_cost=nan, val_failed=0, train_terms={}, val_terms={})
+    if train is not None:
+        tr = (batch_value_and_grad if grad else batch_cost)(problem, theta, train)
+        out.update(train_cost=float(tr.cost), train_failed=int(tr.n_failed),
+                   train_terms={k: float(v) for k, v in tr.terms.items()})
+        if grad:
+            out["grad"] = [float(x) for x in tr.grad]
     if validation is not None:
         va = batch_cost(problem, theta, validation)
         out.update(val_cost=float(va.cost), val_failed=int(va.n_failed),
@@ -257,6 +284,7 @@ def _evaluate(problem, theta, train, validation, grad=True):
 
 _TRAIN = ("train_cost", "grad", "train_failed", "train_terms")
 _RESTART = "; the optimiser restarted"
+_VALIDATED = "the validation cost at the tuned gains"  # validation="end"'s last row
 
 
 def _row(step, problem, theta, ev, *, accepted, scale, reason="", evals=(1, 1)):
@@ -278,7 +306,8 @@ def _row(step, problem, theta, ev, *, accepted, scale, reason="", evals=(1, 1)):
 
 def _rejection(options, ev, new, slope):
     """Why the trial `new` is not accepted from `ev` (`None` if it is)."""
-    if not (np.isfinite(new["train_cost"]) and np.isfinite(new["val_cost"])):
+    validated = options.validation == "steps"
+    if not (np.isfinite(new["train_cost"]) and (np.isfinite(new["val_cost"]) or not validated)):
         return "a cost is not finite"
     fails_old = ev["train_failed"] + ev["val_failed"]
     fails_new = new["train_failed"] + new["val_failed"]
@@ -288,7 +317,7 @@ def _rejection(options, ev, new, slope):
             new["train_cost"] < ev["train_cost"]
             and new["train_cost"] <= ev["train_cost"] + options.armijo * slope):
         return "the train cost did not fall by the Armijo rule"
-    if new["val_cost"] > ev["val_cost"] * (1 + options.val_tol):
+    if validated and new["val_cost"] > ev["val_cost"] * (1 + options.val_tol):
         return "the validation cost rose"
     return None
 
@@ -578,6 +607,17 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
       the loop stopped; at the start, how many profiles did not end ok at the initial
       gains (a load family that does not fit the plant or the horizon shows there).
     """
+    return _tune(problem, train, validation, initial_gains, options, checkpoint=checkpoint,
+                 resume=resume, fingerprint=fingerprint, callback=callback, verbose=verbose)
+
+
+def _tune(problem, train, validation, initial_gains, options, *, checkpoint, resume,
+          fingerprint, callback, verbose=False, continue_from=None, validate_end=True):
+    """`tune`, and for `tune_global`: `continue_from`, a `TuneResult` of the same start
+    whose options stopped it sooner (fewer steps, a looser `ftol`), continued where this
+    run's checkpoint is absent: its state, history and optimiser state carry on, so the
+    steps are those of a run with these options from the start; `validate_end=False`
+    leaves out `validation="end"`'s last row."""
     if verbose:
         callback = _printing(callback, len(train), len(validation))
     gains0 = problem.gains() if initial_gains is None else jnp.asarray(initial_gains, float)
@@ -585,7 +625,10 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
     opt = _with_value(options.optimizer)
     opt_state = opt.init(theta)
     fp_options = {f.name: getattr(options, f.name) for f in dataclasses.fields(options)
-                  if f.name not in ("optimizer", "optimizer_name")}
+                  if f.name not in ("optimizer", "optimizer_name", "validation")}
+    fp_options["improvement_on"] = options.improvement  # as resolved
+    if options.validation != "steps":  # other runs' fingerprints unchanged
+        fp_options["validation"] = options.validation
     fp_options["optimizer"] = _optimizer_fingerprint(opt, theta, options.optimizer_name)
     fp = dict(
         options=fp_options, user=fingerprint,
@@ -596,14 +639,24 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         fp["projected_bounds"] = True
     fp = json.loads(dumps(fp, encode=encode_floats))  # as the checkpoint holds it
     resumed_from = None
+    steps_val = validation if options.validation == "steps" else None
     if resume and checkpoint is not None and Path(checkpoint).exists():
         st = _load(checkpoint, fp, theta, opt_state, problem)
         theta, opt_state = st["theta"], st["opt_state"]
         step, scale, rejections, ev = st["step"], st["scale"], st["rejections"], st["ev"]
         history, stop_reason, fresh = st["history"], st["stop_reason"], st["fresh"]
         resumed_from = step
+    elif continue_from is not None:
+        st = continue_from._state
+        theta, opt_state = st["theta"], st["opt_state"]
+        step, scale, rejections, ev = st["step"], st["scale"], st["rejections"], st["ev"]
+        history, fresh = list(st["history"]), st["fresh"]
+        # the stopping rules are tested again with these options before the next step;
+        # a line search that ended below xtol is the loop's own stop and stays
+        stop_reason = (st["stop_reason"] if st["stop_reason"].startswith(
+            "converged in the gains") else None)
     else:
-        ev = _evaluate(problem, theta, train, validation)
+        ev = _evaluate(problem, theta, train, steps_val)
         step, scale, rejections, stop_reason, fresh = 0, 1.0, 0, None, True
         history = [_row(0, problem, theta, ev, accepted=True, scale=scale)]
         if callback is not None:
@@ -632,7 +685,7 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         slope = float(np.dot(ev["grad"], np.asarray(trial - theta)))
         backtrack = rejections > 0
         # a backtrack is evaluated by value first, its gradient only once accepted
-        new = _evaluate(problem, trial, train, validation, grad=not backtrack)
+        new = _evaluate(problem, trial, train, steps_val, grad=not backtrack)
         evals = (2, 0) if backtrack else (1, 1)
         reason = _rejection(options, ev, new, slope)
         if reason is None and backtrack:
@@ -665,6 +718,17 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
             _save(checkpoint, state(), fp)
         if callback is not None:
             callback(history[-1])
+    if validate_end and steps_val is None and history[-1]["reason"] != _VALIDATED:
+        # validation="end": the validation cost once, at the tuned gains (a resumed run
+        # that had done it finds it in its last row)
+        va = _evaluate(problem, theta, None, validation, grad=False)
+        ev = dict(ev, **{k: va[k] for k in ("val_cost", "val_failed", "val_terms")})
+        step, rejections = step + 1, 0  # a row of its own: one row per step
+        history.append(_row(step, problem, theta, ev, accepted=True, scale=scale,
+                            reason=_VALIDATED,
+                            evals=(1, 0)))
+        if callback is not None:
+            callback(history[-1])
     if checkpoint is not None:
         _save(checkpoint, state(), fp)
     if verbose:
@@ -678,6 +742,7 @@ def tune(problem, train, validation, initial_gains=None, options: TuneOptions = 
         steps=step,
         resumed_from=resumed_from,
         grad=np.asarray(ev["grad"]),
+        _state=state(),
     )
 
 
@@ -697,11 +762,11 @@ def _should_stop(options, step, ev, history, rejections, gain_map, theta):
     gnorm = float(np.linalg.norm(gain_map.free_gradient(theta, np.asarray(ev["grad"]))))
     if np.isfinite(J) and J > 0 and gnorm / J < options.gtol:
         return f"relative gradient {gnorm / J:.2e} < gtol"
-    key = "val_cost" if options.improvement_on == "validation" else "train_cost"
+    key = "val_cost" if options.improvement == "validation" else "train_cost"
     accepted = [h[key] for h in history if h["accepted"]]
     if len(accepted) > options.patience:
         old, new = accepted[-1 - options.patience], accepted[-1]
         if (old - new) <= options.ftol * abs(old):
-            return (f"relative improvement of the {options.improvement_on} cost over "
+            return (f"relative improvement of the {options.improvement} cost over "
                     f"{options.patience} steps < ftol")
     return None
