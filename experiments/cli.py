@@ -388,9 +388,12 @@ def paper(out, strict, **options):
               "load, a start from rest) instead of stopping (default: none, the paper's "
               "map back).")
 @_option(TuneConfig, "global_start", type=click.IntRange(min=2), metavar="N",
-         help="First evaluate N candidate gains (a Latin hypercube in log-gain space "
-              "within the bounds, and the start) as one batch, then polish the best two "
-              "(default: from the start only).")
+         help="The global start's candidates: a Latin hypercube of N gains in log-gain "
+              "space within the bounds, evaluated with the start, whose best two are "
+              "screened by gradient and the lower refined (default: 4 per gain, at "
+              "least 8).")
+@_option(TuneConfig, "local", "--local/--global",
+         help="Descend from the starting gains only, without the global start.")
 @_option(TuneConfig, "projected_bounds", "--projected-bounds/--sigmoid-bounds",
          help="Hold the gains in their bounds by projection (slope 1 up to them) instead "
               "of the sigmoid map, whose slope vanishes towards them (default: sigmoid).")
@@ -419,7 +422,7 @@ def tune(out, resume, strict, **options):
           f"{' (resuming)' if resume else ''}; compiling the batch cost and its gradient ...")
     with (_output_folder(out), _user_errors(tn.CheckpointError, hint="'--resume'"),
           _progressbar(length=cfg.steps * (2 if cfg.staged else 1)
-                       * (2 if cfg.global_start else 1), label="tuning",
+                       * (1 if cfg.local else 2), label="tuning",
                        item_show_func=lambda r: r) as bar):
         def progress(row):
             bar.update(0 if row["step"] == 0 else 1,
@@ -430,8 +433,10 @@ def tune(out, resume, strict, **options):
         payload, table = (run_staged if cfg.staged else run)(
             out, cfg, resume=resume, echo=_info, progress=progress)
     click.echo(table)
+    held = ("checkpoint.json" if cfg.local
+            else "checkpoint.{design,screen0,screen1,refine}.json")
     _info(f"wrote {out}/{{gains.json,history.csv,convergence.png,before_after.png,"
-          "comparison.md,checkpoint.json}")
+          f"comparison.md}} and {held}")
     _check(strict, failures(payload), "samples")
 
 

@@ -152,10 +152,12 @@ class TuneConfig:
     the input (`ej.Handover(ej.Proportional(), handover)`): the loop runs through zero
     current (a load that regenerates, a start from rest) instead of stopping.
 
-    `global_start` (`--global-start N`; default `None`: from the paper's gains, or
-    `start`, only) first evaluates N candidate gains of a Latin hypercube in log-gain
-    space within the bounds, with the starting gains, as one batch, and polishes the
-    best two (`tuning.tune_global`); with `staged`, the plain stage.
+    By default the run starts global (`tuning.tune_global` with its defaults): it
+    evaluates a Latin hypercube of candidate gains in log-gain space within the bounds,
+    with the starting gains (the paper's, or `start`), screens the best two by gradient
+    and refines the lower; with `staged`, the plain stage. `global_start`
+    (`--global-start N`) sets the candidates (default `None`: 4 per gain, at least 8).
+    `local=True` (`--local`) descends from the starting gains only (`tuning.tune`).
     `projected_bounds=True` (`--projected-bounds`) holds the gains in their bounds by
     projection, with slope 1 up to them, instead of the sigmoid map whose slope vanishes
     towards them (`tuning.GainMap`)."""
@@ -188,11 +190,12 @@ class TuneConfig:
     staged: bool = False
     global_start: int | None = None
     projected_bounds: bool = False
+    local: bool = False
 
     def __post_init__(self):
         if self.experiment not in STUDY_NAMES:
             raise ValueError(f"experiment must be one of {STUDY_NAMES}, got {self.experiment!r}")
-        for name in ("limits", "ideal", "integral", "staged", "projected_bounds"):
+        for name in ("limits", "ideal", "integral", "staged", "projected_bounds", "local"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         _check_positive("period", self.period, optional=True)
@@ -226,6 +229,10 @@ class TuneConfig:
             raise ValueError(f"global_start (the candidates of the batched start) must be "
                              f"an int >= 2 (a population of one is no search), got "
                              f"{self.global_start!r}")
+        if self.local and self.global_start is not None:
+            raise ValueError(f"local (from the starting gains only) and global_start (the "
+                             f"candidates of a global start, {self.global_start!r}) "
+                             f"contradict each other: give one")
         if self.handover is not None:
             _check_positive("handover", self.handover)
             if self.controller != "fblc" or not self.experiment.startswith("rlc"):

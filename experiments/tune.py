@@ -373,7 +373,7 @@ def _paper_gains(law):
 def _held(out, cfg: TuneConfig) -> Path:
     """The file that says a run into `out` was started: its checkpoint, or with a global
     start its design."""
-    return Path(out) / ("checkpoint.design.json" if cfg.global_start else "checkpoint.json")
+    return Path(out) / ("checkpoint.json" if cfg.local else "checkpoint.design.json")
 
 
 def global_line(searched, names) -> str:
@@ -409,7 +409,8 @@ def run_staged(out, cfg: TuneConfig, *, resume=False, echo=print, progress=None,
             echo=echo, progress=progress, callback=callback)
     payload = json.loads(done.read_text())
     start = tuple(payload["tuned_gains"].values())
-    priced = dataclasses.replace(cfg, start=start, staged=False, global_start=None)
+    priced = dataclasses.replace(cfg, start=start, staged=False, global_start=None,
+                                 local=True)
     echo(f"stage 2 of 2: the specification's miss priced (weight {cfg.spec_weight:g}), "
          f"from {', '.join(f'{g:.5g}' for g in start)} -> {out}")
     return run(out, priced, resume=resume and _held(out, priced).is_file(),
@@ -441,11 +442,13 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
     # chunks split over another device count move results at round-off
     fingerprint = dict(dataclasses.asdict(cfg), devices=len(jax.devices()))
     searched = None
-    if cfg.global_start:
-        # the design in checkpoint.design.json, each polish in checkpoint.polish<k>.json
+    if not cfg.local:
+        # the design in checkpoint.design.json, each phase in checkpoint.<phase>.json;
+        # each polish validated where it ends, as tune_global's default
         searched = tn.tune_global(problem, train, val,
                                   start=tn.GlobalStart(candidates=cfg.global_start),
-                                  options=options, checkpoint=out / "checkpoint",
+                                  options=dataclasses.replace(options, validation="end"),
+                                  checkpoint=out / "checkpoint",
                                   resume=resume, callback=cb, fingerprint=fingerprint)
         result = searched.result
         # the run's start (the design's first candidate), not the winning polish's
@@ -562,7 +565,7 @@ def run(out, cfg: TuneConfig = TuneConfig(), *, resume=False, echo=print, progre
         tune_wall_s=t_tune,
         total_wall_s=time.perf_counter() - start,
         global_start=None if searched is None else dict(
-            candidates=cfg.global_start, design=searched.design,
+            candidates=len(searched.design) - 1, design=searched.design,
             polished=searched.polished, phases=searched.phases),
     )
     write_json(out / "gains.json", payload)

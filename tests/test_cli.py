@@ -23,8 +23,11 @@ from energyjax import tuning as tn
 import energyjax.tuning._optimise as opt
 from energyjax.experiments.cli import EXIT_FAILED, main
 
-TUNE = ("tune", "--train", "2", "--val", "2", "--steps", "2", "--checkpoint-every", "1",
-        "--optimizer", "adam", "--lr", "0.2")  # the stand-in cost is sized to Adam's steps
+#: from the paper's gains only (a global start has its own test); the stand-in cost is
+#: sized to Adam's steps
+GLOBAL = ("tune", "--train", "2", "--val", "2", "--steps", "2", "--checkpoint-every", "1",
+          "--optimizer", "adam", "--lr", "0.2")
+TUNE = GLOBAL + ("--local",)
 
 
 def invoke(*args):
@@ -271,7 +274,7 @@ def test_tune_with_a_global_start_reports_the_design_and_each_polish(fakes, monk
     monkeypatch.setattr(search, "candidate_costs", candidates)
     monkeypatch.setattr(search, "batch_cost", each)
     out = tmp_path / "run"
-    r = invoke(*TUNE, "--global-start", "4", "--out", out)
+    r = invoke(*GLOBAL, "--global-start", "4", "--out", out)
     assert r.exit_code == 0, (r.output, r.exception)
     gains = strict_json((out / "gains.json").read_text())
     g = gains["global_start"]
@@ -283,12 +286,12 @@ def test_tune_with_a_global_start_reports_the_design_and_each_polish(fakes, monk
     assert gains["paper_gains"] == {"K1": 10.0, "K2": 10.0}  # the run's start, not a polish's
     assert "Global start: 5 candidates" in r.stdout and "[chosen]" in r.stdout
     assert (out / "checkpoint.design.json").is_file()
-    again = invoke(*TUNE, "--global-start", "4", "--out", out)
+    again = invoke(*GLOBAL, "--global-start", "4", "--out", out)
     assert again.exit_code == 2 and "--resume" in again.stderr
-    again = invoke(*TUNE, "--global-start", "4", "--resume", "--out", out)
+    again = invoke(*GLOBAL, "--global-start", "4", "--resume", "--out", out)
     assert again.exit_code == 0, (again.output, again.exception)
     assert strict_json((out / "gains.json").read_text())["tuned_gains"] == gains["tuned_gains"]
-    r = invoke(*TUNE, "--global-start", "1", "--out", tmp_path / "bad")
+    r = invoke(*GLOBAL, "--global-start", "1", "--out", tmp_path / "bad")
     assert r.exit_code == 2 and "--global-start" in r.stderr and "Traceback" not in r.output
 
 
