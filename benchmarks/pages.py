@@ -644,6 +644,7 @@ METHODS = {
     "lbfgsb": ("SciPy L-BFGS-B (energyjax gradient)",),
     "energyjax_lbfgs": ("energyjax tune, L-BFGS",),
     "cmaes": ("CMA-ES (cma, sigma0 1, seed 0)", "CMA-ES (cma, sigma0 1, seed 1)"),
+    "evosax": ("CMA-ES (evosax, sigma0 1, seed 0)", "CMA-ES (evosax, sigma0 1, seed 1)"),
     "energyjax_global": ("energyjax tune_global (default, design seed 0)",
                          "energyjax tune_global (default, design seed 1)",
                          "energyjax tune_global (16 candidates, 2 polishes)"),
@@ -698,6 +699,7 @@ def _reached(method):
 
 figure("cmaes_reached")(_reached("cmaes"))
 figure("global_reached")(_reached("energyjax_global"))
+figure("evosax_reached")(_reached("evosax"))
 
 
 @figure("best_any")

@@ -18,7 +18,9 @@ descent) and with Adam (as the CLI runs it); `tuning.tune_global` with its defau
 8, each charged one forward pass; the best two screened by three L-BFGS iterations each,
 the lower one refined to convergence, each polish validated once where it ends); SciPy's L-BFGS-B with energyjax's gradient;
 SciPy's Nelder–Mead (initial simplex: θ0 plus a unit step per coordinate); CMA-ES
-(`cma`, σ0 = 1, seeds 0 and 1; skipped if `cma` is not installed, extra `bench`);
+(`cma`, σ0 = 1, seeds 0 and 1; skipped if `cma` is not installed, extra `bench`); evosax's
+CMA-ES (σ0 = 1, the same population size, keys 0 and 1; skipped if `evosax` is not
+installed, extra `bench`);
 random search (θ uniform in the box where the gains span their bounds, seed 0).
 
 Reported per method: the best J found, the forward-equivalent evaluations and the wall
@@ -242,6 +244,35 @@ def cma_es(c, theta0, budget, seed):
     return c.trace, str(dict(es.stop()))
 
 
+def evosax_cma(c, theta0, budget, seed):
+    """evosax's CMA-ES (σ0 = 1, the population of `cma`'s default, 4 + ⌊3 ln n⌋) on
+    `c.value`, each member charged one forward pass; `seed` the JAX key's."""
+    from evosax.algorithms import CMA_ES
+
+    n = len(theta0)
+    es = CMA_ES(population_size=4 + int(3 * np.log(n)), solution=jnp.zeros(n))
+    params = es.default_params.replace(std_init=1.0)
+    key, k = jax.random.split(jax.random.key(seed))
+    state = es.init(k, jnp.asarray(theta0, float), params)
+    best = math.inf
+    while c.evals < budget:
+        key, ka, kt = jax.random.split(key, 3)
+        xs, state = es.ask(ka, state, params)
+        f = [c.value(np.asarray(x)) for x in xs]
+        best = min(best, min(f))
+        state, _ = es.tell(kt, xs, jnp.asarray(f), state, params)
+    print(f"evosax CMA-ES seed {seed} done", best, flush=True)
+    return c.trace, f"{budget} evaluations, population {es.population_size}"
+
+
+def have_evosax():
+    try:
+        import evosax  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def have_cma():
     try:
         import cma  # noqa: F401
@@ -298,6 +329,7 @@ def report(traces, notes, names, args, extra):
         with open(args.out, "w") as f:
             f.write(dumps(dict(
                 experiment=args.experiment, controller=args.controller, n=args.n,
+                deployable=bool(getattr(args, "deployable", False)),
                 budget=args.budget, best=best, methods=rows, traces=improvements(traces),
                 gain_names=list(names), **extra,
                 machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
@@ -351,11 +383,15 @@ def main():
                          "near the upper bound 1e6 make stiff solves of up to max_steps each")
     ap.add_argument("--no-limits", action="store_true",
                     help="tune without the study's rated limits (energyjax tune --no-limits)")
+    ap.add_argument("--deployable", action="store_true",
+                    help="the problem `energyjax tune` tunes by default (sampled at 10 kHz, "
+                         "delayed a period, plants within ±10 %%) instead of the ideal one")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     n_random = args.budget if args.random is None else args.random
 
-    cfg = TuneConfig(ideal=True, experiment=args.experiment, controller=args.controller,
+    cfg = TuneConfig(ideal=not args.deployable, experiment=args.experiment,
+                     controller=args.controller,
                      n_train=args.n, n_val=args.n, limits=not args.no_limits)
     _, problem, train, val = build(cfg)
     problem = dataclasses.replace(problem, devices=None)
@@ -391,6 +427,13 @@ def main():
                                                args.budget, seed)
     else:
         notes["CMA-ES"] = CMA_MISSING
+    if have_evosax():
+        for seed in (0, 1):
+            name = f"CMA-ES (evosax, sigma0 1, seed {seed})"
+            traces[name], notes[name] = evosax_cma(Counted(problem, train, ratio), theta0,
+                                                   args.budget, seed)
+    else:
+        notes["CMA-ES (evosax)"] = "skipped: evosax is not installed (pip install evosax)"
 
     c = Counted(problem, train, ratio)
     rng = np.random.default_rng(0)
