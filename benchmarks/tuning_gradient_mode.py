@@ -10,7 +10,10 @@ tuned parameters grow from the two gains to the gains and the plant's R, L and C
 deployable` (the time-varying RLC's deployable problem: FBLC with integral action
 averaged at 10 kHz with its delay, the rated limits, the priced specification, the 2 A
 hand-over and the sampled-stability guard; its three gains) and `--preset generator-fblc`
-(two gains) write `tuning_gradient_mode_<preset>.json`; `--modes` picks the modes. The
+(two gains) write `tuning_gradient_mode_<preset>.json`; so do `--preset ring4-link` and
+`ring4-link-per-source` (ring4's sources tuned through a 1 ms link, the problem of
+`network_tuning_baselines.py`: one gain pair for all, or one per source, 8 parameters;
+`--n 8`, the profiles there); `--modes` picks the modes. The
 deployable problem's solves are long: its committed run is `--n 8 --repeats 3 --gains
 benchmarks/results/deployable_spec_priced_handover_2A_exponential.json`, at the tuned
 gains (at the paper's, six of its eight samples fail and the one left is so close to
@@ -76,11 +79,27 @@ PRESETS = {
                        spec_weight=100.0, handover=2.0),
     "generator-fblc": dict(ideal=True, experiment="generator", controller="fblc"),
 }
+#: ring4 through a 1 ms link (`network_tuning_baselines.py`'s problem: horizon 0.3 s,
+#: chunks of 8), one gain pair for all sources or one per source
+NETWORK_PRESETS = {"ring4-link": True, "ring4-link-per-source": False}
+
+
+def network_problems(preset, n, modes):
+    """`(problems by mode, train)` of a network preset; reverse mode is its default."""
+    import energyjax as ej
+
+    net = ej.ring4(controller=ej.FeedbackLinearization(10.0, 10.0))
+    train = tn.network_profiles(net, n, seed=0, horizon=0.3)
+    probs = {m: tn.NetworkTuningProblem(net, horizon=0.3, shared=NETWORK_PRESETS[preset],
+                                        chunk_size=8, communication=ej.Sampled(1e-3),
+                                        gradient=m) for m in modes}
+    return probs, train
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--preset", choices=tuple(PRESETS), default="rlc-fblc")
+    ap.add_argument("--preset", choices=tuple(PRESETS) + tuple(NETWORK_PRESETS),
+                    default="rlc-fblc")
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--modes", default=",".join(MODES),
@@ -97,15 +116,23 @@ def main():
     if args.out is None:
         suffix = "" if args.preset == "rlc-fblc" else f"_{args.preset}"
         args.out = f"benchmarks/results/tuning_gradient_mode{suffix}.json"
-    cfg = TuneConfig(n_train=args.n, n_val=2, **PRESETS[args.preset])
-    _, base, train, _ = build(cfg)
-    base = dataclasses.replace(base, devices=None)
+    network = args.preset in NETWORK_PRESETS
+    if network:
+        probs, train = network_problems(args.preset, args.n, modes)
+        base = probs["forward"]
+    else:
+        cfg = TuneConfig(n_train=args.n, n_val=2, **PRESETS[args.preset])
+        _, base, train, _ = build(cfg)
+        base = dataclasses.replace(base, devices=None)
     rows = []
     sets = SETS if args.preset == "rlc-fblc" else (base.gain_names,)
     for names in sets:
-        problem = dataclasses.replace(base, gain_map=tn.GainMap(names))
-        if args.preset != "rlc-fblc":
+        if network:
+            problem = base
+        elif args.preset != "rlc-fblc":
             problem = base  # its own gain map (bounds)
+        else:
+            problem = dataclasses.replace(base, gain_map=tn.GainMap(names))
         if args.gains:
             doc = json.loads(open(args.gains).read())
             gains = jnp.asarray(doc["laws"]["fblc-integral-spec"]["gains"], float)
@@ -113,7 +140,7 @@ def main():
         theta = problem.gain_map.to_theta(problem.gains())
         fns = {"value": lambda: tn.batch_cost(problem, theta, train)}
         for mode in modes:
-            p = dataclasses.replace(problem, gradient=mode)
+            p = probs[mode] if network else dataclasses.replace(problem, gradient=mode)
             fns[mode] = lambda p=p: tn.batch_value_and_grad(p, theta, train)
         outs, firsts = {}, {}
         for k, fn in fns.items():
@@ -137,8 +164,10 @@ def main():
                   f"{row['wall_s']:.3f} s ({row['ratio_to_value']:.2f}x the value, rounds "
                   f"{ratio.min():.2f}-{ratio.max():.2f}); gradient agrees with forward mode's "
                   f"to {row['max_rel_grad_difference']:.1e}", flush=True)
+    config = (dict(network="ring4", shared=NETWORK_PRESETS[args.preset], horizon=0.3,
+                   communication="Sampled(1e-3)") if network else PRESETS[args.preset])
     meta = dict(machine=platform.platform(), cpus=os.cpu_count(), n=args.n,
-                preset=args.preset, config=PRESETS[args.preset], gains_from=args.gains,
+                preset=args.preset, config=config, gains_from=args.gains,
                 repeats=args.repeats, jax=jax.__version__,
                 command="python " + " ".join(sys.argv))
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)

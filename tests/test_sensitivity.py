@@ -82,10 +82,13 @@ def test_a_tuning_problem_refuses_a_sensitivity_gradient_its_solve_cannot_take()
     src = ej.Source(PLANT, v_ref=80.0, controller=fblc)
     net = ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
                      {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
-    with pytest.raises(ValueError, match=r"one of \('forward', 'reverse'\)"):
-        tn.NetworkTuningProblem(net, gradient="sensitivity")
-    with pytest.raises(TypeError, match="a network's solve"):
-        ej.simulate(net, net.initial_state(), 0.001, adjoint=ej.ForwardSensitivity())
+    with pytest.raises(ValueError, match="gradient='sensitivity'.*Kvaerno5"):
+        tn.NetworkTuningProblem(net, gradient="sensitivity", solver=dfx.Kvaerno5())
+    with pytest.raises(ValueError, match="gradient='sensitivity'.*dense Rosenbrock"):
+        tn.NetworkTuningProblem(net, gradient="sensitivity", solver=net.sparse_solver())
+    with pytest.raises(TypeError, match="adjoint=ForwardSensitivity.*Tsit5"):
+        ej.simulate(net, net.initial_state(), 0.001, adjoint=ej.ForwardSensitivity(),
+                    solver=dfx.Tsit5())
 
 
 def test_directions_outside_a_batch_of_samples_take_the_batched_path():

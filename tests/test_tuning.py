@@ -838,9 +838,12 @@ def test_network_tuning_gradient_under_a_digital_implementation_matches_differen
     np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-3)
 
 
-def test_network_batch_gradient_through_a_sampled_link_matches_central_differences():
+@pytest.mark.parametrize("mode", ["forward", "sensitivity"])
+def test_network_batch_gradient_through_a_sampled_link_matches_central_differences(mode):
     """The network's tuning cost through a zero-order hold (per-period solves in a scan)
-    differentiated in forward mode equals central differences of its value. The cost is
+    differentiated in forward mode (through the solver, Tsit5; or by sensitivities in the
+    default Rodas5's steps, the held draw's tangent carried from period to period)
+    equals central differences of its value. The cost is
     flat in the gains (the stale draw, not the gains, sets the error: ∂J/∂θ ~ 1e-3 J),
     so the differences need tight tolerances and a wide step; they agree to 1 % (the
     smaller component to 0.2 % of the gradient's size)."""
@@ -849,7 +852,8 @@ def test_network_batch_gradient_through_a_sampled_link_matches_central_differenc
     # an explicit solver: the gradient's equality with the differences does not depend on
     # it, and without Rodas5's Jacobian of the nested jvps the compile is several times
     # shorter
-    net, prob = _two_node_problem(shared=True, gradient="forward", solver=dfx.Tsit5())
+    net, prob = _two_node_problem(shared=True, gradient=mode,
+                                  solver=dfx.Tsit5() if mode == "forward" else None)
     prof = tn.network_profiles(net, 2, seed=0, horizon=0.01)
     theta = prob.gain_map.to_theta(jnp.array([10.0, 10.0]))
     bg = tn.batch_value_and_grad(prob, theta, prof)

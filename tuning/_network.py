@@ -24,7 +24,7 @@ import energyjax as ej
 from ._problem import GAIN_NAMES, GainMap
 
 #: a network's solve takes diffrax's modes (not `ej.ForwardSensitivity`)
-NETWORK_GRADIENT_MODES = ("forward", "reverse")
+NETWORK_GRADIENT_MODES = ("forward", "sensitivity", "reverse")
 
 
 class NetworkProfiles(eqx.Module):
@@ -72,7 +72,10 @@ class NetworkTuningProblem(eqx.Module):
     - `horizon` [s], `band` [V] (the cost's scale), `effort_weight` ($w_u$).
     - `bounds`: `(lower, upper)` of every gain (default 1e-2 .. 1e4).
     - `gradient`: `"reverse"` (the default: a backward pass through each solve, whose
-      cost does not grow with the 2 × sources parameters) or `"forward"`.
+      cost does not grow with the 2 × sources parameters), `"forward"` (through the
+      solver) or `"sensitivity"` (`ej.ForwardSensitivity`: the sensitivities integrated
+      in the dense Rosenbrock steps, every direction in one solve; not with the sparse
+      solver).
     - `communication`: `None` (ideal) or `ej.Sampled(period)`. With ideal communication
       the energy laws reject the load steps almost exactly whatever their gains (the
       cost is flat); the gains matter through a sampled link.
@@ -107,6 +110,10 @@ class NetworkTuningProblem(eqx.Module):
         if gradient not in NETWORK_GRADIENT_MODES:
             raise ValueError(f"NetworkTuningProblem.gradient must be one of "
                              f"{NETWORK_GRADIENT_MODES}, got {gradient!r}")
+        if gradient == "sensitivity":
+            reason = ej.ForwardSensitivity.refusal(solver=solver)
+            if reason is not None:
+                raise ValueError(f"NetworkTuningProblem(gradient='sensitivity'): {reason}")
         for name, v in (("horizon", horizon), ("band", band)):
             ej.check_positive(f"NetworkTuningProblem.{name}", v)
         ej.check_nonnegative("NetworkTuningProblem.effort_weight", effort_weight)

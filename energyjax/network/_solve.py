@@ -11,7 +11,7 @@ import numpy as np
 from .._batch import Chunks
 from .._closed_loop import default_solver, default_stepsize_controller
 from .._fail_fast import fail_fast
-from .._sensitivity import ForwardSensitivity
+from .._sensitivity import ForwardSensitivity, SolveRun, sensitive_solve
 from .._solution import Status, solve_status, status_name
 from .._validation import check_positive, check_scalar
 from ._model import Ideal, Network, NodeDraw, Sampled
@@ -25,6 +25,48 @@ class _PowerOnly(eqx.Module):
 
     def __call__(self, t, y, args):
         return self.network.vector_field(t, y, args, rates=False)
+
+
+class _Loop(eqx.Module):
+    """A network as the `loop` of a sensitivity solve (`ForwardSensitivity`): its vector
+    field with the draw its controllers hold (`held`: `None` under ideal communication,
+    the period's `NodeDraw` when sampled, whose tangent then enters the sensitivities)."""
+
+    network: "Network"
+    held: object = None
+    rates: bool = eqx.field(static=True, default=True)
+
+    def vector_field(self, t, y, args=None):
+        return self.network.vector_field(t, y, self.held, rates=self.rates)
+
+
+class _LoopMargin(eqx.Module):
+    """`_Margin` as a sensitivity solve's stop condition, `cond(loop, t, y)`."""
+
+    map_tol: float
+    which: int
+
+    def __call__(self, loop, t, y):
+        return jnp.any(_margins(loop.network, y)[self.which] < self.map_tol)
+
+
+def _conds(map_tol):
+    return {"port": _LoopMargin(float(map_tol), 0), "map": _LoopMargin(float(map_tol), 1)}
+
+
+def _solve(network, held, rates, solver, t0, t1, dt0, y0, saveat, controller, max_steps,
+           map_tol, adjoint):
+    """One `diffeqsolve` of the network (`held`: the draw held over a sampled period),
+    or with `ForwardSensitivity` the same solve with the sensitivities integrated in its
+    steps (`sensitive_solve`)."""
+    if isinstance(adjoint, ForwardSensitivity):
+        run = SolveRun(solver, controller, t0, t1, dt0, saveat, max_steps, _conds(map_tol))
+        return sensitive_solve(_Loop(network, held, rates), y0, run=run)
+    field = network.vector_field if rates else _PowerOnly(network)
+    return dfx.diffeqsolve(dfx.ODETerm(field), solver, t0, t1, dt0, y0, args=held,
+                           saveat=saveat, stepsize_controller=controller,
+                           max_steps=max_steps, event=dfx.Event(_events(network, map_tol)),
+                           throw=False, adjoint=adjoint)
 
 
 class NetworkSolution(eqx.Module):
@@ -84,7 +126,10 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
     - `solver`: `network.sparse_solver()` for a sparse Jacobian and LU (faster per step
       from 100 nodes on, compiles a little longer; the dense Rodas5 by default).
     - `adjoint`: the solve's (each period's, when sampled), for gradients: default
-      diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp.
+      diffrax's `RecursiveCheckpointAdjoint`, `diffrax.ForwardMode()` for jvp, or
+      `ej.ForwardSensitivity()`: forward mode from sensitivities integrated in the
+      dense Rosenbrock steps (not the sparse solver); when sampled, the held draw's
+      tangent is carried from each period into the next.
     - `batching`: `Chunks(...)` solves a batch of initial states (every leaf of `y0` with
       a leading axis), the network shared; for per-sample network parameters map a
       function that builds the network (`Chunks(...).map(fn)`). `Pooled` is not
@@ -107,7 +152,6 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
     if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
         raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
     _check_digital(network, y0, t0, t1)
-    event = dfx.Event(_events(network, map_tol))
     solver = default_solver() if solver is None else solver
     starts = jnp.concatenate([network.trip_start, network.trip_end])
     jumps = jnp.concatenate([starts, starts + jnp.concatenate([network.trip_ramp] * 2)])
@@ -122,16 +166,16 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
         jumps = jnp.where(jnp.isfinite(jumps), jumps, jnp.asarray(t1, float) + 1.0)
         controller = dfx.ClipStepSizeController(controller, jump_ts=jumps)
     controller = fail_fast(controller)
-    term = dfx.ODETerm(network.vector_field)
+    rates = True
     if isinstance(communication, Ideal):
-        if not communication.rates:
-            term = dfx.ODETerm(_PowerOnly(network))
+        rates = bool(communication.rates)
         communication = None
     adjoint = dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if isinstance(adjoint, ForwardSensitivity):
-        raise TypeError("adjoint=ForwardSensitivity() integrates a closed loop's "
-                        "sensitivities; a network's solve takes diffrax.ForwardMode() or "
-                        "RecursiveCheckpointAdjoint()")
+        reason = ForwardSensitivity.refusal(solver=solver)
+        if reason is not None:
+            raise TypeError(f"simulate(network, ..., adjoint=ForwardSensitivity()): "
+                            f"{reason}")
     if communication is not None:
         if not isinstance(communication, Sampled):
             raise TypeError(f"communication must be None or Ideal (ideal) or Sampled, got "
@@ -152,11 +196,10 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
         ts = jnp.linspace(t0, t1, n_save)
     ts = jnp.asarray(ts, float)
     # t0 and t1 as arrays: traced, so that another horizon reuses the compiled solve
-    sol = dfx.diffeqsolve(term, solver, jnp.asarray(t0, float), jnp.asarray(t1, float), dt0,
-                          y0, saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts),
-                                                      dfx.SubSaveAt(t1=True)]),
-                          stepsize_controller=controller, max_steps=max_steps, event=event,
-                          throw=False, adjoint=adjoint)
+    sol = _solve(network, None, rates, solver, jnp.asarray(t0, float),
+                 jnp.asarray(t1, float), dt0, y0,
+                 dfx.SaveAt(subs=[dfx.SubSaveAt(ts=ts), dfx.SubSaveAt(t1=True)]),
+                 controller, max_steps, map_tol, adjoint)
     stats = {k: sol.stats[k] for k in _STATS}
     status, t_end, node = _status(network, sol)
     return NetworkSolution(sol.ts[0], sol.ys[0], sol.result, stats, status, t_end, node)
@@ -229,8 +272,6 @@ def _simulate_sampled(network, y0, solver, controller, t0, t1, comm, max_steps, 
                       adjoint, dt0):
     # jitted as a whole (with the period count static) so that a second run of a network
     # of the same structure reuses the compiled scan
-    term = dfx.ODETerm(network.vector_field)
-    event = dfx.Event(_events(network, map_tol))
     n = max(1, int(np.ceil((t1 - t0) / comm.period - 1e-9)))
     grid = jnp.minimum(t0 + jnp.arange(n + 1) * comm.period, t1)
     frac = jnp.arange(1, m + 1) / m
@@ -243,12 +284,10 @@ def _simulate_sampled(network, y0, solver, controller, t0, t1, comm, max_steps, 
         t_end = jnp.where(ok, grid[k + 1], t0)  # after a failure: empty periods
         d = network.draw_rates(t0, y, network.source_inputs(t0, y))
         held = d if comm.extrapolate else eqx.tree_at(lambda d: d.t0, d, jnp.full((), jnp.nan))
-        sol = dfx.diffeqsolve(
-            term, solver, t0, t_end, dt0, y, args=held,
-            saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=t0 + frac * (t_end - t0)),
-                                    dfx.SubSaveAt(t1=True)]),
-            stepsize_controller=controller, max_steps=max_steps, event=event, throw=False,
-            adjoint=adjoint)
+        sol = _solve(network, held, True, solver, t0, t_end, dt0, y,
+                     dfx.SaveAt(subs=[dfx.SubSaveAt(ts=t0 + frac * (t_end - t0)),
+                                      dfx.SubSaveAt(t1=True)]),
+                     controller, max_steps, map_tol, adjoint)
         st, te, nd = _status(network, sol)
         good = ok & (st == Status.OK)
         result = dfx.RESULTS.where(ok, sol.result, result)
