@@ -15,8 +15,11 @@ method may spend `--evals` forward-pass equivalents: SciPy's Nelder-Mead and CMA
 (`cma`, sigma0 = 1, seed 0, if installed) on the value; `tuning.tune` (L-BFGS) charged
 the batch passes its history rows count (values, train and validation, plus
 value-and-gradient passes times their measured cost ratio; its iterations are capped to
-fit the budget); `tuning.tune_global` (16 candidates and the start in one batch, charged
-17 when it returns, then one L-BFGS polish from the best within the rest of the budget);
+fit the budget); `tuning.tune_global` with its defaults (the start and 4 candidates per
+gain, at least 8, each charged one forward pass; two screens, the lower refined, each
+polish validated where it ends), its iterations capped to fit the budget (the losing
+screen a quarter of them); `--gradient` picks `NetworkTuningProblem.gradient` (reverse,
+its default, or sensitivity);
 with `--projected`, L-BFGS also with projected bounds (`NetworkTuningProblem(...,
 projected_bounds=True)`: slope 1 up to the bounds; `on_bound` counts the gains there).
 Reported: the best cost each found, and the evaluations each needed to come within
@@ -62,6 +65,9 @@ def main():
     ap.add_argument("--projected", action="store_true",
                     help="also run L-BFGS with projected bounds (slope 1 up to the bounds) "
                          "beside the sigmoid map's")
+    ap.add_argument("--gradient", default="reverse",
+                    choices=("reverse", "forward", "sensitivity"),
+                    help="NetworkTuningProblem.gradient (default: reverse, its default)")
     ap.add_argument("--out", default="benchmarks/results/network_tuning_baselines.json")
     args = ap.parse_args()
     results = [compare(int(k), args) for k in args.sources.split(",")]
@@ -80,7 +86,8 @@ def main():
 def compare(k, args):
     net = ring(k, ej.FeedbackLinearization(10.0, 10.0))
     prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=not args.per_source,
-                                   chunk_size=8, communication=ej.Sampled(args.period * 1e-3))
+                                   chunk_size=8, communication=ej.Sampled(args.period * 1e-3),
+                                   gradient=args.gradient)
     train = tn.network_profiles(net, args.train, seed=0, horizon=args.horizon)
     theta0 = np.asarray(prob.gain_map.to_theta(prob.gains()))
     traces, points = {}, {}
@@ -133,17 +140,24 @@ def compare(k, args):
     for row in res.history:
         spent += row.get("value_evals", 0) + ratio * row.get("grad_evals", 0)
         lbfgs.append((spent, row["train_cost"]))
-    # the global start: its design (the start and 16 candidates, one batch) charged when
-    # the batch returns, then one L-BFGS polish from the best within the rest of the budget
-    n_design = 17
-    gsteps = max(1, int((args.evals - n_design) / (ratio + 1.0)))
-    glob = tn.tune_global(prob, train, val, start=tn.GlobalStart(candidates=16, polish=1),
-                          options=tn.TuneOptions(max_steps=gsteps))
+    # the global start with its defaults (the start and 4 candidates per gain, at least 8,
+    # each charged one forward pass; two screens, the lower refined; each polish validated
+    # where it ends), its iterations capped to fit the budget: the losing screen a quarter
+    # of them, the winner (its screen and refine) the rest
+    start = tn.GlobalStart()
+    n_design = start.size(len(theta0)) + 1
+    gsteps = max(2, int((args.evals - n_design - 2) / ratio))
+    start = tn.GlobalStart(screen_steps=max(1, gsteps // 4))
+    rows_in_order = []  # every screen's rows, then the refine's, as run
+    glob = tn.tune_global(prob, train, val, start=start,
+                          options=tn.TuneOptions(validation="end",
+                                                 max_steps=max(1, gsteps - gsteps // 4)),
+                          callback=rows_in_order.append)
     design_best = min((d["train_cost"] for d in glob.design if d["train_cost"] is not None),
                       default=float("inf"))
     spent = float(n_design)
     global_trace = [(spent, design_best)]
-    for row in glob.result.history:
+    for row in rows_in_order:
         spent += row.get("value_evals", 0) + ratio * row.get("grad_evals", 0)
         global_trace.append((spent, min(global_trace[-1][1], row["train_cost"])))
     best = min([min(t) for n, t in traces.items() if n != "warm-up"] + [c for _, c in lbfgs]
@@ -175,7 +189,7 @@ def compare(k, args):
             projected.append((spent, row["train_cost"]))
         best = min(best, min(c for _, c in projected))
     hit = [s for s, c in global_trace if c <= best * 1.01]
-    rows.append(dict(method="energyjax global start (16 candidates, 1 polish)",
+    rows.append(dict(method="energyjax global start",
                      evals=round(global_trace[-1][0], 1), best=float(global_trace[-1][1]),
                      evals_to_1pct=round(hit[0], 1) if hit else None,
                      gains=np.asarray(glob.gains).tolist(), stop=glob.result.stop_reason,

@@ -986,18 +986,19 @@ def _net_max_gain_change(doc):
     return num(100 * change) + " %"
 
 
-def _baseline(method):
+def _baseline(*methods):
     def fn(doc):
-        best = next(r["best"] for r in doc["rows"] if r["method"] == method)
+        best = next(r["best"] for r in doc["rows"] if r["method"] in methods)
         return num(doc["start_cost"] / best) + "×"
 
-    fn.__doc__ = f"The start cost over {method}'s best (ring4, one shared pair)."
+    fn.__doc__ = f"The start cost over {methods[0]}'s best (ring4, one shared pair)."
     return fn
 
 
 figure("net_cmaes_factor")(_baseline("CMA-ES"))
 figure("net_nelder_mead_factor")(_baseline("Nelder-Mead"))
-figure("net_global_factor")(_baseline("energyjax global start (16 candidates, 1 polish)"))
+figure("net_global_factor")(_baseline("energyjax global start (16 candidates, 1 polish)",
+                                      "energyjax global start"))
 
 
 @figure("net_evals_to_1pct")
@@ -1005,7 +1006,8 @@ def _net_evals_to_1pct(doc):
     """Forward-pass equivalents to 1 % of the best, per method (ring4, one shared pair)."""
     names = {"CMA-ES": "CMA-ES", "Nelder-Mead": "Nelder–Mead",
              "energyjax L-BFGS": "L-BFGS",
-             "energyjax global start (16 candidates, 1 polish)": "the global start"}
+             "energyjax global start (16 candidates, 1 polish)": "the global start",
+             "energyjax global start": "the global start"}
     return ", ".join(f"{names.get(r['method'], r['method'])} "
                      + ("not reached" if r["evals_to_1pct"] is None
                         else num(r["evals_to_1pct"]))
