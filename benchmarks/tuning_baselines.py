@@ -420,20 +420,17 @@ def main():
     name = "SciPy Nelder-Mead"
     traces[name], notes[name] = nelder_mead(Counted(problem, train, ratio), theta0,
                                             args.budget, xatol=1e-6, fatol=1e-9)
-    if have_cma():
+    for lib, have, runner, missing in (
+            ("cma", have_cma, cma_es, CMA_MISSING),
+            ("evosax", have_evosax, evosax_cma,
+             "skipped: evosax is not installed (pip install 'energyjax[bench]')")):
+        if not have():
+            notes[f"CMA-ES ({lib})"] = missing
+            continue
         for seed in (0, 1):
-            name = f"CMA-ES (cma, sigma0 1, seed {seed})"
-            traces[name], notes[name] = cma_es(Counted(problem, train, ratio), theta0,
+            name = f"CMA-ES ({lib}, sigma0 1, seed {seed})"
+            traces[name], notes[name] = runner(Counted(problem, train, ratio), theta0,
                                                args.budget, seed)
-    else:
-        notes["CMA-ES"] = CMA_MISSING
-    if have_evosax():
-        for seed in (0, 1):
-            name = f"CMA-ES (evosax, sigma0 1, seed {seed})"
-            traces[name], notes[name] = evosax_cma(Counted(problem, train, ratio), theta0,
-                                                   args.budget, seed)
-    else:
-        notes["CMA-ES (evosax)"] = "skipped: evosax is not installed (pip install evosax)"
 
     c = Counted(problem, train, ratio)
     rng = np.random.default_rng(0)
