@@ -1001,6 +1001,12 @@ figure("net_global_factor")(_baseline("energyjax global start (16 candidates, 1 
                                       "energyjax global start"))
 
 
+@figure("net_grad_ratio")
+def _net_grad_ratio(doc):
+    """A value and gradient over a value in a network baseline run."""
+    return num(doc["grad_ratio"])
+
+
 @figure("net_evals_to_1pct")
 def _net_evals_to_1pct(doc):
     """Forward-pass equivalents to 1 % of the best, per method (ring4, one shared pair)."""
