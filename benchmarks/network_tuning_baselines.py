@@ -18,7 +18,7 @@ value-and-gradient passes times their measured cost ratio; its iterations are ca
 fit the budget); `tuning.tune_global` with its defaults (the start and 4 candidates per
 gain, at least 8, each charged one forward pass; two screens, the lower refined, each
 polish validated where it ends), its iterations capped to fit the budget (the losing
-screen a quarter of them); `--gradient` picks `NetworkTuningProblem.gradient` (reverse,
+screen a quarter of them) and its trace cut where it would pass the budget; `--gradient` picks `NetworkTuningProblem.gradient` (reverse,
 its default, or sensitivity);
 with `--projected`, L-BFGS also with projected bounds (`NetworkTuningProblem(...,
 projected_bounds=True)`: slope 1 up to the bounds; `on_bound` counts the gains there).
@@ -142,11 +142,13 @@ def compare(k, args):
         lbfgs.append((spent, row["train_cost"]))
     # the global start with its defaults (the start and 4 candidates per gain, at least 8,
     # each charged one forward pass; two screens, the lower refined; each polish validated
-    # where it ends), its iterations capped to fit the budget: the losing screen a quarter
-    # of them, the winner (its screen and refine) the rest
+    # where it ends), its iterations capped to fit the budget (after the design, the two
+    # screens' starting gradients and the final validation): the losing screen a quarter
+    # of them, the winner (its screen and refine) the rest; what a backtrack spends past
+    # the budget is cut from its trace
     start = tn.GlobalStart()
     n_design = start.size(len(theta0)) + 1
-    gsteps = max(2, int((args.evals - n_design - 2) / ratio))
+    gsteps = max(2, int((args.evals - n_design - 2 * ratio - 1) / ratio))
     start = tn.GlobalStart(screen_steps=max(1, gsteps // 4))
     rows_in_order = []  # every screen's rows, then the refine's, as run
     glob = tn.tune_global(prob, train, val, start=start,
@@ -159,6 +161,8 @@ def compare(k, args):
     global_trace = [(spent, design_best)]
     for row in rows_in_order:
         spent += row.get("value_evals", 0) + ratio * row.get("grad_evals", 0)
+        if spent > args.evals:
+            break
         global_trace.append((spent, min(global_trace[-1][1], row["train_cost"])))
     best = min([min(t) for n, t in traces.items() if n != "warm-up"] + [c for _, c in lbfgs]
                + [c for _, c in global_trace])
