@@ -640,21 +640,20 @@ def _tune(problem, train, validation, initial_gains, options, *, checkpoint, res
     fp = json.loads(dumps(fp, encode=encode_floats))  # as the checkpoint holds it
     resumed_from = None
     steps_val = validation if options.validation == "steps" else None
+    st = None
     if resume and checkpoint is not None and Path(checkpoint).exists():
         st = _load(checkpoint, fp, theta, opt_state, problem)
+        resumed_from = st["step"]
+    elif continue_from is not None:
+        st = dict(continue_from._state, history=list(continue_from._state["history"]))
+        # the stopping rules are tested again with these options before the next step;
+        # a line search that ended below xtol is the loop's own stop and stays
+        if not st["stop_reason"].startswith("converged in the gains"):
+            st["stop_reason"] = None
+    if st is not None:
         theta, opt_state = st["theta"], st["opt_state"]
         step, scale, rejections, ev = st["step"], st["scale"], st["rejections"], st["ev"]
         history, stop_reason, fresh = st["history"], st["stop_reason"], st["fresh"]
-        resumed_from = step
-    elif continue_from is not None:
-        st = continue_from._state
-        theta, opt_state = st["theta"], st["opt_state"]
-        step, scale, rejections, ev = st["step"], st["scale"], st["rejections"], st["ev"]
-        history, fresh = list(st["history"]), st["fresh"]
-        # the stopping rules are tested again with these options before the next step;
-        # a line search that ended below xtol is the loop's own stop and stays
-        stop_reason = (st["stop_reason"] if st["stop_reason"].startswith(
-            "converged in the gains") else None)
     else:
         ev = _evaluate(problem, theta, train, steps_val)
         step, scale, rejections, stop_reason, fresh = 0, 1.0, 0, None, True
@@ -725,8 +724,7 @@ def _tune(problem, train, validation, initial_gains, options, *, checkpoint, res
         ev = dict(ev, **{k: va[k] for k in ("val_cost", "val_failed", "val_terms")})
         step, rejections = step + 1, 0  # a row of its own: one row per step
         history.append(_row(step, problem, theta, ev, accepted=True, scale=scale,
-                            reason=_VALIDATED,
-                            evals=(1, 0)))
+                            reason=_VALIDATED, evals=(1, 0)))
         if callback is not None:
             callback(history[-1])
     if checkpoint is not None:

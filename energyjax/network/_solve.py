@@ -17,20 +17,13 @@ from .._validation import check_positive, check_scalar
 from ._model import Ideal, Network, NodeDraw, Sampled
 
 
-class _PowerOnly(eqx.Module):
-    """The network's vector field with `Ideal(rates=False)`: a module, not a closure, so
-    that another run of a network of the same structure reuses the compiled solve."""
-
-    network: "Network"
-
-    def __call__(self, t, y, args):
-        return self.network.vector_field(t, y, args, rates=False)
-
-
 class _Loop(eqx.Module):
-    """A network as the `loop` of a sensitivity solve (`ForwardSensitivity`): its vector
-    field with the draw its controllers hold (`held`: `None` under ideal communication,
-    the period's `NodeDraw` when sampled, whose tangent then enters the sensitivities)."""
+    """The network's vector field with the draw its controllers hold (`held`: `None`
+    under ideal communication, the period's `NodeDraw` when sampled) and `rates=False`
+    for `Ideal(rates=False)`. A module, not a closure, so that another run of a network
+    of the same structure reuses the compiled solve; and the `loop` of a sensitivity
+    solve (`ForwardSensitivity`), where the held draw's tangent enters the
+    sensitivities."""
 
     network: "Network"
     held: object = None
@@ -59,11 +52,11 @@ def _solve(network, held, rates, solver, t0, t1, dt0, y0, saveat, controller, ma
     """One `diffeqsolve` of the network (`held`: the draw held over a sampled period),
     or with `ForwardSensitivity` the same solve with the sensitivities integrated in its
     steps (`sensitive_solve`)."""
+    loop = _Loop(network, held, rates)
     if isinstance(adjoint, ForwardSensitivity):
         run = SolveRun(solver, controller, t0, t1, dt0, saveat, max_steps, _conds(map_tol))
-        return sensitive_solve(_Loop(network, held, rates), y0, run=run)
-    field = network.vector_field if rates else _PowerOnly(network)
-    return dfx.diffeqsolve(dfx.ODETerm(field), solver, t0, t1, dt0, y0, args=held,
+        return sensitive_solve(loop, y0, run=run)
+    return dfx.diffeqsolve(dfx.ODETerm(loop.vector_field), solver, t0, t1, dt0, y0,
                            saveat=saveat, stepsize_controller=controller,
                            max_steps=max_steps, event=dfx.Event(_events(network, map_tol)),
                            throw=False, adjoint=adjoint)
