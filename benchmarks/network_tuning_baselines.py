@@ -18,8 +18,9 @@ value-and-gradient passes times their measured cost ratio; its iterations are ca
 fit the budget); `tuning.tune_global` with its defaults (the start and 4 candidates per
 gain, at least 8, each charged one forward pass; two screens, the lower refined, each
 polish validated where it ends), its iterations capped to fit the budget (the losing
-screen a quarter of them) and its trace cut where it would pass the budget; `--gradient` picks `NetworkTuningProblem.gradient` (reverse,
-its default, or sensitivity);
+screen a quarter of them) and its trace cut where it would pass the budget; `--gradient` picks `NetworkTuningProblem.gradient` (auto,
+its default: sensitivities for the shared pair, reverse mode for a pair per source; or
+reverse, forward, sensitivity);
 with `--projected`, L-BFGS also with projected bounds (`NetworkTuningProblem(...,
 projected_bounds=True)`: slope 1 up to the bounds; `on_bound` counts the gains there).
 Reported: the best cost each found, and the evaluations each needed to come within
@@ -65,9 +66,9 @@ def main():
     ap.add_argument("--projected", action="store_true",
                     help="also run L-BFGS with projected bounds (slope 1 up to the bounds) "
                          "beside the sigmoid map's")
-    ap.add_argument("--gradient", default="reverse",
-                    choices=("reverse", "forward", "sensitivity"),
-                    help="NetworkTuningProblem.gradient (default: reverse, its default)")
+    ap.add_argument("--gradient", default="auto",
+                    choices=("auto", "reverse", "forward", "sensitivity"),
+                    help="NetworkTuningProblem.gradient (default: auto, its default)")
     ap.add_argument("--out", default="benchmarks/results/network_tuning_baselines.json")
     args = ap.parse_args()
     results = [compare(int(k), args) for k in args.sources.split(",")]
@@ -210,7 +211,8 @@ def compare(k, args):
                          on_bound=int(np.sum((th <= lo) | (th >= hi)))))
     return dict(meta=dict(provenance(), cpus=os.cpu_count(),
                           command="python " + " ".join(sys.argv)),
-                sources=k, parameters=len(theta0), start_cost=traces["warm-up"][0],
+                sources=k, parameters=len(theta0), gradient=prob.gradient_mode,
+                start_cost=traces["warm-up"][0],
                 value_s=t_value, grad_ratio=ratio, best=best, rows=rows)
 
 

@@ -32,7 +32,11 @@ split into G equal-count bands of their base load P0, each band with its own (K1
 gradient is forward mode with two tangents per sample (a sample depends on its own band's
 two gains only), so one value and gradient costs the same few forward passes for any G;
 reverse mode (adjoint with checkpointing) would be the choice where every sample depends on
-every parameter. Methods: SciPy L-BFGS-B with that gradient, CMA-ES, Nelder–Mead.
+every parameter. Methods: SciPy L-BFGS-B with that gradient, CMA-ES, Nelder–Mead, and
+`tuning.tune_global` with its defaults (design seeds 0 and 1) on the schedule as an
+ordinary tuning problem (`ScheduledProblem`: the tuner does not know the structure, and
+its gradient is the default's for 2G parameters, reverse mode above 5), charged its own
+measured ratio; validated on the validation profiles under the same bands.
 """
 
 import argparse
@@ -106,6 +110,48 @@ class Scheduled:
     def value_and_grad(self, theta, train):
         return schedule_value_and_grad(self.problem, jnp.reshape(theta, (self.G, -1)), train,
                                        self.bands)
+
+
+class ScheduledProblem(eqx.Module):
+    """The same schedule as a tuning problem that `tuning.tune_global` takes: θ flat,
+    2G long, under the problem's gain map tiled over the bands; each profile's band is its
+    `params["band"]` (`banded`). Its gradient is the default's for 2G > 5 parameters,
+    reverse mode (`tuning.SENSITIVITY_MAX_PARAMETERS`): the tuner sees an ordinary
+    problem and does not know that a sample depends on two of the parameters only."""
+
+    problem: tn.TuningProblem
+    gain_map: tn.GainMap
+    G: int = eqx.field(static=True)
+
+    def __init__(self, problem, G):
+        gm = problem.gain_map
+        names = tuple(f"{n}[{g}]" for g in range(G) for n in problem.gain_names)
+        tile = (lambda b: None if b is None else jnp.tile(b, G))
+        self.problem, self.G = problem, G
+        self.gain_map = tn.GainMap(names, tile(gm.lower), tile(gm.upper),
+                                   projected=gm.projected)
+
+    gain_names = property(lambda self: self.gain_map.names)
+    chunk_size = property(lambda self: self.problem.chunk_size)
+    devices = property(lambda self: self.problem.devices)
+    risk = property(lambda self: self.problem.risk)
+    gradient_mode = property(
+        lambda self: "reverse" if len(self.gain_names) > tn.SENSITIVITY_MAX_PARAMETERS
+        else self.problem.gradient_mode)
+
+    def gains(self):
+        return jnp.tile(self.problem.gains(), self.G)
+
+    def sample_cost(self, theta, profile, adjoint=None):
+        th = jnp.reshape(theta, (self.G, -1))[profile.params["band"]]
+        return self.problem.sample_cost(th, profile, adjoint=adjoint)
+
+
+def banded(profiles, edges):
+    """`profiles` with each one's band of base load (`edges`: the bands' inner edges in
+    P0) in `params["band"]`."""
+    band = np.searchsorted(edges, np.asarray(profiles.params["P0"])).astype(np.int32)
+    return eqx.tree_at(lambda p: p.params, profiles, dict(profiles.params, band=band))
 
 
 class Counted:
@@ -337,7 +383,7 @@ def report(traces, notes, names, args, extra):
     return best, rows
 
 
-def scheduled(args, problem, train):
+def scheduled(args, problem, train, val=None):
     sp = Scheduled(problem, train, args.schedule)
     theta0 = np.tile(np.asarray(problem.gain_map.to_theta(problem.gains())), args.schedule)
 
@@ -365,6 +411,22 @@ def scheduled(args, problem, train):
         name = "SciPy Nelder-Mead"
         traces[name], notes[name] = nelder_mead(Counted(sp, train, ratio), theta0, args.budget)
     extra = dict(schedule=args.schedule, value_s=t_fwd, value_and_grad_s=t_vg, ratio=ratio)
+    if val is not None:
+        # the default tuner on the same schedule as an ordinary problem (its gradient
+        # the default's for 2G parameters), charged its own measured ratio
+        stp = ScheduledProblem(problem, args.schedule)
+        edges = np.quantile(np.asarray(train.params["P0"]),
+                            np.linspace(0, 1, args.schedule + 1)[1:-1])
+        btrain, bval = banded(train, edges), banded(val, edges)
+        np.testing.assert_array_equal(np.asarray(btrain.params["band"]), np.asarray(sp.bands))
+        g_ratio, _, g_vg = wall_ratio(stp, jnp.asarray(theta0), btrain)
+        print(f"as a tuning problem ({stp.gradient_mode} mode): value+grad {g_vg:.3f} s, "
+              f"ratio {g_ratio:.2f}", flush=True)
+        extra.update(global_gradient_mode=stp.gradient_mode, global_ratio=g_ratio)
+        for seed in (0, 1):
+            name = f"energyjax tune_global (default, design seed {seed})"
+            traces[name], notes[name] = run_global(stp, btrain, bval, g_ratio, seed)
+            print(name, "done", min(t[2] for t in traces[name]), notes[name], flush=True)
     best, rows = report(traces, notes, sp.gain_names, args, extra)
     return dict(extra, best=best, methods=rows)
 
@@ -397,7 +459,7 @@ def main():
     problem = dataclasses.replace(problem, devices=None)
     theta0 = np.asarray(problem.gain_map.to_theta(problem.gains()))
     if args.schedule:
-        return scheduled(args, problem, train)
+        return scheduled(args, problem, train, val)
     ratio, t_fwd, t_vg = wall_ratio(problem, jnp.asarray(theta0), train)
     print(f"{args.experiment} {args.controller}: value {t_fwd:.3f} s, value+grad {t_vg:.3f} s, "
           f"ratio {ratio:.2f}", flush=True)

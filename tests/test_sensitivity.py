@@ -79,6 +79,12 @@ def test_a_tuning_problem_refuses_a_sensitivity_gradient_its_solve_cannot_take()
     assert tn.make_problem(PLANT, fblc, solver=dfx.Kvaerno5(), **kw).gradient_mode == "forward"
     assert tn.make_problem(PLANT, ej.SlidingMode(5.4, 2.9, ej.ExactSign()),
                            **kw).gradient_mode == "forward"
+    # above SENSITIVITY_MAX_PARAMETERS (5) parameters, reverse mode
+    six = ej.IntegralAction(fblc, 1.0)
+    names = ("law.K1", "law.K2", "KI", "plant.R", "plant.L", "plant.C")
+    assert tn.SENSITIVITY_MAX_PARAMETERS == 5
+    assert tn.make_problem(PLANT, six, params=names, **kw).gradient_mode == "reverse"
+    assert tn.make_problem(PLANT, six, params=names[:5], **kw).gradient_mode == "sensitivity"
     src = ej.Source(PLANT, v_ref=80.0, controller=fblc)
     net = ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
                      {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})

@@ -809,6 +809,15 @@ def test_network_gains_per_source_or_shared_round_trip():
     assert shared.gain_names == ("K1", "K2")
     np.testing.assert_array_equal(shared.network_with(jnp.array([2.0, 3.0])).sources.controller.K2,
                                   [3.0] * 4)
+    # the default gradient: sensitivities for the shared pair, reverse for the 8 gains
+    assert (shared.gradient_mode, per.gradient_mode) == ("sensitivity", "reverse")
+    import diffrax as dfx
+
+    assert tn.NetworkTuningProblem(net, shared=True, solver=dfx.Tsit5()).gradient_mode == \
+        "reverse"  # an explicit solver cannot take the sensitivities
+    assert tn.NetworkTuningProblem(net, gradient="forward").gradient_mode == "forward"
+    with pytest.raises(ValueError, match="gradient must be one of"):
+        tn.NetworkTuningProblem(net, gradient="adjoint")
     with pytest.raises(TypeError, match="FBLC or SMC at the sources"):
         tn.NetworkTuningProblem(ej.ring4(controller=ej.Proportional()))
     with pytest.raises(TypeError, match="sources run controllers"):

@@ -37,6 +37,7 @@ from ._network import NetworkTuningProblem as NetworkTuningProblem
 from ._network import network_profiles as network_profiles
 from ._stability import SampledStability as SampledStability
 from ._problem import GAIN_NAMES as GAIN_NAMES
+from ._problem import SENSITIVITY_MAX_PARAMETERS as SENSITIVITY_MAX_PARAMETERS
 from ._problem import BatchCost as BatchCost
 from ._problem import GainMap as GainMap
 from ._problem import TuningProblem as TuningProblem

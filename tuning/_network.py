@@ -21,10 +21,10 @@ import numpy as np
 
 import energyjax as ej
 
-from ._problem import GAIN_NAMES, GainMap
+from ._problem import GAIN_NAMES, SENSITIVITY_MAX_PARAMETERS, GainMap
 
 #: a network's solve takes diffrax's modes (not `ej.ForwardSensitivity`)
-NETWORK_GRADIENT_MODES = ("forward", "sensitivity", "reverse")
+NETWORK_GRADIENT_MODES = ("auto", "forward", "sensitivity", "reverse")
 
 
 class NetworkProfiles(eqx.Module):
@@ -71,11 +71,13 @@ class NetworkTuningProblem(eqx.Module):
       (`n1.K1`, `n1.K2`, ...; the default).
     - `horizon` [s], `band` [V] (the cost's scale), `effort_weight` ($w_u$).
     - `bounds`: `(lower, upper)` of every gain (default 1e-2 .. 1e4).
-    - `gradient`: `"reverse"` (the default: a backward pass through each solve, whose
-      cost does not grow with the 2 × sources parameters), `"forward"` (through the
-      solver) or `"sensitivity"` (`ej.ForwardSensitivity`: the sensitivities integrated
-      in the dense Rosenbrock steps, every direction in one solve; not with the sparse
-      solver).
+    - `gradient`: `"reverse"` (a backward pass through each solve, whose cost does not
+      grow with the 2 × sources parameters), `"forward"` (through the solver),
+      `"sensitivity"` (`ej.ForwardSensitivity`: the sensitivities integrated in the dense
+      Rosenbrock steps, every direction in one solve, each costing about one more forward
+      pass; not with the sparse solver or an explicit one) or `"auto"` (the default:
+      `"sensitivity"` for at most `tuning.SENSITIVITY_MAX_PARAMETERS` (5) parameters where
+      the solver takes it, else `"reverse"`; `gradient_mode` says which).
     - `communication`: `None` (ideal) or `ej.Sampled(period)`. With ideal communication
       the energy laws reject the load steps almost exactly whatever their gains (the
       cost is flat); the gains matter through a sampled link.
@@ -92,13 +94,13 @@ class NetworkTuningProblem(eqx.Module):
     max_steps: int = eqx.field(static=True, default=20_000)
     chunk_size: int = eqx.field(static=True, default=ej.DEFAULT_CHUNK_SIZE)
     devices: str | None = eqx.field(static=True, default=None)
-    gradient: str = eqx.field(static=True, default="reverse")
+    gradient: str = eqx.field(static=True, default="auto")
     communication: ej.Sampled | None = eqx.field(static=True, default=None)
     solver: object = None
 
     def __init__(self, network, *, horizon=1.0, band=0.8, effort_weight=0.01, shared=False,
                  bounds=(1e-2, 1e4), rtol=1e-8, atol=1e-8, max_steps=20_000,
-                 chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None, gradient="reverse",
+                 chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None, gradient="auto",
                  communication=None, solver=None, projected_bounds=False):
         if not isinstance(network, ej.Network) or not network.controlled:
             raise TypeError("NetworkTuningProblem needs an energyjax Network whose sources run "
@@ -133,8 +135,16 @@ class NetworkTuningProblem(eqx.Module):
         self.solver = solver
 
     @property
-    def gradient_mode(self):
-        return self.gradient
+    def gradient_mode(self) -> str:
+        """The mode `batch_value_and_grad` runs: `gradient`, with `"auto"` resolved to
+        `"sensitivity"` for at most `SENSITIVITY_MAX_PARAMETERS` parameters where the
+        solver takes it (a dense Rosenbrock solver), else `"reverse"`."""
+        if self.gradient != "auto":
+            return self.gradient
+        if (len(self.gain_names) <= SENSITIVITY_MAX_PARAMETERS
+                and ej.ForwardSensitivity.refusal(solver=self.solver) is None):
+            return "sensitivity"
+        return "reverse"
 
     @property
     def gain_names(self):

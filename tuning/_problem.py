@@ -123,6 +123,13 @@ def default_gain_names(controller) -> tuple[str, ...] | None:
         return None if inner is None else tuple(f"law.{n}" for n in inner) + ("KI",)
     return GAIN_NAMES.get(type(controller))
 GRADIENT_MODES = ("auto", "forward", "sensitivity", "reverse")
+#: `gradient="auto"` integrates the sensitivities (or, where the solve cannot take them,
+#: runs forward mode) up to this many parameters, and reverse mode above. Each direction
+#: costs about one forward pass more (a value and gradient cost 2.84, 4.17 and 5.68
+#: forward passes at 2, 3 and 5 parameters on the RLC FBLC preset; 2.85 at 2 and 8.78 at
+#: 8 through ring4's 1 ms link), reverse mode 6.2-7.4 at any number
+#: (`benchmarks/tuning_gradient_mode.py`): they meet near 6.
+SENSITIVITY_MAX_PARAMETERS = 5
 
 
 class TuningProblem(eqx.Module):
@@ -146,7 +153,8 @@ class TuningProblem(eqx.Module):
       the steps' Jacobians and factorisations), `"reverse"` (a backward pass through the solve,
       `diffrax.RecursiveCheckpointAdjoint`: a cost about independent of the number of
       parameters, against a longer compile and memory for the checkpoints) or `"auto"`
-      (the default: `"sensitivity"` where the solve can take it, else `"forward"`; see
+      (the default: up to `SENSITIVITY_MAX_PARAMETERS` (5) parameters `"sensitivity"`
+      where the solve can take it, else `"forward"`; above, `"reverse"`; see
       `gradient_mode`). `benchmarks/tuning_gradient_mode.py` measures them.
     - `limits`: actuator and state limits of the loop (`ej.Limits`, e.g.
       `plant.rated_limits(width=...)`; default `None`). Tune with a smooth saturation
@@ -227,11 +235,14 @@ class TuningProblem(eqx.Module):
 
     @property
     def gradient_mode(self) -> str:
-        """The mode `batch_value_and_grad` runs: `gradient`, with `"auto"` resolved to
-        `"sensitivity"` where the solve can take it (a dense Rosenbrock solver, one solve
-        phase: not exact-sign SMC, not `Digital(exact=True)`), else `"forward"`."""
+        """The mode `batch_value_and_grad` runs: `gradient`, with `"auto"` resolved, up to
+        `SENSITIVITY_MAX_PARAMETERS` parameters, to `"sensitivity"` where the solve can
+        take it (a dense Rosenbrock solver, one solve phase: not exact-sign SMC, not
+        `Digital(exact=True)`), else `"forward"`; above, to `"reverse"`."""
         if self.gradient != "auto":
             return self.gradient
+        if len(self.gain_names) > SENSITIVITY_MAX_PARAMETERS:
+            return "reverse"
         return "forward" if self._sensitivity_refusal() is not None else "sensitivity"
 
     @property
