@@ -125,7 +125,7 @@ def _start_gains(problem, theta):
 def test_the_global_start_finds_the_deeper_well_a_local_start_misses(monkeypatch):
     calls = []
     _fakes(monkeypatch, calls)
-    problem = _problem()
+    problem = _problem(projected_bounds=True)  # the map the polish runs in
     g0 = _start_gains(problem, -3.0)
     local = tn.tune(problem, _profiles(), _profiles(seed=1), initial_gains=g0,
                     options=OPTIONS)
@@ -170,7 +170,7 @@ def test_the_global_start_finds_the_deeper_well_a_local_start_misses(monkeypatch
 def test_without_screens_each_polish_runs_to_convergence(monkeypatch):
     calls = []
     _fakes(monkeypatch, calls)
-    problem = _problem()
+    problem = _problem(projected_bounds=True)  # the map the polish runs in
     res = tn.tune_global(problem, _profiles(), _profiles(seed=1),
                          initial_gains=_start_gains(problem, -3.0),
                          start=tn.GlobalStart(candidates=12, polish=2, screen_steps=None),
@@ -186,7 +186,7 @@ def test_without_screens_each_polish_runs_to_convergence(monkeypatch):
 def test_a_candidate_with_failed_samples_ranks_after_those_without(monkeypatch):
     calls = []
     _fakes(monkeypatch, calls, failed_best=True)
-    problem = _problem()
+    problem = _problem(projected_bounds=True)
     res = tn.tune_global(problem, _profiles(), _profiles(seed=1),
                          start=tn.GlobalStart(candidates=6, polish=1, one_batch=True),
                          options=OPTIONS)
@@ -200,7 +200,7 @@ def test_a_candidate_with_failed_samples_ranks_after_those_without(monkeypatch):
 def test_a_stopped_global_run_resumes_to_the_uninterrupted_result(monkeypatch, tmp_path):
     calls = []
     _fakes(monkeypatch, calls)
-    problem = _problem()
+    problem = _problem(projected_bounds=True)  # the map the polish runs in
     start = tn.GlobalStart(candidates=6, polish=2, screen_steps=1)
     full = tn.tune_global(problem, _profiles(), _profiles(seed=1), start=start,
                           options=OPTIONS, checkpoint=tmp_path / "a")
@@ -233,6 +233,27 @@ def test_a_stopped_global_run_resumes_to_the_uninterrupted_result(monkeypatch, t
     assert [c for c in calls if c[0] == "design"]
 
 
+def test_the_polish_runs_with_the_bounds_projected_whatever_the_problems_map(monkeypatch):
+    """A problem in the sigmoid map is polished as the same problem with its bounds
+    projected (the same steps); `projected=False` keeps its own map."""
+    calls = []
+    _fakes(monkeypatch, calls)
+    start = tn.GlobalStart(candidates=6, polish=2, screen_steps=1)
+    sigmoid, projected = _problem(), _problem(projected_bounds=True)
+    a = tn.tune_global(sigmoid, _profiles(), _profiles(seed=1), start=start, options=OPTIONS)
+    b = tn.tune_global(projected, _profiles(), _profiles(seed=1), start=start,
+                       options=OPTIONS)
+    assert json.dumps(a.polished) == json.dumps(b.polished)
+    assert json.dumps(a.result.history) == json.dumps(b.result.history)
+    # in the map the fakes read θ in: the deeper well at log g = 3
+    np.testing.assert_allclose(np.log(a.gains), 3.0, atol=0.05)
+    own = tn.tune_global(sigmoid, _profiles(), _profiles(seed=1), options=OPTIONS,
+                         start=tn.GlobalStart(candidates=6, polish=2, screen_steps=1,
+                                              projected=False))
+    np.testing.assert_allclose(np.asarray(sigmoid.gain_map.to_theta(own.gains)), 3.0,
+                               atol=0.05)
+
+
 @pytest.mark.parametrize("kw, match", [
     (dict(candidates=1), r"candidates must be an int >= 2 \(a population of one"),
     (dict(candidates=0), "candidates must be an int >= 2"),
@@ -241,6 +262,7 @@ def test_a_stopped_global_run_resumes_to_the_uninterrupted_result(monkeypatch, t
     (dict(seed=-1), "seed must be an int >= 0"),
     (dict(candidates=2.5), "candidates must be an int"),
     (dict(include_start="yes"), "include_start must be True or False"),
+    (dict(projected=1), "projected must be True or False"),
     (dict(screen_steps=0), "screen_steps must be an int >= 1"),
     (dict(screen_ftol=-1.0), "screen_ftol must be a finite number >= 0"),
     (dict(one_batch=1), "one_batch must be True, False or None"),

@@ -20,6 +20,12 @@ polishes the `GlobalStart.polish` best by gradient:
   to convergence;
 - with `screen_steps=None`, each is polished to convergence, and the lowest is kept.
 
+The polish runs with the bounds projected (`GlobalStart(projected=True)`, the default:
+θ = log g, slope 1 up to the bounds, each step projected onto the box), whatever the
+problem's own map: the design puts candidates across the whole box, and in the sigmoid
+map a gain near its bound has almost no gradient (a polish from there stops, "converged",
+with the gain stuck at the bound).
+
 Each phase's batch passes are counted in `GlobalResult.phases` (forward passes; a value
 and gradient counts as `grad_evals`).
 
@@ -66,6 +72,11 @@ class GlobalStart:
     - `seed`: the design's random seed (default 0).
     - `include_start`: also evaluate the problem's (or the given) starting gains as a
       candidate (default `True`).
+    - `projected`: polish with the problem's bounds projected (`GainMap(...,
+      projected=True)`: θ = log g, slope 1 up to the bounds, each step projected onto
+      the box) whatever its own map (default `True`). The design lays candidates across
+      the whole box, where the sigmoid map's flat ends would take a gain's gradient
+      away; `False`: polish in the problem's own map.
     - `one_batch`: evaluate the design as one batch of (candidate, profile) pairs
       (`candidate_costs`, a program of its own to compile) rather than candidate by
       candidate through the compiled `batch_cost` the polish uses (no compile of its
@@ -80,6 +91,7 @@ class GlobalStart:
     include_start: bool = True
     one_batch: bool | None = None
     screen_steps: int | None = 10
+    projected: bool = True
     screen_ftol: float = 1e-3
 
     def __post_init__(self):
@@ -94,9 +106,10 @@ class GlobalStart:
         if self.candidates is not None and self.polish > self.candidates + 1:
             raise ValueError(f"GlobalStart.polish ({self.polish}) must be at most "
                              f"candidates + 1 = {self.candidates + 1}")
-        if not isinstance(self.include_start, bool):
-            raise ValueError(f"GlobalStart.include_start must be True or False, got "
-                             f"{self.include_start!r}")
+        for name in ("include_start", "projected"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"GlobalStart.{name} must be True or False, got "
+                                 f"{getattr(self, name)!r}")
         f = self.screen_ftol
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not (
                 math.isfinite(f) and f >= 0):
@@ -216,6 +229,9 @@ def tune_global(problem, train, validation, initial_gains=None,
     gm = problem.gain_map
     gains0 = np.asarray(problem.gains() if initial_gains is None else initial_gains, float)
     _check_inside(problem, gains0, "initial_gains")
+    if start.projected and not gm.projected:
+        gm = type(gm)(gm.names, gm.lower, gm.upper, projected=True)
+        problem = eqx.tree_at(lambda p: p.gain_map, problem, gm)
     design = start.design(gm.lower, gm.upper)
     if start.polish > len(design) + start.include_start:
         raise ValueError(f"GlobalStart.polish ({start.polish}) must be at most the "
