@@ -708,17 +708,36 @@ def _best_any(doc):
     return num(doc["best"], 4)
 
 
+def _over(doc, method, reference):
+    """`method`'s evaluations to 1 % over `reference`'s slowest seed's; where no seed of
+    `method` came within 1 % in its budget, more than the budget over them."""
+    m = doc["methods"]
+    ref = max(m[k]["within_1pct"]["evals"] for k in METHODS[reference]
+              if k in m and m[k]["within_1pct"])
+    hits = [m[k]["within_1pct"]["evals"] for k in METHODS[method]
+            if k in m and m[k]["within_1pct"]]
+    if not hits:
+        return f"more than {num(doc['budget'] / ref)}×"
+    return num(min(hits) / ref) + "×"
+
+
 @figure("cmaes_over_gradient")
 def _cmaes_over_gradient(doc):
     """CMA-ES's evaluations to 1 % over L-BFGS-B's (energyjax gradient)."""
-    m = doc["methods"]
-    return (
-        num(
-            m[METHODS["cmaes"][0]]["within_1pct"]["evals"]
-            / m[METHODS["lbfgsb"][0]]["within_1pct"]["evals"]
-        )
-        + "×"
-    )
+    return _over(doc, "cmaes", "lbfgsb")
+
+
+@figure("schedule_global_ratio")
+def _schedule_global_ratio(doc):
+    """A value and gradient of the schedule as an ordinary tuning problem, in forward
+    passes (the default's gradient mode for its parameters)."""
+    return num(doc["global_ratio"])
+
+
+@figure("cmaes_over_global")
+def _cmaes_over_global(doc):
+    """CMA-ES's evaluations to 1 % over the global start's (its slower design seed)."""
+    return _over(doc, "cmaes", "energyjax_global")
 
 
 def _scaling(method):
