@@ -135,9 +135,11 @@ class ScheduledProblem(eqx.Module):
     chunk_size = property(lambda self: self.problem.chunk_size)
     devices = property(lambda self: self.problem.devices)
     risk = property(lambda self: self.problem.risk)
-    gradient_mode = property(
-        lambda self: "reverse" if len(self.gain_names) > tn.SENSITIVITY_MAX_PARAMETERS
-        else self.problem.gradient_mode)
+
+    @property
+    def gradient_mode(self):
+        """The problem's own choice, made for the schedule's parameters."""
+        return eqx.tree_at(lambda p: p.gain_map, self.problem, self.gain_map).gradient_mode
 
     def gains(self):
         return jnp.tile(self.problem.gains(), self.G)

@@ -85,7 +85,7 @@ NETWORK_PRESETS = {"ring4-link": True, "ring4-link-per-source": False}
 
 
 def network_problems(preset, n, modes):
-    """`(problems by mode, train)` of a network preset; reverse mode is its default."""
+    """`(problems by mode, train)` of a network preset, one problem per gradient mode."""
     import energyjax as ej
 
     net = ej.ring4(controller=ej.FeedbackLinearization(10.0, 10.0))
