@@ -441,20 +441,33 @@ def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_s
     """Front-door checks of `simulate`'s concrete arguments (tracers pass); `batch`: the
     batch size where a batched `simulate` checks its first sample (whose shared parameters
     must then be scalars, traced or not)."""
-    for name, value in (("t0", t0), ("t1 (horizon)", t1), ("dt0", dt0), ("map_tol", map_tol),
-                        ("y_ref", y_ref), ("u0", u0), ("overshoot_band", overshoot_band)):
+    for name, value in (("y_ref", y_ref), ("u0", u0), ("overshoot_band", overshoot_band)):
         if value is not None:
             check_scalar(name, value)
-    for name, value in (("t0", t0), ("t1 (horizon)", t1), ("u0", u0),
-                        ("overshoot_band", overshoot_band)):
+    for name, value in (("u0", u0), ("overshoot_band", overshoot_band)):
         if value is not None:
             check_finite(name, value)
+    check_grid(t0=t0, t1=t1, ts=ts, n_save=n_save, dt0=dt0, max_steps=max_steps,
+               map_tol=map_tol)
+    _check_parameters(plant, controller, model, batch)
+
+
+def check_grid(*, t0, t1, ts, n_save, dt0, max_steps, map_tol, who="simulate"):
+    """The time grid's and the solve's concrete arguments, as `simulate` (a single loop or
+    a network) takes them: scalar finite `t0 < t1`, `dt0 > 0` (or `None`), `map_tol > 0`,
+    `max_steps >= 1`, and `ts` (finite, strictly increasing, inside `[t0, t1]`, at least
+    two points) or `n_save >= 2`. Tracers pass."""
+    for name, value in (("t0", t0), ("t1 (horizon)", t1), ("dt0", dt0), ("map_tol", map_tol)):
+        if value is not None:
+            check_scalar(name, value)
+    for name, value in (("t0", t0), ("t1 (horizon)", t1)):
+        check_finite(name, value)
     if dt0 is not None:  # None: diffrax picks the first step from the vector field at t0
         check_positive("dt0 (initial step) [s]", dt0)
     check_positive("map_tol (singular-map margin)", map_tol)
     a0, a1 = _concrete(t0), _concrete(t1)
     if a0 is not None and a1 is not None and not a0 < a1:
-        raise ValueError(f"simulate: t0 must be < t1, got t0 = {float(a0)} and t1 = {float(a1)}")
+        raise ValueError(f"{who}: t0 must be < t1, got t0 = {float(a0)} and t1 = {float(a1)}")
     if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
         raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
     if ts is None:
@@ -479,8 +492,11 @@ def _check_arguments(plant, controller, model, *, t0, t1, ts, n_save, dt0, max_s
             if (lo is not None and grid[0] < lo) or (hi is not None and grid[-1] > hi):
                 raise ValueError(f"ts must lie inside [t0, t1] = [{lo}, {hi}], got "
                                  f"[{grid[0]}, {grid[-1]}]")
-    # Parameters are scalars in one simulation (a batch of plants is vmapped, and
-    # under vmap each leaf is a scalar tracer here).
+
+
+def _check_parameters(plant, controller, model, batch=None):
+    """Parameters are scalars in one simulation (a batch of plants is vmapped, and
+    under vmap each leaf is a scalar tracer here)."""
     for who, module in (("plant", plant), ("controller", controller), ("model", model)):
         leaves = jax.tree_util.tree_leaves_with_path(eqx.filter(module, eqx.is_array))
         for path, leaf in leaves:

@@ -389,6 +389,10 @@ NETWORK_CASES = ("ring4", "case33bw")
 NETWORK_CONTROLLERS = ("none", "fblc", "smc", "proportional", "droop")
 
 
+#: sampled communication: the shortest period [ms], and the most periods a run may take
+MIN_PERIOD_MS, MAX_PERIODS = 0.01, 100_000
+
+
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
     """One network run (`energyjax network`).
@@ -462,6 +466,19 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.step must be a finite number, got {self.step!r}")
         if not isinstance(self.rates, bool):
             raise ValueError(f"NetworkConfig.rates must be true or false, got {self.rates!r}")
+        if self.period > 0:
+            if self.period < MIN_PERIOD_MS:
+                raise ValueError(f"NetworkConfig.period must be 0 (ideal communication) or at "
+                                 f"least {MIN_PERIOD_MS:g} ms, got {self.period!r}")
+            if self.period * 1e-3 > self.horizon:
+                raise ValueError(f"NetworkConfig.period ({self.period:g} ms) is longer than "
+                                 f"the horizon ({self.horizon:g} s)")
+            periods = math.ceil(self.horizon / (self.period * 1e-3) - 1e-9)
+            if periods > MAX_PERIODS:
+                raise ValueError(
+                    f"NetworkConfig.period: {self.period:g} ms over a {self.horizon:g} s "
+                    f"horizon is {periods} periods, more than {MAX_PERIODS}: take a period "
+                    f">= {self.horizon / MAX_PERIODS * 1e3:g} ms or a shorter horizon")
         if not self.rates and self.period > 0:
             raise ValueError("NetworkConfig.rates: false is for ideal communication (period "
                              "0); a sampled link holds the draw and its rates")
@@ -475,3 +492,11 @@ class NetworkConfig:
             raise ValueError(f"NetworkConfig.unplug_end must be > unplug_start, got "
                              f"{self.unplug_end!r} <= {self.unplug_start!r}")
         _check_int("NetworkConfig", "n_save", self.n_save, 2)
+        if self.step != 0 and self.samples == 0 and self.step_time >= self.horizon:
+            raise ValueError(f"NetworkConfig.step_time ({self.step_time:g} s) is not inside "
+                             f"the horizon ({self.horizon:g} s): the step would not happen")
+        if (self.unplug is not None and self.samples == 0
+                and self.unplug_start >= self.horizon):
+            raise ValueError(f"NetworkConfig.unplug_start ({self.unplug_start:g} s) is not "
+                             f"inside the horizon ({self.horizon:g} s): the unplug would not "
+                             f"happen")

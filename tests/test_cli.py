@@ -492,10 +492,16 @@ def test_network_writes_traces_metrics_and_the_drawing(tmp_path):
     (("--controller", "none", "--period", "1"), "sampled communication needs a controller"),
     (("--unplug", "n2", "--unplug-start", "0.5", "--unplug-end", "0.2"), "unplug_end must be >"),
     (("--case", "ring5"), "'--case'"),
+    (("--period", "1e-6"), "period must be 0 (ideal communication) or at least 0.01 ms"),
+    (("--period", "0.01", "--horizon", "2"), "is 200000 periods, more than 100000"),
+    (("--period", "300"), "period (300 ms) is longer than the horizon (0.2 s)"),
+    (("--step-time", "0.5"), "step_time (0.5 s) is not inside the horizon (0.2 s)"),
+    (("--unplug", "n2", "--unplug-start", "0.3", "--unplug-end", "0.4"),
+     "unplug_start (0.3 s) is not inside the horizon"),
 ])
 def test_network_usage_errors_are_one_line(tmp_path, args, needle):
     out = tmp_path / "never"
-    result = invoke("network", "--horizon", "0.01", "--out", out, *args)
+    result = invoke("network", "--horizon", "0.2", "--out", out, *args)
     assert_usage_error(result, needle)
     assert not out.exists()
 

@@ -314,7 +314,7 @@ def test_a_digital_implementation_the_network_cannot_take_is_refused():
         ej.ring4().with_digital(ej.Digital(1e-4))
     dig = net.with_digital(ej.Digital(1e-4))
     y0 = dig.initial_state()
-    with pytest.raises(ValueError, match="lacks the digital implementation's states"):
+    with pytest.raises(ValueError, match=r"missing \['d'\]\): start from Network.initial_state"):
         ej.simulate(dig, {k: v for k, v in y0.items() if k != "d"}, 1.0)
     coarse = net.with_digital(ej.Digital(1e-2))
     with pytest.raises(ValueError, match="too coarse"):

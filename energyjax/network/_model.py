@@ -44,7 +44,7 @@ from .._plants import AbstractPlant
 from .._solvers import Rodas5
 from .._sparse import jacobian_sparsity
 from .._tracing import trace_once
-from .._validation import check_positive
+from .._validation import check_finite, check_positive
 
 
 class NetworkError(ValueError):
@@ -133,6 +133,8 @@ class Source(eqx.Module):
         if not isinstance(self.plant, AbstractPlant):
             raise TypeError(f"Source.plant must be an AbstractPlant, got "
                             f"{type(self.plant).__name__}")
+        check_positive("Source.v_ref (output reference) [V]", self.v_ref)
+        check_finite("Source.nominal_load [W]", self.nominal_load)
         if self.plant.port_shared != "effort":
             raise NetworkError(
                 f"a source's plant must share its port effort (a voltage) with the node; "
@@ -448,6 +450,14 @@ class Network(eqx.Module):
         _check_window(f"trip of line(s) {[self.line_ends[k] for k in idx]}", t_start, t_end,
                       factor, ramp)
         idx = np.asarray(idx, int)
+        try:
+            taken = [k for k in idx if np.isfinite(float(self.trip_start[k]))]
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            taken = []  # traced windows (a batch of trips): checked by whoever drew them
+        if taken:
+            ends = ", ".join("-".join(self.line_ends[k]) for k in taken)
+            raise NetworkError(f"line {ends} already has a trip window (from t = "
+                               f"{float(self.trip_start[taken[0]]):g} s): a line takes one")
         return eqx.tree_at(
             lambda n: (n.trip_start, n.trip_end, n.trip_factor, n.trip_ramp), self,
             (self.trip_start.at[idx].set(t_start), self.trip_end.at[idx].set(t_end),
@@ -706,6 +716,65 @@ class Network(eqx.Module):
             self.vector_field, 0.0, y, passive=_PASSIVE, probes=probes, lu=lu,
             dense_root=dense_root))
 
+    def state_shapes(self) -> dict:
+        """The shape of each entry of the network's state `y` (one sample): `"x"`,
+        `"v"`, `"i"`, and where the sources run controllers `"c"` and `"q"` (under a
+        digital implementation `"d"`, and `"s"` with filtered sensors), as
+        `initial_state` returns them."""
+        n_s = len(self.source_nodes)
+        n_x = len(type(self.sources.plant).state_names)
+        shapes = {"x": (n_s, n_x), "v": (len(self.bus_nodes),), "i": (len(self.line_ends),)}
+        if self.controlled:
+            def own():
+                zero = jnp.zeros(n_s)
+                loops = self._loops(0.0, NodeDraw(0.0, zero, zero, zero))
+                x = jnp.zeros((n_s, n_x))
+                c = jax.vmap(lambda lp, x, u: lp.controller.init_state(lp.controller_view,
+                                                                       x, u))(loops, x, zero)
+                out = {"c": c, "q": jnp.zeros((n_s, len(loops.quadrature_names)))}
+                if self.digital is not None:
+                    out.update(jax.vmap(lambda lp, x, c: lp.initial_digital(0.0, x, c))(
+                        loops, x, c))
+                return out
+
+            shapes.update({k: v.shape for k, v in jax.eval_shape(own).items()})
+        return shapes
+
+    def check_state(self, y, name="y0", batch=None):
+        """`y` checked against `state_shapes` before a solve: a dict with exactly those
+        entries, each of that shape (with a leading axis of length `batch` where a batch
+        is solved) and finite where its values are concrete. Raises `ValueError` (or
+        `TypeError` for a `y` that is not a dict) naming the entry and what was
+        expected; returns `y` with its entries as float arrays."""
+        if not isinstance(y, Mapping):
+            raise TypeError(f"{name} must be the network's state dict (Network.initial_state() "
+                            f"gives one), got {type(y).__name__}")
+        want = self.state_shapes()
+        missing = [k for k in want if k not in y]
+        extra = [k for k in y if k not in want]
+        if missing or extra:
+            what = "; ".join(
+                part for part in (f"missing {missing}" if missing else "",
+                                  f"unknown {extra}" if extra else "") if part)
+            raise ValueError(f"{name} has the entries {sorted(y)}, the network's state has "
+                             f"{list(want)} ({what}): start from Network.initial_state()")
+        out = {}
+        for k, shape in want.items():
+            a = y[k] if isinstance(y[k], jax.core.Tracer) else jnp.asarray(y[k], float)
+            full = shape if batch is None else (batch,) + shape
+            if jnp.shape(a) != full:
+                raise ValueError(f"{name}[{k!r}] must have shape {full}, got {jnp.shape(a)}"
+                                 + ("" if batch is None else f" (a leading axis of {batch} "
+                                    f"samples)"))
+            if not isinstance(a, jax.core.Tracer):
+                bad = np.argwhere(~np.isfinite(np.asarray(a)))
+                if bad.size:
+                    raise ValueError(f"{name}[{k!r}] must be finite, got {np.asarray(a)[tuple(bad[0])]}"
+                                     f" at index {tuple(int(i) for i in bad[0])}"
+                                     + (f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""))
+            out[k] = a
+        return out
+
     def initial_state(self, t=0.0):
         """The network at its steady state for the loads at `t` (`equilibrium`), each
         source's controller state at its plant's steady input there (under a digital
@@ -792,6 +861,9 @@ def _trip_windows(line_ends, trips):
         if not hit:
             raise NetworkError(f"trip of line {tr.a}-{tr.b}: no such line")
         _check_window(f"trip of line {tr.a}-{tr.b}", tr.t_start, tr.t_end, tr.factor, tr.ramp)
+        if np.isfinite(windows[hit[0]][0]):
+            raise NetworkError(f"two trips of line {tr.a}-{tr.b}: a line takes one trip "
+                               f"window (t_start, t_end)")
         windows[hit[0]] = (float(tr.t_start), float(tr.t_end), float(tr.factor), float(tr.ramp))
     return windows
 

@@ -12,8 +12,8 @@ from .._batch import Chunks
 from .._closed_loop import default_solver, default_stepsize_controller
 from .._fail_fast import fail_fast
 from .._sensitivity import ForwardSensitivity, SolveRun, sensitive_solve
+from .._simulate import check_grid
 from .._solution import Status, solve_status, status_name
-from .._validation import check_positive, check_scalar
 from ._model import Ideal, Network, NodeDraw, Sampled
 
 
@@ -126,24 +126,36 @@ def solve_network(network: Network, y0, t1, *, t0=0.0, ts=None, n_save=1001, sol
     - `batching`: `Chunks(...)` solves a batch of initial states (every leaf of `y0` with
       a leading axis), the network shared; for per-sample network parameters map a
       function that builds the network (`Chunks(...).map(fn)`). `Pooled` is not
-      implemented for networks."""
+      implemented for networks.
+
+    Checked before anything is traced, as for a single loop: the grid and the solve's
+    arguments (finite `t0 < t1`, `dt0 > 0`, `ts` or `n_save`, `map_tol`, `max_steps`,
+    the solver and step-size controller) and `y0` against `Network.state_shapes` (its
+    entries, their shapes, finite values); a `ValueError` or `TypeError` names what is
+    wrong. Inside a trace a NaN state or load ends the run `NONFINITE` within a few steps
+    (a batch's other samples run on)."""
+    if not isinstance(network, Network):
+        raise TypeError(f"simulate(network, y0, t1): network must be an energyjax Network, "
+                        f"got {type(network).__name__}")
+    check_grid(t0=t0, t1=t1, ts=ts, n_save=n_save, dt0=dt0, max_steps=max_steps,
+               map_tol=map_tol, who="simulate(network, y0, t1)")
     if batching is not None:
         if not isinstance(batching, Chunks):
             raise NotImplementedError(
                 f"simulate(network, ...): batching={type(batching).__name__}(...) is not "
                 f"implemented for networks; use batching=ej.Chunks(...)")
+        first = jax.tree.leaves(y0)
+        batch = int(np.shape(first[0])[0]) if first and np.ndim(first[0]) else None
+        if batch is None:
+            raise ValueError("simulate(network, ..., batching=Chunks(...)): y0 must be a batch "
+                             "of states, every entry with a leading axis over the samples")
+        network.check_state(y0, batch=batch)
         kw = dict(t0=t0, ts=ts, n_save=n_save, solver=solver,
                   stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
                   adjoint=adjoint, map_tol=map_tol, communication=communication,
                   saves_per_period=saves_per_period)
         return batching.map(lambda y: solve_network(network, y, t1, **kw))(y0)
-    check_positive("map_tol (singular-map margin)", map_tol)
-    check_scalar("t0", t0)
-    check_scalar("t1 (horizon)", t1)
-    if dt0 is not None:
-        check_positive("dt0 (initial step) [s]", dt0)
-    if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
-        raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+    y0 = network.check_state(y0)
     _check_digital(network, y0, t0, t1)
     solver = default_solver() if solver is None else solver
     starts = jnp.concatenate([network.trip_start, network.trip_end])
@@ -202,18 +214,12 @@ _STATS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
 
 
 def _check_digital(network, y0, t0, t1):
-    """Under a digital implementation: the delay's (and sensors') states in `y0`, and
-    `Digital.check_horizon` at every source (each plant linearised at its own state and
-    input, under the power its node draws at `t0`), where the values are concrete."""
+    """Under a digital implementation: `Digital.check_horizon` at every source (each
+    plant linearised at its own state and input, under the power its node draws at
+    `t0`), where the values are concrete."""
     dg = network.digital
     if dg is None:
         return
-    need = ("d", "s") if dg.filtered else ("d",)
-    missing = [k for k in need if k not in y0]
-    if missing:
-        raise ValueError(f"y0 lacks the digital implementation's states {missing} (the "
-                         f"delay's 'd', the filtered sensors' 's'): start from "
-                         f"Network.initial_state() of the network with_digital")
     # every source at once (`check_horizon` takes them stacked); inside a trace it
     # checks only what is concrete
     dg.check_horizon(t0, t1, network.plant, y0["x"], network.source_inputs(t0, y0),
