@@ -68,7 +68,7 @@ _EXPORTS = {
         "_digital": ("Digital", "MeasurementNoise"),
         "_sampled": ("SampledModes", "sampled_modes"),
         "_loop_gain": ("LoopGain", "loop_gain"),
-        "network._model": ("Ideal", "Line", "Network", "NetworkError", "NodeDraw",
+        "network._model": ("DrawFilter", "Ideal", "Line", "Network", "NetworkError", "NodeDraw",
                            "Sampled", "Source", "Trip"),
         "network._solve": ("NetworkSolution",),
         "network._metrics": ("network_metrics",),
@@ -100,6 +100,7 @@ def __dir__():
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:
+    from .network._model import DrawFilter as DrawFilter
     from .network._model import Ideal as Ideal
     from .network._model import Line as Line
     from .network._model import Network as Network

@@ -433,6 +433,55 @@ def test_fed_the_draws_rates_fblc_loses_a_synthetic_network_that_it_holds_withou
     np.testing.assert_allclose(net.law_residual(0.01, y), 0.0, atol=1e-9)
     with pytest.raises(TypeError, match="Ideal.rates must be a bool"):
         ej.Ideal(rates=1)
+    # The draw through a second-order low-pass (1e4 rad/s), its rates the filter's: the
+    # network holds, the source nodes within 5 % of the initial 0.05 V.
+    filt = net.with_draw_filter(ej.DrawFilter(1e4))
+    yf = filt.initial_state()
+    np.testing.assert_allclose(yf["f"], np.stack([np.asarray(net.draws(0.0, yf)),
+                                                  np.zeros(2)], axis=1), rtol=1e-12)
+    low = ej.simulate(filt, dict(yf, x=yf["x"].at[:, 1].add(-0.05)), 0.02, ts=ts)
+    assert low.describe(filt) == "ok"
+    err = np.abs(np.asarray(jax.vmap(filt.voltages)(low.ys))[:, src] - 80.0)
+    assert err.max() <= 0.05 * 1.05
+
+
+def test_a_draw_filter_trades_the_laws_exactness_for_its_lag():
+    """ring4, FBLC, a 300 W step at n3 (rate 20/s). With the raw draw and rates the law
+    is exact and the node voltages move by microvolts; through a 1e4 rad/s filter the
+    law sees the draw a lag late and the voltages move by tens of millivolts, settling
+    back; through a 2 rad/s filter the lag loses the step and a node collapses. The
+    filter's state integrates its own equations on the draw."""
+    net, raw = _ring_fblc_from(0.0)
+    refs = np.asarray(net.reference_voltages())
+    dev_raw = np.max(np.abs(np.asarray(jax.vmap(net.voltages)(raw.ys)) - refs), axis=1)
+    assert dev_raw.max() < 1e-4
+    fast = net.with_draw_filter(ej.DrawFilter(1e4))
+    sol = ej.simulate(fast, fast.initial_state(), 3.0, ts=raw.ts)
+    assert sol.describe(fast) == "ok"
+    dev = np.max(np.abs(np.asarray(jax.vmap(fast.voltages)(sol.ys)) - refs), axis=1)
+    assert 1e-2 < dev.max() < 0.1 and dev[-1] < 0.3 * dev.max()
+    slow = net.with_draw_filter(ej.DrawFilter(2.0))
+    assert ej.simulate(slow, slow.initial_state(), 3.0, ts=raw.ts).describe(slow) != "ok"
+    y = jax.tree.map(lambda a: a[10], sol.ys)
+    rates, r, w = fast.vector_field(1.0, y)["f"], fast.draws(1.0, y), 1e4
+    np.testing.assert_allclose(rates[:, 0], w * y["f"][:, 1], rtol=1e-12)
+    np.testing.assert_allclose(rates[:, 1], w * (r - y["f"][:, 0]) - 2 * w * y["f"][:, 1],
+                               rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("make, error, match", [
+    (lambda: ej.DrawFilter(0.0), ValueError, r"DrawFilter.omega \(filter bandwidth\)"),
+    (lambda: ej.DrawFilter(float("nan")), ValueError, "DrawFilter.omega"),
+    (lambda: ej.DrawFilter(1e3, zeta=-1.0), ValueError, r"DrawFilter.zeta \(damping ratio\)"),
+    (lambda: ej.ring4().with_draw_filter(ej.DrawFilter(1e3)), ej.NetworkError,
+     "no controllers"),
+    (lambda: _ring_fblc().with_draw_filter(1e3), TypeError, "energyjax.DrawFilter or None"),
+    (lambda: _ring_fblc().with_draw_filter(ej.DrawFilter(jnp.ones(3))), ValueError,
+     r"a scalar or one per source \(4\)"),
+])
+def test_a_draw_filter_that_cannot_be_is_refused(make, error, match):
+    with pytest.raises(error, match=match):
+        make()
 
 
 def test_an_unplugged_node_runs_islanded_and_is_replugged(ring):

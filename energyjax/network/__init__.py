@@ -2,7 +2,8 @@
 
 - `_model.py`: the model. `Network` (the graph, its vector field, port powers, node
   balance, energy terms, steady state and sparse solver), its parts `Source`, `Line`,
-  `NodeLoads`, `NodeDraw` (what a source's controller receives from its node), the
+  `NodeLoads`, `NodeDraw` (what a source's controller receives from its node),
+  `DrawFilter` (a low-pass on it), the
   disturbances and communication it is run with (`Trip`, `Ideal`, `Sampled`), and
   `NetworkError` with the checks that raise it.
 - `_solve.py`: the solve behind `energyjax.simulate(network, y0, t1, ...)` (ideal or
@@ -20,6 +21,7 @@ from ._cases import case33bw as case33bw
 from ._cases import ring4 as ring4
 from ._cases import synthetic_network as synthetic_network
 from ._metrics import network_metrics as network_metrics
+from ._model import DrawFilter as DrawFilter
 from ._model import Ideal as Ideal
 from ._model import Line as Line
 from ._model import Network as Network

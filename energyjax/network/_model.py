@@ -114,6 +114,41 @@ class Ideal:
             raise TypeError(f"Ideal.rates must be a bool, got {self.rates!r}")
 
 
+class DrawFilter(eqx.Module):
+    r"""A second-order low-pass on the draw each source's controller receives
+    (`Network.with_draw_filter`): $\ddot r_f = \omega^2 (r - r_f) - 2\zeta\omega\,\dot r_f$,
+    and the law is given $(r_f, \dot r_f, \ddot r_f)$, the filter's output and its two
+    rates, in place of the raw draw and rates. Those rates come from the filter's state,
+    not from differentiating the draw through the lines, so on stiff lines a millivolt
+    disturbance no longer feeds forward megawatts per second; in exchange the law tracks
+    the draw a filter lag behind (time constant about $2\zeta/\omega$).
+
+    `omega` [rad/s] (> 0; a scalar, or one per source, may be traced for tuning) and
+    `zeta` (> 0, default 1: critically damped). Second order because the law takes two
+    rates of the draw: a first-order filter supplies one, and the second would again be
+    the raw draw's. Under `Sampled` communication the filter runs on what is received
+    (the held draw), so its rates are smooth across the holds. The filter's state is
+    `y["f"]`: `(sources, 2)`, $(r_f, \dot r_f/\omega)$ (both in W), at rest at the
+    draw in `initial_state`."""
+
+    omega: jnp.ndarray = eqx.field(converter=jnp.asarray)
+    zeta: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.0)
+
+    def __check_init__(self):
+        check_positive("DrawFilter.omega (filter bandwidth) [rad/s]", self.omega)
+        check_positive("DrawFilter.zeta (damping ratio)", self.zeta)
+
+    def received(self, t, f, r):
+        r"""The `NodeDraw` the law receives from the filter's state `f` (`(sources, 2)`:
+        $r_f$ and $\dot r_f/\omega$, both in W, so that the step-size control weighs them
+        alike) and its input `r`, and the filter state's rates."""
+        w, z = jnp.asarray(self.omega, float), jnp.asarray(self.zeta, float)
+        r_f, s = f[:, 0], f[:, 1]
+        acc = w * (r - r_f) - 2.0 * z * w * s  # (d/dt) of s = r_f'/omega
+        return NodeDraw(jnp.asarray(t, float), r_f, w * s, w * acc), jnp.stack(
+            [w * s, acc], axis=1)
+
+
 class Source(eqx.Module):
     """A source at a node: a plant whose port variable is the node voltage (its
     `port_shared` is `"effort"`), with its output reference `v_ref` [V].
@@ -270,6 +305,7 @@ class Network(eqx.Module):
     trip_factor: jnp.ndarray
     trip_ramp: jnp.ndarray
     digital: Digital | None = None  # every controlled source's (`with_digital`)
+    draw_filter: DrawFilter | None = None  # the draw's low-pass (`with_draw_filter`)
 
     def __init__(self, nodes: Sequence[str], sources: Mapping[str, Source],
                  buses: Mapping[str, float], lines: Sequence[Line],
@@ -368,6 +404,26 @@ class Network(eqx.Module):
                     "source the same noise; not implemented")
         out = copy.copy(self)
         object.__setattr__(out, "digital", digital)  # a frozen module: set on the copy
+        return out
+
+    def with_draw_filter(self, draw_filter: "DrawFilter | None") -> "Network":
+        """The network with every source's controller receiving its node's draw through
+        `draw_filter` (a `DrawFilter`: the filter's output and its rates in place of the
+        raw draw's); `None`: the raw draw. `initial_state` then carries the filter's
+        state `"f"`. Refused on a network without controllers."""
+        if draw_filter is not None:
+            if not isinstance(draw_filter, DrawFilter):
+                raise TypeError(f"draw_filter must be energyjax.DrawFilter or None, got "
+                                f"{type(draw_filter).__name__}")
+            if not self.controlled:
+                raise NetworkError("with_draw_filter: the sources run no controllers, so "
+                                   "nothing receives the draw")
+            w = np.shape(draw_filter.omega)
+            if w not in ((), (len(self.source_nodes),)):
+                raise ValueError(f"DrawFilter.omega must be a scalar or one per source "
+                                 f"({len(self.source_nodes)}), got shape {w}")
+        out = copy.copy(self)
+        object.__setattr__(out, "draw_filter", draw_filter)
         return out
 
     def _own_states(self, y):
@@ -493,7 +549,10 @@ class Network(eqx.Module):
         commands."""
         if not self.controlled:
             return jax.vmap(lambda s: s.u(t))(self.sources)
-        if held is None:
+        if self.draw_filter is not None:
+            r = self.draws(t, y) if held is None else self.received(t, held).r
+            draw = self.draw_filter.received(t, y["f"], r)[0]
+        elif held is None:
             r = self.draws(t, y)
             draw = NodeDraw(t, r, jnp.zeros_like(r), jnp.zeros_like(r))
         else:
@@ -547,7 +606,10 @@ class Network(eqx.Module):
         out = self.physics(t, y, u)
         if not self.controlled:
             return out
-        if args is not None:
+        if self.draw_filter is not None:
+            r = self.draws(t, y) if args is None else self.received(t, args).r
+            draw, out["f"] = self.draw_filter.received(t, y["f"], r)
+        elif args is not None:
             draw = self.received(t, args)
         elif rates:
             draw = self.draw_rates(t, y, u)
@@ -738,6 +800,8 @@ class Network(eqx.Module):
                 return out
 
             shapes.update({k: v.shape for k, v in jax.eval_shape(own).items()})
+            if self.draw_filter is not None:
+                shapes["f"] = (n_s, 2)
         return shapes
 
     def check_state(self, y, name="y0", batch=None):
@@ -791,6 +855,8 @@ class Network(eqx.Module):
             if self.digital is not None:
                 y.update(jax.vmap(lambda lp, x, c: lp.initial_digital(t, x, c))(
                     loops, y["x"], y["c"]))
+            if self.draw_filter is not None:
+                y["f"] = jnp.stack([r, jnp.zeros_like(r)], axis=1)
         return y
 
 
