@@ -72,6 +72,7 @@ _EXPORTS = {
                            "Sampled", "Source", "Trip"),
         "network._solve": ("NetworkSolution",),
         "network._metrics": ("network_metrics",),
+        "network._stability": ("NetworkModes", "network_modes"),
         "network._cases": ("Case33bwOptions", "case33bw", "ring4", "synthetic_network"),
     }.items()
     for name in names
@@ -111,6 +112,8 @@ if TYPE_CHECKING:
     from .network._model import Trip as Trip
     from .network._solve import NetworkSolution as NetworkSolution
     from .network._metrics import network_metrics as network_metrics
+    from .network._stability import NetworkModes as NetworkModes
+    from .network._stability import network_modes as network_modes
     from .network._cases import Case33bwOptions as Case33bwOptions
     from .network._cases import case33bw as case33bw
     from .network._cases import ring4 as ring4

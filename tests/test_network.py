@@ -561,3 +561,24 @@ def test_network_metrics_per_node_and_for_the_network(ring):
     np.testing.assert_allclose(shares.mean(), 1.0, rtol=1e-12)
     np.testing.assert_allclose(m["network"]["sharing_spread"], shares.max() - shares.min())
     assert "effort" not in m["nodes"][0]  # constant commands: no controller integrals
+
+
+def test_network_modes_read_stability_and_transient_amplification_off_the_model():
+    """ring4 under FBLC: stable, the designed modes among its eigenvalues, and far from
+    normal, so that a voltage disturbance grows thousands of times before it decays; the
+    nonlinear run from a 1 µV disturbance in the worst direction reaches the predicted
+    peak at the predicted time. With 0.05 Ω lines the map back's mode at n2 grows."""
+    net = ej.ring4(controller=ej.FeedbackLinearization(K1, K2))
+    m = ej.network_modes(net)
+    assert m.stable and m.slowest == pytest.approx(np.roots([1.0, K2, K1]).real.max())
+    assert m.transient_peak > 1e3 and m.eigenvector_condition > 1e4
+    y0 = net.initial_state()
+    eps = 1e-6
+    y = dict(y0, x=y0["x"].at[:, 1].add(eps * jnp.asarray(m.worst_disturbance)))
+    sol = ej.simulate(net, y, 2 * m.peak_time, ts=jnp.array([0.0, m.peak_time]))
+    dev = np.linalg.norm(np.asarray(net.voltages(jax.tree.map(lambda a: a[1], sol.ys))
+                                    - net.voltages(y0)))
+    np.testing.assert_allclose(dev, m.transient_peak * eps, rtol=0.02)
+    weak = ej.network_modes(ej.ring4(controller=ej.FeedbackLinearization(K1, K2), R=0.05))
+    assert not weak.stable and weak.slowest_node == "n2" and weak.slowest.real > 1e3
+    assert weak.transient_peak == np.inf

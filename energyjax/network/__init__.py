@@ -10,6 +10,8 @@
   sampled communication, trips as jumps, stop conditions on node voltages and map-back
   margins) and its result `NetworkSolution`.
 - `_metrics.py`: `network_metrics`, per node and network-wide, from a run.
+- `_stability.py`: `network_modes`, the linearised network's modes, the node each lives
+  on, and the transient amplification of the node voltages.
 - `_cases.py`: the case library. `ring4`, the Baran-Wu feeder `case33bw` (read through
   pandapower) with its `Case33bwOptions`, and seeded random `synthetic_network`s.
 
@@ -32,3 +34,5 @@ from ._model import Sampled as Sampled
 from ._model import Source as Source
 from ._model import Trip as Trip
 from ._solve import NetworkSolution as NetworkSolution
+from ._stability import NetworkModes as NetworkModes
+from ._stability import network_modes as network_modes
