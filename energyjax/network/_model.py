@@ -487,7 +487,8 @@ class Network(eqx.Module):
         return refs
 
     def with_trip(self, a, b, t_start, t_end=float("inf"), factor=100.0, ramp=1e-3):
-        """This network with the line `a`–`b` tripped (`Trip`); replaces its window."""
+        """This network with the line `a`–`b` tripped (`Trip`); refused where the line has a
+        trip window already."""
         return self._with_windows([self.line_index(a, b)], t_start, t_end, factor, ramp)
 
     def unplug(self, node, t_start, t_end=float("inf"), factor=1e4, ramp=1e-3):
