@@ -591,6 +591,10 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
 @_option(NetworkConfig, "rates", "--rates/--no-rates",
          help="Ideal communication: the controllers receive the draw's rates too "
               "(--no-rates: the draw alone).")
+@_option(NetworkConfig, "draw_filter", type=NONNEGATIVE,
+         help="Each source's law receives its node's draw through a second-order "
+              "low-pass of this bandwidth [rad/s], its rates from the filter; 0: the raw "
+              "draw.")
 @_option(NetworkConfig, "K1", "--k1", type=POSITIVE, help="FBLC gain K1.")
 @_option(NetworkConfig, "K2", "--k2", type=POSITIVE, help="FBLC gain K2.")
 @_option(NetworkConfig, "M0", "--m0", type=POSITIVE, help="SMC gain M0.")

@@ -408,7 +408,9 @@ class NetworkConfig:
       receive the draw's rates too (`False`: the draw alone, `ej.Ideal(rates=False)`);
       `sampling` [µs]: every source's law run digitally at this sampling period, averaged
       with a one-period delay (`Network.with_digital(ej.Digital(...))`), 0 (default) for
-      continuous.
+      continuous; `draw_filter` [rad/s]: every source's law receives its node's draw
+      through a second-order low-pass of this bandwidth, and its rates from the filter
+      (`Network.with_draw_filter(ej.DrawFilter(...))`), 0 (default) for the raw draw.
     - A load step of `step` W at node `step_node` (default: the case's third node) at
       `step_time` s (a sigmoid of rate 200/s); `unplug`: a node cut off from
       `unplug_start` to `unplug_end` s (`None`: none).
@@ -431,6 +433,7 @@ class NetworkConfig:
     M1: float = 2.9
     smc_width: float = 0.01
     droop_R: float = 0.1
+    draw_filter: float = 0.0
     step: float = 300.0
     step_node: str | None = None
     step_time: float = 0.1
@@ -457,8 +460,8 @@ class NetworkConfig:
         _check_choice("NetworkConfig", "controller", self.controller, NETWORK_CONTROLLERS)
         for name in ("horizon", "K1", "K2", "M0", "M1", "smc_width", "band"):
             _check_positive(f"NetworkConfig.{name}", getattr(self, name))
-        for name in ("period", "sampling", "droop_R", "step_time", "unplug_start",
-                     "unplug_end"):
+        for name in ("period", "sampling", "droop_R", "draw_filter", "step_time",
+                     "unplug_start", "unplug_end"):
             v = getattr(self, name)
             if not (_finite_number(v) and v >= 0):
                 raise ValueError(f"NetworkConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -485,6 +488,9 @@ class NetworkConfig:
         if self.period > 0 and self.controller == "none":
             raise ValueError("NetworkConfig.period: sampled communication needs a controller "
                              "at the sources (controller is 'none')")
+        if self.draw_filter > 0 and self.controller == "none":
+            raise ValueError("NetworkConfig.draw_filter: filtering the draw needs a "
+                             "controller at the sources (controller is 'none')")
         if self.sampling > 0 and self.controller == "none":
             raise ValueError("NetworkConfig.sampling: a digital implementation needs a "
                              "controller at the sources (controller is 'none')")

@@ -51,11 +51,15 @@ def build(cfg: NetworkConfig):
         net = net.unplug(cfg.unplug, cfg.unplug_start, cfg.unplug_end)
     if cfg.sampling > 0:
         net = net.with_digital(ej.Digital(cfg.sampling * 1e-6))
+    if cfg.draw_filter > 0:
+        net = net.with_draw_filter(ej.DrawFilter(cfg.draw_filter))
     return net
 
 
 def _communication(cfg):
     digital = f", sampled at {cfg.sampling:g} µs" if cfg.sampling > 0 else ""
+    if cfg.draw_filter > 0:
+        digital += f", draw filtered at {cfg.draw_filter:g} rad/s"
     if cfg.period > 0:
         return f"T_c = {cfg.period:g} ms" + digital
     return ("ideal communication" + ("" if cfg.rates else ", the draw without its rates")
@@ -107,9 +111,10 @@ def run(cfg: NetworkConfig, out, echo=print):
     write_json(out / "metrics.json", dict(
         config=dataclasses.asdict(cfg), network=m["network"], nodes=m["nodes"],
         provenance=provenance()))
-    plot_voltages(net, cfg, ts, v, out / "voltages.png")
+    power = np.asarray(jax.vmap(net.draws)(sol.ts, sol.ys))  # each source's output
+    plot_voltages(net, cfg, ts, v, out / "voltages.png", power=power, currents=i)
     draw(net, m, out / "network.png", title=f"{cfg.case}, {cfg.controller}"
-         + ", " + _communication(cfg))
+         + ", " + _communication(cfg), band=cfg.band, flows=i[-1])
     echo(f"simulated {cfg.horizon:g} s in {wall:.1f} s ({m['network']['steps']} steps): "
          f"{m['network']['result']}")
     return m
@@ -130,26 +135,73 @@ def table(m) -> str:
             f"sharing spread {n['sharing_spread']:.3f}, result {n['result']}")
 
 
-def plot_voltages(net, cfg, ts, v, path):
-    fig, ax = subplots(figsize=(9, 4.5))
+def plot_voltages(net, cfg, ts, v, path, *, power=None, currents=None):
+    """The run as a power engineer reads it, on one time axis: every node's voltage
+    deviation from its steady state in mV (at a source, its reference), the sources'
+    output powers (how they share the load) and the line currents with their direction
+    (positive from a line's first node to its second); the load step and the unplug
+    marked on each, the metrics' band drawn where the deviations reach it."""
+    rows = 1 + (power is not None) + (currents is not None)
+    fig, axes = subplots(rows, 1, figsize=(9, 2.6 + 2.2 * rows), sharex=True, squeeze=False)
+    axes = axes[:, 0]
     many = len(net.nodes) > 8
+    styles = ("-", "--", ":", "-.")
+    dev = 1e3 * (v - v[:1])
+    ax = axes[0]
     for k, name in enumerate(net.nodes):
         src = name in net.source_nodes
-        ax.plot(ts, v[:, k], lw=1.4 if src else 0.8, alpha=1.0 if src or not many else 0.6,
-                label=None if many and not src else name)
-    if cfg.unplug is not None:
-        ax.axvspan(cfg.unplug_start, min(cfg.unplug_end, cfg.horizon), color="0.9",
-                   label=f"{cfg.unplug} unplugged")
-    comm = _communication(cfg)
-    ax.set(xlabel="t [s]", ylabel="node voltage [V]",
-           title=f"{cfg.case}, {cfg.controller}, {comm}" + (" (sources labelled)" if many else ""))
-    ax.legend(fontsize=8, ncol=2)
+        j = net.source_nodes.index(name) if src else k
+        ax.plot(ts, dev[:, k], lw=1.4 if src else 0.8, ls=styles[j % 4] if src else "-",
+                alpha=1.0 if src or not many else 0.6, label=None if many and not src else name)
+    top = np.nanmax(np.abs(dev)) if np.any(np.isfinite(dev)) else 0.0
+    band = 1e3 * cfg.band
+    if top >= 0.1 * band:
+        for sign in (1, -1):
+            ax.axhline(sign * band, color="0.4", ls=(0, (4, 3)), lw=0.8,
+                       label="band" if sign > 0 else None)
+    ax.set(ylabel="v − v_ref [mV]")
+    ax.set_title(f"{cfg.case}, {cfg.controller}, {_communication(cfg)}: node voltages from "
+                 f"their steady state (band ±{band:g} mV"
+                 + (", off the axes)" if top < 0.1 * band else ")"), fontsize=9)
+    if power is not None:
+        ax = axes[1]
+        for j, name in enumerate(net.source_nodes):
+            ax.plot(ts, 1e-3 * power[:, j], ls=styles[j % 4], lw=1.2, label=name)
+        ax.set(ylabel="source output [kW]")
+        ax.set_title("power sharing: each source's output", fontsize=9)
+        ax.legend(fontsize=7, ncol=4)
+    if currents is not None:
+        ax = axes[-1]
+        for k, (a, b) in enumerate(net.line_ends):
+            ax.plot(ts, currents[:, k], lw=0.9, label=None if len(net.line_ends) > 8
+                    else f"{a}→{b}")
+        ax.axhline(0.0, color="0.6", lw=0.6)
+        ax.set(ylabel="line current [A]")
+        ax.set_title("line flows (positive from a line's first node to its second)",
+                     fontsize=9)
+        if len(net.line_ends) <= 8:
+            ax.legend(fontsize=7, ncol=4)
+    for ax in axes:
+        if cfg.step != 0:
+            node = net.nodes[2] if cfg.step_node is None else cfg.step_node
+            ax.axvline(cfg.step_time, color="C3", lw=0.8, ls=":")
+            ax.annotate(f"{cfg.step:+g} W at {node}", (cfg.step_time, 1.0),
+                        xycoords=("data", "axes fraction"), fontsize=7, color="C3",
+                        ha="left", va="top", xytext=(3, -3), textcoords="offset points")
+        if cfg.unplug is not None:
+            ax.axvspan(cfg.unplug_start, min(cfg.unplug_end, cfg.horizon), color="0.9",
+                       zorder=0, label=f"{cfg.unplug} unplugged" if ax is axes[0] else None)
+    axes[0].legend(fontsize=7, ncol=4 if many else 2, loc="best")
+    axes[-1].set(xlabel="t [s]")
     save_figure(fig, path, dpi=120)
 
 
-def draw(net, m, path, title=""):
+def draw(net, m, path, title="", *, band, flows=None):
     """The network's graph (networkx's Kamada–Kawai layout), sources as squares, every
-    node coloured by its worst |v − v_ref| over the run."""
+    node coloured by its worst |v − v_ref| over the run on a fixed scale, 0 to the
+    metrics' `band` [V] (beyond it: the top colour; red: no finite error); with `flows`
+    (each line's current at the end [A]) the lines drawn as arrows in the direction of
+    their flow, their width growing with it."""
     import matplotlib
     import networkx as nx
 
@@ -157,25 +209,36 @@ def draw(net, m, path, title=""):
     g.add_nodes_from(net.nodes)
     g.add_edges_from(net.line_ends)
     pos = nx.kamada_kawai_layout(g)
-    err = np.array([r["peak_error"] for r in m["nodes"]])
-    finite = np.where(np.isfinite(err), err, np.nan)
-    top = np.nanmax(finite) if np.any(np.isfinite(finite)) else 1.0
-    norm = matplotlib.colors.Normalize(0.0, top if top > 0 else 1.0)
+    norm = matplotlib.colors.Normalize(0.0, float(band))
     cmap = matplotlib.colormaps["viridis"]
     fig, ax = subplots(figsize=(7, 6))
-    nx.draw_networkx_edges(g, pos, ax=ax, edge_color="0.6")
+    if flows is None or not np.all(np.isfinite(flows)):
+        nx.draw_networkx_edges(g, pos, ax=ax, edge_color="0.6")
+    else:
+        d = nx.DiGraph()
+        d.add_nodes_from(net.nodes)
+        edges = [(a, b) if f >= 0 else (b, a) for (a, b), f in zip(net.line_ends, flows)]
+        d.add_edges_from(edges)
+        big = float(np.max(np.abs(flows))) or 1.0
+        widths = [0.6 + 3.0 * abs(f) / big for f in flows]
+        nx.draw_networkx_edges(d, pos, edgelist=edges, ax=ax, edge_color="0.5", width=widths,
+                               arrows=True, arrowstyle="-|>", arrowsize=12,
+                               node_size=260)
     for shape, kind in (("s", "source"), ("o", "bus")):
         names = [r["node"] for r in m["nodes"] if r["kind"] == kind]
-        colors = [cmap(norm(r["peak_error"])) if np.isfinite(r["peak_error"]) else "red"
-                  for r in m["nodes"] if r["kind"] == kind]
+        colors = [cmap(norm(min(r["peak_error"], band))) if np.isfinite(r["peak_error"])
+                  else "red" for r in m["nodes"] if r["kind"] == kind]
         if names:
             nx.draw_networkx_nodes(g, pos, nodelist=names, node_color=colors, node_shape=shape,
                                    node_size=260 if kind == "source" else 140, ax=ax,
                                    edgecolors="k", linewidths=0.6)
     nx.draw_networkx_labels(g, pos, ax=ax, font_size=7)
     sm = matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=ax, label="worst |v − v_ref| [V]")
-    ax.set_title(title + "\n(squares: sources; red: no finite error)", fontsize=10)
+    fig.colorbar(sm, ax=ax, extend="max", label=f"worst |v − v_ref| [V] (0 to the band, "
+                 f"{band:g} V)")
+    ax.set_title(title + "\n(squares: sources; red: no finite error"
+                 + ("; arrows: line flows at the end" if flows is not None else "") + ")",
+                 fontsize=10)
     ax.set_axis_off()
     save_figure(fig, path, dpi=120)
 
@@ -303,7 +366,7 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
     m = {"nodes": [dict(node=r["node"], kind=r["kind"], peak_error=r["median_peak_error"])
                    for r in per_node]}
     draw(base, m, out / "network.png", title=f"{cfg.case}, {cfg.controller}, {cfg.samples} "
-         "samples: median peak error")
+         "samples: median peak error", band=cfg.band)
     return summary
 
 
