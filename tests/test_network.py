@@ -431,6 +431,9 @@ def test_fed_the_draws_rates_fblc_loses_a_synthetic_network_that_it_holds_withou
     y = jax.tree.map(lambda a: a[2], power.ys)
     assert float(jnp.max(jnp.abs(net.law_residual(0.01, y, rates=False)))) > 1e-2
     np.testing.assert_allclose(net.law_residual(0.01, y), 0.0, atol=1e-9)
+    # without the rates the designed modes are gone: the slowest settles over minutes
+    slow = ej.network_modes(net, rates=False)
+    assert slow.stable and -0.01 < slow.slowest.real < 0
     with pytest.raises(TypeError, match="Ideal.rates must be a bool"):
         ej.Ideal(rates=1)
     # The draw through a second-order low-pass (1e4 rad/s), its rates the filter's: the

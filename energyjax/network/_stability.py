@@ -67,9 +67,11 @@ class NetworkModes:
         return out
 
 
-def network_modes(network, y=None, t=0.0, *, horizon=None, n_times=240) -> NetworkModes:
+def network_modes(network, y=None, t=0.0, *, rates=True, horizon=None,
+                  n_times=240) -> NetworkModes:
     """The linearised `network` at the state `y` (default `network.initial_state(t)`,
-    its steady state) and time `t`: its modes, the node each lives on, and the transient
+    its steady state) and time `t`, its controllers receiving the draw and, with `rates`
+    (default), its rates (`rates=False`: as under `Ideal(rates=False)`): its modes, the node each lives on, and the transient
     amplification of the node voltages (see `NetworkModes`; module docs). `horizon` [s]:
     the times over which the peak is sought: 0 and `n_times` log-spaced from 1 µs
     (default: 5 time constants of the slowest stable mode, at most 1 000 s). Concrete
@@ -78,14 +80,14 @@ def network_modes(network, y=None, t=0.0, *, horizon=None, n_times=240) -> Netwo
     dyn = {k: v for k, v in y.items() if k not in _PASSIVE}
     z0, unravel = ravel_pytree(dyn)
 
-    def rates(z):
-        out = network.vector_field(t, dict(y, **unravel(z)))
+    def field(z):
+        out = network.vector_field(t, dict(y, **unravel(z)), rates=rates)
         return ravel_pytree({k: out[k] for k in dyn})[0]
 
     def volts(z):
         return network.voltages(dict(y, **unravel(z)))
 
-    A = np.asarray(jax.jit(jax.jacfwd(rates))(z0))
+    A = np.asarray(jax.jit(jax.jacfwd(field))(z0))
     C = np.asarray(jax.jacfwd(volts)(z0))
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(C))):
         raise ValueError("network_modes: the linearisation is not finite at this state (a "
