@@ -1719,6 +1719,57 @@ def _modes_load_agree(doc):
     return f"{agree} of {len(rows)}"
 
 
+# ------------------------------------------- the distributed law and its remedies
+
+#: `network_remedies.py`'s laws, by the short names the figure keys use
+REMEDY_LAWS = {"paper": "paper (draw and rates)", "norates": "draw alone (no rates)",
+               "filt1e3": "filtered draw, 1e3 rad/s", "filt1e4": "filtered draw, 1e4 rad/s",
+               "droop": "V-I droop (0.02 ohm)"}
+REMEDY_COMMS = {"ideal": "ideal", "link": "1 ms link"}
+
+
+def _remedy_row(doc, case, law, comm):
+    for row in doc["rows"]:
+        if (row["case"], row["law"], row["communication"]) == (case, REMEDY_LAWS[law],
+                                                              REMEDY_COMMS[comm]):
+            return row
+    raise KeyError(f"network_remedies: no row {case}, {law}, {comm}")
+
+
+def _remedy_figure(case, law, comm, field):
+    def fig(doc):
+        row = _remedy_row(doc, case, law, comm)
+        if field == "ran":
+            return f"{round(100 * row['ran'])} %"
+        if field == "within":
+            return f"{round(100 * row['within_1pct'])} %"
+        if field == "worst":
+            return "–" if row["worst_final_pct"] is None else num(row["worst_final_pct"]) + " %"
+        if field == "rms":
+            return "–" if row["mean_rms_mV"] is None else num(row["mean_rms_mV"]) + " mV"
+        modes = _remedy_row(doc, case, law, "ideal")["modes"]
+        if field == "peak":
+            return "unstable" if not modes["stable"] else num(modes["transient_peak"])
+        if field == "slowest":
+            return num(modes["slowest"], 3)
+        raise KeyError(field)
+
+    return fig
+
+
+for _case in ("ring4", "ring4-0.05", "synthetic10"):
+    for _law in REMEDY_LAWS:
+        for _comm in REMEDY_COMMS:
+            for _field in ("ran", "within", "worst", "rms", "peak", "slowest"):
+                figure(f"rem_{_case}_{_law}_{_comm}_{_field}")(
+                    _remedy_figure(_case, _law, _comm, _field))
+
+
+@figure("rem_samples")
+def _remedy_samples(doc):
+    return str(doc["meta"]["samples"])
+
+
 # ------------------------------------------------------------------ the site's copy
 
 #: BENCHMARKS.md (the repository's page) and its copy for the documentation site

@@ -81,5 +81,3 @@ def test_integral_action_is_tuned_with_its_law_and_refuses_bad_input():
         ej.IntegralAction(ej.Proportional(), 1.0)
     with pytest.raises(NotImplementedError, match="exact-sign SMC"):
         ej.IntegralAction(ej.SlidingMode(), 1.0)
-    with pytest.raises(NotImplementedError, match="IntegralAction at a network's source"):
-        ej.Source(MODEL, v_ref=V, nominal_load=P, controller=ctrl)

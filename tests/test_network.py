@@ -262,6 +262,23 @@ def _one_node(digital):
     return ej.Network(("a",), {"a": src}, {}, [], {"a": load}).with_digital(digital), load
 
 
+def test_integral_action_on_the_node_voltage_brings_ring4_back_from_half_a_volt():
+    """From 0.5 V below its references the paper's law takes a source's inductor current
+    to zero (the test above); with integral action on each source's node voltage
+    (`IntegralAction`, K_I = 10/s) the ring comes back to within 10 mV in 3 s. The law
+    residual, the paper's law's, is refused there."""
+    law = ej.IntegralAction(ej.FeedbackLinearization(K1, K2), 10.0)
+    net = ej.ring4(controller=law)
+    y0 = net.initial_state()
+    y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.5))
+    sol = ej.simulate(net, y0, 3.0, ts=jnp.array([0.0, 3.0]))
+    assert sol.describe(net) == "ok"
+    v = np.asarray(net.voltages(jax.tree.map(lambda a: a[-1], sol.ys)))
+    assert np.max(np.abs(v - net.reference_voltages())) < 0.01
+    with pytest.raises(NotImplementedError, match="law_residual with IntegralAction"):
+        net.law_residual(0.0, y0)
+
+
 def test_a_one_node_network_is_the_single_loop():
     """A source with its load at its own node and no lines: the network's closed loop is
     `simulate`'s, state and cost integrals."""

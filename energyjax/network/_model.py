@@ -187,11 +187,6 @@ class Source(eqx.Module):
                     "exact-sign SMC at a network's source: its two-phase (reaching, then "
                     "Filippov sliding) integration is built for the single loop; use a "
                     "boundary layer (TanhSwitch or SaturationSwitch)")
-            if isinstance(c, IntegralAction):
-                raise NotImplementedError(
-                    "IntegralAction at a network's source: the networked law's analysis "
-                    "(law_residual, the linearisation) assumes the paper's law; integral "
-                    "action is for the single loop for now")
 
     def u(self, t):
         return self.plant.steady_input(self.v_ref, self.nominal_load) + 0.0 * t
@@ -643,6 +638,12 @@ class Network(eqx.Module):
         (`Ideal(rates=False)`)."""
         if not self.controlled or not self.sources.controller.uses_energy_map:
             raise TypeError("law_residual needs energy laws (FBLC, SMC) at the sources")
+        if isinstance(self.sources.controller, IntegralAction):
+            raise NotImplementedError(
+                "law_residual with IntegralAction at the sources: the residual is the "
+                "paper's law's (ë + its feedback, e from the reference at v_ref); under "
+                "integral action the reference moves with the integral and this residual "
+                "is not the law's error")
         t = jnp.asarray(t, float)
 
         def e_rate(t, y):
