@@ -1,6 +1,8 @@
 """The distributed energy law and its remedies on the same disturbed networks: the
 paper's law (FBLC fed the draw and its two rates), the draw alone (`Ideal(rates=False)`),
-the draw through a second-order low-pass (`DrawFilter`, two bandwidths), and V–I droop,
+the draw through a second-order low-pass (`DrawFilter`, two bandwidths), integral action
+on each source's node voltage (`IntegralAction`, K_I = 10/s; alone and with the
+1e4 rad/s filter), and V–I droop,
 each with ideal communication and through a 1 ms link (`Sampled`).
 
     python benchmarks/network_remedies.py [--samples 32] [--horizon 0.5]
@@ -43,6 +45,7 @@ from energyjax.experiments.network import KINDS, draw_samples, sample_network
 from energyjax.io import dumps, provenance
 
 K1 = K2 = 10.0
+KI = 10.0
 DROOP_R = 0.02
 
 
@@ -60,11 +63,15 @@ LAWS = (("paper (draw and rates)", "fblc", None, True),
         ("draw alone (no rates)", "fblc", None, False),
         ("filtered draw, 1e3 rad/s", "fblc", 1e3, True),
         ("filtered draw, 1e4 rad/s", "fblc", 1e4, True),
+        (f"integral action, K_I = {KI:g}/s", "integral", None, True),
+        (f"filtered 1e4 rad/s and integral action", "integral", 1e4, True),
         (f"V-I droop ({DROOP_R} ohm)", "droop", None, True))
 
 
 def build(make, law, omega):
-    ctrl = ej.FeedbackLinearization(K1, K2) if law == "fblc" else ej.VoltageDroop(DROOP_R)
+    ctrl = {"fblc": lambda: ej.FeedbackLinearization(K1, K2),
+            "integral": lambda: ej.IntegralAction(ej.FeedbackLinearization(K1, K2), KI),
+            "droop": lambda: ej.VoltageDroop(DROOP_R)}[law]()
     net = make(ctrl)
     return net if omega is None else net.with_draw_filter(ej.DrawFilter(omega))
 
@@ -124,7 +131,7 @@ def main():
     jax.config.update("jax_enable_x64", True)
     makers = cases(args.cases.split(","))
     meta = dict(provenance(), samples=args.samples, horizon=args.horizon, seed=args.seed,
-                K1=K1, K2=K2, droop_R=DROOP_R, cases=args.cases,
+                K1=K1, K2=K2, KI=KI, droop_R=DROOP_R, cases=args.cases,
                 command="python benchmarks/network_remedies.py")
     rows = []
     for case, make in makers.items():

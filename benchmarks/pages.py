@@ -1724,6 +1724,8 @@ def _modes_load_agree(doc):
 #: `network_remedies.py`'s laws, by the short names the figure keys use
 REMEDY_LAWS = {"paper": "paper (draw and rates)", "norates": "draw alone (no rates)",
                "filt1e3": "filtered draw, 1e3 rad/s", "filt1e4": "filtered draw, 1e4 rad/s",
+               "integral": "integral action, K_I = 10/s",
+               "filtint": "filtered 1e4 rad/s and integral action",
                "droop": "V-I droop (0.02 ohm)"}
 REMEDY_COMMS = {"ideal": "ideal", "link": "1 ms link"}
 
