@@ -64,7 +64,7 @@ LAWS = (("paper (draw and rates)", "fblc", None, True),
         ("filtered draw, 1e3 rad/s", "fblc", 1e3, True),
         ("filtered draw, 1e4 rad/s", "fblc", 1e4, True),
         (f"integral action, K_I = {KI:g}/s", "integral", None, True),
-        (f"filtered 1e4 rad/s and integral action", "integral", 1e4, True),
+        ("filtered 1e4 rad/s and integral action", "integral", 1e4, True),
         (f"V-I droop ({DROOP_R} ohm)", "droop", None, True))
 
 
