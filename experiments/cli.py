@@ -595,6 +595,8 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
          help="Each source's law receives its node's draw through a second-order "
               "low-pass of this bandwidth [rad/s], its rates from the filter; 0: the raw "
               "draw.")
+@_option(NetworkConfig, "integral", type=NONNEGATIVE,
+         help="fblc, smc: integral action on each source's node voltage, K_I [1/s]; 0: none.")
 @_option(NetworkConfig, "K1", "--k1", type=POSITIVE, help="FBLC gain K1.")
 @_option(NetworkConfig, "K2", "--k2", type=POSITIVE, help="FBLC gain K2.")
 @_option(NetworkConfig, "M0", "--m0", type=POSITIVE, help="SMC gain M0.")

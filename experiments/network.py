@@ -22,7 +22,7 @@ def controller(cfg: NetworkConfig):
 
     from .presets import energy_law
 
-    return {
+    law = {
         "none": lambda: None,
         "fblc": lambda: energy_law("fblc", dict(K1=cfg.K1, K2=cfg.K2)),
         "smc": lambda: energy_law("smc", dict(M0=cfg.M0, M1=cfg.M1), switch="tanh",
@@ -30,6 +30,7 @@ def controller(cfg: NetworkConfig):
         "proportional": lambda: ej.Proportional(),
         "droop": lambda: ej.VoltageDroop(cfg.droop_R),
     }[cfg.controller]()
+    return ej.IntegralAction(law, cfg.integral) if cfg.integral > 0 else law
 
 
 def build(cfg: NetworkConfig):
@@ -60,6 +61,8 @@ def _communication(cfg):
     digital = f", sampled at {cfg.sampling:g} µs" if cfg.sampling > 0 else ""
     if cfg.draw_filter > 0:
         digital += f", draw filtered at {cfg.draw_filter:g} rad/s"
+    if cfg.integral > 0:
+        digital += f", integral action {cfg.integral:g}/s"
     if cfg.period > 0:
         return f"T_c = {cfg.period:g} ms" + digital
     return ("ideal communication" + ("" if cfg.rates else ", the draw without its rates")
