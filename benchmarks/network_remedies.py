@@ -2,7 +2,9 @@
 paper's law (FBLC fed the draw and its two rates), the draw alone (`Ideal(rates=False)`),
 the draw through a second-order low-pass (`DrawFilter`, two bandwidths), integral action
 on each source's node voltage (`IntegralAction`, K_I = 10/s; alone and with the
-1e4 rad/s filter), and V–I droop,
+1e4 rad/s filter), the single loop's `Handover` at every source (the proportional law
+where the inductor current nears zero, 0.5 A wide; with the paper's law, and with the
+filter and integral action), and V–I droop,
 each with ideal communication and through a 1 ms link (`Sampled`).
 
     python benchmarks/network_remedies.py [--samples 32] [--horizon 0.5]
@@ -47,6 +49,7 @@ from energyjax.io import dumps, provenance
 K1 = K2 = 10.0
 KI = 10.0
 DROOP_R = 0.02
+HANDOVER_WIDTH = 0.5  # [A] of inductor current; the proportional law as the fallback
 
 
 def cases(names):
@@ -58,21 +61,26 @@ def cases(names):
     return {n: make[n] for n in names}
 
 
-#: the laws compared: (name, controller, draw filter bandwidth or None, Ideal rates)
-LAWS = (("paper (draw and rates)", "fblc", None, True),
-        ("draw alone (no rates)", "fblc", None, False),
-        ("filtered draw, 1e3 rad/s", "fblc", 1e3, True),
-        ("filtered draw, 1e4 rad/s", "fblc", 1e4, True),
-        (f"integral action, K_I = {KI:g}/s", "integral", None, True),
-        ("filtered 1e4 rad/s and integral action", "integral", 1e4, True),
-        (f"V-I droop ({DROOP_R} ohm)", "droop", None, True))
+#: the laws compared: (name, controller, draw filter bandwidth or None, Ideal rates,
+#: with a handover)
+LAWS = (("paper (draw and rates)", "fblc", None, True, False),
+        ("draw alone (no rates)", "fblc", None, False, False),
+        ("filtered draw, 1e3 rad/s", "fblc", 1e3, True, False),
+        ("filtered draw, 1e4 rad/s", "fblc", 1e4, True, False),
+        (f"integral action, K_I = {KI:g}/s", "integral", None, True, False),
+        ("filtered 1e4 rad/s and integral action", "integral", 1e4, True, False),
+        (f"paper with a handover ({HANDOVER_WIDTH} A)", "fblc", None, True, True),
+        ("filtered, integral action and a handover", "integral", 1e4, True, True),
+        (f"V-I droop ({DROOP_R} ohm)", "droop", None, True, False))
 
 
-def build(make, law, omega):
+def build(make, law, omega, handover=False):
     ctrl = {"fblc": lambda: ej.FeedbackLinearization(K1, K2),
             "integral": lambda: ej.IntegralAction(ej.FeedbackLinearization(K1, K2), KI),
             "droop": lambda: ej.VoltageDroop(DROOP_R)}[law]()
     net = make(ctrl)
+    if handover:
+        net = net.with_handover(ej.Handover(ej.Proportional(), HANDOVER_WIDTH))
     return net if omega is None else net.with_draw_filter(ej.DrawFilter(omega))
 
 
@@ -131,7 +139,8 @@ def main():
     jax.config.update("jax_enable_x64", True)
     makers = cases(args.cases.split(","))
     meta = dict(provenance(), samples=args.samples, horizon=args.horizon, seed=args.seed,
-                K1=K1, K2=K2, KI=KI, droop_R=DROOP_R, cases=args.cases,
+                K1=K1, K2=K2, KI=KI, droop_R=DROOP_R, handover_width=HANDOVER_WIDTH,
+                cases=args.cases,
                 command="python benchmarks/network_remedies.py")
     rows = []
     for case, make in makers.items():
@@ -141,8 +150,8 @@ def main():
         draws = draw_samples(base, cfg)
         rng = np.random.default_rng(args.seed + 1)
         offsets = rng.uniform(-0.5, 0.5, (args.samples, len(base.source_nodes)))
-        for name, law, omega, rates in LAWS:
-            net = build(make, law, omega)
+        for name, law, omega, rates, handover in LAWS:
+            net = build(make, law, omega, handover)
             try:
                 m = ej.network_modes(net)
                 modes = dict(stable=m.stable, slowest=m.slowest.real,

@@ -279,6 +279,30 @@ def test_integral_action_on_the_node_voltage_brings_ring4_back_from_half_a_volt(
         net.law_residual(0.0, y0)
 
 
+def test_a_handover_at_the_sources_runs_ring4_through_where_the_map_back_was_singular():
+    """The same start, the paper's law with the single loop's `Handover` at every source
+    (the proportional law as its fallback, 0.5 A wide): the run goes on where the map
+    back stopped it, and the ring settles within 10 mV of its references in 3 s;
+    `energy_share` says how much of each source's map back was the energy law's."""
+    net = ej.ring4(controller=ej.FeedbackLinearization(K1, K2)).with_handover(
+        ej.Handover(ej.Proportional(), 0.5))
+    y0 = net.initial_state()
+    y0 = dict(y0, x=y0["x"].at[:, 1].add(-0.5))
+    sol = ej.simulate(net, y0, 3.0, ts=jnp.linspace(0.0, 3.0, 31))
+    assert sol.describe(net) == "ok"
+    v = np.asarray(net.voltages(jax.tree.map(lambda a: a[-1], sol.ys)))
+    assert np.max(np.abs(v - net.reference_voltages())) < 0.01
+    share = np.asarray(jax.vmap(net.energy_share)(sol.ts, sol.ys))
+    assert np.all((share > 0.0) & (share <= 1.0)) and share.min() < 0.999
+    np.testing.assert_allclose(ej.ring4(controller=ej.FeedbackLinearization(K1, K2))
+                               .energy_share(0.0, y0), 1.0)
+    with pytest.raises(ej.NetworkError, match="no energy law"):
+        ej.ring4(controller=ej.VoltageDroop(0.1)).with_handover(
+            ej.Handover(ej.Proportional(), 0.5))
+    with pytest.raises(TypeError, match="energyjax.Handover or None"):
+        net.with_handover(0.5)
+
+
 def test_a_one_node_network_is_the_single_loop():
     """A source with its load at its own node and no lines: the network's closed loop is
     `simulate`'s, state and cost integrals."""

@@ -38,6 +38,7 @@ from .._closed_loop import _PASSIVE, ClosedLoop
 from .._controllers import AbstractController
 from .._controllers.energy import ExactSign, IntegralAction, SlidingMode
 from .._digital import Digital
+from .._handover import Handover
 from .._energy import PortPower
 from .._loads import AbstractLoad, ConstantLoad, SigmoidStep
 from .._plants import AbstractPlant
@@ -301,6 +302,7 @@ class Network(eqx.Module):
     trip_ramp: jnp.ndarray
     digital: Digital | None = None  # every controlled source's (`with_digital`)
     draw_filter: DrawFilter | None = None  # the draw's low-pass (`with_draw_filter`)
+    handover: Handover | None = None  # every energy-law source's (`with_handover`)
 
     def __init__(self, nodes: Sequence[str], sources: Mapping[str, Source],
                  buses: Mapping[str, float], lines: Sequence[Line],
@@ -365,7 +367,7 @@ class Network(eqx.Module):
         def make(s, d):
             return ClosedLoop(s.plant, d, s.controller, ConstantLoad(0.0),
                               jnp.asarray(s.v_ref, float), jnp.zeros(()),
-                              digital=self.digital)
+                              digital=self.digital, handover=self.handover)
 
         return jax.vmap(make, in_axes=(0, NodeDraw(None, 0, 0, 0)))(self.sources, draw)
 
@@ -400,6 +402,41 @@ class Network(eqx.Module):
         out = copy.copy(self)
         object.__setattr__(out, "digital", digital)  # a frozen module: set on the copy
         return out
+
+    def with_handover(self, handover: "Handover | None") -> "Network":
+        """The network with every energy-law source's map back solved as the single loop's
+        `Handover` solves it: where the inductor current nears zero the input follows the
+        `handover.fallback` law instead of dividing by it, so the run goes on through
+        that point rather than stopping with `SINGULAR_CONTROL_MAP` (a stated fallback:
+        `energy_share` says, per source and instant, how much of the map back was the
+        energy law's). `None`: the paper's map back, stopped where it is singular."""
+        if handover is not None:
+            if not isinstance(handover, Handover):
+                raise TypeError(f"handover must be energyjax.Handover or None, got "
+                                f"{type(handover).__name__}")
+            if not (self.controlled and self.sources.controller.uses_energy_map):
+                raise NetworkError("with_handover: the sources run no energy law, so there "
+                                   "is no map back to hand over")
+        out = copy.copy(self)
+        object.__setattr__(out, "handover", handover)
+        if handover is not None:  # the single loop's checks, on the first source's loop
+            zero = jnp.zeros(len(self.source_nodes))
+            loops = out._loops(0.0, NodeDraw(0.0, zero, zero, zero))
+            jax.tree.map(lambda a: a[0] if eqx.is_array(a) else a, loops)._check_handover()
+        return out
+
+    def energy_share(self, t, y):
+        """Each energy-law source's share of its map back at `(t, y)`: 1 where the energy
+        law maps back alone, towards 0 where the `with_handover` fallback steers (1
+        everywhere without a handover)."""
+        if self.handover is None:
+            return jnp.ones(len(self.source_nodes))
+        def share(plant, x, c):  # a, the map back's coefficient, is the plant's
+            _, a, _ = plant.map_back_equation(
+                x, c, lambda u: (jnp.zeros(()), jnp.zeros_like(x)))
+            return self.handover.weight(a)
+
+        return jax.vmap(share)(self.plant, y["x"], y["c"])
 
     def with_draw_filter(self, draw_filter: "DrawFilter | None") -> "Network":
         """The network with every source's controller receiving its node's draw through

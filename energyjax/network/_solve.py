@@ -234,7 +234,8 @@ def _margins(network, y):
         jax.vmap(lambda p, x: p.port_margin(x))(network.plant, y["x"])).at[
         network._bus_index].set(y["v"])
     mapm = jnp.full(n, jnp.inf)
-    if network.controlled and network.sources.controller.uses_energy_map:
+    if (network.controlled and network.sources.controller.uses_energy_map
+            and network.handover is None):
         mapm = mapm.at[network._source_index].set(
             jax.vmap(lambda p, x: p.map_margin(x))(network.plant, y["x"]))
     return port, mapm
