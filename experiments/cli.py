@@ -597,6 +597,10 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
               "draw.")
 @_option(NetworkConfig, "integral", type=NONNEGATIVE,
          help="fblc, smc: integral action on each source's node voltage, K_I [1/s]; 0: none.")
+@_option(NetworkConfig, "handover", type=NONNEGATIVE,
+         help="fblc, smc: where a source's inductor current nears zero its input follows "
+              "the proportional law, over a hand-over this wide [A]; 0: none (the run "
+              "stops there).")
 @_option(NetworkConfig, "K1", "--k1", type=POSITIVE, help="FBLC gain K1.")
 @_option(NetworkConfig, "K2", "--k2", type=POSITIVE, help="FBLC gain K2.")
 @_option(NetworkConfig, "M0", "--m0", type=POSITIVE, help="SMC gain M0.")

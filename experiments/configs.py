@@ -412,7 +412,10 @@ class NetworkConfig:
       through a second-order low-pass of this bandwidth, and its rates from the filter
       (`Network.with_draw_filter(ej.DrawFilter(...))`), 0 (default) for the raw draw;
       `integral` [1/s]: the energy law wrapped in integral action on each source's node
-      voltage (`ej.IntegralAction(law, integral)`), 0 (default) for none.
+      voltage (`ej.IntegralAction(law, integral)`), 0 (default) for none; `handover`
+      [A]: where a source's inductor current nears zero its input follows the
+      proportional law, over a hand-over this wide (`Network.with_handover(
+      ej.Handover(ej.Proportional(), handover))`), 0 (default) for the paper's map back.
     - A load step of `step` W at node `step_node` (default: the case's third node) at
       `step_time` s (a sigmoid of rate 200/s); `unplug`: a node cut off from
       `unplug_start` to `unplug_end` s (`None`: none).
@@ -437,6 +440,7 @@ class NetworkConfig:
     droop_R: float = 0.1
     draw_filter: float = 0.0
     integral: float = 0.0
+    handover: float = 0.0
     step: float = 300.0
     step_node: str | None = None
     step_time: float = 0.1
@@ -463,7 +467,8 @@ class NetworkConfig:
         _check_choice("NetworkConfig", "controller", self.controller, NETWORK_CONTROLLERS)
         for name in ("horizon", "K1", "K2", "M0", "M1", "smc_width", "band"):
             _check_positive(f"NetworkConfig.{name}", getattr(self, name))
-        for name in ("period", "sampling", "droop_R", "draw_filter", "integral", "step_time",
+        for name in ("period", "sampling", "droop_R", "draw_filter", "integral", "handover",
+                     "step_time",
                      "unplug_start", "unplug_end"):
             v = getattr(self, name)
             if not (_finite_number(v) and v >= 0):
@@ -491,9 +496,11 @@ class NetworkConfig:
         if self.period > 0 and self.controller == "none":
             raise ValueError("NetworkConfig.period: sampled communication needs a controller "
                              "at the sources (controller is 'none')")
-        if self.integral > 0 and self.controller not in ("fblc", "smc"):
-            raise ValueError(f"NetworkConfig.integral: integral action wraps an energy law "
-                             f"(fblc or smc), not {self.controller!r}")
+        for name, what in (("integral", "integral action wraps"),
+                           ("handover", "a handover serves")):
+            if getattr(self, name) > 0 and self.controller not in ("fblc", "smc"):
+                raise ValueError(f"NetworkConfig.{name}: {what} an energy law (fblc or "
+                                 f"smc), not {self.controller!r}")
         if self.draw_filter > 0 and self.controller == "none":
             raise ValueError("NetworkConfig.draw_filter: filtering the draw needs a "
                              "controller at the sources (controller is 'none')")

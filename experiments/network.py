@@ -54,6 +54,8 @@ def build(cfg: NetworkConfig):
         net = net.with_digital(ej.Digital(cfg.sampling * 1e-6))
     if cfg.draw_filter > 0:
         net = net.with_draw_filter(ej.DrawFilter(cfg.draw_filter))
+    if cfg.handover > 0:
+        net = net.with_handover(ej.Handover(ej.Proportional(), cfg.handover))
     return net
 
 
@@ -63,6 +65,8 @@ def _communication(cfg):
         digital += f", draw filtered at {cfg.draw_filter:g} rad/s"
     if cfg.integral > 0:
         digital += f", integral action {cfg.integral:g}/s"
+    if cfg.handover > 0:
+        digital += f", handover {cfg.handover:g} A"
     if cfg.period > 0:
         return f"T_c = {cfg.period:g} ms" + digital
     return ("ideal communication" + ("" if cfg.rates else ", the draw without its rates")

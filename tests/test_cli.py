@@ -494,6 +494,7 @@ def test_network_writes_traces_metrics_and_the_drawing(tmp_path):
     (("--case", "ring5"), "'--case'"),
     (("--draw-filter", "1e4", "--controller", "none"), "filtering the draw needs a controller"),
     (("--integral", "10", "--controller", "droop"), "integral action wraps an energy law"),
+    (("--handover", "0.5", "--controller", "none"), "a handover serves an energy law"),
     (("--period", "1e-6"), "period must be 0 (ideal communication) or at least 0.01 ms"),
     (("--period", "0.01", "--horizon", "2"), "is 200000 periods, more than 100000"),
     (("--period", "300"), "period (300 ms) is longer than the horizon (0.2 s)"),
