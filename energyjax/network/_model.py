@@ -371,6 +371,19 @@ class Network(eqx.Module):
 
         return jax.vmap(make, in_axes=(0, NodeDraw(None, 0, 0, 0)))(self.sources, draw)
 
+    def _with(self, field, value, cls, uncontrolled):
+        """This network with its option `field` set to `value` (an instance of `cls`, or
+        `None`), refused with `uncontrolled` where the sources run no controllers."""
+        if value is not None:
+            if not isinstance(value, cls):
+                raise TypeError(f"{field} must be energyjax.{cls.__name__} or None, got "
+                                f"{type(value).__name__}")
+            if not self.controlled:
+                raise NetworkError(uncontrolled)
+        out = copy.copy(self)
+        object.__setattr__(out, field, value)  # a frozen module: set on the copy
+        return out
+
     def with_digital(self, digital: Digital | None) -> "Network":
         r"""The network with every source's controller run under `digital` (`Digital`,
         the averaged model: the delay of its command by $t_d + T_s/2$ as a Padé
@@ -384,13 +397,9 @@ class Network(eqx.Module):
         sampled loop (`exact=True`: not implemented at a network's sources; the averaged
         model is) and measurement noise (one seed would give every source the same
         noise)."""
+        out = self._with("digital", digital, Digital, "with_digital: the sources run no "
+                         "controllers, so there is no law to sample")
         if digital is not None:
-            if not isinstance(digital, Digital):
-                raise TypeError(f"digital must be energyjax.Digital or None, got "
-                                f"{type(digital).__name__}")
-            if not self.controlled:
-                raise NetworkError("with_digital: the sources run no controllers, so there "
-                                   "is no law to sample")
             if digital.exact:
                 raise NotImplementedError(
                     "the exact sampled loop (Digital(exact=True)) at a network's sources is "
@@ -399,8 +408,6 @@ class Network(eqx.Module):
                 raise NotImplementedError(
                     "measurement noise at a network's sources: one seed would give every "
                     "source the same noise; not implemented")
-        out = copy.copy(self)
-        object.__setattr__(out, "digital", digital)  # a frozen module: set on the copy
         return out
 
     def with_handover(self, handover: "Handover | None") -> "Network":
@@ -410,16 +417,12 @@ class Network(eqx.Module):
         that point rather than stopping with `SINGULAR_CONTROL_MAP` (a stated fallback:
         `energy_share` says, per source and instant, how much of the map back was the
         energy law's). `None`: the paper's map back, stopped where it is singular."""
-        if handover is not None:
-            if not isinstance(handover, Handover):
-                raise TypeError(f"handover must be energyjax.Handover or None, got "
-                                f"{type(handover).__name__}")
-            if not (self.controlled and self.sources.controller.uses_energy_map):
-                raise NetworkError("with_handover: the sources run no energy law, so there "
-                                   "is no map back to hand over")
-        out = copy.copy(self)
-        object.__setattr__(out, "handover", handover)
+        none = ("with_handover: the sources run no energy law, so there is no map back to "
+                "hand over")
+        out = self._with("handover", handover, Handover, none)
         if handover is not None:  # the single loop's checks, on the first source's loop
+            if not self.sources.controller.uses_energy_map:
+                raise NetworkError(none)
             zero = jnp.zeros(len(self.source_nodes))
             loops = out._loops(0.0, NodeDraw(0.0, zero, zero, zero))
             jax.tree.map(lambda a: a[0] if eqx.is_array(a) else a, loops)._check_handover()
@@ -443,19 +446,12 @@ class Network(eqx.Module):
         `draw_filter` (a `DrawFilter`: the filter's output and its rates in place of the
         raw draw's); `None`: the raw draw. `initial_state` then carries the filter's
         state `"f"`. Refused on a network without controllers."""
-        if draw_filter is not None:
-            if not isinstance(draw_filter, DrawFilter):
-                raise TypeError(f"draw_filter must be energyjax.DrawFilter or None, got "
-                                f"{type(draw_filter).__name__}")
-            if not self.controlled:
-                raise NetworkError("with_draw_filter: the sources run no controllers, so "
-                                   "nothing receives the draw")
-            w = np.shape(draw_filter.omega)
-            if w not in ((), (len(self.source_nodes),)):
-                raise ValueError(f"DrawFilter.omega must be a scalar or one per source "
-                                 f"({len(self.source_nodes)}), got shape {w}")
-        out = copy.copy(self)
-        object.__setattr__(out, "draw_filter", draw_filter)
+        out = self._with("draw_filter", draw_filter, DrawFilter, "with_draw_filter: the "
+                         "sources run no controllers, so nothing receives the draw")
+        w = () if draw_filter is None else np.shape(draw_filter.omega)
+        if w not in ((), (len(self.source_nodes),)):
+            raise ValueError(f"DrawFilter.omega must be a scalar or one per source "
+                             f"({len(self.source_nodes)}), got shape {w}")
         return out
 
     def _own_states(self, y):
@@ -872,8 +868,9 @@ class Network(eqx.Module):
             if not isinstance(a, jax.core.Tracer):
                 bad = np.argwhere(~np.isfinite(np.asarray(a)))
                 if bad.size:
-                    raise ValueError(f"{name}[{k!r}] must be finite, got {np.asarray(a)[tuple(bad[0])]}"
-                                     f" at index {tuple(int(i) for i in bad[0])}"
+                    at = tuple(int(i) for i in bad[0])
+                    raise ValueError(f"{name}[{k!r}] must be finite, got {np.asarray(a)[at]}"
+                                     f" at index {at}"
                                      + (f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""))
             out[k] = a
         return out
