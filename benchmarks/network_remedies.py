@@ -9,6 +9,7 @@ each with ideal communication and through a 1 ms link (`Sampled`).
 
     python benchmarks/network_remedies.py [--samples 32] [--horizon 0.5]
         [--cases ring4,ring4-0.05,synthetic10] [--out benchmarks/results/network_remedies.json]
+        [--resume]
 
 Per case and law:
 
@@ -27,7 +28,7 @@ nodes of the deviation from it; per law: the share of samples that ran to the en
 share that ended with every node within ±1 % of that steady state, the worst final
 deviation among those that ran, and the mean RMS deviation of those that ran. The ±1 %
 band is around the settled state, not the sources' references: on the synthetic network
-the bus nodes sit 1.4 V (1.8 %) below them at rest, by the lines' drops. Droop settles
+the bus nodes sit below them at rest, by the lines' drops. Droop settles
 R_d·i_o below its references by design (R_d = 0.02 Ω here, a few tenths of a volt); the
 settled state is computed with every source at its reference, so droop's final
 deviation includes that designed offset.
@@ -35,6 +36,7 @@ deviation includes that designed offset.
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -135,6 +137,8 @@ def main():
     ap.add_argument("--chunk", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmarks/results/network_remedies.json")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the cells already in --out (a killed run's) and run the rest")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     makers = cases(args.cases.split(","))
@@ -143,6 +147,20 @@ def main():
                 cases=args.cases,
                 command="python benchmarks/network_remedies.py")
     rows = []
+    if args.resume and os.path.exists(args.out):  # the cells a killed run finished
+        with open(args.out) as fh:
+            done = json.load(fh)
+        rows = done["rows"]
+        meta["resumed"] = done["meta"].get("resumed", []) + [
+            {k: v for k, v in done["meta"].items() if k != "resumed"}]
+    have = {(r["case"], r["law"], r["communication"]) for r in rows}
+
+    def save():  # after every cell, atomically: a killed run loses at most one
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as fh:
+            fh.write(dumps(dict(meta=meta, rows=rows), indent=1))
+        os.replace(tmp, args.out)
+
     for case, make in makers.items():
         base = make(ej.FeedbackLinearization(K1, K2))
         cfg = NetworkConfig(samples=args.samples, seed=args.seed, horizon=args.horizon,
@@ -151,9 +169,12 @@ def main():
         rng = np.random.default_rng(args.seed + 1)
         offsets = rng.uniform(-0.5, 0.5, (args.samples, len(base.source_nodes)))
         for name, law, omega, rates, handover in LAWS:
+            comms = ("ideal", "1 ms link") if rates else ("ideal",)
+            if all((case, name, c) in have for c in comms):
+                continue
             net = build(make, law, omega, handover)
             try:
-                m = ej.network_modes(net)
+                m = ej.network_modes(net, rates=rates)
                 modes = dict(stable=m.stable, slowest=m.slowest.real,
                              slowest_node=m.slowest_node,
                              transient_peak=m.transient_peak,
@@ -164,6 +185,8 @@ def main():
                                     ("1 ms link", ej.Sampled(1e-3))):
                 if comm_name != "ideal" and not rates:
                     continue  # a sampled link holds the draw and its rates
+                if (case, name, comm_name) in have:
+                    continue
                 out, wall = run_cell(net, draws, offsets, args.horizon, comm, args.chunk)
                 row = dict(case=case, law=name, communication=comm_name,
                            modes=modes if comm_name == "ideal" else None, wall_s=wall,
@@ -172,13 +195,15 @@ def main():
                                            final_pct=(100 * out["final"]).tolist(),
                                            kind=[KINDS[int(k)] for k in draws["kind"]]))
                 rows.append(row)
+                save()
+                # every cell compiles its own programs: without this the process's JIT
+                # memory grew until LLVM could not allocate (after about 50 cells)
+                jax.clear_caches()
                 print(f"{case:12s} {name:28s} {comm_name:9s} ran {row['ran']:.0%} within 1 % "
                       f"{row['within_1pct']:.0%} worst {row['worst_final_pct']} % "
                       f"rms {row['mean_rms_mV']} mV stops {row['stops']} "
                       f"modes {modes} ({wall:.0f} s)", flush=True)
-    result = dict(meta=meta, rows=rows)
-    with open(args.out, "w") as fh:
-        fh.write(dumps(result, indent=1))
+    save()
     print(json.dumps([{k: v for k, v in r.items() if k != "per_sample"} for r in rows],
                      indent=1, default=str))
 

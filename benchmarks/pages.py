@@ -1726,6 +1726,8 @@ REMEDY_LAWS = {"paper": "paper (draw and rates)", "norates": "draw alone (no rat
                "filt1e3": "filtered draw, 1e3 rad/s", "filt1e4": "filtered draw, 1e4 rad/s",
                "integral": "integral action, K_I = 10/s",
                "filtint": "filtered 1e4 rad/s and integral action",
+               "handover": "paper with a handover (0.5 A)",
+               "all": "filtered, integral action and a handover",
                "droop": "V-I droop (0.02 ohm)"}
 REMEDY_COMMS = {"ideal": "ideal", "link": "1 ms link"}
 
@@ -1754,6 +1756,8 @@ def _remedy_figure(case, law, comm, field):
             return "unstable" if not modes["stable"] else num(modes["transient_peak"])
         if field == "slowest":
             return num(modes["slowest"], 3)
+        if field == "cond":
+            return sci(modes["eigenvector_condition"])
         raise KeyError(field)
 
     return fig
@@ -1762,7 +1766,7 @@ def _remedy_figure(case, law, comm, field):
 for _case in ("ring4", "ring4-0.05", "synthetic10"):
     for _law in REMEDY_LAWS:
         for _comm in REMEDY_COMMS:
-            for _field in ("ran", "within", "worst", "rms", "peak", "slowest"):
+            for _field in ("ran", "within", "worst", "rms", "peak", "slowest", "cond"):
                 figure(f"rem_{_case}_{_law}_{_comm}_{_field}")(
                     _remedy_figure(_case, _law, _comm, _field))
 
