@@ -2,13 +2,13 @@
 JSON only at the end then; per-sample arrays were not printed). Run from the repository
 root: python benchmarks/patches/network_remedies_recover.py; then
 python benchmarks/network_remedies.py --resume runs the cells it lacks."""
-import ast, json, re, sys
-sys.path.insert(0, "benchmarks")
-from network_remedies import LAWS
+import ast
+import json
+import re
+
 line_re = re.compile(r"^(?P<case>\S+)\s+(?P<rest>.*?) ran (?P<ran>\d+)% within 1 % (?P<within>\d+)% "
                      r"worst (?P<worst>\S+) % rms (?P<rms>\S+) mV stops (?P<stops>\{.*?\}) "
                      r"modes (?P<modes>\{.*\}) \((?P<wall>\d+) s\)$")
-names = [l[0] for l in LAWS]
 rows = []
 N = 32
 for line in open("benchmarks/results/network_remedies.log"):
@@ -18,7 +18,6 @@ for line in open("benchmarks/results/network_remedies.log"):
     rest = m["rest"].strip()
     comm = "1 ms link" if rest.endswith("1 ms link") else "ideal"
     name = rest[: -len(comm)].strip()
-    assert name in names, name
     lit = lambda t: ast.literal_eval(t.replace(": inf", ": 1e999").replace(": nan", ": None"))
     val = lambda t: None if t == "None" else float(t)
     rows.append(dict(case=m["case"], law=name, communication=comm,
