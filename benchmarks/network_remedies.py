@@ -44,8 +44,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax.experiments.configs import NetworkConfig
-from energyjax.experiments.network import KINDS, draw_samples, sample_network
 from energyjax.io import dumps, provenance
 
 K1 = K2 = 10.0
@@ -86,16 +84,16 @@ def build(make, law, omega, handover=False):
     return net if omega is None else net.with_draw_filter(ej.DrawFilter(omega))
 
 
-def run_cell(net, draws, offsets, horizon, communication, chunk):
+def run_cell(net, draws, horizon, communication, chunk):
     """The Monte Carlo of one case, law and communication: per-sample arrays."""
     base_y0 = net.initial_state()
     n_save = 51
 
-    def one(s, off):
-        sn = sample_network(net, s, horizon)
-        y0 = dict(base_y0, x=base_y0["x"].at[:, 1].add(off))
-        if "f" in y0:  # the filter at rest at the (unchanged) initial draw
-            y0["f"] = base_y0["f"]
+    def one(s):
+        sn = s.network(net)
+        # off the undisturbed network's steady state (not the sample's own, whose plant
+        # parameters are spread): the filter at rest at the initial draw
+        y0 = s.initial_state(net, base_y0)
         if isinstance(communication, ej.Sampled):
             per = max(1, int(round((n_save - 1) / np.ceil(horizon / communication.period))))
             sol = ej.simulate(sn, y0, horizon, communication=communication,
@@ -114,7 +112,7 @@ def run_cell(net, draws, offsets, horizon, communication, chunk):
 
     fn = ej.chunked_vmap(one, chunk)
     start = time.perf_counter()
-    out = jax.tree.map(np.asarray, fn(draws, offsets))
+    out = jax.tree.map(np.asarray, fn(draws))
     return out, time.perf_counter() - start
 
 
@@ -163,11 +161,8 @@ def main():
 
     for case, make in makers.items():
         base = make(ej.FeedbackLinearization(K1, K2))
-        cfg = NetworkConfig(samples=args.samples, seed=args.seed, horizon=args.horizon,
-                            load_spread=0.3, spread=0.1)
-        draws = draw_samples(base, cfg)
-        rng = np.random.default_rng(args.seed + 1)
-        offsets = rng.uniform(-0.5, 0.5, (args.samples, len(base.source_nodes)))
+        draws = ej.network_scenarios(base, args.samples, seed=args.seed, horizon=args.horizon,
+                                     load_spread=0.3, spread=0.1, offset=0.5)
         for name, law, omega, rates, handover in LAWS:
             comms = ("ideal", "1 ms link") if rates else ("ideal",)
             if all((case, name, c) in have for c in comms):
@@ -187,13 +182,13 @@ def main():
                     continue  # a sampled link holds the draw and its rates
                 if (case, name, comm_name) in have:
                     continue
-                out, wall = run_cell(net, draws, offsets, args.horizon, comm, args.chunk)
+                out, wall = run_cell(net, draws, args.horizon, comm, args.chunk)
                 row = dict(case=case, law=name, communication=comm_name,
                            modes=modes if comm_name == "ideal" else None, wall_s=wall,
                            **summarise(out),
                            per_sample=dict(status=[ej.status_name(int(s)) for s in out["status"]],
                                            final_pct=(100 * out["final"]).tolist(),
-                                           kind=[KINDS[int(k)] for k in draws["kind"]]))
+                                           kind=[ej.EVENT_KINDS[int(k)] for k in draws.kind]))
                 rows.append(row)
                 save()
                 # every cell compiles its own programs: without this the process's JIT

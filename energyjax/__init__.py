@@ -73,6 +73,7 @@ _EXPORTS = {
         "network._solve": ("NetworkSolution",),
         "network._metrics": ("network_metrics",),
         "network._stability": ("NetworkModes", "network_modes"),
+        "network._scenarios": ("EVENT_KINDS", "NetworkScenarios", "network_scenarios"),
         "network._cases": ("Case33bwOptions", "case33bw", "ring4", "synthetic_network"),
     }.items()
     for name in names
@@ -114,6 +115,9 @@ if TYPE_CHECKING:
     from .network._metrics import network_metrics as network_metrics
     from .network._stability import NetworkModes as NetworkModes
     from .network._stability import network_modes as network_modes
+    from .network._scenarios import EVENT_KINDS as EVENT_KINDS
+    from .network._scenarios import NetworkScenarios as NetworkScenarios
+    from .network._scenarios import network_scenarios as network_scenarios
     from .network._cases import Case33bwOptions as Case33bwOptions
     from .network._cases import case33bw as case33bw
     from .network._cases import ring4 as ring4

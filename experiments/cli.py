@@ -624,6 +624,8 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
          "fraction of each node's load.")
 @_option(NetworkConfig, "spread", type=NONNEGATIVE, help="Sources' R, L, C within this "
          "fraction of nominal.")
+@_option(NetworkConfig, "start_offset", type=NONNEGATIVE, help="Monte Carlo: every source "
+         "starts up to this far off its steady-state voltage [V].")
 @_option(NetworkConfig, "chunk_size", type=COUNT, help="Monte Carlo samples per compiled call.")
 @click.option("--resume", is_flag=True,
               help="Monte Carlo: continue from the chunks an interrupted run left in --out.")

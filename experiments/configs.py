@@ -423,7 +423,9 @@ class NetworkConfig:
     - `samples` > 0: a Monte Carlo run instead (`seed`, `chunk_size`): every node's load
       steps by up to ± `load_spread` of its nominal load at a random time, the sources'
       R, L, C spread by ± `spread`, and each sample is, in thirds, undisturbed otherwise,
-      has a random line tripped (100×) or a random source's node unplugged (then replugged).
+      has a random line tripped (100×) or a random source's node unplugged (then replugged);
+      every source starts up to ± `start_offset` V off its steady-state voltage
+      (`energyjax.network_scenarios` draws the samples).
     """
 
     case: str = "ring4"
@@ -453,6 +455,7 @@ class NetworkConfig:
     seed: int = 0
     load_spread: float = 0.3
     spread: float = 0.1
+    start_offset: float = 0.0
     chunk_size: int = 16
 
     def __post_init__(self):
@@ -468,7 +471,7 @@ class NetworkConfig:
         for name in ("horizon", "K1", "K2", "M0", "M1", "smc_width", "band"):
             _check_positive(f"NetworkConfig.{name}", getattr(self, name))
         for name in ("period", "sampling", "droop_R", "draw_filter", "integral", "handover",
-                     "step_time",
+                     "step_time", "start_offset",
                      "unplug_start", "unplug_end"):
             v = getattr(self, name)
             if not (_finite_number(v) and v >= 0):

@@ -73,14 +73,15 @@ def _communication(cfg):
             + digital)
 
 
-def simulate(cfg: NetworkConfig, net, n_save):
-    """`net` from its steady state over `cfg.horizon`, saved at `n_save` points: evenly,
-    or with sampled communication (`cfg.period` > 0) as evenly as whole periods allow."""
+def simulate(cfg: NetworkConfig, net, n_save, y0=None):
+    """`net` from `y0` (default its steady state) over `cfg.horizon`, saved at `n_save`
+    points: evenly, or with sampled communication (`cfg.period` > 0) as evenly as whole
+    periods allow."""
     import jax.numpy as jnp
 
     import energyjax as ej
 
-    y0 = net.initial_state()
+    y0 = net.initial_state() if y0 is None else y0
     if cfg.period > 0:
         T = cfg.period * 1e-3
         per = max(1, int(round((n_save - 1) / np.ceil(cfg.horizon / T))))
@@ -254,47 +255,17 @@ def draw(net, m, path, title="", *, band, flows=None):
 
 #: the files a Monte Carlo run writes (and its chunks in `chunks/`)
 MC_FILES = ("samples.csv", "nodes.csv", "summary.json", "network.png")
-#: what each sample has besides the load steps and the parameter spread
-KINDS = ("loads only", "line trip", "unplug")
 #: a node's status in one sample
 NODE_STATUSES = ("ok", "outside_band", "stopped_here", "stopped_elsewhere")
 
 
 def draw_samples(net, cfg: NetworkConfig):
-    """The samples' random inputs (NumPy, seeded by `cfg.seed`)."""
-    rng = np.random.default_rng(cfg.seed)
-    n, nodes, lines = cfg.samples, len(net.nodes), len(net.line_ends)
-    nominal = np.asarray(net.load_powers(0.0))
-    h = cfg.horizon
-    return dict(
-        amp=rng.uniform(-cfg.load_spread, cfg.load_spread, (n, nodes)) * nominal,
-        t_step=rng.uniform(0.1 * h, 0.5 * h, (n, nodes)),
-        spread=rng.uniform(1 - cfg.spread, 1 + cfg.spread, (n, 3, len(net.source_nodes))),
-        kind=rng.integers(0, len(KINDS), n),
-        line=rng.integers(0, max(lines, 1), n),
-        unplug=rng.choice(np.asarray(net.source_index), n),
-        t_event=rng.uniform(0.2 * h, 0.4 * h, n),
-    )
+    """The samples (`energyjax.NetworkScenarios`, seeded by `cfg.seed`)."""
+    import energyjax as ej
 
-
-def sample_network(net, s, horizon):
-    """The network of one sample `s` (one row of `draw_samples`, traced)."""
-    import equinox as eqx
-    import jax.numpy as jnp
-
-    net = net.with_load_steps(s["amp"], s["t_step"])
-    p = net.sources.plant
-    net = eqx.tree_at(lambda n: (n.sources.plant.R, n.sources.plant.L, n.sources.plant.C), net,
-                      (p.R * s["spread"][0], p.L * s["spread"][1], p.C * s["spread"][2]))
-    lines = jnp.arange(len(net.line_ends))
-    trip = (s["kind"] == 1) & (lines == s["line"])
-    cut = (s["kind"] == 2) & jnp.asarray(net.incidence)[s["unplug"]]
-    inf = jnp.inf
-    start = jnp.where(trip | cut, s["t_event"], inf)
-    end = jnp.where(cut, s["t_event"] + 0.3 * horizon, inf)
-    factor = jnp.where(trip, 100.0, jnp.where(cut, 1e4, 1.0))
-    return eqx.tree_at(lambda n: (n.trip_start, n.trip_end, n.trip_factor), net,
-                       (start, end, factor))
+    return ej.network_scenarios(net, cfg.samples, seed=cfg.seed, horizon=cfg.horizon,
+                                load_spread=cfg.load_spread, spread=cfg.spread,
+                                offset=cfg.start_offset)
 
 
 def montecarlo(cfg: NetworkConfig, out, echo=print):
@@ -312,8 +283,8 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
     refs_j = jnp.asarray(base.reference_voltages())
 
     def one(s):
-        net = sample_network(base, s, cfg.horizon)
-        sol = simulate(cfg, net, 101)
+        net = s.network(base)
+        sol = simulate(cfg, net, 101, y0=s.initial_state(net))
         v = jax.vmap(net.voltages)(sol.ys)
         err = jnp.abs(v - refs_j)
         finite = jnp.isfinite(err)
@@ -337,16 +308,18 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
     here = stopped[:, None] & (node[:, None] == np.arange(n_nodes))
     node_status = np.where(here, 2, node_status)
     samples = []
+    islanded = draws.islanded(base)
     for i in range(cfg.samples):
-        kind = int(draws["kind"][i])
-        event = ("" if kind == 0 else "-".join(base.line_ends[int(draws["line"][i])])
-                 if kind == 1 else base.nodes[int(draws["unplug"][i])])
-        t_event = "" if kind == 0 else float(draws["t_event"][i])
-        samples.append([i, KINDS[kind], event, t_event, ej.status_name(int(status[i])),
+        kind = int(draws.kind[i])
+        event = ("" if kind == 0 else "-".join(base.line_ends[int(draws.line[i])])
+                 if kind == 1 else base.nodes[int(draws.node[i])])
+        t_event = "" if kind == 0 else float(draws.t_event[i])
+        samples.append([i, ej.EVENT_KINDS[kind], event, t_event, " ".join(islanded[i]),
+                        ej.status_name(int(status[i])),
                         base.nodes[int(node[i])] if node[i] >= 0 else "",
                         float(res["t_end"][i]), int(res["steps"][i]),
                         base.nodes[int(np.argmax(peak[i]))], float(np.max(peak[i]))])
-    write_csv(out / "samples.csv", ["sample", "kind", "event", "t_event", "status",
+    write_csv(out / "samples.csv", ["sample", "kind", "event", "t_event", "islanded", "status",
                                     "stopped_at_node", "t_end", "steps", "worst_node",
                                     "worst_peak_error"], samples)
     per_node = []
@@ -360,8 +333,8 @@ def montecarlo(cfg: NetworkConfig, out, echo=print):
                              else float("nan")))
     write_csv(out / "nodes.csv", list(per_node[0]), [list(r.values()) for r in per_node])
     by_kind = {}
-    for j, kind in enumerate(KINDS):
-        sel = draws["kind"] == j
+    for j, kind in enumerate(ej.EVENT_KINDS):
+        sel = np.asarray(draws.kind) == j
         by_kind[kind] = dict(samples=int(sel.sum()), **{
             ej.status_name(c): int(np.sum(status[sel] == c)) for c in np.unique(status[sel])},
             all_nodes_ok=int(np.sum((node_status[sel] == 0).all(1))))

@@ -526,7 +526,7 @@ def test_network_montecarlo_reports_every_sample_and_node_and_resumes(tmp_path):
     for row in summary["nodes"]:
         assert row["ok"] + row["outside_band"] + row["stopped_here"] + row["stopped_elsewhere"] == 4
     rows = (out / "samples.csv").read_text().splitlines()
-    assert len(rows) == 5 and rows[0].startswith("sample,kind,event,t_event,status")
+    assert len(rows) == 5 and rows[0].startswith("sample,kind,event,t_event,islanded,status")
     before = {name: (out / name).read_text() for name in ("samples.csv", "nodes.csv")}
     assert_usage_error(invoke(*args), "pass --resume")
     again = invoke(*args, "--resume")

@@ -129,7 +129,8 @@ def test_import_and_cli_help_do_not_import_jax():
 # inside energyjax.network, imports run one way too: the model <- the solve <- the
 # metrics; the cases build models (module -> the package's modules it may import)
 NETWORK_LAYERS = {"_model": (), "_solve": ("_model",), "_metrics": ("_model", "_solve"),
-                  "_cases": ("_model",), "_stability": ()}
+                  "_cases": ("_model",), "_stability": (),
+                  "_scenarios": ("_model",)}
 
 
 def test_the_network_package_imports_run_one_way():

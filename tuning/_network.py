@@ -63,16 +63,53 @@ def _source_quadratures(network: ej.Network) -> tuple[str, ...]:
                          jnp.asarray(s.v_ref, float)).quadrature_names
 
 
-class NetworkTuningProblem(eqx.Module):
-    """The sources' energy-law gains of `network` (every source runs FBLC or SMC, one law
-    for all), tuned jointly over `NetworkProfiles`.
+#: the default bounds of each kind of network parameter
+NETWORK_BOUNDS = {"gain": (1e-2, 1e4), "KI": (1e-3, 1e3), "omega": (1e2, 1e5)}
 
-    - `shared`: one pair of gains for every source (`K1`, `K2`), or one pair per source
-      (`n1.K1`, `n1.K2`, ...; the default).
+
+def _law_fields(controller):
+    """`(names, paths)` of the tuned controller fields: the energy law's gains (its own,
+    or under `ej.IntegralAction` its law's) and `KI`; `paths` are attribute chains from
+    the controller."""
+    if isinstance(controller, ej.IntegralAction):
+        law = type(controller.law)
+        if law not in GAIN_NAMES:
+            raise TypeError(f"NetworkTuningProblem tunes FBLC or SMC at the sources (or "
+                            f"IntegralAction around one), got IntegralAction({law.__name__})")
+        pair = GAIN_NAMES[law]
+        return pair + ("KI",), tuple(("law", g) for g in pair) + (("KI",),)
+    law = type(controller)
+    if law not in GAIN_NAMES:
+        raise TypeError(f"NetworkTuningProblem tunes FBLC or SMC at the sources (or "
+                        f"IntegralAction around one), got {law.__name__}")
+    pair = GAIN_NAMES[law]
+    return pair, tuple((g,) for g in pair)
+
+
+def _get(obj, path):
+    for a in path:
+        obj = getattr(obj, a)
+    return obj
+
+
+class NetworkTuningProblem(eqx.Module):
+    """The sources' energy-law parameters of `network`, tuned jointly over
+    `NetworkProfiles` (load steps) or `energyjax.NetworkScenarios` (load steps, plant
+    spread, trips, unplugs and off-reference starts: the Monte Carlo's samples).
+
+    What is tuned, per source (`n1.K1`, `n1.K2`, ...; the default) or one value for all
+    (`shared=True`: `K1`, `K2`, ...):
+
+    - the energy law's gains (FBLC's `K1`, `K2`, SMC's `M0`, `M1`), within `bounds`
+      (default 1e-2 .. 1e4);
+    - where every source runs `ej.IntegralAction` around the law, its `KI` [1/s] too,
+      within `integral_bounds` (default 1e-3 .. 1e3);
+    - with `tune_filter=True` (the network has a `DrawFilter`), the filter's bandwidth
+      `omega` [rad/s] too, within `filter_bounds` (default 1e2 .. 1e5).
+
     - `horizon` [s], `band` [V] (the cost's scale), `effort_weight` ($w_u$).
-    - `bounds`: `(lower, upper)` of every gain (default 1e-2 .. 1e4).
     - `gradient`: `"reverse"` (a backward pass through each solve, whose cost does not
-      grow with the 2 × sources parameters), `"forward"` (through the solver),
+      grow with the parameters), `"forward"` (through the solver),
       `"sensitivity"` (`ej.ForwardSensitivity`: the sensitivities integrated in the dense
       Rosenbrock steps, every direction in one solve, each costing about one more forward
       pass; not with the sparse solver or an explicit one) or `"auto"` (the default:
@@ -81,6 +118,9 @@ class NetworkTuningProblem(eqx.Module):
     - `communication`: `None` (ideal) or `ej.Sampled(period)`. With ideal communication
       the energy laws reject the load steps almost exactly whatever their gains (the
       cost is flat); the gains matter through a sampled link.
+
+    `evaluate` costs any controlled network (droop, the paper's gains) on the same
+    profiles, for the comparison a tuned law is judged by.
     """
 
     network: ej.Network
@@ -89,6 +129,7 @@ class NetworkTuningProblem(eqx.Module):
     effort_weight: float
     gain_map: GainMap
     shared: bool = eqx.field(static=True)
+    tune_filter: bool = eqx.field(static=True, default=False)
     rtol: float = 1e-8
     atol: float = 1e-8
     max_steps: int = eqx.field(static=True, default=20_000)
@@ -99,16 +140,14 @@ class NetworkTuningProblem(eqx.Module):
     solver: object = None
 
     def __init__(self, network, *, horizon=1.0, band=0.8, effort_weight=0.01, shared=False,
-                 bounds=(1e-2, 1e4), rtol=1e-8, atol=1e-8, max_steps=20_000,
-                 chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None, gradient="auto",
-                 communication=None, solver=None, projected_bounds=False):
+                 bounds=NETWORK_BOUNDS["gain"], integral_bounds=NETWORK_BOUNDS["KI"],
+                 tune_filter=False, filter_bounds=NETWORK_BOUNDS["omega"], rtol=1e-8,
+                 atol=1e-8, max_steps=20_000, chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None,
+                 gradient="auto", communication=None, solver=None, projected_bounds=False):
         if not isinstance(network, ej.Network) or not network.controlled:
             raise TypeError("NetworkTuningProblem needs an energyjax Network whose sources run "
                             "controllers")
-        law = type(network.sources.controller)
-        if law not in GAIN_NAMES:
-            raise TypeError(f"NetworkTuningProblem tunes FBLC or SMC at the sources, got "
-                            f"{law.__name__}")
+        fields, _ = _law_fields(network.sources.controller)
         if gradient not in NETWORK_GRADIENT_MODES:
             raise ValueError(f"NetworkTuningProblem.gradient must be one of "
                              f"{NETWORK_GRADIENT_MODES}, got {gradient!r}")
@@ -116,16 +155,34 @@ class NetworkTuningProblem(eqx.Module):
             reason = ej.ForwardSensitivity.refusal(solver=solver)
             if reason is not None:
                 raise ValueError(f"NetworkTuningProblem(gradient='sensitivity'): {reason}")
+        if not isinstance(tune_filter, bool):
+            raise TypeError(f"NetworkTuningProblem.tune_filter must be True or False, got "
+                            f"{tune_filter!r}")
+        if tune_filter and network.draw_filter is None:
+            raise ValueError("NetworkTuningProblem(tune_filter=True) tunes the draw filter's "
+                             "bandwidth: give the network one (network.with_draw_filter("
+                             "ej.DrawFilter(omega)))")
         for name, v in (("horizon", horizon), ("band", band)):
             ej.check_positive(f"NetworkTuningProblem.{name}", v)
         ej.check_nonnegative("NetworkTuningProblem.effort_weight", effort_weight)
-        pair = GAIN_NAMES[law]
-        names = pair if shared else tuple(f"{n}.{g}" for n in network.source_nodes for g in pair)
-        lo, hi = bounds
+        fields = fields + (("omega",) if tune_filter else ())
+        kinds = {"KI": integral_bounds, "omega": filter_bounds}
+        box = [kinds.get(f, bounds) for f in fields]
+        for f, b in zip(fields, box):
+            if len(b) != 2 or not (0 < float(b[0]) < float(b[1]) < np.inf):
+                raise ValueError(f"NetworkTuningProblem: the bounds of {f} must be (lower, "
+                                 f"upper) with 0 < lower < upper < inf, got {b}")
+        if shared:
+            names = fields
+        else:
+            names = tuple(f"{n}.{g}" for n in network.source_nodes for g in fields)
+            box = box * len(network.source_nodes)
         self.network, self.horizon, self.band = network, float(horizon), float(band)
         self.effort_weight, self.shared = float(effort_weight), bool(shared)
-        self.gain_map = GainMap(names, jnp.full(len(names), float(lo)),
-                                jnp.full(len(names), float(hi)), projected=projected_bounds)
+        self.tune_filter = tune_filter
+        self.gain_map = GainMap(names, jnp.asarray([float(b[0]) for b in box]),
+                                jnp.asarray([float(b[1]) for b in box]),
+                                projected=projected_bounds)
         self.rtol, self.atol, self.max_steps = rtol, atol, max_steps
         self.chunk_size, self.devices, self.gradient = chunk_size, devices, gradient
         if communication is not None and not isinstance(communication, ej.Sampled):
@@ -151,32 +208,54 @@ class NetworkTuningProblem(eqx.Module):
         return self.gain_map.names
 
     @property
-    def _pair(self):
-        return GAIN_NAMES[type(self.network.sources.controller)]
+    def fields(self) -> tuple[str, ...]:
+        """What is tuned at each source, in order (`K1`, `K2`, then `KI`, `omega` where
+        tuned)."""
+        return _law_fields(self.network.sources.controller)[0] + (
+            ("omega",) if self.tune_filter else ())
+
+    def _leaves(self, net):
+        """The tuned leaves of `net`, in `fields` order (each per source or a scalar)."""
+        c = net.sources.controller
+        leaves = [_get(c, p) for p in _law_fields(c)[1]]
+        if self.tune_filter:
+            leaves.append(net.draw_filter.omega)
+        return leaves
 
     def gains(self, network=None):
-        """The gains of `network` (default the problem's), in `gain_names` order."""
-        c = (self.network if network is None else network).sources.controller
-        a, b = (jnp.asarray(getattr(c, g), float) for g in self._pair)
+        """The parameters of `network` (default the problem's), in `gain_names` order."""
+        net = self.network if network is None else network
+        s = len(net.source_nodes)
+        cols = [jnp.broadcast_to(jnp.asarray(a, float), (s,)) for a in self._leaves(net)]
         if self.shared:
-            return jnp.stack([a[0], b[0]])
-        return jnp.stack([a, b], axis=1).ravel()
+            return jnp.stack([c[0] for c in cols])
+        return jnp.stack(cols, axis=1).ravel()
 
     def network_with(self, gains) -> ej.Network:
-        """The network with every source's gains replaced by `gains`."""
+        """The network with every source's tuned parameters replaced by `gains`."""
         gains = jnp.asarray(gains, float)
-        s = len(self.network.source_nodes)
-        pairs = jnp.broadcast_to(gains, (s, 2)) if self.shared else gains.reshape(s, 2)
-        g1, g2 = self._pair
-        return eqx.tree_at(
-            lambda n: (getattr(n.sources.controller, g1), getattr(n.sources.controller, g2)),
-            self.network, (pairs[:, 0], pairs[:, 1]))
+        s, m = len(self.network.source_nodes), len(self.fields)
+        cols = jnp.broadcast_to(gains, (s, m)) if self.shared else gains.reshape(s, m)
+        c_paths = _law_fields(self.network.sources.controller)[1]
 
-    def sample_cost(self, theta, profile, adjoint=None):
-        """`(cost, terms, status)` of one profile at parameters `theta`."""
-        net = self.network_with(self.gain_map.to_gains(theta)).with_load_steps(
-            profile.amplitude, profile.t_step, profile.rate)
-        y0 = net.initial_state()
+        def where(n):
+            c = n.sources.controller
+            out = [_get(c, p) for p in c_paths]
+            if self.tune_filter:
+                out.append(n.draw_filter.omega)
+            return tuple(out)
+
+        return eqx.tree_at(where, self.network, tuple(cols[:, j] for j in range(m)))
+
+    def _cost(self, net, profile, adjoint=None, final=False):
+        """`(cost, terms, status)` of `net` on one profile; with `final`, also the node
+        voltages at the horizon and where the sample should settle."""
+        if isinstance(profile, ej.NetworkScenarios):
+            net = profile.network(net)
+            y0 = profile.initial_state(net)
+        else:
+            net = net.with_load_steps(profile.amplitude, profile.t_step, profile.rate)
+            y0 = net.initial_state()
         kw = dict(stepsize_controller=ej.default_stepsize_controller(self.rtol, self.atol),
                   max_steps=self.max_steps, solver=self.solver,
                   adjoint=dfx.ForwardMode() if adjoint is None else adjoint)
@@ -190,4 +269,42 @@ class NetworkTuningProblem(eqx.Module):
         tracking = jnp.mean(q[:, names.index("tracking")]) / scale
         effort = jnp.mean(q[:, names.index("effort")]) / scale
         cost = tracking + self.effort_weight * effort
-        return cost, {"tracking": tracking, "effort": effort}, sol.status
+        out = cost, {"tracking": tracking, "effort": effort}, sol.status
+        if final:
+            y_end = jax.tree.map(lambda a: a[-1], sol.ys)
+            out += (net.voltages(y_end), net.voltages(net.equilibrium(self.horizon)[0]))
+        return out
+
+    def sample_cost(self, theta, profile, adjoint=None):
+        """`(cost, terms, status)` of one profile at parameters `theta`."""
+        return self._cost(self.network_with(self.gain_map.to_gains(theta)), profile, adjoint)
+
+    def evaluate(self, profiles, network=None) -> dict:
+        """Per profile, `network` (default the problem's as it stands; any network of the
+        same nodes whose sources run controllers, V–I droop included) under this
+        problem's cost, horizon and communication. NumPy arrays:
+
+        - `cost`: the cost (NaN where the sample stopped);
+        - `status`: its `energyjax.Status`;
+        - `final`: the worst node's relative deviation at the horizon from where the
+          sample should settle (its steady state at its final loads and line
+          resistances, every source at its reference: `Network.equilibrium`); NaN where
+          it stopped. Droop settles below its references by design, and that is in it.
+        """
+        net = self.network if network is None else network
+        if not isinstance(net, ej.Network) or not net.controlled:
+            raise TypeError("NetworkTuningProblem.evaluate needs a Network whose sources "
+                            "run controllers")
+        if net.nodes != self.network.nodes:
+            raise ValueError(f"NetworkTuningProblem.evaluate: the network's nodes "
+                             f"{net.nodes} are not the problem's {self.network.nodes}")
+
+        def one(p):
+            c, _, st, v_end, settled = self._cost(net, p, final=True)
+            ok = st == ej.Status.OK
+            dev = jnp.max(jnp.abs(v_end - settled) / jnp.abs(settled))
+            return dict(cost=jnp.where(ok, c, jnp.nan), status=st,
+                        final=jnp.where(ok, dev, jnp.nan))
+
+        fn = ej.chunked_vmap(one, self.chunk_size, devices=self.devices)
+        return {k: np.asarray(v) for k, v in fn(profiles).items()}

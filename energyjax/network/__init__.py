@@ -12,6 +12,9 @@
 - `_metrics.py`: `network_metrics`, per node and network-wide, from a run.
 - `_stability.py`: `network_modes`, the linearised network's modes, the node each lives
   on, and the transient amplification of the node voltages.
+- `_scenarios.py`: `NetworkScenarios` and `network_scenarios`, seeded disturbed runs
+  (load steps, parameter spread, a trip or an unplug, off-reference starts) shared by
+  the Monte Carlo, the benchmarks and the network tuner.
 - `_cases.py`: the case library. `ring4`, the Baran-Wu feeder `case33bw` (read through
   pandapower) with its `Case33bwOptions`, and seeded random `synthetic_network`s.
 
@@ -34,5 +37,8 @@ from ._model import Sampled as Sampled
 from ._model import Source as Source
 from ._model import Trip as Trip
 from ._solve import NetworkSolution as NetworkSolution
+from ._scenarios import EVENT_KINDS as EVENT_KINDS
+from ._scenarios import NetworkScenarios as NetworkScenarios
+from ._scenarios import network_scenarios as network_scenarios
 from ._stability import NetworkModes as NetworkModes
 from ._stability import network_modes as network_modes

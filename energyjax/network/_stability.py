@@ -16,7 +16,9 @@ operating point can grow to.
 
 import dataclasses
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 from jax.flatten_util import ravel_pytree
@@ -67,6 +69,24 @@ class NetworkModes:
         return out
 
 
+@eqx.filter_jit
+def _linearisation(network, t, y, rates):
+    """`(A, C)`: the Jacobian of the network's vector field in its non-passive states and
+    the node voltages' rows, at `(t, y)`. Compiled once per network structure (its gains
+    and loads are traced), so a sweep over gains or operating points compiles once."""
+    dyn = {k: v for k, v in y.items() if k not in _PASSIVE}
+    z0, unravel = ravel_pytree(dyn)
+
+    def field(z):
+        out = network.vector_field(t, dict(y, **unravel(z)), rates=rates)
+        return ravel_pytree({k: out[k] for k in dyn})[0]
+
+    def volts(z):
+        return network.voltages(dict(y, **unravel(z)))
+
+    return jax.jacfwd(field)(z0), jax.jacfwd(volts)(z0)
+
+
 def network_modes(network, y=None, t=0.0, *, rates=True, horizon=None,
                   n_times=240) -> NetworkModes:
     """The linearised `network` at the state `y` (default `network.initial_state(t)`,
@@ -78,17 +98,7 @@ def network_modes(network, y=None, t=0.0, *, rates=True, horizon=None,
     values only (an analysis, not traced)."""
     y = network.initial_state(t) if y is None else network.check_state(y, name="y")
     dyn = {k: v for k, v in y.items() if k not in _PASSIVE}
-    z0, unravel = ravel_pytree(dyn)
-
-    def field(z):
-        out = network.vector_field(t, dict(y, **unravel(z)), rates=rates)
-        return ravel_pytree({k: out[k] for k in dyn})[0]
-
-    def volts(z):
-        return network.voltages(dict(y, **unravel(z)))
-
-    A = np.asarray(jax.jit(jax.jacfwd(field))(z0))
-    C = np.asarray(jax.jacfwd(volts)(z0))
+    A, C = (np.asarray(m) for m in _linearisation(network, jnp.asarray(t, float), y, rates))
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(C))):
         raise ValueError("network_modes: the linearisation is not finite at this state (a "
                          "map back at its singularity, a node at zero voltage?)")
@@ -109,9 +119,10 @@ def network_modes(network, y=None, t=0.0, *, rates=True, horizon=None,
             horizon = min(5.0 / -ev.real.max(), 1e3)
         times = np.concatenate([[0.0], np.geomspace(1e-6, max(float(horizon), 2e-6),
                                                     int(n_times))])
-        gains = [np.linalg.norm(C @ scipy.linalg.expm(A * s) @ B, 2) for s in times]
+        responses = [C @ scipy.linalg.expm(A * s) @ B for s in times]
+        gains = [np.linalg.norm(m, 2) for m in responses]
         k = int(np.argmax(gains))
-        u, _, vt = np.linalg.svd(C @ scipy.linalg.expm(A * times[k]) @ B)
+        u, _, vt = np.linalg.svd(responses[k])
         peak, when, where = float(gains[k]), float(times[k]), network.nodes[
             int(np.argmax(np.abs(u[:, 0])))]
         worst = vt[0] * np.sign(vt[0][np.argmax(np.abs(vt[0]))])

@@ -1,0 +1,157 @@
+"""The networked energy law tuned through a 1 ms link, against the paper's law, V–I
+droop and the untuned remedies, on the same disturbed samples.
+
+    python benchmarks/network_tuned.py [--cases ring4] [--samples 64] [--train 8]
+        [--val 8] [--horizon 0.5] [--steps 10] [--out benchmarks/results/network_tuned.json]
+        [--resume]
+
+Per case:
+
+- the law tuned: every source runs integral action around FBLC (`IntegralAction`), its
+  draw through a second-order low-pass (`DrawFilter`) and a handover to the
+  proportional law near the map back's singularity (`Handover`, 0.5 A); one shared set
+  of K1, K2, K_I and the filter's bandwidth omega, tuned with `tuning.tune` (L-BFGS,
+  forward sensitivities) on `--train` samples, guarded by `--val` others, from the
+  untuned remedies' values (K1 = K2 = 10, K_I = 10/s, omega = 1e4 rad/s);
+- the samples (`energyjax.network_scenarios`, seeds 0, 1 and 2 for train, validation
+  and test): every node's load steps by up to ±30 % of its load, the sources' R, L, C
+  within ±10 %, in two thirds a random line tripped (100×) or a source's node unplugged
+  for 0.3 of the horizon, every source started up to ±0.5 V off;
+- on the `--samples` test samples, every law through the same link: the paper's law
+  (FBLC, K1 = K2 = 10, the raw draw and rates), V–I droop (0.02 ohm), the remedies
+  untuned and tuned. Per law: the share that ran to the end, the share that ended with
+  every node within ±1 % of where it should settle, the worst final deviation, the mean
+  and the worst cost among those that ran (`NetworkTuningProblem.evaluate`).
+
+Each case's tuning is checkpointed (`<out>.<case>.ckpt.json`) and every finished cell
+is written at once, so a killed run resumes (`--resume`) where it stopped.
+"""
+
+import argparse
+import json
+import os
+import time
+
+import jax
+import numpy as np
+
+import energyjax as ej
+import energyjax.tuning as tn
+from energyjax.io import dumps, provenance
+
+K1 = K2 = 10.0
+KI = 10.0
+OMEGA = 1e4
+DROOP_R = 0.02
+HANDOVER_WIDTH = 0.5
+PERIOD = 1e-3
+
+CASES = {
+    "ring4": lambda law: ej.ring4(controller=law),
+    "ring4-0.05": lambda law: ej.ring4(controller=law, R=0.05),
+    "synthetic10": lambda law: ej.synthetic_network(10, seed=0, controller=law),
+}
+
+
+def remedies(make):
+    net = make(ej.IntegralAction(ej.FeedbackLinearization(K1, K2), KI))
+    return net.with_draw_filter(ej.DrawFilter(OMEGA)).with_handover(
+        ej.Handover(ej.Proportional(), HANDOVER_WIDTH))
+
+
+def summarise(ev):
+    ran = ev["status"] == ej.Status.OK
+    inside = ran & (ev["final"] <= 0.01)
+    return dict(
+        samples=int(ran.size), ran=float(ran.mean()), within_1pct=float(inside.mean()),
+        worst_final_pct=float(100 * np.nanmax(ev["final"])) if ran.any() else None,
+        mean_cost=float(np.nanmean(ev["cost"])) if ran.any() else None,
+        worst_cost=float(np.nanmax(ev["cost"])) if ran.all() else None,
+        stops={ej.status_name(int(c)): int(np.sum(ev["status"] == c))
+               for c in np.unique(ev["status"]) if c != ej.Status.OK},
+        per_sample=dict(status=[ej.status_name(int(s)) for s in ev["status"]],
+                        cost=[None if not np.isfinite(c) else float(c) for c in ev["cost"]],
+                        final_pct=[None if not np.isfinite(f) else float(100 * f)
+                                   for f in ev["final"]]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cases", default="ring4")
+    ap.add_argument("--samples", type=int, default=64)
+    ap.add_argument("--train", type=int, default=8)
+    ap.add_argument("--val", type=int, default=8)
+    ap.add_argument("--horizon", type=float, default=0.5)
+    ap.add_argument("--steps", type=int, default=10, help="tuning iterations at most")
+    ap.add_argument("--chunk", type=int, default=8)
+    ap.add_argument("--out", default="benchmarks/results/network_tuned.json")
+    ap.add_argument("--resume", action="store_true")
+    args = ap.parse_args()
+    jax.config.update("jax_enable_x64", True)
+    meta = dict(provenance(), **{k: v for k, v in vars(args).items() if k not in ("resume",)},
+                K1=K1, K2=K2, KI=KI, omega=OMEGA, droop_R=DROOP_R,
+                handover_width=HANDOVER_WIDTH, period=PERIOD,
+                command="python benchmarks/network_tuned.py")
+    rows = []
+    if args.resume and os.path.exists(args.out):
+        with open(args.out) as fh:
+            rows = json.load(fh)["rows"]
+    have = {(r["case"], r["law"]) for r in rows}
+
+    def save():
+        tmp = args.out + ".tmp"
+        with open(tmp, "w") as fh:
+            fh.write(dumps(dict(meta=meta, rows=rows), indent=1))
+        os.replace(tmp, args.out)
+
+    comm = ej.Sampled(PERIOD)
+    for case in args.cases.split(","):
+        make = CASES[case]
+        net = remedies(make)
+        prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=True, tune_filter=True,
+                                       communication=comm, chunk_size=args.chunk)
+        kw = dict(horizon=args.horizon, offset=0.5)
+        train = ej.network_scenarios(net, args.train, seed=0, **kw)
+        val = ej.network_scenarios(net, args.val, seed=1, **kw)
+        test = ej.network_scenarios(net, args.samples, seed=2, **kw)
+        tuned_row = next((r for r in rows if (r["case"], r["law"]) == (case, "tuned")), None)
+        if tuned_row is None:
+            start = time.perf_counter()
+            res = tn.tune(prob, train, val, options=tn.TuneOptions(max_steps=args.steps),
+                          checkpoint=args.out.removesuffix(".json") + f".{case}.ckpt.json",
+                          resume=args.resume, fingerprint=dict(case=case, **meta),
+                          verbose=True)
+            tuning = dict(gains=dict(zip(res.names, map(float, res.gains))),
+                          initial=dict(zip(res.names, map(float, res.initial_gains))),
+                          stop_reason=res.stop_reason, steps=res.steps, **res.passes,
+                          accepted=[dict(train_cost=h["train_cost"], val_cost=h["val_cost"])
+                                    for h in res.history if h["accepted"]],
+                          wall_s=time.perf_counter() - start)
+            gains = res.gains
+        else:
+            tuning = tuned_row["tuning"]
+            gains = np.asarray([tuning["gains"][n] for n in prob.gain_names])
+        laws = {
+            "paper": make(ej.FeedbackLinearization(K1, K2)),
+            "droop": make(ej.VoltageDroop(DROOP_R)),
+            "remedies": net,
+            "tuned": prob.network_with(gains),
+        }
+        for name, law_net in laws.items():
+            if (case, name) in have:
+                continue
+            start = time.perf_counter()
+            ev = prob.evaluate(test, law_net)
+            row = dict(case=case, law=name, wall_s=time.perf_counter() - start,
+                       **summarise(ev))
+            if name == "tuned":
+                row["tuning"] = tuning
+            rows.append(row)
+            save()
+            jax.clear_caches()
+            print(case, name, {k: row[k] for k in ("ran", "within_1pct", "worst_final_pct",
+                                                  "mean_cost", "worst_cost")}, flush=True)
+
+
+if __name__ == "__main__":
+    main()
