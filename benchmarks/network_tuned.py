@@ -17,7 +17,9 @@ Per case:
   and test): every node's load steps by up to ±30 % of its load, the sources' R, L, C
   within ±10 %, in two thirds a random line tripped (100×) or a source's node unplugged
   for 0.3 of the horizon, every source started up to ±0.5 V off;
-- on the `--samples` test samples, every law through the same link: the paper's law
+- on the `--samples` test samples, every law through the same link (and, read off the
+  model at the undisturbed steady state, its stability, slowest mode and transient
+  amplification, `network_modes`): the paper's law
   (FBLC, K1 = K2 = 10, the raw draw and rates), V–I droop (0.02 ohm), the remedies
   untuned and tuned. Per law: the share that ran to the end, the share that ended with
   every node within ±1 % of where it should settle, the worst final deviation, the mean
@@ -59,6 +61,18 @@ def remedies(make):
         ej.Handover(ej.Proportional(), HANDOVER_WIDTH))
 
 
+def modes(net):
+    """The law's linearisation at the undisturbed steady state (ideal communication)."""
+    try:
+        m = ej.network_modes(net)
+    except ValueError as e:
+        return dict(error=str(e))
+    return dict(stable=m.stable, slowest=m.slowest.real, slowest_node=m.slowest_node,
+                least_damped=[m.least_damped.real, m.least_damped.imag],
+                damping=m.damping, transient_peak=m.transient_peak,
+                eigenvector_condition=m.eigenvector_condition)
+
+
 def summarise(ev):
     ran = ev["status"] == ej.Status.OK
     inside = ran & (ev["final"] <= 0.01)
@@ -96,9 +110,9 @@ def main():
     if args.resume and os.path.exists(args.out):
         with open(args.out) as fh:
             rows = json.load(fh)["rows"]
-    have = {(r["case"], r["law"]) for r in rows}
 
-    def save():
+    def save():  # after every cell, atomically; `cases` names every case in the file
+        meta["cases"] = ",".join(dict.fromkeys(r["case"] for r in rows))
         tmp = args.out + ".tmp"
         with open(tmp, "w") as fh:
             fh.write(dumps(dict(meta=meta, rows=rows), indent=1))
@@ -138,12 +152,16 @@ def main():
             "tuned": prob.network_with(gains),
         }
         for name, law_net in laws.items():
-            if (case, name) in have:
+            done = next((r for r in rows if (r["case"], r["law"]) == (case, name)), None)
+            if done is not None:
+                if "modes" not in done:  # a row of a run before the modes were read
+                    done["modes"] = modes(law_net)
+                    save()
                 continue
             start = time.perf_counter()
             ev = prob.evaluate(test, law_net)
             row = dict(case=case, law=name, wall_s=time.perf_counter() - start,
-                       **summarise(ev))
+                       **summarise(ev), modes=modes(law_net))
             if name == "tuned":
                 row["tuning"] = tuning
             rows.append(row)

@@ -1776,6 +1776,117 @@ def _remedy_samples(doc):
     return str(doc["meta"]["samples"])
 
 
+# ----------------------------------------------- the networked law tuned through the link
+
+TUNED_LAWS = ("paper", "droop", "remedies", "tuned")
+
+
+def _tuned_row(doc, case, law):
+    for row in doc["rows"]:
+        if (row["case"], row["law"]) == (case, law):
+            return row
+    raise KeyError(f"network_tuned: no row {case}, {law}")
+
+
+def _tuned_figure(case, law, field):
+    def fig(doc):
+        row = _tuned_row(doc, case, law)
+        if field == "ran":
+            return f"{round(100 * row['ran'])} %"
+        if field == "within":
+            return f"{round(100 * row['within_1pct'])} %"
+        if field == "worst":
+            return "–" if row["worst_final_pct"] is None else num(row["worst_final_pct"]) + " %"
+        if field == "mean":
+            return "–" if row["mean_cost"] is None else num(row["mean_cost"], 3)
+        if field == "worstcost":
+            if row["worst_cost"] is None:
+                return "–" if row["mean_cost"] is None else "a sample stopped"
+            return num(row["worst_cost"], 3)
+        if field == "stops":
+            return ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in row["stops"].items()) or "none"
+        m = row["modes"]
+        if field == "peak":
+            return "unstable" if not m["stable"] else num(m["transient_peak"], 3)
+        if field == "slowest":
+            return num(m["slowest"], 3)
+        if field == "slowestnode":
+            return m["slowest_node"]
+        if field == "cond":
+            return sci(m["eigenvector_condition"])
+        raise KeyError(field)
+
+    return fig
+
+
+def _tuned_gains(case, what):
+    def fig(doc):
+        t = _tuned_row(doc, case, "tuned")["tuning"]
+        g = t["gains"] if what == "gains" else t["initial"]
+        units = {"KI": "/s", "omega": " rad/s"}
+        return ", ".join(f"{n.replace('omega', 'ω')} = {num(v, 3)}{units.get(n, '')}"
+                         for n, v in g.items())
+    return fig
+
+
+def _tuned_run(case, what):
+    def fig(doc):
+        t = _tuned_row(doc, case, "tuned")["tuning"]
+        if what == "steps":
+            return str(t["steps"])
+        if what == "stop":
+            return t["stop_reason"]
+        if what == "train":
+            a = t["accepted"]
+            return f"{num(a[0]['train_cost'], 3)} → {num(a[-1]['train_cost'], 3)}"
+        if what == "val":
+            a = t["accepted"]
+            return f"{num(a[0]['val_cost'], 3)} → {num(a[-1]['val_cost'], 3)}"
+        if what == "wall":
+            return f"{round(t['wall_s'] / 60)} min"
+        raise KeyError(what)
+    return fig
+
+
+for _case in ("ring4", "ring4-0.05", "synthetic10"):
+    for _law in TUNED_LAWS:
+        for _field in ("ran", "within", "worst", "mean", "worstcost", "stops", "peak",
+                       "slowest", "slowestnode", "cond"):
+            figure(f"tuned_{_case}_{_law}_{_field}")(_tuned_figure(_case, _law, _field))
+    for _what in ("gains", "initial"):
+        figure(f"tuned_{_case}_{_what}")(_tuned_gains(_case, _what))
+    for _what in ("steps", "stop", "train", "val", "wall"):
+        figure(f"tuned_{_case}_{_what}")(_tuned_run(_case, _what))
+
+
+def _tuned_ratio(case, law, field):
+    def fig(doc):
+        a, b = _tuned_row(doc, case, law), _tuned_row(doc, case, "tuned")
+        key = "mean_cost" if field == "mean" else "worst_cost"
+        if a[key] is None or b[key] is None:
+            return "–"
+        return num(a[key] / b[key]) + "×"
+    return fig
+
+
+for _case in ("ring4", "ring4-0.05", "synthetic10"):
+    for _law in ("droop", "remedies"):
+        for _field in ("mean", "worst"):
+            figure(f"tuned_{_case}_vs_{_law}_{_field}")(_tuned_ratio(_case, _law, _field))
+
+
+@figure("tuned_test")
+def _tuned_test(doc):
+    return str(doc["meta"]["samples"])
+
+
+@figure("tuned_sizes")
+def _tuned_sizes(doc):
+    m = doc["meta"]
+    return (f"{m['train']} training and {m['val']} validation samples, "
+            f"{m['samples']} test samples of {m['horizon']:g} s")
+
+
 # ------------------------------------------------------------------ the site's copy
 
 #: BENCHMARKS.md (the repository's page) and its copy for the documentation site
