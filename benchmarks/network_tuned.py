@@ -23,7 +23,9 @@ Per case:
   (FBLC, K1 = K2 = 10, the raw draw and rates), V–I droop (0.02 ohm), the remedies
   untuned and tuned. Per law: the share that ran to the end, the share that ended with
   every node within ±1 % of where it should settle, the worst final deviation, the mean
-  and the worst cost among those that ran (`NetworkTuningProblem.evaluate`).
+  and the worst cost among those that ran (`NetworkTuningProblem.evaluate`), and how
+  many of the samples it missed (stopped, or ended outside ±1 %) are samples whose event
+  leaves a load with no source (`NetworkScenarios.islanded`), which no law can hold.
 
 Each case's tuning is checkpointed (`<out>.<case>.ckpt.json`) and every finished cell
 is written at once, so a killed run resumes (`--resume`) where it stopped.
@@ -71,6 +73,19 @@ def modes(net):
                 least_damped=[m.least_damped.real, m.least_damped.imag],
                 damping=m.damping, transient_peak=m.transient_peak,
                 eigenvector_condition=m.eigenvector_condition)
+
+
+def events(test, net, row):
+    """Each test sample's event in words and the loads it leaves with no source, and
+    how many of the samples that stopped or ended outside the band are those."""
+    islanded = test.islanded(net)
+    status = row["per_sample"]["status"]
+    final = row["per_sample"]["final_pct"]
+    missed = [i for i, (s, f) in enumerate(zip(status, final)) if s != "ok" or f > 1.0]
+    return dict(islanded=[list(x) for x in islanded],
+                event=[test.describe(net, i) for i in range(len(test))],
+                missed=len(missed), missed_islanded=sum(bool(islanded[i]) for i in missed),
+                islanding=sum(bool(x) for x in islanded))
 
 
 def summarise(ev):
@@ -153,15 +168,18 @@ def main():
         }
         for name, law_net in laws.items():
             done = next((r for r in rows if (r["case"], r["law"]) == (case, name)), None)
-            if done is not None:
-                if "modes" not in done:  # a row of a run before the modes were read
+            if done is not None:  # filled in where a row predates a field
+                if "modes" not in done:
                     done["modes"] = modes(law_net)
-                    save()
+                if "islanded" not in done:
+                    done.update(events(test, net, done))
+                save()
                 continue
             start = time.perf_counter()
             ev = prob.evaluate(test, law_net)
             row = dict(case=case, law=name, wall_s=time.perf_counter() - start,
                        **summarise(ev), modes=modes(law_net))
+            row.update(events(test, net, row))
             if name == "tuned":
                 row["tuning"] = tuning
             rows.append(row)

@@ -1805,6 +1805,11 @@ def _tuned_figure(case, law, field):
             return num(row["worst_cost"], 3)
         if field == "stops":
             return ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in row["stops"].items()) or "none"
+        if field == "missed":
+            return (f"{row['missed']} ({row['missed_islanded']} of them leave a load with "
+                    f"no source)") if row["missed"] else "0"
+        if field == "islanding":
+            return str(row["islanding"])
         m = row["modes"]
         if field == "peak":
             return "unstable" if not m["stable"] else num(m["transient_peak"], 3)
@@ -1851,7 +1856,7 @@ def _tuned_run(case, what):
 for _case in ("ring4", "ring4-0.05", "synthetic10"):
     for _law in TUNED_LAWS:
         for _field in ("ran", "within", "worst", "mean", "worstcost", "stops", "peak",
-                       "slowest", "slowestnode", "cond"):
+                       "slowest", "slowestnode", "cond", "missed", "islanding"):
             figure(f"tuned_{_case}_{_law}_{_field}")(_tuned_figure(_case, _law, _field))
     for _what in ("gains", "initial"):
         figure(f"tuned_{_case}_{_what}")(_tuned_gains(_case, _what))

@@ -921,3 +921,24 @@ def test_validation_at_the_end_only_evaluates_it_once_at_the_tuned_gains(monkeyp
         tn.TuneOptions(validation="end", improvement_on="validation")
     with pytest.raises(ValueError, match="validation must be 'steps' or 'end'"):
         tn.TuneOptions(validation="every")
+
+
+def test_a_trial_that_rescues_a_failed_sample_is_not_held_to_the_larger_mean():
+    """The mean over a set whose failed samples fell takes in the samples it left out
+    before: a trial that rescues one is accepted on its failures, not rejected because
+    the rescued sample's cost lifts the mean; with the failures unchanged the costs are
+    compared as before."""
+    import energyjax.tuning._optimise as opt
+
+    options = tn.TuneOptions()
+    ev = dict(train_cost=1.0, train_failed=0, val_cost=0.05, val_failed=1)
+    rescued = dict(train_cost=0.5, train_failed=0, val_cost=0.12, val_failed=0)
+    assert opt._rejection(options, ev, rescued, slope=-1.0) is None
+    worse = dict(rescued, val_failed=1)
+    assert opt._rejection(options, ev, worse, slope=-1.0) == "the validation cost rose"
+    train_rescued = dict(train_cost=1.5, train_failed=0, val_cost=0.04, val_failed=1)
+    assert opt._rejection(options, dict(ev, train_failed=1), train_rescued, slope=-1.0) is None
+    assert opt._rejection(options, ev, train_rescued, slope=-1.0) == \
+        "the train cost did not fall by the Armijo rule"
+    assert opt._rejection(options, ev, dict(rescued, train_failed=2), slope=-1.0) == \
+        "failed samples rose (1 -> 2)"

@@ -9,7 +9,9 @@ failure count (train + validation) did not rise and the train cost is finite;
 with `require_descent` (set it for L-BFGS) the train cost must also fall by the Armijo
 rule (`armijo`), which makes the backtracking a line search, and a proposed direction
 that does not descend (∇J·Δ ≥ 0: L-BFGS after a pair of negative curvature) restarts the
-optimiser's state at θ. A
+optimiser's state at θ. A set whose failed samples fell is not held to its cost (its
+mean now takes in the samples that failed before, often its largest): fewer failures
+there count as better. A
 rejected step halves $s$ and retries from $\theta$ with the same optimiser state
 (so the same direction); an accepted one doubles $s$ back towards 1. A retry is a
 backtrack: its train and validation costs are evaluated first (value only), and the
@@ -313,11 +315,15 @@ def _rejection(options, ev, new, slope):
     fails_new = new["train_failed"] + new["val_failed"]
     if fails_new > fails_old:
         return f"failed samples rose ({fails_old} -> {fails_new})"
-    if options.require_descent and not (
+    # A set with fewer failed samples than before is better whatever its mean: the mean
+    # now takes in samples it left out (a rescued sample's cost is often the largest),
+    # so it is not compared with the old one.
+    if options.require_descent and new["train_failed"] >= ev["train_failed"] and not (
             new["train_cost"] < ev["train_cost"]
             and new["train_cost"] <= ev["train_cost"] + options.armijo * slope):
         return "the train cost did not fall by the Armijo rule"
-    if validated and new["val_cost"] > ev["val_cost"] * (1 + options.val_tol):
+    if (validated and new["val_failed"] >= ev["val_failed"]
+            and new["val_cost"] > ev["val_cost"] * (1 + options.val_tol)):
         return "the validation cost rose"
     return None
 
