@@ -1740,15 +1740,24 @@ def _remedy_row(doc, case, law, comm):
     raise KeyError(f"network_remedies: no row {case}, {law}, {comm}")
 
 
+def _batch_cell(row, field):
+    """A Monte Carlo row's share that ran, share within ±1 % or worst final deviation
+    (the remedies' and the tuned law's rows alike); `None` for another field."""
+    if field == "ran":
+        return f"{round(100 * row['ran'])} %"
+    if field == "within":
+        return f"{round(100 * row['within_1pct'])} %"
+    if field == "worst":
+        return "–" if row["worst_final_pct"] is None else num(row["worst_final_pct"]) + " %"
+    return None
+
+
 def _remedy_figure(case, law, comm, field):
     def fig(doc):
         row = _remedy_row(doc, case, law, comm)
-        if field == "ran":
-            return f"{round(100 * row['ran'])} %"
-        if field == "within":
-            return f"{round(100 * row['within_1pct'])} %"
-        if field == "worst":
-            return "–" if row["worst_final_pct"] is None else num(row["worst_final_pct"]) + " %"
+        cell = _batch_cell(row, field)
+        if cell is not None:
+            return cell
         if field == "rms":
             return "–" if row["mean_rms_mV"] is None else num(row["mean_rms_mV"]) + " mV"
         modes = _remedy_row(doc, case, law, "ideal")["modes"]
@@ -1791,12 +1800,9 @@ def _tuned_row(doc, case, law):
 def _tuned_figure(case, law, field):
     def fig(doc):
         row = _tuned_row(doc, case, law)
-        if field == "ran":
-            return f"{round(100 * row['ran'])} %"
-        if field == "within":
-            return f"{round(100 * row['within_1pct'])} %"
-        if field == "worst":
-            return "–" if row["worst_final_pct"] is None else num(row["worst_final_pct"]) + " %"
+        cell = _batch_cell(row, field)
+        if cell is not None:
+            return cell
         if field == "mean":
             return "–" if row["mean_cost"] is None else num(row["mean_cost"], 3)
         if field == "worstcost":
@@ -1808,13 +1814,20 @@ def _tuned_figure(case, law, field):
         if field == "missed":
             return (f"{row['missed']} ({row['missed_islanded']} of them leave a load with "
                     f"no source)") if row["missed"] else "0"
+        if field == "missedshort":
+            return f"{row['missed']} ({row['missed_islanded']})"
         if field == "islanding":
             return str(row["islanding"])
         m = row["modes"]
+        # a mode at exactly 0 that moves no node's voltage: a controller state held
+        # still (integral action frozen by the handover's share), not a growing one
+        held = not m["stable"] and m["slowest"] == 0 and m["slowest_node"] is None
         if field == "peak":
-            return "unstable" if not m["stable"] else num(m["transient_peak"], 3)
+            if m["stable"]:
+                return num(m["transient_peak"], 3)
+            return "marginal" if held else "unstable"
         if field == "slowest":
-            return num(m["slowest"], 3)
+            return "0 (a held state)" if held else num(m["slowest"], 3)
         if field == "slowestnode":
             return m["slowest_node"]
         if field == "cond":
@@ -1856,7 +1869,8 @@ def _tuned_run(case, what):
 for _case in ("ring4", "ring4-0.05", "synthetic10"):
     for _law in TUNED_LAWS:
         for _field in ("ran", "within", "worst", "mean", "worstcost", "stops", "peak",
-                       "slowest", "slowestnode", "cond", "missed", "islanding"):
+                       "slowest", "slowestnode", "cond", "missed", "missedshort",
+                       "islanding"):
             figure(f"tuned_{_case}_{_law}_{_field}")(_tuned_figure(_case, _law, _field))
     for _what in ("gains", "initial"):
         figure(f"tuned_{_case}_{_what}")(_tuned_gains(_case, _what))
