@@ -3,7 +3,10 @@ r"""Tuning the energy laws of every source of a DC network jointly.
 `NetworkTuningProblem` has what `tune`, `batch_cost` and `batch_value_and_grad` use
 (`gain_map`, `gain_names`, `gains()`, `sample_cost`, `gradient`, `chunk_size`, `devices`),
 so the optimiser, its stopping rules, checkpoints and failed-sample masking are the
-single loop's. A profile (`NetworkProfiles`) is a load step at every node.
+single loop's. A profile is a load step at every node (`NetworkProfiles`) or a disturbed
+run of the Monte Carlo's (`energyjax.NetworkScenarios`: load steps, plant spread, a trip
+or an unplug, starts off the references). Besides the energy laws' gains it tunes
+integral action's `KI` and the draw filter's bandwidth where the network has them.
 
 The cost of one sample, with $T$ the horizon and $b$ the band:
 
