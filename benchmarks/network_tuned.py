@@ -3,7 +3,7 @@ droop and the untuned remedies, on the same disturbed samples.
 
     python benchmarks/network_tuned.py [--cases ring4] [--samples 64] [--train 8]
         [--val 8] [--horizon 0.5] [--steps 10] [--out benchmarks/results/network_tuned.json]
-        [--resume]
+        [--resume] [--tuned-from FILE]
 
 Per case:
 
@@ -115,9 +115,12 @@ def main():
     ap.add_argument("--chunk", type=int, default=8)
     ap.add_argument("--out", default="benchmarks/results/network_tuned.json")
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--tuned-from", default=None,
+                    help="a results file of this script: take each case's tuned gains from "
+                         "it instead of tuning (a larger test set on the same gains)")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
-    meta = dict(provenance(), **{k: v for k, v in vars(args).items() if k not in ("resume",)},
+    meta = dict(provenance(), **{k: v for k, v in vars(args).items() if k != "resume"},
                 K1=K1, K2=K2, KI=KI, omega=OMEGA, droop_R=DROOP_R,
                 handover_width=HANDOVER_WIDTH, period=PERIOD,
                 command="python benchmarks/network_tuned.py")
@@ -144,6 +147,10 @@ def main():
         val = ej.network_scenarios(net, args.val, seed=1, **kw)
         test = ej.network_scenarios(net, args.samples, seed=2, **kw)
         tuned_row = next((r for r in rows if (r["case"], r["law"]) == (case, "tuned")), None)
+        if tuned_row is None and args.tuned_from:
+            with open(args.tuned_from) as fh:
+                tuned_row = next(r for r in json.load(fh)["rows"]
+                                 if (r["case"], r["law"]) == (case, "tuned"))
         if tuned_row is None:
             start = time.perf_counter()
             res = tn.tune(prob, train, val, options=tn.TuneOptions(max_steps=args.steps),
