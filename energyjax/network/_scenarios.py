@@ -103,14 +103,16 @@ class NetworkScenarios(eqx.Module):
         has_source = np.zeros(n_nodes, bool)
         has_source[list(net.source_index)] = True
         loaded = np.abs(np.asarray(net.load_powers(0.0))) > 0
+        kinds, lines, nodes = (np.atleast_1d(np.asarray(a))
+                               for a in (self.kind, self.line, self.node))
         out = []
-        for i in range(len(self)):
-            k = int(self.kind[i])
+        for i in range(len(self)):  # NumPy values: no device round trip per sample
+            k = int(kinds[i])
             cut = set()
             if k == 1:
-                cut = {int(self.line[i])}
+                cut = {int(lines[i])}
             elif k == 2:
-                node = net.nodes[int(self.node[i])]
+                node = net.nodes[int(nodes[i])]
                 cut = {j for j, e in enumerate(ends) if node in e}
             if not cut:
                 out.append(())
