@@ -269,16 +269,25 @@ def simulate(
                   stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
                   interactions=interactions, adjoint=adjoint, map_tol=map_tol,
                   periods=_periods(digital, t0, t1))
-    # Called inside a trace (vmap, jit, a gradient) the body is traced in place: through its
-    # own jit, vmap would trace it and then batch the traced program a second time (the
-    # results are the same bits). Called on concrete values, the compiled program is cached.
-    if _traced((args, kwargs)):
+    # Called on concrete values, inside a jit or under a gradient, the body runs as one
+    # compiled program (cached): an eager `jax.grad` traced in place would compile each
+    # of the solve's inner programs and their transposes apart (192 compiles, 30 s for a
+    # four-parameter gradient of the RLC loop, against 26 s through the jit). Under vmap it
+    # is traced in place: through its own jit, vmap would trace it and then batch the
+    # traced program a second time (the results are the same bits).
+    if _vmapped((args, kwargs)):
         return _simulate_body(*args, **kwargs)
     return _simulate(*args, **kwargs)
 
 
 def _traced(tree) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
+
+
+def _vmapped(tree) -> bool:
+    # by the tracer's name: JAX keeps its batching tracer's class private. Were it renamed,
+    # vmap would go through the jit too, which costs time, not results.
+    return any(type(leaf).__name__ == "BatchTracer" for leaf in jax.tree.leaves(tree))
 
 
 def _one_of(name, positional, keyword_name, keyword):

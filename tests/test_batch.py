@@ -56,7 +56,8 @@ def test_vmapped_gradients_are_finite_when_samples_finish_at_different_steps():
         return sol.ys["q"][-1, 0]
 
     ks = jnp.array([0.5, 5.0, 500.0])
-    batched = jax.vmap(jax.grad(cost))(ks)
-    single = jnp.stack([jax.grad(cost)(k) for k in ks])
+    batched = jax.jit(jax.vmap(jax.grad(cost)))(ks)
+    grad = jax.jit(jax.grad(cost))
+    single = jnp.stack([grad(k) for k in ks])
     assert np.all(np.isfinite(np.asarray(batched)))
     np.testing.assert_allclose(batched, single, rtol=1e-9)

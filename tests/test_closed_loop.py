@@ -164,8 +164,11 @@ def test_paper_experiment_matches_scipy(case):
 
 
 def _fd_check(f, theta, rel=1e-4, h=1e-5):
+    # jitted, as a user would: an eager `jax.grad` through the solve compiles each of its
+    # inner programs' transposes apart (28 compiles against 7, about 40 % longer)
     theta = jnp.asarray(theta, dtype=float)
-    grad = np.asarray(jax.grad(f)(theta))
+    grad = np.asarray(jax.jit(jax.grad(f))(theta))
+    f = jax.jit(f)
     fd = []
     for k in range(theta.size):
         dh = h * max(1.0, abs(float(theta[k])))
