@@ -96,7 +96,7 @@ def _get(obj, path):
 
 
 class NetworkTuningProblem(eqx.Module):
-    """The sources' energy-law parameters of `network`, tuned jointly over
+    r"""The sources' energy-law parameters of `network`, tuned jointly over
     `NetworkProfiles` (load steps) or `energyjax.NetworkScenarios` (load steps, plant
     spread, trips, unplugs and off-reference starts: the Monte Carlo's samples).
 
@@ -122,6 +122,16 @@ class NetworkTuningProblem(eqx.Module):
       the energy laws reject the load steps almost exactly whatever their gains (the
       cost is flat); the gains matter through a sampled link.
 
+    - `slowest` [1/s] (FBLC only; default `None`, no bound): the slowest rate the law's
+      designed error mode may have. FBLC's energy error obeys
+      $\ddot e + K_2\dot e + K_1 e = 0$, whose slow root $r$ (`design_rates`) is
+      $\approx K_1/K_2$ where $K_2^2 \gg K_1$; a short horizon's cost barely sees it, and a
+      tuner left alone can drive it to a time constant of tens of seconds. Each sample's
+      cost then carries `slowest_weight` × the sources' mean of
+      $\max(0, 1 - r/\text{slowest})^2$ (the term `slow_mode`), which is zero where
+      every source's mode is at least that fast. `evaluate` does not add it: it costs
+      a run, not a design.
+
     `evaluate` costs any controlled network (droop, the paper's gains) on the same
     profiles, for the comparison a tuned law is judged by.
     """
@@ -141,12 +151,15 @@ class NetworkTuningProblem(eqx.Module):
     gradient: str = eqx.field(static=True, default="auto")
     communication: ej.Sampled | None = eqx.field(static=True, default=None)
     solver: object = None
+    slowest: float | None = None
+    slowest_weight: float = 1.0
 
     def __init__(self, network, *, horizon=1.0, band=0.8, effort_weight=0.01, shared=False,
                  bounds=NETWORK_BOUNDS["gain"], integral_bounds=NETWORK_BOUNDS["KI"],
                  tune_filter=False, filter_bounds=NETWORK_BOUNDS["omega"], rtol=1e-8,
                  atol=1e-8, max_steps=20_000, chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None,
-                 gradient="auto", communication=None, solver=None, projected_bounds=False):
+                 gradient="auto", communication=None, solver=None, projected_bounds=False,
+                 slowest=None, slowest_weight=1.0):
         if not isinstance(network, ej.Network) or not network.controlled:
             raise TypeError("NetworkTuningProblem needs an energyjax Network whose sources run "
                             "controllers")
@@ -193,6 +206,14 @@ class NetworkTuningProblem(eqx.Module):
                             f"{type(communication).__name__}")
         self.communication = communication
         self.solver = solver
+        if slowest is not None:
+            if "K1" not in fields:
+                raise ValueError("NetworkTuningProblem.slowest bounds FBLC's designed error "
+                                 "mode (K1, K2): the sources run another law")
+            ej.check_positive("NetworkTuningProblem.slowest", slowest)
+            slowest = float(slowest)
+        ej.check_nonnegative("NetworkTuningProblem.slowest_weight", slowest_weight)
+        self.slowest, self.slowest_weight = slowest, float(slowest_weight)
 
     @property
     def gradient_mode(self) -> str:
@@ -250,7 +271,7 @@ class NetworkTuningProblem(eqx.Module):
 
         return eqx.tree_at(where, self.network, tuple(cols[:, j] for j in range(m)))
 
-    def _cost(self, net, profile, adjoint=None, final=False):
+    def _cost(self, net, profile, adjoint=None, final=False, solver=None):
         """`(cost, terms, status)` of `net` on one profile; with `final`, also the node
         voltages at the horizon and where the sample should settle."""
         if isinstance(profile, ej.NetworkScenarios):
@@ -260,7 +281,7 @@ class NetworkTuningProblem(eqx.Module):
             net = net.with_load_steps(profile.amplitude, profile.t_step, profile.rate)
             y0 = net.initial_state()
         kw = dict(stepsize_controller=ej.default_stepsize_controller(self.rtol, self.atol),
-                  max_steps=self.max_steps, solver=self.solver,
+                  max_steps=self.max_steps, solver=self.solver if solver is None else solver,
                   adjoint=dfx.ForwardMode() if adjoint is None else adjoint)
         if self.communication is None:
             sol = ej.simulate(net, y0, self.horizon, ts=jnp.array([0.0, self.horizon]), **kw)
@@ -278,14 +299,36 @@ class NetworkTuningProblem(eqx.Module):
             out += (net.voltages(y_end), net.voltages(net.equilibrium(self.horizon)[0]))
         return out
 
-    def sample_cost(self, theta, profile, adjoint=None):
-        """`(cost, terms, status)` of one profile at parameters `theta`."""
-        return self._cost(self.network_with(self.gain_map.to_gains(theta)), profile, adjoint)
+    def design_rates(self, gains=None):
+        """Per source, the rate $r$ [1/s] of FBLC's slow designed error mode at `gains`
+        (default the network's): $-r$ is the slow root of $s^2 + K_2 s + K_1$, the real
+        part where the roots are a complex pair. What `slowest` bounds."""
+        gains = self.gains() if gains is None else jnp.asarray(gains, float)
+        m = len(self.fields)
+        cols = gains.reshape(-1, m)
+        k1, k2 = cols[:, self.fields.index("K1")], cols[:, self.fields.index("K2")]
+        disc = k2 * k2 - 4 * k1
+        # the slow root in its cancellation-free form; the square root kept off zero
+        real = 2 * k1 / (k2 + jnp.sqrt(jnp.maximum(disc, 1e-300)))
+        return jnp.where(disc > 0, real, k2 / 2)
 
-    def evaluate(self, profiles, network=None) -> dict:
+    def sample_cost(self, theta, profile, adjoint=None):
+        """`(cost, terms, status)` of one profile at parameters `theta` (with `slowest`,
+        the `slow_mode` term added)."""
+        gains = self.gain_map.to_gains(theta)
+        cost, terms, status = self._cost(self.network_with(gains), profile, adjoint)
+        if self.slowest is not None:
+            short = jax.nn.relu(1.0 - self.design_rates(gains) / self.slowest)
+            penalty = self.slowest_weight * jnp.mean(short**2)
+            cost, terms = cost + penalty, dict(terms, slow_mode=penalty)
+        return cost, terms, status
+
+    def evaluate(self, profiles, network=None, *, solver=None) -> dict:
         """Per profile, `network` (default the problem's as it stands; any network of the
         same nodes whose sources run controllers, V–I droop included) under this
-        problem's cost, horizon and communication. NumPy arrays:
+        problem's cost, horizon and communication; `solver` for it (default the
+        problem's; a sparse solver is per network structure, so another law's network
+        takes its own, `network.sparse_solver()`). NumPy arrays:
 
         - `cost`: the cost (NaN where the sample stopped);
         - `status`: its `energyjax.Status`;
@@ -303,7 +346,7 @@ class NetworkTuningProblem(eqx.Module):
                              f"{net.nodes} are not the problem's {self.network.nodes}")
 
         def one(p):
-            c, _, st, v_end, settled = self._cost(net, p, final=True)
+            c, _, st, v_end, settled = self._cost(net, p, final=True, solver=solver)
             ok = st == ej.Status.OK
             dev = jnp.max(jnp.abs(v_end - settled) / jnp.abs(settled))
             return dict(cost=jnp.where(ok, c, jnp.nan), status=st,
