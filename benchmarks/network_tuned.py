@@ -3,7 +3,14 @@ droop and the untuned remedies, on the same disturbed samples.
 
     python benchmarks/network_tuned.py [--cases ring4] [--samples 64] [--train 8]
         [--val 8] [--horizon 0.5] [--steps 10] [--out benchmarks/results/network_tuned.json]
-        [--resume] [--tuned-from FILE]
+        [--resume] [--tuned-from FILE[:CASE]] [--per-source] [--sparse]
+
+Cases: `ring4`, `ring4-0.05` (0.05 ohm lines), `synthetic10`, `synthetic100`,
+`synthetic100-meshed` (seed 0) and `case33bw` (through pandapower). `--tuned-from
+FILE:CASE` takes CASE's tuned gains from FILE for every case instead of tuning (the row
+records `tuned_on`). `--per-source` tunes each source's four parameters apart (the
+row's law `tuned-per-source`; reverse-mode gradients, as the tuner picks for more than
+five parameters). `--sparse` solves the test samples with each law's sparse solver.
 
 Per case:
 
@@ -54,6 +61,10 @@ CASES = {
     "ring4": lambda law: ej.ring4(controller=law),
     "ring4-0.05": lambda law: ej.ring4(controller=law, R=0.05),
     "synthetic10": lambda law: ej.synthetic_network(10, seed=0, controller=law),
+    "synthetic100": lambda law: ej.synthetic_network(100, seed=0, controller=law),
+    "synthetic100-meshed": lambda law: ej.synthetic_network(100, "meshed", seed=0,
+                                                            controller=law),
+    "case33bw": lambda law: ej.case33bw(controller=law),
 }
 
 
@@ -81,7 +92,10 @@ def events(test, net, row):
     islanded = test.islanded(net)
     status = row["per_sample"]["status"]
     final = row["per_sample"]["final_pct"]
-    missed = [i for i, (s, f) in enumerate(zip(status, final)) if s != "ok" or f > 1.0]
+    # a sample that ran with no final deviation (no steady state to settle at: a load
+    # left with no source) is missed too
+    missed = [i for i, (s, f) in enumerate(zip(status, final))
+              if s != "ok" or f is None or f > 1.0]
     return dict(islanded=[list(x) for x in islanded],
                 event=[test.describe(net, i) for i in range(len(test))],
                 missed=len(missed), missed_islanded=sum(bool(islanded[i]) for i in missed),
@@ -115,9 +129,17 @@ def main():
     ap.add_argument("--chunk", type=int, default=8)
     ap.add_argument("--out", default="benchmarks/results/network_tuned.json")
     ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--tuned-from", default=None,
+    ap.add_argument("--per-source", action="store_true",
+                    help="tune every source's K1, K2, K_I and omega apart (the row's law: "
+                         "tuned-per-source) instead of one shared set")
+    ap.add_argument("--sparse", action="store_true",
+                    help="solve the test samples with each law's sparse solver "
+                         "(Network.sparse_solver; faster from 100 nodes on)")
+    ap.add_argument("--tuned-from", default=None, metavar="FILE[:CASE]",
                     help="a results file of this script: take each case's tuned gains from "
-                         "it instead of tuning (a larger test set on the same gains)")
+                         "it instead of tuning (a larger test set on the same gains); with "
+                         ":CASE, that case's gains for every case (the gains carried over "
+                         "to networks they were not tuned on)")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     meta = dict(provenance(), **{k: v for k, v in vars(args).items() if k != "resume"},
@@ -137,27 +159,32 @@ def main():
         os.replace(tmp, args.out)
 
     comm = ej.Sampled(PERIOD)
+    tuned = "tuned-per-source" if args.per_source else "tuned"
     for case in args.cases.split(","):
         make = CASES[case]
         net = remedies(make)
-        prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=True, tune_filter=True,
-                                       communication=comm, chunk_size=args.chunk)
+        prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=not args.per_source,
+                                       tune_filter=True, communication=comm,
+                                       chunk_size=args.chunk)
         kw = dict(horizon=args.horizon, offset=0.5)
         train = ej.network_scenarios(net, args.train, seed=0, **kw)
         val = ej.network_scenarios(net, args.val, seed=1, **kw)
         test = ej.network_scenarios(net, args.samples, seed=2, **kw)
-        tuned_row = next((r for r in rows if (r["case"], r["law"]) == (case, "tuned")), None)
+        tuned_row = next((r for r in rows if (r["case"], r["law"]) == (case, tuned)), None)
         if tuned_row is None and args.tuned_from:
-            with open(args.tuned_from) as fh:
+            path, _, source = args.tuned_from.partition(":")
+            source = source or case
+            with open(path) as fh:
                 tuned_row = next(r for r in json.load(fh)["rows"]
-                                 if (r["case"], r["law"]) == (case, "tuned"))
+                                 if (r["case"], r["law"]) == (source, tuned))
+            tuned_row = dict(tuned_row, tuning=dict(tuned_row["tuning"], tuned_on=source))
         if tuned_row is None:
             start = time.perf_counter()
             res = tn.tune(prob, train, val, options=tn.TuneOptions(max_steps=args.steps),
-                          checkpoint=args.out.removesuffix(".json") + f".{case}.ckpt.json",
+                          checkpoint=args.out.removesuffix(".json") + f".{case}.{tuned}.ckpt.json",
                           resume=args.resume, fingerprint=dict(case=case, **meta),
                           verbose=True)
-            tuning = dict(gains=dict(zip(res.names, map(float, res.gains))),
+            tuning = dict(tuned_on=case, gains=dict(zip(res.names, map(float, res.gains))),
                           initial=dict(zip(res.names, map(float, res.initial_gains))),
                           stop_reason=res.stop_reason, steps=res.steps, **res.passes,
                           accepted=[dict(train_cost=h["train_cost"], val_cost=h["val_cost"])
@@ -171,7 +198,7 @@ def main():
             "paper": make(ej.FeedbackLinearization(K1, K2)),
             "droop": make(ej.VoltageDroop(DROOP_R)),
             "remedies": net,
-            "tuned": prob.network_with(gains),
+            tuned: prob.network_with(gains),
         }
         for name, law_net in laws.items():
             done = next((r for r in rows if (r["case"], r["law"]) == (case, name)), None)
@@ -183,11 +210,13 @@ def main():
                 save()
                 continue
             start = time.perf_counter()
-            ev = prob.evaluate(test, law_net)
+            # the sparse solver's pattern is the law's network's (detected at its start)
+            solver = law_net.sparse_solver() if args.sparse else None
+            ev = prob.evaluate(test, law_net, solver=solver)
             row = dict(case=case, law=name, wall_s=time.perf_counter() - start,
                        **summarise(ev), modes=modes(law_net))
             row.update(events(test, net, row))
-            if name == "tuned":
+            if name == tuned:
                 row["tuning"] = tuning
             rows.append(row)
             save()

@@ -1788,6 +1788,8 @@ def _remedy_samples(doc):
 # ----------------------------------------------- the networked law tuned through the link
 
 TUNED_LAWS = ("paper", "droop", "remedies", "tuned")
+TUNED_CASES = ("ring4", "ring4-0.05", "synthetic10", "synthetic100", "synthetic100-meshed",
+               "case33bw")
 
 
 def _tuned_row(doc, case, law):
@@ -1862,11 +1864,18 @@ def _tuned_run(case, what):
             return f"{num(a[0]['val_cost'], 3)} → {num(a[-1]['val_cost'], 3)}"
         if what == "wall":
             return f"{round(t['wall_s'] / 60)} min"
+        if what == "tunedon":  # rows that predate the field were tuned on their case
+            return t.get("tuned_on", case)
+        if what == "slowroot":  # the slow root of the error dynamics s^2 + K2 s + K1
+            k1, k2 = t["gains"]["K1"], t["gains"]["K2"]
+            if k2 * k2 < 4 * k1:  # a complex pair: its real part
+                return num(-k2 / 2, 3)
+            return num(-2 * k1 / (k2 + math.sqrt(k2 * k2 - 4 * k1)), 3)
         raise KeyError(what)
     return fig
 
 
-for _case in ("ring4", "ring4-0.05", "synthetic10"):
+for _case in TUNED_CASES:
     for _law in TUNED_LAWS:
         for _field in ("ran", "within", "worst", "mean", "worstcost", "stops", "peak",
                        "slowest", "slowestnode", "cond", "missed", "missedshort",
@@ -1874,21 +1883,25 @@ for _case in ("ring4", "ring4-0.05", "synthetic10"):
             figure(f"tuned_{_case}_{_law}_{_field}")(_tuned_figure(_case, _law, _field))
     for _what in ("gains", "initial"):
         figure(f"tuned_{_case}_{_what}")(_tuned_gains(_case, _what))
-    for _what in ("steps", "stop", "train", "val", "wall"):
+    for _what in ("steps", "stop", "train", "val", "wall", "tunedon", "slowroot"):
         figure(f"tuned_{_case}_{_what}")(_tuned_run(_case, _what))
 
 
 def _tuned_ratio(case, law, field):
+    """The tuned law's cost against `law`'s, with its direction ("146× below", "7.4×
+    above"), so that the sentence around it holds whichever way a run comes out."""
     def fig(doc):
         a, b = _tuned_row(doc, case, law), _tuned_row(doc, case, "tuned")
         key = "mean_cost" if field == "mean" else "worst_cost"
         if a[key] is None or b[key] is None:
             return "–"
-        return num(a[key] / b[key]) + "×"
+        if b[key] <= a[key]:
+            return num(a[key] / b[key]) + "× below"
+        return num(b[key] / a[key]) + "× above"
     return fig
 
 
-for _case in ("ring4", "ring4-0.05", "synthetic10"):
+for _case in TUNED_CASES:
     for _law in ("droop", "remedies"):
         for _field in ("mean", "worst"):
             figure(f"tuned_{_case}_vs_{_law}_{_field}")(_tuned_ratio(_case, _law, _field))
