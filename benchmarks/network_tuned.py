@@ -10,7 +10,8 @@ Cases: `ring4`, `ring4-0.05` (0.05 ohm lines), `synthetic10`, `synthetic100`,
 FILE:CASE` takes CASE's tuned gains from FILE for every case instead of tuning (the row
 records `tuned_on`). `--per-source` tunes each source's four parameters apart (the
 row's law `tuned-per-source`; reverse-mode gradients, as the tuner picks for more than
-five parameters). `--sparse` solves the test samples with each law's sparse solver.
+five parameters). `--slowest R` bounds the rate of FBLC's designed error mode at R
+(`NetworkTuningProblem.slowest`; the row's law gets `-slowest<R>`). `--sparse` solves the test samples with each law's sparse solver.
 
 Per case:
 
@@ -132,6 +133,9 @@ def main():
     ap.add_argument("--per-source", action="store_true",
                     help="tune every source's K1, K2, K_I and omega apart (the row's law: "
                          "tuned-per-source) instead of one shared set")
+    ap.add_argument("--slowest", type=float, default=None, metavar="R",
+                    help="bound the rate of FBLC's designed error mode at R [1/s] "
+                         "(NetworkTuningProblem.slowest; the row's law gets -slowest<R>)")
     ap.add_argument("--sparse", action="store_true",
                     help="solve the test samples with each law's sparse solver "
                          "(Network.sparse_solver; faster from 100 nodes on)")
@@ -159,13 +163,14 @@ def main():
         os.replace(tmp, args.out)
 
     comm = ej.Sampled(PERIOD)
-    tuned = "tuned-per-source" if args.per_source else "tuned"
+    tuned = ("tuned-per-source" if args.per_source else "tuned") + (
+        f"-slowest{args.slowest:g}" if args.slowest else "")
     for case in args.cases.split(","):
         make = CASES[case]
         net = remedies(make)
         prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=not args.per_source,
                                        tune_filter=True, communication=comm,
-                                       chunk_size=args.chunk)
+                                       chunk_size=args.chunk, slowest=args.slowest)
         kw = dict(horizon=args.horizon, offset=0.5)
         train = ej.network_scenarios(net, args.train, seed=0, **kw)
         val = ej.network_scenarios(net, args.val, seed=1, **kw)

@@ -1788,6 +1788,8 @@ def _remedy_samples(doc):
 # ----------------------------------------------- the networked law tuned through the link
 
 TUNED_LAWS = ("paper", "droop", "remedies", "tuned")
+#: the tuned law's variants (`network_tuned.py --per-source`, `--slowest 1`)
+TUNED_VARIANTS = ("tuned", "tuned-per-source", "tuned-slowest1")
 TUNED_CASES = ("ring4", "ring4-0.05", "synthetic10", "synthetic100", "synthetic100-meshed",
                "case33bw")
 
@@ -1820,6 +1822,18 @@ def _tuned_figure(case, law, field):
             return f"{row['missed']} ({row['missed_islanded']})"
         if field == "islanding":
             return str(row["islanding"])
+        if field in ("worstsample", "nextworst"):
+            cost = row["per_sample"]["cost"]
+            order = sorted((i for i, c in enumerate(cost) if c is not None),
+                           key=lambda i: -cost[i])
+            if len(order) < 2:
+                return "–"
+            if field == "nextworst":
+                return num(cost[order[1]], 3)
+            i = order[0]
+            droop = _tuned_row(doc, case, "droop")["per_sample"]["cost"][i]
+            return (f"{row['event'][i] or 'no event'}: {num(cost[i], 3)}, droop "
+                    f"{'stopped' if droop is None else num(droop, 3)} on the same sample")
         m = row["modes"]
         # a mode at exactly 0 that moves no node's voltage: a controller state held
         # still (integral action frozen by the handover's share), not a growing one
@@ -1839,9 +1853,9 @@ def _tuned_figure(case, law, field):
     return fig
 
 
-def _tuned_gains(case, what):
+def _tuned_gains(case, what, variant="tuned"):
     def fig(doc):
-        t = _tuned_row(doc, case, "tuned")["tuning"]
+        t = _tuned_row(doc, case, variant)["tuning"]
         g = t["gains"] if what == "gains" else t["initial"]
         units = {"KI": "/s", "omega": " rad/s"}
         return ", ".join(f"{n.replace('omega', 'ω')} = {num(v, 3)}{units.get(n, '')}"
@@ -1849,9 +1863,9 @@ def _tuned_gains(case, what):
     return fig
 
 
-def _tuned_run(case, what):
+def _tuned_run(case, what, variant="tuned"):
     def fig(doc):
-        t = _tuned_row(doc, case, "tuned")["tuning"]
+        t = _tuned_row(doc, case, variant)["tuning"]
         if what == "steps":
             return str(t["steps"])
         if what == "stop":
@@ -1876,22 +1890,24 @@ def _tuned_run(case, what):
 
 
 for _case in TUNED_CASES:
-    for _law in TUNED_LAWS:
+    for _law in TUNED_LAWS + TUNED_VARIANTS[1:]:
         for _field in ("ran", "within", "worst", "mean", "worstcost", "stops", "peak",
                        "slowest", "slowestnode", "cond", "missed", "missedshort",
-                       "islanding"):
+                       "islanding", "worstsample", "nextworst"):
             figure(f"tuned_{_case}_{_law}_{_field}")(_tuned_figure(_case, _law, _field))
-    for _what in ("gains", "initial"):
-        figure(f"tuned_{_case}_{_what}")(_tuned_gains(_case, _what))
-    for _what in ("steps", "stop", "train", "val", "wall", "tunedon", "slowroot"):
-        figure(f"tuned_{_case}_{_what}")(_tuned_run(_case, _what))
+    for _variant in TUNED_VARIANTS:
+        _key = f"tuned_{_case}" + ("" if _variant == "tuned" else f"_{_variant}")
+        for _what in ("gains", "initial"):
+            figure(f"{_key}_{_what}")(_tuned_gains(_case, _what, _variant))
+        for _what in ("steps", "stop", "train", "val", "wall", "tunedon", "slowroot"):
+            figure(f"{_key}_{_what}")(_tuned_run(_case, _what, _variant))
 
 
-def _tuned_ratio(case, law, field):
+def _tuned_ratio(case, law, field, variant="tuned"):
     """The tuned law's cost against `law`'s, with its direction ("146× below", "7.4×
     above"), so that the sentence around it holds whichever way a run comes out."""
     def fig(doc):
-        a, b = _tuned_row(doc, case, law), _tuned_row(doc, case, "tuned")
+        a, b = _tuned_row(doc, case, law), _tuned_row(doc, case, variant)
         key = "mean_cost" if field == "mean" else "worst_cost"
         if a[key] is None or b[key] is None:
             return "–"
@@ -1902,9 +1918,12 @@ def _tuned_ratio(case, law, field):
 
 
 for _case in TUNED_CASES:
-    for _law in ("droop", "remedies"):
-        for _field in ("mean", "worst"):
-            figure(f"tuned_{_case}_vs_{_law}_{_field}")(_tuned_ratio(_case, _law, _field))
+    for _variant in TUNED_VARIANTS:
+        _key = f"tuned_{_case}" + ("" if _variant == "tuned" else f"_{_variant}")
+        for _law in ("droop", "remedies") + (("tuned",) if _variant != "tuned" else ()):
+            for _field in ("mean", "worst"):
+                figure(f"{_key}_vs_{_law}_{_field}")(
+                    _tuned_ratio(_case, _law, _field, _variant))
 
 
 @figure("tuned_test")
