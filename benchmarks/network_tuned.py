@@ -10,8 +10,9 @@ Cases: `ring4`, `ring4-0.05` (0.05 ohm lines), `synthetic10`, `synthetic100`,
 FILE:CASE` takes CASE's tuned gains from FILE for every case instead of tuning (the row
 records `tuned_on`). `--per-source` tunes each source's four parameters apart (the
 row's law `tuned-per-source`; reverse-mode gradients, as the tuner picks for more than
-five parameters). `--slowest R` bounds the rate of FBLC's designed error mode at R
-(`NetworkTuningProblem.slowest`; the row's law gets `-slowest<R>`). `--sparse` solves the test samples with each law's sparse solver.
+five parameters). `--slowest R` tunes FBLC's gains as the rates p1, p2 of its error
+dynamics (K1 = p1 p2, K2 = p1 + p2), bounded below by R (`NetworkTuningProblem(...,
+poles=True)`; the row's law gets `-slowest<R>`). `--sparse` solves the test samples with each law's sparse solver.
 
 Per case:
 
@@ -134,8 +135,9 @@ def main():
                     help="tune every source's K1, K2, K_I and omega apart (the row's law: "
                          "tuned-per-source) instead of one shared set")
     ap.add_argument("--slowest", type=float, default=None, metavar="R",
-                    help="bound the rate of FBLC's designed error mode at R [1/s] "
-                         "(NetworkTuningProblem.slowest; the row's law gets -slowest<R>)")
+                    help="tune FBLC's gains as its error dynamics' rates p1, p2, bounded "
+                         "below by R [1/s] (NetworkTuningProblem poles=True; the row's law "
+                         "gets -slowest<R>)")
     ap.add_argument("--sparse", action="store_true",
                     help="solve the test samples with each law's sparse solver "
                          "(Network.sparse_solver; faster from 100 nodes on)")
@@ -170,7 +172,9 @@ def main():
         net = remedies(make)
         prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=not args.per_source,
                                        tune_filter=True, communication=comm,
-                                       chunk_size=args.chunk, slowest=args.slowest)
+                                       chunk_size=args.chunk,
+                                       **({} if args.slowest is None else dict(
+                                           poles=True, pole_bounds=(args.slowest, 1e4))))
         kw = dict(horizon=args.horizon, offset=0.5)
         train = ej.network_scenarios(net, args.train, seed=0, **kw)
         val = ej.network_scenarios(net, args.val, seed=1, **kw)

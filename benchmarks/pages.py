@@ -1880,6 +1880,11 @@ def _tuned_run(case, what, variant="tuned"):
             return f"{round(t['wall_s'] / 60)} min"
         if what == "tunedon":  # rows that predate the field were tuned on their case
             return t.get("tuned_on", case)
+        if what in ("slowroot", "lawgains") and "p1" in t["gains"]:  # tuned as rates
+            p1, p2 = sorted((t["gains"]["p1"], t["gains"]["p2"]))
+            if what == "lawgains":
+                return f"K1 = {num(p1 * p2, 3)}, K2 = {num(p1 + p2, 3)}"
+            return num(-p1, 3)
         if what == "slowroot":  # the slow root of the error dynamics s^2 + K2 s + K1
             k1, k2 = t["gains"]["K1"], t["gains"]["K2"]
             if k2 * k2 < 4 * k1:  # a complex pair: its real part
@@ -1899,7 +1904,8 @@ for _case in TUNED_CASES:
         _key = f"tuned_{_case}" + ("" if _variant == "tuned" else f"_{_variant}")
         for _what in ("gains", "initial"):
             figure(f"{_key}_{_what}")(_tuned_gains(_case, _what, _variant))
-        for _what in ("steps", "stop", "train", "val", "wall", "tunedon", "slowroot"):
+        for _what in ("steps", "stop", "train", "val", "wall", "tunedon", "slowroot",
+                      "lawgains"):
             figure(f"{_key}_{_what}")(_tuned_run(_case, _what, _variant))
 
 

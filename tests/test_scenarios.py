@@ -146,28 +146,35 @@ def test_network_tuning_gradient_in_KI_and_the_bandwidth_matches_differences():
         prob.evaluate(sc, ej.ring4(controller=ej.VoltageDroop(0.05)))
     with pytest.raises(TypeError, match="solver must be a diffrax solver"):  # passed on
         prob.evaluate(sc, solver="tsit5")
-    # a bound on the designed error mode's rate (K1 = K2 = 10: r = 1.127/s) adds its
-    # penalty to every sample's cost, and evaluate leaves it out
-    bound = tn.NetworkTuningProblem(net, horizon=0.01, chunk_size=2, rtol=1e-10, atol=1e-10,
-                                    shared=True, tune_filter=True, gradient="forward",
-                                    solver=dfx.Tsit5(), slowest=2.0, slowest_weight=0.1)
-    r = 5.0 - np.sqrt(15.0)
-    np.testing.assert_allclose(bound.design_rates(), [r], rtol=1e-12)
-    bc = tn.batch_cost(bound, theta, sc)
-    np.testing.assert_allclose(bc.costs, ev["cost"] + 0.1 * (1 - r / 2.0) ** 2, rtol=1e-9)
-    np.testing.assert_allclose(float(bc.terms["slow_mode"]), 0.1 * (1 - r / 2.0) ** 2)
     jax.clear_caches()
 
 
-def test_the_designed_mode_bound_reads_fblcs_gains():
+def test_the_gains_tuned_as_the_error_dynamics_rates():
+    """poles=True: p1, p2 with K1 = p1 p2 and K2 = p1 + p2, so a lower bound on the rates
+    bounds the designed mode's; design_rates reads the slow one of any FBLC network."""
     law = ej.IntegralAction(ej.FeedbackLinearization(114.0, 3033.0), 700.0)
-    prob = tn.NetworkTuningProblem(_two_node(law), slowest=1.0)
+    net = _two_node(law)
+    plain = tn.NetworkTuningProblem(net)
     # the tuned ring's gains: the slow root of s^2 + K2 s + K1 is about K1/K2
-    np.testing.assert_allclose(prob.design_rates(), [114.0 / 3033.0], rtol=2e-5)
+    np.testing.assert_allclose(plain.design_rates(), [114.0 / 3033.0], rtol=2e-5)
     # a complex pair: its real part
-    np.testing.assert_allclose(prob.design_rates(jnp.array([100.0, 1.0, 5.0])), [0.5])
-    with pytest.raises(ValueError, match="slowest must be"):
-        tn.NetworkTuningProblem(_two_node(law), slowest=-1.0)
-    with pytest.raises(ValueError, match="FBLC's designed error mode"):
+    pair = _two_node(ej.FeedbackLinearization(100.0, 1.0))
+    np.testing.assert_allclose(plain.design_rates(pair), [0.5])
+    prob = tn.NetworkTuningProblem(net, shared=True, poles=True, pole_bounds=(0.01, 1e4))
+    assert prob.gain_names == ("p1", "p2", "KI")
+    p = np.asarray(prob.gains())
+    np.testing.assert_allclose([p[0] * p[1], p[0] + p[1], p[2]], [114.0, 3033.0, 700.0],
+                               rtol=1e-12)
+    assert p[0] == pytest.approx(float(plain.design_rates()[0]), rel=1e-12) and p[0] < p[1]
+    moved = prob.network_with(jnp.array([2.0, 5.0, 3.0]))
+    assert (float(moved.sources.controller.law.K1[0]), float(moved.sources.controller.law.K2[0])
+            ) == (10.0, 7.0)
+    np.testing.assert_allclose(prob.gains(moved), [2.0, 5.0, 3.0], rtol=1e-12)
+    # the rates' bounds are checked as every other kind's, by name
+    with pytest.raises(ValueError, match="bounds of p1"):
+        tn.NetworkTuningProblem(net, poles=True, pole_bounds=(5.0, 1.0))
+    with pytest.raises(ValueError, match="complex pair"):
+        tn.NetworkTuningProblem(pair, poles=True).gains()
+    with pytest.raises(ValueError, match="FBLC's designed error dynamics"):
         tn.NetworkTuningProblem(_two_node(ej.SlidingMode(500.0, 1.0, ej.TanhSwitch(100.0))),
-                                slowest=1.0)
+                                poles=True)

@@ -67,7 +67,14 @@ def _source_quadratures(network: ej.Network) -> tuple[str, ...]:
 
 
 #: the default bounds of each kind of network parameter
-NETWORK_BOUNDS = {"gain": (1e-2, 1e4), "KI": (1e-3, 1e3), "omega": (1e2, 1e5)}
+NETWORK_BOUNDS = {"gain": (1e-2, 1e4), "KI": (1e-3, 1e3), "omega": (1e2, 1e5),
+                  "pole": (1e-2, 1e4)}
+
+
+def _slow_rate(k1, k2):
+    """The rate of the slow root of s^2 + K2 s + K1 (real roots), in its
+    cancellation-free form, the square root kept off zero."""
+    return 2 * k1 / (k2 + jnp.sqrt(jnp.maximum(k2 * k2 - 4 * k1, 1e-300)))
 
 
 def _law_fields(controller):
@@ -122,15 +129,15 @@ class NetworkTuningProblem(eqx.Module):
       the energy laws reject the load steps almost exactly whatever their gains (the
       cost is flat); the gains matter through a sampled link.
 
-    - `slowest` [1/s] (FBLC only; default `None`, no bound): the slowest rate the law's
-      designed error mode may have. FBLC's energy error obeys
-      $\ddot e + K_2\dot e + K_1 e = 0$, whose slow root $r$ (`design_rates`) is
-      $\approx K_1/K_2$ where $K_2^2 \gg K_1$; a short horizon's cost barely sees it, and a
-      tuner left alone can drive it to a time constant of tens of seconds. Each sample's
-      cost then carries `slowest_weight` × the sources' mean of
-      $\max(0, 1 - r/\text{slowest})^2$ (the term `slow_mode`), which is zero where
-      every source's mode is at least that fast. `evaluate` does not add it: it costs
-      a run, not a design.
+    - `poles=True` (FBLC only): FBLC's gains tuned as the rates of its designed error
+      dynamics instead. The energy error obeys $\ddot e + K_2\dot e + K_1 e = 0$, whose
+      roots are $-p_1$ and $-p_2$ with $K_1 = p_1 p_2$, $K_2 = p_1 + p_2$; the tuned
+      names are `p1`, `p2` [1/s] within `pole_bounds` (default 1e-2 .. 1e4), so the
+      lower bound is the slowest rate the designed mode can have. With $K_1$ and $K_2$
+      tuned apart a short horizon's cost barely sees the slow root ($\approx K_1/K_2$
+      where $K_2^2 \gg K_1$), and the tuner can drive it to a time constant of tens of
+      seconds. A network whose gains give a complex pair cannot be written so
+      (`gains` refuses it). `design_rates` reads the slow rate of any network.
 
     `evaluate` costs any controlled network (droop, the paper's gains) on the same
     profiles, for the comparison a tuned law is judged by.
@@ -151,15 +158,14 @@ class NetworkTuningProblem(eqx.Module):
     gradient: str = eqx.field(static=True, default="auto")
     communication: ej.Sampled | None = eqx.field(static=True, default=None)
     solver: object = None
-    slowest: float | None = None
-    slowest_weight: float = 1.0
+    poles: bool = eqx.field(static=True, default=False)
 
     def __init__(self, network, *, horizon=1.0, band=0.8, effort_weight=0.01, shared=False,
                  bounds=NETWORK_BOUNDS["gain"], integral_bounds=NETWORK_BOUNDS["KI"],
                  tune_filter=False, filter_bounds=NETWORK_BOUNDS["omega"], rtol=1e-8,
                  atol=1e-8, max_steps=20_000, chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None,
                  gradient="auto", communication=None, solver=None, projected_bounds=False,
-                 slowest=None, slowest_weight=1.0):
+                 poles=False, pole_bounds=NETWORK_BOUNDS["pole"]):
         if not isinstance(network, ej.Network) or not network.controlled:
             raise TypeError("NetworkTuningProblem needs an energyjax Network whose sources run "
                             "controllers")
@@ -181,8 +187,16 @@ class NetworkTuningProblem(eqx.Module):
         for name, v in (("horizon", horizon), ("band", band)):
             ej.check_positive(f"NetworkTuningProblem.{name}", v)
         ej.check_nonnegative("NetworkTuningProblem.effort_weight", effort_weight)
+        if not isinstance(poles, bool):
+            raise TypeError(f"NetworkTuningProblem.poles must be True or False, got {poles!r}")
+        if poles:
+            if fields[:2] != ("K1", "K2"):
+                raise ValueError("NetworkTuningProblem(poles=True) tunes FBLC's designed "
+                                 "error dynamics (K1, K2): the sources run another law")
+            fields = ("p1", "p2") + fields[2:]
         fields = fields + (("omega",) if tune_filter else ())
-        kinds = {"KI": integral_bounds, "omega": filter_bounds}
+        kinds = {"KI": integral_bounds, "omega": filter_bounds, "p1": pole_bounds,
+                 "p2": pole_bounds}
         box = [kinds.get(f, bounds) for f in fields]
         for f, b in zip(fields, box):
             if len(b) != 2 or not (0 < float(b[0]) < float(b[1]) < np.inf):
@@ -206,14 +220,7 @@ class NetworkTuningProblem(eqx.Module):
                             f"{type(communication).__name__}")
         self.communication = communication
         self.solver = solver
-        if slowest is not None:
-            if "K1" not in fields:
-                raise ValueError("NetworkTuningProblem.slowest bounds FBLC's designed error "
-                                 "mode (K1, K2): the sources run another law")
-            ej.check_positive("NetworkTuningProblem.slowest", slowest)
-            slowest = float(slowest)
-        ej.check_nonnegative("NetworkTuningProblem.slowest_weight", slowest_weight)
-        self.slowest, self.slowest_weight = slowest, float(slowest_weight)
+        self.poles = poles
 
     @property
     def gradient_mode(self) -> str:
@@ -233,10 +240,12 @@ class NetworkTuningProblem(eqx.Module):
 
     @property
     def fields(self) -> tuple[str, ...]:
-        """What is tuned at each source, in order (`K1`, `K2`, then `KI`, `omega` where
-        tuned)."""
-        return _law_fields(self.network.sources.controller)[0] + (
-            ("omega",) if self.tune_filter else ())
+        """What is tuned at each source, in order (`K1`, `K2`, or with `poles` `p1`, `p2`;
+        then `KI`, `omega` where tuned)."""
+        law = _law_fields(self.network.sources.controller)[0]
+        if self.poles:
+            law = ("p1", "p2") + law[2:]
+        return law + (("omega",) if self.tune_filter else ())
 
     def _leaves(self, net):
         """The tuned leaves of `net`, in `fields` order (each per source or a scalar)."""
@@ -251,6 +260,15 @@ class NetworkTuningProblem(eqx.Module):
         net = self.network if network is None else network
         s = len(net.source_nodes)
         cols = [jnp.broadcast_to(jnp.asarray(a, float), (s,)) for a in self._leaves(net)]
+        if self.poles:
+            k1, k2 = cols[0], cols[1]
+            if not bool(jnp.all(k2 * k2 >= 4 * k1)):
+                raise ValueError(f"NetworkTuningProblem(poles=True): the gains K1 = "
+                                 f"{np.asarray(k1).tolist()}, K2 = {np.asarray(k2).tolist()} "
+                                 f"give a complex pair of error modes (K2^2 < 4 K1), which "
+                                 f"real rates p1, p2 cannot write")
+            slow = _slow_rate(k1, k2)
+            cols = [slow, k2 - slow] + cols[2:]
         if self.shared:
             return jnp.stack([c[0] for c in cols])
         return jnp.stack(cols, axis=1).ravel()
@@ -260,6 +278,9 @@ class NetworkTuningProblem(eqx.Module):
         gains = jnp.asarray(gains, float)
         s, m = len(self.network.source_nodes), len(self.fields)
         cols = jnp.broadcast_to(gains, (s, m)) if self.shared else gains.reshape(s, m)
+        if self.poles:  # K1 = p1 p2, K2 = p1 + p2
+            p1, p2 = cols[:, 0], cols[:, 1]
+            cols = jnp.concatenate([(p1 * p2)[:, None], (p1 + p2)[:, None], cols[:, 2:]], 1)
         c_paths = _law_fields(self.network.sources.controller)[1]
 
         def where(n):
@@ -299,29 +320,23 @@ class NetworkTuningProblem(eqx.Module):
             out += (net.voltages(y_end), net.voltages(net.equilibrium(self.horizon)[0]))
         return out
 
-    def design_rates(self, gains=None):
-        """Per source, the rate $r$ [1/s] of FBLC's slow designed error mode at `gains`
-        (default the network's): $-r$ is the slow root of $s^2 + K_2 s + K_1$, the real
-        part where the roots are a complex pair. What `slowest` bounds."""
-        gains = self.gains() if gains is None else jnp.asarray(gains, float)
-        m = len(self.fields)
-        cols = gains.reshape(-1, m)
-        k1, k2 = cols[:, self.fields.index("K1")], cols[:, self.fields.index("K2")]
-        disc = k2 * k2 - 4 * k1
-        # the slow root in its cancellation-free form; the square root kept off zero
-        real = 2 * k1 / (k2 + jnp.sqrt(jnp.maximum(disc, 1e-300)))
-        return jnp.where(disc > 0, real, k2 / 2)
+    def design_rates(self, network=None):
+        """Per source of `network` (default the problem's; FBLC at the sources), the rate
+        $r$ [1/s] of the law's slow designed error mode: $-r$ is the slow root of
+        $s^2 + K_2 s + K_1$ (the real part where the roots are a complex pair)."""
+        net = self.network if network is None else network
+        c = net.sources.controller
+        law = c.law if isinstance(c, ej.IntegralAction) else c
+        if not isinstance(law, ej.FeedbackLinearization):
+            raise TypeError(f"design_rates reads FBLC's gains, the sources run "
+                            f"{type(law).__name__}")
+        s = len(net.source_nodes)
+        k1, k2 = (jnp.broadcast_to(jnp.asarray(k, float), (s,)) for k in (law.K1, law.K2))
+        return jnp.where(k2 * k2 >= 4 * k1, _slow_rate(k1, k2), k2 / 2)
 
     def sample_cost(self, theta, profile, adjoint=None):
-        """`(cost, terms, status)` of one profile at parameters `theta` (with `slowest`,
-        the `slow_mode` term added)."""
-        gains = self.gain_map.to_gains(theta)
-        cost, terms, status = self._cost(self.network_with(gains), profile, adjoint)
-        if self.slowest is not None:
-            short = jax.nn.relu(1.0 - self.design_rates(gains) / self.slowest)
-            penalty = self.slowest_weight * jnp.mean(short**2)
-            cost, terms = cost + penalty, dict(terms, slow_mode=penalty)
-        return cost, terms, status
+        """`(cost, terms, status)` of one profile at parameters `theta`."""
+        return self._cost(self.network_with(self.gain_map.to_gains(theta)), profile, adjoint)
 
     def evaluate(self, profiles, network=None, *, solver=None) -> dict:
         """Per profile, `network` (default the problem's as it stands; any network of the
