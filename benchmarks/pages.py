@@ -1822,6 +1822,8 @@ def _tuned_figure(case, law, field):
             return f"{row['missed']} ({row['missed_islanded']})"
         if field == "islanding":
             return str(row["islanding"])
+        if field == "persample":  # wall time of the row's evaluation per sample
+            return f"{num(row['wall_s'] / row['samples'], 2)} s"
         if field in ("worstsample", "nextworst"):
             cost = row["per_sample"]["cost"]
             order = sorted((i for i, c in enumerate(cost) if c is not None),
@@ -1898,7 +1900,7 @@ for _case in TUNED_CASES:
     for _law in TUNED_LAWS + TUNED_VARIANTS[1:]:
         for _field in ("ran", "within", "worst", "mean", "worstcost", "stops", "peak",
                        "slowest", "slowestnode", "cond", "missed", "missedshort",
-                       "islanding", "worstsample", "nextworst"):
+                       "islanding", "worstsample", "nextworst", "persample"):
             figure(f"tuned_{_case}_{_law}_{_field}")(_tuned_figure(_case, _law, _field))
     for _variant in TUNED_VARIANTS:
         _key = f"tuned_{_case}" + ("" if _variant == "tuned" else f"_{_variant}")
