@@ -115,10 +115,12 @@ def test_the_smooth_limit_has_the_gradient_of_finite_differences(rate):
         q = sol.quadratures
         return q["tracking"][-1] + q["limit"][-1] + 1e-4 * q["effort"][-1]
 
+    # one compile: the values for the differences come from the same call
+    along = jax.jit(lambda x: jax.jvp(cost, (x,), (1.0,)))
     x = jnp.log(5e3)
-    value, slope = jax.jvp(cost, (x,), (1.0,))
+    value, slope = along(x)
     h = 1e-4
-    fd = (cost(x + h) - cost(x - h)) / (2 * h)
+    fd = (along(x + h)[0] - along(x - h)[0]) / (2 * h)
     assert np.isfinite(float(value))
     assert float(slope) == pytest.approx(float(fd), rel=1e-4)
 
