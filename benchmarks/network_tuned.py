@@ -3,7 +3,7 @@ droop and the untuned remedies, on the same disturbed samples.
 
     python benchmarks/network_tuned.py [--cases ring4] [--samples 64] [--train 8]
         [--val 8] [--horizon 0.5] [--steps 10] [--out benchmarks/results/network_tuned.json]
-        [--resume] [--tuned-from FILE[:CASE]] [--per-source] [--sparse]
+        [--resume] [--tuned-from FILE[:CASE]] [--per-source] [--sparse] [--cvar ALPHA]
 
 Cases: `ring4`, `ring4-0.05` (0.05 ohm lines), `synthetic10`, `synthetic100`,
 `synthetic100-meshed` (seed 0) and `case33bw` (through pandapower). `--tuned-from
@@ -12,7 +12,11 @@ records `tuned_on`). `--per-source` tunes each source's four parameters apart (t
 row's law `tuned-per-source`; reverse-mode gradients, as the tuner picks for more than
 five parameters). `--slowest R` tunes FBLC's gains as the rates p1, p2 of its error
 dynamics (K1 = p1 p2, K2 = p1 + p2), bounded below by R (`NetworkTuningProblem(...,
-poles=True)`; the row's law gets `-slowest<R>`). `--sparse` solves the test samples with each law's sparse solver.
+poles=True)`; the row's law gets `-slowest<R>`). `--cvar ALPHA` tunes the mean of the
+worst `1 - ALPHA` of the training samples instead of the mean of all
+(`NetworkTuningProblem(..., risk=tuning.CVaR(ALPHA))`, the validation guard under the
+same measure; the row's law gets `-cvar<ALPHA>`). `--sparse` solves the test samples
+with each law's sparse solver.
 
 Per case:
 
@@ -74,6 +78,33 @@ def remedies(make):
     net = make(ej.IntegralAction(ej.FeedbackLinearization(K1, K2), KI))
     return net.with_draw_filter(ej.DrawFilter(OMEGA)).with_handover(
         ej.Handover(ej.Proportional(), HANDOVER_WIDTH))
+
+
+#: the seeds of the training, validation and test samples
+SEEDS = dict(train=0, val=1, test=2)
+
+
+def scenarios(net, n, part, horizon):
+    """`n` samples of `part` ("train", "val" or "test"), every source up to 0.5 V off."""
+    return ej.network_scenarios(net, n, seed=SEEDS[part], horizon=horizon, offset=0.5)
+
+
+def law_network(case, law, tuning=None, horizon=0.5):
+    """`case`'s network under `law` (a row's law of this script): the paper's gains,
+    droop, the untuned remedies, or a tuned variant at the gains of its row's `tuning`."""
+    make = CASES[case]
+    if law == "paper":
+        return make(ej.FeedbackLinearization(K1, K2))
+    if law == "droop":
+        return make(ej.VoltageDroop(DROOP_R))
+    net = remedies(make)
+    if law == "remedies":
+        return net
+    names = tuple(tuning["gains"])  # "K1" or "n1.K1"; "p1" where tuned as rates
+    prob = tn.NetworkTuningProblem(net, horizon=horizon, shared="." not in names[0],
+                                   tune_filter=True, communication=ej.Sampled(PERIOD),
+                                   poles=names[0].endswith("p1"))
+    return prob.network_with(np.asarray([tuning["gains"][n] for n in prob.gain_names]))
 
 
 def modes(net):
@@ -138,6 +169,10 @@ def main():
                     help="tune FBLC's gains as its error dynamics' rates p1, p2, bounded "
                          "below by R [1/s] (NetworkTuningProblem poles=True; the row's law "
                          "gets -slowest<R>)")
+    ap.add_argument("--cvar", type=float, default=None, metavar="ALPHA",
+                    help="tune the mean of the worst 1 - ALPHA of the training samples "
+                         "(tuning.CVaR(ALPHA)) instead of their mean (the row's law gets "
+                         "-cvar<ALPHA>)")
     ap.add_argument("--sparse", action="store_true",
                     help="solve the test samples with each law's sparse solver "
                          "(Network.sparse_solver; faster from 100 nodes on)")
@@ -166,19 +201,20 @@ def main():
 
     comm = ej.Sampled(PERIOD)
     tuned = ("tuned-per-source" if args.per_source else "tuned") + (
-        f"-slowest{args.slowest:g}" if args.slowest else "")
+        f"-slowest{args.slowest:g}" if args.slowest else "") + (
+        f"-cvar{args.cvar:g}" if args.cvar is not None else "")
     for case in args.cases.split(","):
         make = CASES[case]
         net = remedies(make)
         prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=not args.per_source,
                                        tune_filter=True, communication=comm,
                                        chunk_size=args.chunk,
+                                       risk=tn.Mean() if args.cvar is None else tn.CVaR(
+                                           args.cvar),
                                        **({} if args.slowest is None else dict(
                                            poles=True, pole_bounds=(args.slowest, 1e4))))
-        kw = dict(horizon=args.horizon, offset=0.5)
-        train = ej.network_scenarios(net, args.train, seed=0, **kw)
-        val = ej.network_scenarios(net, args.val, seed=1, **kw)
-        test = ej.network_scenarios(net, args.samples, seed=2, **kw)
+        train, val, test = (scenarios(net, n, part, args.horizon) for n, part in (
+            (args.train, "train"), (args.val, "val"), (args.samples, "test")))
         tuned_row = next((r for r in rows if (r["case"], r["law"]) == (case, tuned)), None)
         if tuned_row is None and args.tuned_from:
             path, _, source = args.tuned_from.partition(":")
@@ -203,12 +239,8 @@ def main():
         else:
             tuning = tuned_row["tuning"]
             gains = np.asarray([tuning["gains"][n] for n in prob.gain_names])
-        laws = {
-            "paper": make(ej.FeedbackLinearization(K1, K2)),
-            "droop": make(ej.VoltageDroop(DROOP_R)),
-            "remedies": net,
-            tuned: prob.network_with(gains),
-        }
+        laws = {name: law_network(case, name) for name in ("paper", "droop", "remedies")}
+        laws[tuned] = prob.network_with(gains)
         for name, law_net in laws.items():
             done = next((r for r in rows if (r["case"], r["law"]) == (case, name)), None)
             if done is not None:  # filled in where a row predates a field

@@ -32,6 +32,7 @@ import json
 import math
 import pathlib
 import re
+import statistics
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESULTS = ("benchmarks/results", "docs/results")
@@ -1732,12 +1733,17 @@ REMEDY_LAWS = {"paper": "paper (draw and rates)", "norates": "draw alone (no rat
 REMEDY_COMMS = {"ideal": "ideal", "link": "1 ms link"}
 
 
-def _remedy_row(doc, case, law, comm):
+def _row_of(doc, script, **match):
+    """The row of `doc` (a results file of `script`) whose fields equal `match`."""
     for row in doc["rows"]:
-        if (row["case"], row["law"], row["communication"]) == (case, REMEDY_LAWS[law],
-                                                              REMEDY_COMMS[comm]):
+        if all(row[k] == v for k, v in match.items()):
             return row
-    raise KeyError(f"network_remedies: no row {case}, {law}, {comm}")
+    raise KeyError(f"{script}: no row {match}")
+
+
+def _remedy_row(doc, case, law, comm):
+    return _row_of(doc, "network_remedies", case=case, law=REMEDY_LAWS[law],
+                   communication=REMEDY_COMMS[comm])
 
 
 def _batch_cell(row, field):
@@ -1788,17 +1794,14 @@ def _remedy_samples(doc):
 # ----------------------------------------------- the networked law tuned through the link
 
 TUNED_LAWS = ("paper", "droop", "remedies", "tuned")
-#: the tuned law's variants (`network_tuned.py --per-source`, `--slowest 1`)
-TUNED_VARIANTS = ("tuned", "tuned-per-source", "tuned-slowest1")
+#: the tuned law's variants (`network_tuned.py --per-source`, `--slowest 1`, `--cvar 0.75`)
+TUNED_VARIANTS = ("tuned", "tuned-per-source", "tuned-slowest1", "tuned-cvar0.75")
 TUNED_CASES = ("ring4", "ring4-0.05", "synthetic10", "synthetic100", "synthetic100-meshed",
                "case33bw")
 
 
 def _tuned_row(doc, case, law):
-    for row in doc["rows"]:
-        if (row["case"], row["law"]) == (case, law):
-            return row
-    raise KeyError(f"network_tuned: no row {case}, {law}")
+    return _row_of(doc, "network_tuned", case=case, law=law)
 
 
 def _tuned_figure(case, law, field):
@@ -1944,6 +1947,55 @@ def _tuned_sizes(doc):
     m = doc["meta"]
     return (f"{m['train']} training and {m['val']} validation samples, "
             f"{m['samples']} test samples of {m['horizon']:g} s")
+
+
+# -------------------------------------- one sample with its event moved across the period
+
+#: `network_event_phase.py`'s laws, by the names its rows take
+PHASE_LAWS = ("droop", "tuned", "tuned-cvar0.75")
+
+
+def _phase_row(doc, law):
+    (row,) = [r for r in doc["rows"] if r["law"] == law]
+    return row
+
+
+def _phase_figure(law, field):
+    def fig(doc):
+        cost = [c for c in _phase_row(doc, law)["cost"] if c is not None]
+        if field == "range":
+            return f"{num(min(cost), 3)} to {num(max(cost), 3)}"
+        if field == "test":  # the cost at the test set's own phase
+            return num(_phase_row(doc, law)["test_cost"], 3)
+        if field == "bad":  # the phases whose cost exceeds ten times the law's median
+            med = statistics.median(cost)
+            bad = [f"{p:.3g}" for p, c in zip(doc["phases"], _phase_row(doc, law)["cost"])
+                   if c is None or c > 10 * med]
+            return ", ".join(bad) if bad else "none"
+        if field == "stopped":
+            return str(sum(st != "ok" for st in _phase_row(doc, law)["status"]))
+        raise KeyError(field)
+    return fig
+
+
+for _law in PHASE_LAWS:
+    for _field in ("range", "test", "bad", "stopped"):
+        figure(f"phase_{_law}_{_field}")(_phase_figure(_law, _field))
+
+
+@figure("phase_sample")
+def _phase_sample(doc):
+    return f"sample {doc['sample']} ({doc['event']})"
+
+
+@figure("phase_count")
+def _phase_count(doc):
+    return str(len(doc["phases"]))
+
+
+@figure("phase_at")
+def _phase_at(doc):
+    return f"{doc['phase_in_test']:.2f}"
 
 
 # ------------------------------------------------------------------ the site's copy

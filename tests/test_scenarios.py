@@ -2,19 +2,17 @@
 tuner (`energyjax.network_scenarios`), and the tuner's extra parameters (integral
 action, the draw filter's bandwidth) and its `evaluate`."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from shared_networks import central_differences, two_node
 
 import energyjax as ej
 import energyjax.tuning as tn
 
 
-def _two_node(controller):
-    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=controller)
-    return ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
-                      {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
 
 
 def test_scenarios_are_seeded_and_keep_the_monte_carlo_draws():
@@ -122,7 +120,7 @@ def test_network_tuning_gradient_in_KI_and_the_bandwidth_matches_differences():
     import diffrax as dfx
 
     law = ej.IntegralAction(ej.FeedbackLinearization(10.0, 10.0), 5.0)
-    net = _two_node(law).with_draw_filter(ej.DrawFilter(2e3))
+    net = two_node(law).with_draw_filter(ej.DrawFilter(2e3))
     prob = tn.NetworkTuningProblem(net, horizon=0.01, chunk_size=2, rtol=1e-10, atol=1e-10,
                                    shared=True, tune_filter=True, gradient="forward",
                                    solver=dfx.Tsit5())
@@ -130,22 +128,25 @@ def test_network_tuning_gradient_in_KI_and_the_bandwidth_matches_differences():
     theta = prob.gain_map.to_theta(prob.gains())
     bg = tn.batch_value_and_grad(prob, theta, sc)
     assert int(bg.n_failed) == 0 and float(bg.cost) > 0
-    h = 1e-2
-    fd = [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), sc).cost)
-           - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), sc).cost)) / (2 * h)
-          for i in range(4)]
+    fd = central_differences(prob, theta, sc, h=1e-2)
     np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-3,
                                atol=1e-4 * float(np.max(np.abs(fd))))
     assert np.all(np.abs(np.asarray(bg.grad)) > 0)
     ev = prob.evaluate(sc)
     np.testing.assert_allclose(ev["cost"], bg.costs, rtol=1e-9)
     assert np.all(ev["status"] == ej.Status.OK) and np.all(ev["final"] >= 0)
-    droop = prob.evaluate(sc, _two_node(ej.VoltageDroop(0.05)))
+    droop = prob.evaluate(sc, two_node(ej.VoltageDroop(0.05)))
     assert np.all(np.isfinite(droop["cost"])) and not np.allclose(droop["cost"], ev["cost"])
     with pytest.raises(ValueError, match="nodes"):
         prob.evaluate(sc, ej.ring4(controller=ej.VoltageDroop(0.05)))
     with pytest.raises(TypeError, match="solver must be a diffrax solver"):  # passed on
         prob.evaluate(sc, solver="tsit5")
+    # a risk measure combines the same per-sample costs: CVaR(0.5) of two is the worse
+    worst = eqx.tree_at(lambda p: p.risk, prob, tn.CVaR(0.5))
+    assert float(tn.batch_cost(worst, theta, sc).cost) == pytest.approx(
+        float(np.max(bg.costs)), rel=1e-9)
+    with pytest.raises(TypeError, match="risk must be"):
+        tn.NetworkTuningProblem(net, risk="cvar")
     jax.clear_caches()
 
 
@@ -153,12 +154,12 @@ def test_the_gains_tuned_as_the_error_dynamics_rates():
     """poles=True: p1, p2 with K1 = p1 p2 and K2 = p1 + p2, so a lower bound on the rates
     bounds the designed mode's; design_rates reads the slow one of any FBLC network."""
     law = ej.IntegralAction(ej.FeedbackLinearization(114.0, 3033.0), 700.0)
-    net = _two_node(law)
+    net = two_node(law)
     plain = tn.NetworkTuningProblem(net)
     # the tuned ring's gains: the slow root of s^2 + K2 s + K1 is about K1/K2
     np.testing.assert_allclose(plain.design_rates(), [114.0 / 3033.0], rtol=2e-5)
     # a complex pair: its real part
-    pair = _two_node(ej.FeedbackLinearization(100.0, 1.0))
+    pair = two_node(ej.FeedbackLinearization(100.0, 1.0))
     np.testing.assert_allclose(plain.design_rates(pair), [0.5])
     prob = tn.NetworkTuningProblem(net, shared=True, poles=True, pole_bounds=(0.01, 1e4))
     assert prob.gain_names == ("p1", "p2", "KI")
@@ -176,5 +177,5 @@ def test_the_gains_tuned_as_the_error_dynamics_rates():
     with pytest.raises(ValueError, match="complex pair"):
         tn.NetworkTuningProblem(pair, poles=True).gains()
     with pytest.raises(ValueError, match="FBLC's designed error dynamics"):
-        tn.NetworkTuningProblem(_two_node(ej.SlidingMode(500.0, 1.0, ej.TanhSwitch(100.0))),
+        tn.NetworkTuningProblem(two_node(ej.SlidingMode(500.0, 1.0, ej.TanhSwitch(100.0))),
                                 poles=True)

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from shared_networks import central_differences, two_node
 
 import energyjax as ej
 from energyjax import tuning as tn
@@ -790,9 +791,7 @@ def test_reverse_mode_gives_the_forward_mode_gradient():
 
 
 def _two_node_problem(**kw):
-    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(10.0, 10.0))
-    net = ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
-                     {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
+    net = two_node()
     return net, tn.NetworkTuningProblem(net, horizon=0.01, communication=ej.Sampled(1e-3),
                                         chunk_size=2, rtol=1e-11, atol=1e-11, **kw)
 
@@ -830,20 +829,14 @@ def test_network_tuning_gradient_under_a_digital_implementation_matches_differen
     the gains; forward mode against central differences (1e-3)."""
     import diffrax as dfx
 
-    src = ej.Source(ej.InverterRLC(), v_ref=80.0, controller=ej.FeedbackLinearization(10.0, 10.0))
-    net = ej.Network(("a", "b"), {"a": src}, {"b": 2.2e-3}, [ej.Line("a", "b", 0.1, 2e-6)],
-                     {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
-    net = net.with_digital(ej.Digital(1e-4))
+    net = two_node().with_digital(ej.Digital(1e-4))
     prob = tn.NetworkTuningProblem(net, horizon=0.01, chunk_size=2, rtol=1e-10, atol=1e-10,
                                    shared=True, gradient="forward", solver=dfx.Tsit5())
     prof = tn.network_profiles(net, 2, seed=0, horizon=0.01)
     theta = prob.gain_map.to_theta(jnp.array([10.0, 10.0]))
     bg = tn.batch_value_and_grad(prob, theta, prof)
     assert int(bg.n_failed) == 0
-    h = 3e-2
-    fd = [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), prof).cost)
-           - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)
-          for i in range(2)]
+    fd = central_differences(prob, theta, prof, h=3e-2)
     np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-3)
 
 
@@ -872,11 +865,7 @@ def test_network_batch_gradient_through_a_sampled_link_matches_central_differenc
     # default) the K1 difference was 1.4 % off at h = 1e-2 and 0.013 % at 3e-3; under
     # integral control 0.05 % and 0.03 %. The forward-mode gradient itself was the same to
     # 1e-6 relative under both controllers.
-    h = 3e-3
-    # the values from the same compiled function (its cost output), not a second compile
-    fd = [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), prof).cost)
-           - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), prof).cost)) / (2 * h)
-          for i in range(2)]
+    fd = central_differences(prob, theta, prof, h=3e-3)
     # K1's component is 1/45 of K2's, and its differences sit at the solve's noise: the
     # same code compiled by XLA's other CPU emitters (the suite's, tests/conftest.py) put
     # them 3.9 % from the gradient (3e-8 of 8e-7). So each component to 1 %, or within

@@ -25,6 +25,7 @@ import numpy as np
 import energyjax as ej
 
 from ._problem import GAIN_NAMES, SENSITIVITY_MAX_PARAMETERS, GainMap
+from ._risk import AbstractRisk, Mean
 
 #: a network's solve takes diffrax's modes (not `ej.ForwardSensitivity`)
 NETWORK_GRADIENT_MODES = ("auto", "forward", "sensitivity", "reverse")
@@ -139,6 +140,11 @@ class NetworkTuningProblem(eqx.Module):
       seconds. A network whose gains give a complex pair cannot be written so
       (`gains` refuses it). `design_rates` reads the slow rate of any network.
 
+    - `risk`: how the batch's per-sample costs combine into the tuned cost
+      (`tuning.Mean()`, the default; `Quantile(q)`, `CVaR(alpha)`, as for a single
+      loop). `CVaR(0.75)` tunes the mean of the worst quarter of the samples: the
+      trips and unplugs rather than the load steps that most samples are.
+
     `evaluate` costs any controlled network (droop, the paper's gains) on the same
     profiles, for the comparison a tuned law is judged by.
     """
@@ -159,13 +165,14 @@ class NetworkTuningProblem(eqx.Module):
     communication: ej.Sampled | None = eqx.field(static=True, default=None)
     solver: object = None
     poles: bool = eqx.field(static=True, default=False)
+    risk: AbstractRisk = Mean()
 
     def __init__(self, network, *, horizon=1.0, band=0.8, effort_weight=0.01, shared=False,
                  bounds=NETWORK_BOUNDS["gain"], integral_bounds=NETWORK_BOUNDS["KI"],
                  tune_filter=False, filter_bounds=NETWORK_BOUNDS["omega"], rtol=1e-8,
                  atol=1e-8, max_steps=20_000, chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None,
                  gradient="auto", communication=None, solver=None, projected_bounds=False,
-                 poles=False, pole_bounds=NETWORK_BOUNDS["pole"]):
+                 poles=False, pole_bounds=NETWORK_BOUNDS["pole"], risk=Mean()):
         if not isinstance(network, ej.Network) or not network.controlled:
             raise TypeError("NetworkTuningProblem needs an energyjax Network whose sources run "
                             "controllers")
@@ -187,6 +194,9 @@ class NetworkTuningProblem(eqx.Module):
         for name, v in (("horizon", horizon), ("band", band)):
             ej.check_positive(f"NetworkTuningProblem.{name}", v)
         ej.check_nonnegative("NetworkTuningProblem.effort_weight", effort_weight)
+        if not isinstance(risk, AbstractRisk):
+            raise TypeError(f"NetworkTuningProblem.risk must be tuning.Mean(), Quantile(q) or "
+                            f"CVaR(alpha), got {risk!r}")
         if not isinstance(poles, bool):
             raise TypeError(f"NetworkTuningProblem.poles must be True or False, got {poles!r}")
         if poles:
@@ -221,6 +231,7 @@ class NetworkTuningProblem(eqx.Module):
         self.communication = communication
         self.solver = solver
         self.poles = poles
+        self.risk = risk
 
     @property
     def gradient_mode(self) -> str:

@@ -53,6 +53,7 @@ import optax
 from energyjax.io import ResumeError, decode_floats, dumps, encode_floats, refusal, short, write_json
 
 from ._costs import TERMS
+from ._network import NetworkTuningProblem
 from ._problem import batch_cost, batch_value_and_grad
 
 _CHECKPOINT_VERSION = 3  # 2: strict JSON, the state's tree; 3: rows with reason and
@@ -567,8 +568,14 @@ def _opt_state(c, saved, template):
 # -- the loop -----------------------------------------------------------------
 
 
-def _printing(callback, n_train, n_val):
-    """`callback` preceded by a printed line per history row (`tune(verbose=True)`)."""
+def _printing(callback, n_train, n_val, network=False):
+    """`callback` preceded by a printed line per history row (`tune(verbose=True)`);
+    `network`: the problem is a network's (its samples are not a load family's)."""
+    hint = ("Check that the samples (their loads, events and off-reference starts) and the "
+            "initial gains fit the network and the horizon: problem.evaluate(samples) "
+            "gives each sample's status" if network else
+            "Check that the load family and the initial states fit the plant and the "
+            "horizon (LoadFamily's defaults are the paper's: about 1 kW, events at 1-8 s)")
 
     def printed(row):
         line = (f"tune: step {row['step']:3d}  train {row['train_cost']:.6g}  "
@@ -578,9 +585,7 @@ def _printing(callback, n_train, n_val):
         if row["step"] == 0 and row["train_failed"] + row["val_failed"]:
             print(f"tune: warning: {row['train_failed']} of {n_train} training and "
                   f"{row['val_failed']} of {n_val} validation profiles did not end ok at "
-                  "the initial gains; their cost is left out. Check that the load family "
-                  "and the initial states fit the plant and the horizon (LoadFamily's "
-                  "defaults are the paper's: about 1 kW, events at 1-8 s)", flush=True)
+                  f"the initial gains; their cost is left out. {hint}", flush=True)
         if callback is not None:
             callback(row)
 
@@ -625,7 +630,8 @@ def _tune(problem, train, validation, initial_gains, options, *, checkpoint, res
     steps are those of a run with these options from the start; `validate_end=False`
     leaves out `validation="end"`'s last row."""
     if verbose:
-        callback = _printing(callback, len(train), len(validation))
+        callback = _printing(callback, len(train), len(validation),
+                             network=isinstance(problem, NetworkTuningProblem))
     gains0 = problem.gains() if initial_gains is None else jnp.asarray(initial_gains, float)
     theta = problem.gain_map.to_theta(gains0)
     opt = _with_value(options.optimizer)

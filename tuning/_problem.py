@@ -502,7 +502,7 @@ class BatchCost(eqx.Module):
 
 
 def _risk(problem):
-    """The problem's risk measure (a network's tuning problem has none: the mean)."""
+    """The problem's risk measure (`None` for a problem without one: the mean)."""
     return getattr(problem, "risk", None)
 
 
