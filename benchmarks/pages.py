@@ -32,7 +32,6 @@ import json
 import math
 import pathlib
 import re
-import statistics
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 RESULTS = ("benchmarks/results", "docs/results")
@@ -1968,18 +1967,23 @@ def _phase_figure(law, field):
         if field == "test":  # the cost at the test set's own phase
             return num(_phase_row(doc, law)["test_cost"], 3)
         if field == "bad":  # the phases whose cost exceeds ten times the law's median
-            med = statistics.median(cost)
+            srt = sorted(cost)
+            med = (srt[(len(srt) - 1) // 2] + srt[len(srt) // 2]) / 2
             bad = [f"{p:.3g}" for p, c in zip(doc["phases"], _phase_row(doc, law)["cost"])
                    if c is None or c > 10 * med]
             return ", ".join(bad) if bad else "none"
         if field == "stopped":
             return str(sum(st != "ok" for st in _phase_row(doc, law)["status"]))
+        if field == "belowdroop":  # phases at which it costs less than droop at the same
+            pairs = zip(_phase_row(doc, law)["cost"], _phase_row(doc, "droop")["cost"])
+            below = sum(a is not None and b is not None and a < b for a, b in pairs)
+            return f"{below} of {len(doc['phases'])}"
         raise KeyError(field)
     return fig
 
 
 for _law in PHASE_LAWS:
-    for _field in ("range", "test", "bad", "stopped"):
+    for _field in ("range", "test", "bad", "stopped", "belowdroop"):
         figure(f"phase_{_law}_{_field}")(_phase_figure(_law, _field))
 
 
