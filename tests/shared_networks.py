@@ -15,11 +15,11 @@ def two_node(controller=None):
                       {"a": ej.ConstantLoad(400.0), "b": ej.ConstantLoad(600.0)})
 
 
-def central_differences(prob, theta, profiles, h, n=None):
-    """Central differences of the batch cost in each of the first `n` parameters (all by
-    default), the values from `batch_value_and_grad`'s cost output: the compiled
-    function the gradient came from, not a second compile."""
-    n = theta.shape[0] if n is None else n
+def central_differences(prob, theta, profiles, h):
+    """Central differences of the batch cost in each parameter, the values from
+    `batch_value_and_grad`'s cost output: the compiled function the gradient came from,
+    not a second compile."""
+    n = theta.shape[0]
     return [(float(tn.batch_value_and_grad(prob, theta.at[i].add(h), profiles).cost)
              - float(tn.batch_value_and_grad(prob, theta.at[i].add(-h), profiles).cost))
             / (2 * h) for i in range(n)]

@@ -13,8 +13,6 @@ import energyjax as ej
 import energyjax.tuning as tn
 
 
-
-
 def test_scenarios_are_seeded_and_keep_the_monte_carlo_draws():
     """The draws in the order `energyjax network --samples` made them before the
     scenarios existed (a literal copy of that code), so its committed runs reproduce."""
