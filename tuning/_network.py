@@ -97,6 +97,15 @@ def _law_fields(controller):
     return pair, tuple((g,) for g in pair)
 
 
+def _tuned_fields(controller, poles, tune_filter):
+    """What is tuned at each source, in order: the law's fields (with `poles`, FBLC's
+    `p1`, `p2` in place of `K1`, `K2`), then `omega` where the filter is tuned."""
+    law = _law_fields(controller)[0]
+    if poles:
+        law = ("p1", "p2") + law[2:]
+    return law + (("omega",) if tune_filter else ())
+
+
 def _get(obj, path):
     for a in path:
         obj = getattr(obj, a)
@@ -199,12 +208,10 @@ class NetworkTuningProblem(eqx.Module):
                             f"CVaR(alpha), got {risk!r}")
         if not isinstance(poles, bool):
             raise TypeError(f"NetworkTuningProblem.poles must be True or False, got {poles!r}")
-        if poles:
-            if fields[:2] != ("K1", "K2"):
-                raise ValueError("NetworkTuningProblem(poles=True) tunes FBLC's designed "
-                                 "error dynamics (K1, K2): the sources run another law")
-            fields = ("p1", "p2") + fields[2:]
-        fields = fields + (("omega",) if tune_filter else ())
+        if poles and fields[:2] != ("K1", "K2"):
+            raise ValueError("NetworkTuningProblem(poles=True) tunes FBLC's designed "
+                             "error dynamics (K1, K2): the sources run another law")
+        fields = _tuned_fields(network.sources.controller, poles, tune_filter)
         kinds = {"KI": integral_bounds, "omega": filter_bounds, "p1": pole_bounds,
                  "p2": pole_bounds}
         box = [kinds.get(f, bounds) for f in fields]
@@ -253,10 +260,7 @@ class NetworkTuningProblem(eqx.Module):
     def fields(self) -> tuple[str, ...]:
         """What is tuned at each source, in order (`K1`, `K2`, or with `poles` `p1`, `p2`;
         then `KI`, `omega` where tuned)."""
-        law = _law_fields(self.network.sources.controller)[0]
-        if self.poles:
-            law = ("p1", "p2") + law[2:]
-        return law + (("omega",) if self.tune_filter else ())
+        return _tuned_fields(self.network.sources.controller, self.poles, self.tune_filter)
 
     def _leaves(self, net):
         """The tuned leaves of `net`, in `fields` order (each per source or a scalar)."""
