@@ -1838,6 +1838,23 @@ def _tuned_figure(case, law, field):
             droop = _tuned_row(doc, case, "droop")["per_sample"]["cost"][i]
             return (f"{row['event'][i] or 'no event'}: {num(cost[i], 3)}, droop "
                     f"{'stopped' if droop is None else num(droop, 3)} on the same sample")
+        if field == "target":  # the targets: 256 samples, every miss an islanding one,
+            # mean and worst (over the samples that ran) below droop's on the same samples
+            droop = _tuned_row(doc, case, "droop")
+            worst = [max((c for c in r["per_sample"]["cost"] if c is not None), default=None)
+                     for r in (row, droop)]
+            why = []
+            if row["samples"] < 256:
+                why.append(f"{row['samples']} samples, not 256")
+            if row["missed"] > row["missed_islanded"]:
+                why.append(f"{row['missed'] - row['missed_islanded']} missed that island "
+                           f"no load")
+            if row["mean_cost"] is None or (droop["mean_cost"] is not None
+                                            and row["mean_cost"] >= droop["mean_cost"]):
+                why.append("mean cost not below droop's")
+            if worst[0] is None or (worst[1] is not None and worst[0] >= worst[1]):
+                why.append("worst sample above droop's worst")
+            return "met" if not why else "not met: " + "; ".join(why)
         m = row["modes"]
         # a mode at exactly 0 that moves no node's voltage: a controller state held
         # still (integral action frozen by the handover's share), not a growing one
@@ -1902,7 +1919,7 @@ for _case in TUNED_CASES:
     for _law in TUNED_LAWS + TUNED_VARIANTS[1:]:
         for _field in ("ran", "within", "worst", "mean", "worstcost", "stops", "peak",
                        "slowest", "slowestnode", "cond", "missed", "missedshort",
-                       "islanding", "worstsample", "nextworst", "persample"):
+                       "islanding", "worstsample", "nextworst", "persample", "target"):
             figure(f"tuned_{_case}_{_law}_{_field}")(_tuned_figure(_case, _law, _field))
     for _variant in TUNED_VARIANTS:
         _key = f"tuned_{_case}" + ("" if _variant == "tuned" else f"_{_variant}")
