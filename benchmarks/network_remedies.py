@@ -9,7 +9,7 @@ each with ideal communication and through a 1 ms link (`Sampled`).
 
     python benchmarks/network_remedies.py [--samples 32] [--horizon 0.5]
         [--cases ring4,ring4-0.05,synthetic10] [--out benchmarks/results/network_remedies.json]
-        [--resume]
+        [--resume] [--modes-only]
 
 Per case and law:
 
@@ -84,6 +84,37 @@ def build(make, law, omega, handover=False):
     return net if omega is None else net.with_draw_filter(ej.DrawFilter(omega))
 
 
+def read_modes(net, rates):
+    """The law's linearisation at the steady state (`ej.network_modes`)."""
+    try:
+        m = ej.network_modes(net, rates=rates)
+    except ValueError as e:
+        return dict(error=str(e))
+    return dict(stable=m.stable, slowest=m.slowest.real, slowest_node=m.slowest_node,
+                transient_peak=m.transient_peak,
+                eigenvector_condition=m.eigenvector_condition,
+                held=[list(h) for h in m.held_states])
+
+
+def refresh_modes(path, makers):
+    """Every ideal row's `modes` in `path` read off the model again, with the rates as
+    that row's law received them (the reading's provenance under `meta["modes_read"]`)."""
+    with open(path) as fh:
+        doc = json.load(fh)
+    laws = {name: (law, omega, rates, handover) for name, law, omega, rates, handover in LAWS}
+    for row in doc["rows"]:
+        if row["communication"] != "ideal":
+            continue
+        law, omega, rates, handover = laws[row["law"]]
+        row["modes"] = read_modes(build(makers[row["case"]], law, omega, handover), rates)
+        print(row["case"], row["law"], row["modes"], flush=True)
+    doc["meta"]["modes_read"] = provenance()
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        fh.write(dumps(doc, indent=1))
+    os.replace(tmp, path)
+
+
 def run_cell(net, draws, horizon, communication, chunk):
     """The Monte Carlo of one case, law and communication: per-sample arrays."""
     base_y0 = net.initial_state()
@@ -137,9 +168,13 @@ def main():
     ap.add_argument("--out", default="benchmarks/results/network_remedies.json")
     ap.add_argument("--resume", action="store_true",
                     help="keep the cells already in --out (a killed run's) and run the rest")
+    ap.add_argument("--modes-only", action="store_true",
+                    help="read the modes of every row of --out again and run nothing else")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     makers = cases(args.cases.split(","))
+    if args.modes_only:
+        return refresh_modes(args.out, makers)
     meta = dict(provenance(), samples=args.samples, horizon=args.horizon, seed=args.seed,
                 K1=K1, K2=K2, KI=KI, droop_R=DROOP_R, handover_width=HANDOVER_WIDTH,
                 cases=args.cases,
@@ -168,14 +203,7 @@ def main():
             if all((case, name, c) in have for c in comms):
                 continue
             net = build(make, law, omega, handover)
-            try:
-                m = ej.network_modes(net, rates=rates)
-                modes = dict(stable=m.stable, slowest=m.slowest.real,
-                             slowest_node=m.slowest_node,
-                             transient_peak=m.transient_peak,
-                             eigenvector_condition=m.eigenvector_condition)
-            except ValueError as e:
-                modes = dict(error=str(e))
+            modes = read_modes(net, rates)
             for comm_name, comm in (("ideal", ej.Ideal(rates=rates)),
                                     ("1 ms link", ej.Sampled(1e-3))):
                 if comm_name != "ideal" and not rates:

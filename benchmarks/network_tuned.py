@@ -4,6 +4,8 @@ droop and the untuned remedies, on the same disturbed samples.
     python benchmarks/network_tuned.py [--cases ring4] [--samples 64] [--train 8]
         [--val 8] [--horizon 0.5] [--steps 10] [--out benchmarks/results/network_tuned.json]
         [--resume] [--tuned-from FILE[:CASE]] [--per-source] [--sparse] [--cvar ALPHA]
+        [--nyquist] [--start-from FILE[:CASE]] [--laws paper,droop,remedies,tuned]
+        [--modes-only]
 
 Cases: `ring4`, `ring4-0.05` (0.05 ohm lines), `synthetic10`, `synthetic100`,
 `synthetic100-meshed` (seed 0) and `case33bw` (through pandapower). `--tuned-from
@@ -15,8 +17,15 @@ dynamics (K1 = p1 p2, K2 = p1 + p2), bounded below by R (`NetworkTuningProblem(.
 poles=True)`; the row's law gets `-slowest<R>`). `--cvar ALPHA` tunes the mean of the
 worst `1 - ALPHA` of the training samples instead of the mean of all
 (`NetworkTuningProblem(..., risk=tuning.CVaR(ALPHA))`, the validation guard under the
-same measure; the row's law gets `-cvar<ALPHA>`). `--sparse` solves the test samples
-with each law's sparse solver.
+same measure; the row's law gets `-cvar<ALPHA>`). `--nyquist` bounds the filter's
+bandwidth omega by the link's Nyquist frequency pi/period (3 142 rad/s at 1 ms; the
+row's law gets `-nyquist`): a draw held over each period steps at every sample, and a
+low-pass above pi/period passes those steps to the law almost whole. `--start-from
+FILE[:CASE]` starts the tuning at a row's tuned gains (clipped to 10 % inside the bounds) instead
+of the untuned remedies'. `--sparse` solves
+the test samples with each law's sparse solver. `--laws` picks the laws run on the test
+samples (default the paper's, droop, the remedies untuned and tuned; each remedy alone
+or in pairs too: `REMEDIES`).
 
 Per case:
 
@@ -45,6 +54,7 @@ is written at once, so a killed run resumes (`--resume`) where it stopped.
 """
 
 import argparse
+import hashlib
 import json
 import os
 import time
@@ -74,10 +84,27 @@ CASES = {
 }
 
 
-def remedies(make):
-    net = make(ej.IntegralAction(ej.FeedbackLinearization(K1, K2), KI))
-    return net.with_draw_filter(ej.DrawFilter(OMEGA)).with_handover(
-        ej.Handover(ej.Proportional(), HANDOVER_WIDTH))
+def remedies(make, omega=OMEGA, integral=True, handover=True):
+    """`make`'s network under FBLC (the paper's gains) with the remedies asked for: its
+    draw through `DrawFilter(omega)` (none for `omega=None`), `IntegralAction` (K_I) and a
+    `Handover` to the proportional law; all three by default (the law tuned here)."""
+    law = ej.FeedbackLinearization(K1, K2)
+    net = make(ej.IntegralAction(law, KI) if integral else law)
+    if omega is not None:
+        net = net.with_draw_filter(ej.DrawFilter(omega))
+    if handover:
+        net = net.with_handover(ej.Handover(ej.Proportional(), HANDOVER_WIDTH))
+    return net
+
+
+#: each remedy alone and in pairs, untuned (`--laws`): `remedies`' arguments
+REMEDIES = {
+    "filter1e3": dict(omega=1e3, integral=False, handover=False),
+    "filter1e4": dict(omega=1e4, integral=False, handover=False),
+    "integral": dict(omega=None, integral=True, handover=False),
+    "filter-integral": dict(omega=1e4, integral=True, handover=False),
+    "handover": dict(omega=None, integral=False, handover=True),
+}
 
 
 #: the seeds of the training, validation and test samples
@@ -97,6 +124,8 @@ def law_network(case, law, tuning=None, horizon=0.5):
         return make(ej.FeedbackLinearization(K1, K2))
     if law == "droop":
         return make(ej.VoltageDroop(DROOP_R))
+    if law in REMEDIES:
+        return remedies(make, **REMEDIES[law])
     net = remedies(make)
     if law == "remedies":
         return net
@@ -116,7 +145,8 @@ def modes(net):
     return dict(stable=m.stable, slowest=m.slowest.real, slowest_node=m.slowest_node,
                 least_damped=[m.least_damped.real, m.least_damped.imag],
                 damping=m.damping, transient_peak=m.transient_peak,
-                eigenvector_condition=m.eigenvector_condition)
+                eigenvector_condition=m.eigenvector_condition,
+                held=[list(h) for h in m.held_states])
 
 
 def events(test, net, row):
@@ -151,6 +181,32 @@ def summarise(ev):
                                    for f in ev["final"]]))
 
 
+def test_digest(samples):
+    """A short SHA-256 of a sample set's arrays: equal digests, the same samples."""
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(samples):
+        h.update(np.ascontiguousarray(np.asarray(leaf, dtype=float)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def refresh_modes(path):
+    """Every row's `modes` in the results file `path` read off the model again (the
+    file's provenance of that reading under `meta["modes_read"]`)."""
+    with open(path) as fh:
+        doc = json.load(fh)
+    horizon = doc["meta"].get("horizon", 0.5)
+    for row in doc["rows"]:
+        row["modes"] = modes(law_network(row["case"], row["law"], row.get("tuning"),
+                                         horizon))
+        print(row["case"], row["law"], {k: row["modes"].get(k) for k in (
+            "stable", "slowest", "held", "error")}, flush=True)
+    doc["meta"]["modes_read"] = provenance()
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        fh.write(dumps(doc, indent=1))
+    os.replace(tmp, path)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cases", default="ring4")
@@ -173,6 +229,13 @@ def main():
                     help="tune the mean of the worst 1 - ALPHA of the training samples "
                          "(tuning.CVaR(ALPHA)) instead of their mean (the row's law gets "
                          "-cvar<ALPHA>)")
+    ap.add_argument("--nyquist", action="store_true",
+                    help="bound the filter's bandwidth omega by the link's Nyquist frequency "
+                         "pi/period (the row's law gets -nyquist)")
+    ap.add_argument("--start-from", default=None, metavar="FILE[:CASE]",
+                    help="start the tuning at the tuned gains of FILE's row for the case (or "
+                         "CASE), each clipped to 10 % inside its bounds (default: the untuned "
+                         "remedies' values)")
     ap.add_argument("--sparse", action="store_true",
                     help="solve the test samples with each law's sparse solver "
                          "(Network.sparse_solver; faster from 100 nodes on)")
@@ -181,16 +244,38 @@ def main():
                          "it instead of tuning (a larger test set on the same gains); with "
                          ":CASE, that case's gains for every case (the gains carried over "
                          "to networks they were not tuned on)")
+    ap.add_argument("--laws", default="paper,droop,remedies,tuned",
+                    help="the laws run on the test samples: paper, droop, remedies (the "
+                         "three, untuned), tuned, and each remedy alone or in pairs: "
+                         + ", ".join(REMEDIES))
+    ap.add_argument("--modes-only", action="store_true",
+                    help="read every row of --out again off the model (network_modes at "
+                         "each law's steady state) and run nothing else")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
-    meta = dict(provenance(), **{k: v for k, v in vars(args).items() if k != "resume"},
+    if args.modes_only:
+        return refresh_modes(args.out)
+    known = ("paper", "droop", "remedies", "tuned") + tuple(REMEDIES)
+    laws_asked = args.laws.split(",")
+    if unknown := [n for n in laws_asked if n not in known]:
+        ap.error(f"--laws: unknown law(s) {', '.join(unknown)}; expected some of "
+                 f"{', '.join(known)}")
+    if unknown := [c for c in args.cases.split(",") if c not in CASES]:
+        ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected some of "
+                 f"{', '.join(CASES)}")
+    meta = dict(provenance(), **{k: v for k, v in vars(args).items()
+                                 if k not in ("resume", "modes_only")},
                 K1=K1, K2=K2, KI=KI, omega=OMEGA, droop_R=DROOP_R,
                 handover_width=HANDOVER_WIDTH, period=PERIOD,
                 command="python benchmarks/network_tuned.py")
     rows = []
     if args.resume and os.path.exists(args.out):
         with open(args.out) as fh:
-            rows = json.load(fh)["rows"]
+            done = json.load(fh)
+        rows = done["rows"]
+        # the runs that wrote the rows already there (each row names its commit)
+        meta["resumed"] = done["meta"].get("resumed", []) + [
+            {k: v for k, v in done["meta"].items() if k != "resumed"}]
 
     def save():  # after every cell, atomically; `cases` names every case in the file
         meta["cases"] = ",".join(dict.fromkeys(r["case"] for r in rows))
@@ -202,17 +287,21 @@ def main():
     comm = ej.Sampled(PERIOD)
     tuned = ("tuned-per-source" if args.per_source else "tuned") + (
         f"-slowest{args.slowest:g}" if args.slowest else "") + (
-        f"-cvar{args.cvar:g}" if args.cvar is not None else "")
+        f"-cvar{args.cvar:g}" if args.cvar is not None else "") + (
+        "-nyquist" if args.nyquist else "")
     for case in args.cases.split(","):
         make = CASES[case]
-        net = remedies(make)
+        # under --nyquist the filter starts inside its bound, at half of it
+        net = remedies(make, omega=0.5 * np.pi / PERIOD if args.nyquist else OMEGA)
         prob = tn.NetworkTuningProblem(net, horizon=args.horizon, shared=not args.per_source,
                                        tune_filter=True, communication=comm,
                                        chunk_size=args.chunk,
                                        risk=tn.Mean() if args.cvar is None else tn.CVaR(
                                            args.cvar),
                                        **({} if args.slowest is None else dict(
-                                           poles=True, pole_bounds=(args.slowest, 1e4))))
+                                           poles=True, pole_bounds=(args.slowest, 1e4))),
+                                       **({} if not args.nyquist else dict(
+                                           filter_bounds=(1e2, np.pi / PERIOD))))
         train, val, test = (scenarios(net, n, part, args.horizon) for n, part in (
             (args.train, "train"), (args.val, "val"), (args.samples, "test")))
         tuned_row = next((r for r in rows if (r["case"], r["law"]) == (case, tuned)), None)
@@ -223,9 +312,17 @@ def main():
                 tuned_row = next(r for r in json.load(fh)["rows"]
                                  if (r["case"], r["law"]) == (source, tuned))
             tuned_row = dict(tuned_row, tuning=dict(tuned_row["tuning"], tuned_on=source))
-        if tuned_row is None:
+        initial = None
+        if args.start_from:  # another row's tuned gains, each clipped into its bounds
+            path, _, source = args.start_from.partition(":")
+            with open(path) as fh:
+                g = next(r for r in json.load(fh)["rows"]
+                         if (r["case"], r["law"]) == (source or case, "tuned"))["tuning"]["gains"]
+            lo, hi = (np.asarray(b) for b in (prob.gain_map.lower, prob.gain_map.upper))
+            initial = np.clip([g[n] for n in prob.gain_names], lo * 1.1, hi * 0.9)
+        if tuned_row is None and "tuned" in laws_asked:
             start = time.perf_counter()
-            res = tn.tune(prob, train, val, options=tn.TuneOptions(max_steps=args.steps),
+            res = tn.tune(prob, train, val, initial, options=tn.TuneOptions(max_steps=args.steps),
                           checkpoint=args.out.removesuffix(".json") + f".{case}.{tuned}.ckpt.json",
                           resume=args.resume, fingerprint=dict(case=case, **meta),
                           verbose=True)
@@ -236,11 +333,14 @@ def main():
                                     for h in res.history if h["accepted"]],
                           wall_s=time.perf_counter() - start)
             gains = res.gains
-        else:
+        elif tuned_row is not None:
             tuning = tuned_row["tuning"]
             gains = np.asarray([tuning["gains"][n] for n in prob.gain_names])
-        laws = {name: law_network(case, name) for name in ("paper", "droop", "remedies")}
-        laws[tuned] = prob.network_with(gains)
+        laws = {name: law_network(case, name) for name in laws_asked if name != "tuned"}
+        if "tuned" in laws_asked:
+            laws[tuned] = prob.network_with(gains)
+        # which samples: a digest of the test set, to tell two files ran the same ones
+        meta.setdefault("test_digest", {})[case] = test_digest(test)
         for name, law_net in laws.items():
             done = next((r for r in rows if (r["case"], r["law"]) == (case, name)), None)
             if done is not None:  # filled in where a row predates a field
@@ -255,7 +355,7 @@ def main():
             solver = law_net.sparse_solver() if args.sparse else None
             ev = prob.evaluate(test, law_net, solver=solver)
             row = dict(case=case, law=name, wall_s=time.perf_counter() - start,
-                       **summarise(ev), modes=modes(law_net))
+                       git_commit=meta["git_commit"], **summarise(ev), modes=modes(law_net))
             row.update(events(test, net, row))
             if name == tuned:
                 row["tuning"] = tuning

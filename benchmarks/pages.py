@@ -1793,8 +1793,12 @@ def _remedy_samples(doc):
 # ----------------------------------------------- the networked law tuned through the link
 
 TUNED_LAWS = ("paper", "droop", "remedies", "tuned")
-#: the tuned law's variants (`network_tuned.py --per-source`, `--slowest 1`, `--cvar 0.75`)
-TUNED_VARIANTS = ("tuned", "tuned-per-source", "tuned-slowest1", "tuned-cvar0.75")
+#: each remedy alone or in pairs, untuned (`network_tuned.py --laws`, its `REMEDIES`)
+TUNED_REMEDIES = ("filter1e3", "filter1e4", "integral", "filter-integral", "handover")
+#: the tuned law's variants (`network_tuned.py --per-source`, `--slowest 1`, `--cvar 0.75`,
+#: `--nyquist`)
+TUNED_VARIANTS = ("tuned", "tuned-per-source", "tuned-slowest1", "tuned-cvar0.75",
+                  "tuned-nyquist")
 TUNED_CASES = ("ring4", "ring4-0.05", "synthetic10", "synthetic100", "synthetic100-meshed",
                "case33bw")
 
@@ -1856,15 +1860,13 @@ def _tuned_figure(case, law, field):
                 why.append("worst sample above droop's worst")
             return "met" if not why else "not met: " + "; ".join(why)
         m = row["modes"]
-        # a mode at exactly 0 that moves no node's voltage: a controller state held
-        # still (integral action frozen by the handover's share), not a growing one
-        held = not m["stable"] and m["slowest"] == 0 and m["slowest_node"] is None
         if field == "peak":
-            if m["stable"]:
-                return num(m["transient_peak"], 3)
-            return "marginal" if held else "unstable"
+            return num(m["transient_peak"], 3) if m["stable"] else "unstable"
         if field == "slowest":
-            return "0 (a held state)" if held else num(m["slowest"], 3)
+            return num(m["slowest"], 3)
+        if field == "held":  # the states the loop neither moves nor reads, left out
+            return ", ".join(f"{h[0]}[{', '.join(map(str, h[1:]))}]"
+                             for h in m.get("held", [])) or "none"
         if field == "slowestnode":
             return m["slowest_node"]
         if field == "cond":
@@ -1916,9 +1918,9 @@ def _tuned_run(case, what, variant="tuned"):
 
 
 for _case in TUNED_CASES:
-    for _law in TUNED_LAWS + TUNED_VARIANTS[1:]:
+    for _law in TUNED_LAWS + TUNED_REMEDIES + TUNED_VARIANTS[1:]:
         for _field in ("ran", "within", "worst", "mean", "worstcost", "stops", "peak",
-                       "slowest", "slowestnode", "cond", "missed", "missedshort",
+                       "slowest", "slowestnode", "held", "cond", "missed", "missedshort",
                        "islanding", "worstsample", "nextworst", "persample", "target"):
             figure(f"tuned_{_case}_{_law}_{_field}")(_tuned_figure(_case, _law, _field))
     for _variant in TUNED_VARIANTS:
@@ -1968,7 +1970,7 @@ def _tuned_sizes(doc):
 # -------------------------------------- one sample with its event moved across the period
 
 #: `network_event_phase.py`'s laws, by the names its rows take
-PHASE_LAWS = ("droop", "tuned", "tuned-cvar0.75")
+PHASE_LAWS = ("droop", "tuned", "tuned-cvar0.75", "tuned-nyquist")
 
 
 def _phase_row(doc, law):

@@ -626,3 +626,12 @@ def test_network_modes_read_stability_and_transient_amplification_off_the_model(
     weak = ej.network_modes(ej.ring4(controller=ej.FeedbackLinearization(K1, K2), R=0.05))
     assert not weak.stable and weak.slowest_node == "n2" and weak.slowest.real > 1e3
     assert weak.transient_peak == np.inf
+    # the remedies there: n2 absorbs power, its handover's fallback steers and its integral
+    # holds: a state the loop neither moves nor reads, named and left out (not a mode 0)
+    held = ej.network_modes(ej.ring4(
+        controller=ej.IntegralAction(ej.FeedbackLinearization(K1, K2), 10.0), R=0.05)
+        .with_draw_filter(ej.DrawFilter(1e4))
+        .with_handover(ej.Handover(ej.Proportional(), 0.5)))
+    assert held.held_states == (("c", 1, 1),) and ("c", 1, 1) not in held.state_names
+    assert held.stable and len(held.eigenvalues) == len(held.state_names)
+    assert -1 < held.slowest.real < -0.1 and np.isfinite(held.transient_peak)

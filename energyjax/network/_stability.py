@@ -43,7 +43,13 @@ class NetworkModes:
     - `eigenvector_condition`: the condition number of the eigenvector matrix (1 for a
       normal A; large where the modes are nearly parallel and transients can grow);
     - `stable`: every eigenvalue's real part below zero;
-    - `state_names`: the rows of the linearisation, `(entry, index...)`."""
+    - `state_names`: the rows of the linearisation, `(entry, index...)`;
+    - `held_states`: the states the linearised loop neither moves nor reads (their row
+      and column of the linearisation exactly zero: an `IntegralAction`'s integral that
+      holds while its source's `Handover` fallback steers). A disturbance of one stays
+      as it is and reaches nothing, so it is neither a mode that decays nor one that
+      grows: left out of `eigenvalues` and of `stable` (it would be an eigenvalue 0,
+      and `stable` False for a network whose voltages all return)."""
 
     eigenvalues: np.ndarray
     nodes: tuple
@@ -59,6 +65,7 @@ class NetworkModes:
     eigenvector_condition: float
     stable: bool
     state_names: tuple
+    held_states: tuple = ()
 
     def by_node(self) -> dict:
         """The slowest mode living on each node (`None` where none does)."""
@@ -103,6 +110,10 @@ def network_modes(network, y=None, t=0.0, *, rates=True, horizon=None,
         raise ValueError("network_modes: the linearisation is not finite at this state (a "
                          "map back at its singularity, a node at zero voltage?)")
     names = tuple((k,) + idx for k in sorted(dyn) for idx in np.ndindex(np.shape(dyn[k])))
+    # a state with its row and column exactly zero is decoupled from the loop: left out
+    held = np.all(A == 0, axis=1) & np.all(A == 0, axis=0)
+    keep = ~held
+    A, C = A[np.ix_(keep, keep)], C[:, keep]
     ev, V = np.linalg.eig(A)
     cv = np.abs(C @ V)  # each mode's reach into each node's voltage
     scale = np.linalg.norm(V, axis=0) * np.linalg.norm(C, 2)
@@ -135,4 +146,5 @@ def network_modes(network, y=None, t=0.0, *, rates=True, horizon=None,
         damping=float(damping[weak]), transient_peak=peak, peak_time=when, peak_node=where,
         worst_disturbance=worst,
         eigenvector_condition=float(np.linalg.cond(V)), stable=stable,
-        state_names=names)
+        state_names=tuple(n for n, k in zip(names, keep) if k),
+        held_states=tuple(n for n, h in zip(names, held) if h))
