@@ -181,7 +181,16 @@ def summarise(ev):
                                    for f in ev["final"]]))
 
 
-def test_digest(samples):
+def row_from(spec, case, law):
+    """The row of `law` for `case` in the results file `spec` ("FILE", or "FILE:CASE" for
+    that case's row instead)."""
+    path, _, source = spec.partition(":")
+    with open(path) as fh:
+        return next(r for r in json.load(fh)["rows"]
+                    if (r["case"], r["law"]) == (source or case, law))
+
+
+def samples_digest(samples):
     """A short SHA-256 of a sample set's arrays: equal digests, the same samples."""
     h = hashlib.sha256()
     for leaf in jax.tree.leaves(samples):
@@ -306,18 +315,12 @@ def main():
             (args.train, "train"), (args.val, "val"), (args.samples, "test")))
         tuned_row = next((r for r in rows if (r["case"], r["law"]) == (case, tuned)), None)
         if tuned_row is None and args.tuned_from:
-            path, _, source = args.tuned_from.partition(":")
-            source = source or case
-            with open(path) as fh:
-                tuned_row = next(r for r in json.load(fh)["rows"]
-                                 if (r["case"], r["law"]) == (source, tuned))
-            tuned_row = dict(tuned_row, tuning=dict(tuned_row["tuning"], tuned_on=source))
+            tuned_row = row_from(args.tuned_from, case, tuned)
+            tuned_row = dict(tuned_row, tuning=dict(tuned_row["tuning"],
+                                                    tuned_on=tuned_row["case"]))
         initial = None
         if args.start_from:  # another row's tuned gains, each clipped into its bounds
-            path, _, source = args.start_from.partition(":")
-            with open(path) as fh:
-                g = next(r for r in json.load(fh)["rows"]
-                         if (r["case"], r["law"]) == (source or case, "tuned"))["tuning"]["gains"]
+            g = row_from(args.start_from, case, "tuned")["tuning"]["gains"]
             lo, hi = (np.asarray(b) for b in (prob.gain_map.lower, prob.gain_map.upper))
             initial = np.clip([g[n] for n in prob.gain_names], lo * 1.1, hi * 0.9)
         if tuned_row is None and "tuned" in laws_asked:
@@ -340,7 +343,7 @@ def main():
         if "tuned" in laws_asked:
             laws[tuned] = prob.network_with(gains)
         # which samples: a digest of the test set, to tell two files ran the same ones
-        meta.setdefault("test_digest", {})[case] = test_digest(test)
+        meta.setdefault("test_digest", {})[case] = samples_digest(test)
         for name, law_net in laws.items():
             done = next((r for r in rows if (r["case"], r["law"]) == (case, name)), None)
             if done is not None:  # filled in where a row predates a field
