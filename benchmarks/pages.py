@@ -1122,10 +1122,10 @@ def _sc_steps(experiment, controller, solver):
 
 
 for _exp, _ctrl, _name in (
-    ("rlc_constant", "FBLC", "rlc_fblc"),
-    ("rlc_timevarying", "Brayton-Moser", "brayton_moser"),
-    ("rlc_timevarying", "FBLC", "rlc_tv_fblc"),
-    ("generator_step", "FBLC", "generator_fblc"),
+    ("rlc-constant", "FBLC", "rlc_fblc"),
+    ("rlc-timevarying", "Brayton-Moser", "brayton_moser"),
+    ("rlc-timevarying", "FBLC", "rlc_tv_fblc"),
+    ("generator", "FBLC", "generator_fblc"),
 ):
     for _solver in ("rodas5", "kvaerno5", "tsit5"):
         figure(f"steps_{_name}_{_solver}")(_sc_steps(_exp, _ctrl, _solver))
