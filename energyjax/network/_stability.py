@@ -45,8 +45,9 @@ class NetworkModes:
     - `stable`: every eigenvalue's real part below zero;
     - `state_names`: the rows of the linearisation, `(entry, index...)`;
     - `held_states`: the states the linearised loop neither moves nor reads (their row
-      and column of the linearisation exactly zero: an `IntegralAction`'s integral that
-      holds while its source's `Handover` fallback steers). A disturbance of one stays
+      and column of the linearisation exactly zero, and no node voltage made of them: an
+      `IntegralAction`'s integral that holds while its source's `Handover` fallback
+      steers). A disturbance of one stays
       as it is and reaches nothing, so it is neither a mode that decays nor one that
       grows: left out of `eigenvalues` and of `stable` (it would be an eigenvalue 0,
       and `stable` False for a network whose voltages all return)."""
@@ -110,8 +111,9 @@ def network_modes(network, y=None, t=0.0, *, rates=True, horizon=None,
         raise ValueError("network_modes: the linearisation is not finite at this state (a "
                          "map back at its singularity, a node at zero voltage?)")
     names = tuple((k,) + idx for k in sorted(dyn) for idx in np.ndindex(np.shape(dyn[k])))
-    # a state with its row and column exactly zero is decoupled from the loop: left out
-    held = np.all(A == 0, axis=1) & np.all(A == 0, axis=0)
+    # a state with its row and column exactly zero, and no node's voltage reading it, is
+    # decoupled from the loop: left out
+    held = np.all(A == 0, axis=1) & np.all(A == 0, axis=0) & np.all(C == 0, axis=0)
     keep = ~held
     A, C = A[np.ix_(keep, keep)], C[:, keep]
     ev, V = np.linalg.eig(A)
