@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax.io import dumps, provenance
+from energyjax.io import dumps, provenance, write_json
 
 K1 = K2 = 10.0
 KI = 10.0
@@ -109,10 +109,7 @@ def refresh_modes(path, makers):
         row["modes"] = read_modes(build(makers[row["case"]], law, omega, handover), rates)
         print(row["case"], row["law"], row["modes"], flush=True)
     doc["meta"]["modes_read"] = provenance()
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        fh.write(dumps(doc, indent=1))
-    os.replace(tmp, path)
+    write_json(path, doc, indent=1)
 
 
 def run_cell(net, draws, horizon, communication, chunk):

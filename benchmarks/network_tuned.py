@@ -54,7 +54,6 @@ is written at once, so a killed run resumes (`--resume`) where it stopped.
 """
 
 import argparse
-import hashlib
 import json
 import os
 import time
@@ -64,7 +63,7 @@ import numpy as np
 
 import energyjax as ej
 import energyjax.tuning as tn
-from energyjax.io import dumps, provenance
+from energyjax.io import dumps, provenance, tree_digest, write_json
 
 K1 = K2 = 10.0
 KI = 10.0
@@ -190,14 +189,6 @@ def row_from(spec, case, law):
                     if (r["case"], r["law"]) == (source or case, law))
 
 
-def samples_digest(samples):
-    """A short SHA-256 of a sample set's arrays: equal digests, the same samples."""
-    h = hashlib.sha256()
-    for leaf in jax.tree.leaves(samples):
-        h.update(np.ascontiguousarray(np.asarray(leaf, dtype=float)).tobytes())
-    return h.hexdigest()[:16]
-
-
 def refresh_modes(path):
     """Every row's `modes` in the results file `path` read off the model again (the
     file's provenance of that reading under `meta["modes_read"]`)."""
@@ -210,10 +201,7 @@ def refresh_modes(path):
         print(row["case"], row["law"], {k: row["modes"].get(k) for k in (
             "stable", "slowest", "held", "error")}, flush=True)
     doc["meta"]["modes_read"] = provenance()
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        fh.write(dumps(doc, indent=1))
-    os.replace(tmp, path)
+    write_json(path, doc, indent=1)
 
 
 def main():
@@ -343,7 +331,8 @@ def main():
         if "tuned" in laws_asked:
             laws[tuned] = prob.network_with(gains)
         # which samples: a digest of the test set, to tell two files ran the same ones
-        meta.setdefault("test_digest", {})[case] = samples_digest(test)
+        meta.setdefault("test_digest", {})[case] = tree_digest(
+            jax.tree.map(np.asarray, test))[:16]
         for name, law_net in laws.items():
             done = next((r for r in rows if (r["case"], r["law"]) == (case, name)), None)
             if done is not None:  # filled in where a row predates a field
