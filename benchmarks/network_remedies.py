@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import energyjax as ej
-from energyjax.io import dumps, provenance, write_json
+from energyjax.io import provenance, write_json
 
 K1 = K2 = 10.0
 KI = 10.0
@@ -186,10 +186,7 @@ def main():
     have = {(r["case"], r["law"], r["communication"]) for r in rows}
 
     def save():  # after every cell, atomically: a killed run loses at most one
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as fh:
-            fh.write(dumps(dict(meta=meta, rows=rows), indent=1))
-        os.replace(tmp, args.out)
+        write_json(args.out, dict(meta=meta, rows=rows), indent=1)
 
     for case, make in makers.items():
         base = make(ej.FeedbackLinearization(K1, K2))

@@ -63,7 +63,7 @@ import numpy as np
 
 import energyjax as ej
 import energyjax.tuning as tn
-from energyjax.io import dumps, provenance, tree_digest, write_json
+from energyjax.io import provenance, tree_digest, write_json
 
 K1 = K2 = 10.0
 KI = 10.0
@@ -276,10 +276,7 @@ def main():
 
     def save():  # after every cell, atomically; `cases` names every case in the file
         meta["cases"] = ",".join(dict.fromkeys(r["case"] for r in rows))
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as fh:
-            fh.write(dumps(dict(meta=meta, rows=rows), indent=1))
-        os.replace(tmp, args.out)
+        write_json(args.out, dict(meta=meta, rows=rows), indent=1)
 
     comm = ej.Sampled(PERIOD)
     tuned = ("tuned-per-source" if args.per_source else "tuned") + (
