@@ -4,7 +4,7 @@ the law's or the phase at which its event fell between two samples of the link.
 
     python benchmarks/network_event_phase.py [--results benchmarks/results/network_tuned_256.json]
         [--case ring4-0.05] [--laws droop,tuned] [--sample worst:tuned] [--phases 20]
-        [--out benchmarks/results/network_event_phase.json]
+        [--on-events] [--out benchmarks/results/network_event_phase.json]
 
 `--sample` is a test sample's index, or `worst:LAW` (the sample where LAW's cost in
 `--results` is highest). The event starts at `--phases` evenly spaced phases of the
@@ -12,12 +12,12 @@ period it fell in (the middle of each of as many slices), its duration kept; eve
 other draw of the sample (loads, spread, start) is as in the test set. Each law is
 evaluated as `network_tuned.py` evaluates it (its cost, horizon and link), the tuned
 variants at the gains in `--results`. `--laws` takes several result files' variants
-with `FILE:LAW` (e.g. a `--cvar` run's law).
+with `FILE:LAW` (e.g. a `--cvar` run's law). `--on-events`: the link also sends at the
+event's edges (`Sampled(period, on_events=True)`), not only at its periodic samples.
 """
 
 import argparse
 import json
-import os
 
 import equinox as eqx
 import jax
@@ -27,7 +27,7 @@ from network_tuned import CASES, PERIOD, law_network, remedies, scenarios
 
 import energyjax as ej
 import energyjax.tuning as tn
-from energyjax.io import dumps, provenance
+from energyjax.io import provenance, write_json
 
 
 def main():
@@ -37,6 +37,9 @@ def main():
     ap.add_argument("--laws", default="droop,tuned")
     ap.add_argument("--sample", default="worst:tuned")
     ap.add_argument("--phases", type=int, default=20)
+    ap.add_argument("--on-events", action="store_true",
+                    help="the link also sends at the event's edges (Sampled(..., "
+                         "on_events=True))")
     ap.add_argument("--out", default="benchmarks/results/network_event_phase.json")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
@@ -65,8 +68,8 @@ def main():
     batch = eqx.tree_at(lambda s: (s.t_event, s.t_clear), batch,
                         (jnp.asarray(start + phase * PERIOD),
                          jnp.asarray(start + phase * PERIOD + length)))
-    prob = tn.NetworkTuningProblem(net, horizon=horizon, communication=ej.Sampled(PERIOD),
-                                   chunk_size=8)
+    prob = tn.NetworkTuningProblem(net, horizon=horizon, communication=ej.Sampled(
+                                       PERIOD, on_events=args.on_events), chunk_size=8)
     out = []
     for spec in args.laws.split(","):
         path, _, law = spec.rpartition(":")
@@ -85,9 +88,7 @@ def main():
                          command="python benchmarks/network_event_phase.py"),
                case=args.case, sample=sample, event=test.describe(net, sample),
                phase_in_test=(t_event - start) / PERIOD, phases=phase.tolist(), rows=out)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w") as fh:
-        fh.write(dumps(doc, indent=1))
+    write_json(args.out, doc, indent=1)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ droop and the untuned remedies, on the same disturbed samples.
         [--val 8] [--horizon 0.5] [--steps 10] [--out benchmarks/results/network_tuned.json]
         [--resume] [--tuned-from FILE[:CASE]] [--per-source] [--sparse] [--cvar ALPHA]
         [--nyquist] [--start-from FILE[:CASE]] [--laws paper,droop,remedies,tuned]
-        [--modes-only]
+        [--on-events] [--modes-only]
 
 Cases: `ring4`, `ring4-0.05` (0.05 ohm lines), `synthetic10`, `synthetic100`,
 `synthetic100-meshed` (seed 0) and `case33bw` (through pandapower). `--tuned-from
@@ -22,7 +22,9 @@ bandwidth omega by the link's Nyquist frequency pi/period (3 142 rad/s at 1 ms; 
 row's law gets `-nyquist`): a draw held over each period steps at every sample, and a
 low-pass above pi/period passes those steps to the law almost whole. `--start-from
 FILE[:CASE]` starts the tuning at a row's tuned gains (clipped to 10 % inside the bounds) instead
-of the untuned remedies'. `--sparse` solves
+of the untuned remedies'. `--on-events` runs every law (and the tuning) through a link
+that also sends at each edge of a trip or unplug window (`Sampled(period,
+on_events=True)`; the file's `meta.on_events`). `--sparse` solves
 the test samples with each law's sparse solver. `--laws` picks the laws run on the test
 samples (default the paper's, droop, the remedies untuned and tuned; each remedy alone
 or in pairs too: `REMEDIES`).
@@ -233,6 +235,9 @@ def main():
                     help="start the tuning at the tuned gains of FILE's row for the case (or "
                          "CASE), each clipped to 10 % inside its bounds (default: the untuned "
                          "remedies' values)")
+    ap.add_argument("--on-events", action="store_true",
+                    help="the link also sends at every edge of a trip or unplug window "
+                         "(Sampled(period, on_events=True)), for every law and the tuning")
     ap.add_argument("--sparse", action="store_true",
                     help="solve the test samples with each law's sparse solver "
                          "(Network.sparse_solver; faster from 100 nodes on)")
@@ -278,7 +283,7 @@ def main():
         meta["cases"] = ",".join(dict.fromkeys(r["case"] for r in rows))
         write_json(args.out, dict(meta=meta, rows=rows), indent=1)
 
-    comm = ej.Sampled(PERIOD)
+    comm = ej.Sampled(PERIOD, on_events=args.on_events)
     tuned = ("tuned-per-source" if args.per_source else "tuned") + (
         f"-slowest{args.slowest:g}" if args.slowest else "") + (
         f"-cvar{args.cvar:g}" if args.cvar is not None else "") + (

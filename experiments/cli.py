@@ -588,6 +588,9 @@ def montecarlo_report(out, samples, seed, tuning_root, resume, strict):
 @_option(NetworkConfig, "sampling", type=NONNEGATIVE,
          help="Every source's law run digitally at this sampling period [us], averaged "
               "with a one-period delay; 0: continuous.")
+@_option(NetworkConfig, "on_events", "--on-events/--periodic",
+         help="Sampled communication: the link also sends at each edge of a trip or "
+              "unplug window (--periodic: at its period only).")
 @_option(NetworkConfig, "rates", "--rates/--no-rates",
          help="Ideal communication: the controllers receive the draw's rates too "
               "(--no-rates: the draw alone).")

@@ -406,6 +406,8 @@ class NetworkConfig:
     - `horizon` [s]; `period` [ms]: sampled communication (zero-order hold) at this
       period, 0 for ideal; `rates`: with ideal communication, whether the controllers
       receive the draw's rates too (`False`: the draw alone, `ej.Ideal(rates=False)`);
+      `on_events`: with a sampled link, it also sends at each edge of a trip or unplug
+      window (`ej.Sampled(..., on_events=True)`);
       `sampling` [µs]: every source's law run digitally at this sampling period, averaged
       with a one-period delay (`Network.with_digital(ej.Digital(...))`), 0 (default) for
       continuous; `draw_filter` [rad/s]: every source's law receives its node's draw
@@ -433,6 +435,7 @@ class NetworkConfig:
     horizon: float = 1.0
     period: float = 0.0
     rates: bool = True
+    on_events: bool = False
     sampling: float = 0.0
     K1: float = 10.0
     K2: float = 10.0
@@ -496,6 +499,12 @@ class NetworkConfig:
         if not self.rates and self.period > 0:
             raise ValueError("NetworkConfig.rates: false is for ideal communication (period "
                              "0); a sampled link holds the draw and its rates")
+        if not isinstance(self.on_events, bool):
+            raise ValueError(f"NetworkConfig.on_events must be true or false, got "
+                             f"{self.on_events!r}")
+        if self.on_events and self.period == 0:
+            raise ValueError("NetworkConfig.on_events: sending at events is for a sampled "
+                             "link; give a period > 0")
         if self.period > 0 and self.controller == "none":
             raise ValueError("NetworkConfig.period: sampled communication needs a controller "
                              "at the sources (controller is 'none')")

@@ -68,7 +68,8 @@ def _communication(cfg):
     if cfg.handover > 0:
         digital += f", handover {cfg.handover:g} A"
     if cfg.period > 0:
-        return f"T_c = {cfg.period:g} ms" + digital
+        sends = ", sent at events too" if cfg.on_events else ""
+        return f"T_c = {cfg.period:g} ms" + sends + digital
     return ("ideal communication" + ("" if cfg.rates else ", the draw without its rates")
             + digital)
 
@@ -85,8 +86,8 @@ def simulate(cfg: NetworkConfig, net, n_save, y0=None):
     if cfg.period > 0:
         T = cfg.period * 1e-3
         per = max(1, int(round((n_save - 1) / np.ceil(cfg.horizon / T))))
-        return ej.simulate(net, y0, cfg.horizon, communication=ej.Sampled(T),
-                           saves_per_period=per)
+        return ej.simulate(net, y0, cfg.horizon, communication=ej.Sampled(
+                               T, on_events=cfg.on_events), saves_per_period=per)
     return ej.simulate(net, y0, cfg.horizon, ts=jnp.linspace(0.0, cfg.horizon, n_save),
                        communication=ej.Ideal(rates=cfg.rates))
 

@@ -498,6 +498,7 @@ def test_network_writes_traces_metrics_and_the_drawing(tmp_path):
     (("--period", "1e-6"), "period must be 0 (ideal communication) or at least 0.01 ms"),
     (("--period", "0.01", "--horizon", "2"), "is 200000 periods, more than 100000"),
     (("--period", "300"), "period (300 ms) is longer than the horizon (0.2 s)"),
+    (("--on-events",), "sending at events is for a sampled link; give a period > 0"),
     (("--step-time", "0.5"), "step_time (0.5 s) is not inside the horizon (0.2 s)"),
     (("--unplug", "n2", "--unplug-start", "0.3", "--unplug-end", "0.4"),
      "unplug_start (0.3 s) is not inside the horizon"),

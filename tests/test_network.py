@@ -452,6 +452,31 @@ def test_sampled_communication_holds_the_draw_and_its_error_enters_the_energy_dy
         ej.Sampled(0.0)
 
 
+def test_an_event_triggered_link_sends_at_a_trip_windows_edges():
+    """`Sampled(T, on_events=True)`: besides every period, the link sends at each edge of
+    a trip window and at its ramp's end, so that the neighbours of an unplug receive the
+    changed draw then (droop reads it: the source's output current P/v); between samples
+    the draw is held as before."""
+    T, start, end = 1e-3, 0.0083, 0.0143
+    net = ej.ring4(controller=ej.VoltageDroop(0.02)).unplug("n3", start, end)
+    y0 = net.initial_state()
+    sol = ej.simulate(net, y0, 0.02, communication=ej.Sampled(T, on_events=True))
+    assert sol.describe(net) == "ok"
+    # n3's two lines, four instants each; the other two lines' windows lie beyond the
+    # horizon: empty intervals at its end
+    assert sol.ts.shape == (1 + 20 + 16,) and np.all(np.diff(np.asarray(sol.ts)) >= 0)
+    ts = np.asarray(sol.ts)
+    for e in (start, start + 1e-3, end, end + 1e-3):
+        k = int(np.flatnonzero(np.isclose(ts, e, rtol=0, atol=1e-15))[0])
+        y = _at(sol, k)
+        true = net.draw_rates(ts[k], y, net.source_inputs(ts[k], y))
+        held = jax.tree.map(lambda a: a[k + 1], sol.held)  # what the next interval holds
+        np.testing.assert_allclose(held.r, true.r, rtol=1e-12)
+    np.testing.assert_allclose(ts[-8:], 0.02)
+    with pytest.raises(TypeError, match="Sampled.on_events must be a bool"):
+        ej.Sampled(T, on_events=1)
+
+
 def test_fed_the_draws_rates_fblc_loses_a_synthetic_network_that_it_holds_without_them():
     # A 10-node radial network, FBLC at its two sources, 0.05 V below the steady state:
     # with the draw's rates fed forward (ideal communication) the run diverges within

@@ -88,13 +88,27 @@ class Sampled:
     draw $r$ and its two rates, what the neighbours send) is sampled every `period` [s]
     and held (zero-order hold) until the next sample; the source's own state is measured
     continuously. With `extrapolate=True` the controller runs the held samples' Taylor
-    polynomial forward instead (a first-order prediction of $r$)."""
+    polynomial forward instead (a first-order prediction of $r$).
+
+    `on_events=True`: the link also sends at every edge of a line's trip window (`Trip`,
+    `Network.unplug`), at its start and once its ramp is over, so that the neighbours of
+    a trip or unplug receive the changed draw then rather than at the next sample (an
+    event-triggered message, as protection sends a breaker's change of state). The run
+    is then integrated interval by interval between the periodic samples and those
+    instants: four per line of the network (a window edge outside the horizon is an
+    empty interval at its end, saved as its final state), so `ts` holds
+    `saves_per_period` points per interval, not per period."""
 
     period: float
     extrapolate: bool = False
+    on_events: bool = False
 
     def __post_init__(self):
         check_positive("Sampled.period (communication period, s)", self.period)
+        for name in ("extrapolate", "on_events"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"Sampled.{name} must be a bool, got "
+                                f"{getattr(self, name)!r}")
 
 
 @dataclasses.dataclass(frozen=True)

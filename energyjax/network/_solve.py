@@ -274,6 +274,12 @@ def _simulate_sampled(network, y0, solver, controller, t0, t1, comm, max_steps, 
     # of the same structure reuses the compiled scan
     n = max(1, int(np.ceil((t1 - t0) / comm.period - 1e-9)))
     grid = jnp.minimum(t0 + jnp.arange(n + 1) * comm.period, t1)
+    if comm.on_events:  # a message at each edge of a trip window and at its ramp's end
+        edges = jnp.concatenate([network.trip_start, network.trip_end])
+        ev = jnp.concatenate([edges, edges + jnp.concatenate([network.trip_ramp] * 2)])
+        ev = jnp.clip(jnp.where(jnp.isfinite(ev), ev, t1), t0, t1)
+        grid = jnp.sort(jnp.concatenate([grid, ev]))
+        n = n + ev.shape[0]
     frac = jnp.arange(1, m + 1) / m
     keys = _STATS
 
