@@ -5,7 +5,7 @@ droop and the untuned remedies, on the same disturbed samples.
         [--val 8] [--horizon 0.5] [--steps 10] [--out benchmarks/results/network_tuned.json]
         [--resume] [--tuned-from FILE[:CASE]] [--per-source] [--sparse] [--cvar ALPHA]
         [--nyquist] [--start-from FILE[:CASE]] [--laws paper,droop,remedies,tuned]
-        [--on-events] [--modes-only]
+        [--on-events] [--tune-handover] [--modes-only]
 
 Cases: `ring4`, `ring4-0.05` (0.05 ohm lines), `synthetic10`, `synthetic100`,
 `synthetic100-meshed` (seed 0) and `case33bw` (through pandapower). `--tuned-from
@@ -22,7 +22,9 @@ bandwidth omega by the link's Nyquist frequency pi/period (3 142 rad/s at 1 ms; 
 row's law gets `-nyquist`): a draw held over each period steps at every sample, and a
 low-pass above pi/period passes those steps to the law almost whole. `--start-from
 FILE[:CASE]` starts the tuning at a row's tuned gains (clipped to 10 % inside the bounds) instead
-of the untuned remedies'. `--on-events` runs every law (and the tuning) through a link
+of the untuned remedies'. `--tune-handover` tunes the handover's width too
+(`NetworkTuningProblem(..., tune_handover=True)`; the row's law gets `-width`).
+`--on-events` runs every law (and the tuning) through a link
 that also sends at each edge of a trip or unplug window (`Sampled(period,
 on_events=True)`; the file's `meta.on_events`). `--sparse` solves
 the test samples with each law's sparse solver. `--laws` picks the laws run on the test
@@ -133,7 +135,8 @@ def law_network(case, law, tuning=None, horizon=0.5):
     names = tuple(tuning["gains"])  # "K1" or "n1.K1"; "p1" where tuned as rates
     prob = tn.NetworkTuningProblem(net, horizon=horizon, shared="." not in names[0],
                                    tune_filter=True, communication=ej.Sampled(PERIOD),
-                                   poles=names[0].endswith("p1"))
+                                   poles=names[0].endswith("p1"),
+                                   tune_handover="width" in names)
     return prob.network_with(np.asarray([tuning["gains"][n] for n in prob.gain_names]))
 
 
@@ -235,6 +238,9 @@ def main():
                     help="start the tuning at the tuned gains of FILE's row for the case (or "
                          "CASE), each clipped to 10 % inside its bounds (default: the untuned "
                          "remedies' values)")
+    ap.add_argument("--tune-handover", action="store_true",
+                    help="tune the handover's width with the rest (NetworkTuningProblem "
+                         "tune_handover=True, 1e-2 .. 10 A; the row's law gets -width)")
     ap.add_argument("--on-events", action="store_true",
                     help="the link also sends at every edge of a trip or unplug window "
                          "(Sampled(period, on_events=True)), for every law and the tuning")
@@ -287,7 +293,7 @@ def main():
     tuned = ("tuned-per-source" if args.per_source else "tuned") + (
         f"-slowest{args.slowest:g}" if args.slowest else "") + (
         f"-cvar{args.cvar:g}" if args.cvar is not None else "") + (
-        "-nyquist" if args.nyquist else "")
+        "-nyquist" if args.nyquist else "") + ("-width" if args.tune_handover else "")
     for case in args.cases.split(","):
         make = CASES[case]
         # under --nyquist the filter starts inside its bound, at half of it
@@ -300,7 +306,8 @@ def main():
                                        **({} if args.slowest is None else dict(
                                            poles=True, pole_bounds=(args.slowest, 1e4))),
                                        **({} if not args.nyquist else dict(
-                                           filter_bounds=(1e2, np.pi / PERIOD))))
+                                           filter_bounds=(1e2, np.pi / PERIOD))),
+                                       tune_handover=args.tune_handover)
         train, val, test = (scenarios(net, n, part, args.horizon) for n, part in (
             (args.train, "train"), (args.val, "val"), (args.samples, "test")))
         tuned_row = next((r for r in rows if (r["case"], r["law"]) == (case, tuned)), None)
@@ -312,7 +319,9 @@ def main():
         if args.start_from:  # another row's tuned gains, each clipped into its bounds
             g = row_from(args.start_from, case, "tuned")["tuning"]["gains"]
             lo, hi = (np.asarray(b) for b in (prob.gain_map.lower, prob.gain_map.upper))
-            initial = np.clip([g[n] for n in prob.gain_names], lo * 1.1, hi * 0.9)
+            # a parameter the row did not tune (the handover's width) starts untuned
+            own = dict(zip(prob.gain_names, np.asarray(prob.gains()).tolist()))
+            initial = np.clip([g.get(n, own[n]) for n in prob.gain_names], lo * 1.1, hi * 0.9)
         if tuned_row is None and "tuned" in laws_asked:
             start = time.perf_counter()
             res = tn.tune(prob, train, val, initial, options=tn.TuneOptions(max_steps=args.steps),

@@ -110,18 +110,26 @@ def test_the_tuner_takes_integral_action_and_the_filter_bandwidth():
         tn.NetworkTuningProblem(ej.ring4(controller=ej.VoltageDroop(0.1)))
 
 
-def test_network_tuning_gradient_in_KI_and_the_bandwidth_matches_differences():
-    """Integral action and the filter at the one source of a two-node network, started
-    0.5 V off on two scenarios: forward mode through the solver in K1, K2, K_I and omega
-    against central differences of the same compiled cost; `evaluate` gives the batch's
-    per-sample costs, and costs droop on the same samples."""
+def test_network_tuning_gradient_in_KI_the_bandwidth_and_the_handover_matches_differences():
+    """Integral action, the filter and a handover (3 A wide, so that its fallback has a
+    share at the source's 12 A) at the one source of a two-node network, started 0.5 V off
+    on two scenarios: forward mode through the solver in K1, K2, K_I, omega and the
+    handover's width against central differences of the same compiled cost; `evaluate`
+    gives the batch's per-sample costs, and costs droop on the same samples."""
     import diffrax as dfx
 
     law = ej.IntegralAction(ej.FeedbackLinearization(10.0, 10.0), 5.0)
-    net = two_node(law).with_draw_filter(ej.DrawFilter(2e3))
+    net = two_node(law).with_draw_filter(ej.DrawFilter(2e3)).with_handover(
+        ej.Handover(ej.Proportional(), 3.0))
     prob = tn.NetworkTuningProblem(net, horizon=0.01, chunk_size=2, rtol=1e-10, atol=1e-10,
-                                   shared=True, tune_filter=True, gradient="forward",
-                                   solver=dfx.Tsit5())
+                                   shared=True, tune_filter=True, tune_handover=True,
+                                   gradient="forward", solver=dfx.Tsit5())
+    assert prob.gain_names == ("K1", "K2", "KI", "omega", "width")
+    assert float(prob.network_with(prob.gains()).handover.width) == 3.0
+    with pytest.raises(ValueError, match="one width for every source"):
+        tn.NetworkTuningProblem(net, tune_handover=True)
+    with pytest.raises(ValueError, match="give the network one"):
+        tn.NetworkTuningProblem(two_node(law), shared=True, tune_handover=True)
     sc = ej.network_scenarios(net, 2, seed=0, horizon=0.01, offset=0.5, events=False)
     theta = prob.gain_map.to_theta(prob.gains())
     bg = tn.batch_value_and_grad(prob, theta, sc)

@@ -69,7 +69,7 @@ def _source_quadratures(network: ej.Network) -> tuple[str, ...]:
 
 #: the default bounds of each kind of network parameter
 NETWORK_BOUNDS = {"gain": (1e-2, 1e4), "KI": (1e-3, 1e3), "omega": (1e2, 1e5),
-                  "pole": (1e-2, 1e4)}
+                  "pole": (1e-2, 1e4), "width": (1e-2, 1e1)}
 
 
 def _slow_rate(k1, k2):
@@ -97,13 +97,14 @@ def _law_fields(controller):
     return pair, tuple((g,) for g in pair)
 
 
-def _tuned_fields(controller, poles, tune_filter):
+def _tuned_fields(controller, poles, tune_filter, tune_handover=False):
     """What is tuned at each source, in order: the law's fields (with `poles`, FBLC's
-    `p1`, `p2` in place of `K1`, `K2`), then `omega` where the filter is tuned."""
+    `p1`, `p2` in place of `K1`, `K2`), then `omega` where the filter is tuned and
+    `width` where the handover is."""
     law = _law_fields(controller)[0]
     if poles:
         law = ("p1", "p2") + law[2:]
-    return law + (("omega",) if tune_filter else ())
+    return law + (("omega",) if tune_filter else ()) + (("width",) if tune_handover else ())
 
 
 def _get(obj, path):
@@ -125,7 +126,10 @@ class NetworkTuningProblem(eqx.Module):
     - where every source runs `ej.IntegralAction` around the law, its `KI` [1/s] too,
       within `integral_bounds` (default 1e-3 .. 1e3);
     - with `tune_filter=True` (the network has a `DrawFilter`), the filter's bandwidth
-      `omega` [rad/s] too, within `filter_bounds` (default 1e2 .. 1e5).
+      `omega` [rad/s] too, within `filter_bounds` (default 1e2 .. 1e5);
+    - with `tune_handover=True` (the network has a `Handover`, and `shared=True`: the
+      handover is the network's, one for every source), its `width` [A] too, within
+      `handover_bounds` (default 1e-2 .. 10).
 
     - `horizon` [s], `band` [V] (the cost's scale), `effort_weight` ($w_u$).
     - `gradient`: `"reverse"` (a backward pass through each solve, whose cost does not
@@ -165,6 +169,7 @@ class NetworkTuningProblem(eqx.Module):
     gain_map: GainMap
     shared: bool = eqx.field(static=True)
     tune_filter: bool = eqx.field(static=True, default=False)
+    tune_handover: bool = eqx.field(static=True, default=False)
     rtol: float = 1e-8
     atol: float = 1e-8
     max_steps: int = eqx.field(static=True, default=20_000)
@@ -181,7 +186,8 @@ class NetworkTuningProblem(eqx.Module):
                  tune_filter=False, filter_bounds=NETWORK_BOUNDS["omega"], rtol=1e-8,
                  atol=1e-8, max_steps=20_000, chunk_size=ej.DEFAULT_CHUNK_SIZE, devices=None,
                  gradient="auto", communication=None, solver=None, projected_bounds=False,
-                 poles=False, pole_bounds=NETWORK_BOUNDS["pole"], risk=Mean()):
+                 poles=False, pole_bounds=NETWORK_BOUNDS["pole"], risk=Mean(),
+                 tune_handover=False, handover_bounds=NETWORK_BOUNDS["width"]):
         if not isinstance(network, ej.Network) or not network.controlled:
             raise TypeError("NetworkTuningProblem needs an energyjax Network whose sources run "
                             "controllers")
@@ -200,6 +206,17 @@ class NetworkTuningProblem(eqx.Module):
             raise ValueError("NetworkTuningProblem(tune_filter=True) tunes the draw filter's "
                              "bandwidth: give the network one (network.with_draw_filter("
                              "ej.DrawFilter(omega)))")
+        if not isinstance(tune_handover, bool):
+            raise TypeError(f"NetworkTuningProblem.tune_handover must be True or False, got "
+                            f"{tune_handover!r}")
+        if tune_handover and network.handover is None:
+            raise ValueError("NetworkTuningProblem(tune_handover=True) tunes the handover's "
+                             "width: give the network one (network.with_handover("
+                             "ej.Handover(ej.Proportional(), width)))")
+        if tune_handover and not shared:
+            raise ValueError("NetworkTuningProblem(tune_handover=True): the handover is the "
+                             "network's, one width for every source; tune it with "
+                             "shared=True")
         for name, v in (("horizon", horizon), ("band", band)):
             ej.check_positive(f"NetworkTuningProblem.{name}", v)
         ej.check_nonnegative("NetworkTuningProblem.effort_weight", effort_weight)
@@ -211,9 +228,9 @@ class NetworkTuningProblem(eqx.Module):
         if poles and fields[:2] != ("K1", "K2"):
             raise ValueError("NetworkTuningProblem(poles=True) tunes FBLC's designed "
                              "error dynamics (K1, K2): the sources run another law")
-        fields = _tuned_fields(network.sources.controller, poles, tune_filter)
+        fields = _tuned_fields(network.sources.controller, poles, tune_filter, tune_handover)
         kinds = {"KI": integral_bounds, "omega": filter_bounds, "p1": pole_bounds,
-                 "p2": pole_bounds}
+                 "p2": pole_bounds, "width": handover_bounds}
         box = [kinds.get(f, bounds) for f in fields]
         for f, b in zip(fields, box):
             if len(b) != 2 or not (0 < float(b[0]) < float(b[1]) < np.inf):
@@ -226,7 +243,7 @@ class NetworkTuningProblem(eqx.Module):
             box = box * len(network.source_nodes)
         self.network, self.horizon, self.band = network, float(horizon), float(band)
         self.effort_weight, self.shared = float(effort_weight), bool(shared)
-        self.tune_filter = tune_filter
+        self.tune_filter, self.tune_handover = tune_filter, tune_handover
         self.gain_map = GainMap(names, jnp.asarray([float(b[0]) for b in box]),
                                 jnp.asarray([float(b[1]) for b in box]),
                                 projected=projected_bounds)
@@ -260,7 +277,8 @@ class NetworkTuningProblem(eqx.Module):
     def fields(self) -> tuple[str, ...]:
         """What is tuned at each source, in order (`K1`, `K2`, or with `poles` `p1`, `p2`;
         then `KI`, `omega` where tuned)."""
-        return _tuned_fields(self.network.sources.controller, self.poles, self.tune_filter)
+        return _tuned_fields(self.network.sources.controller, self.poles, self.tune_filter,
+                             self.tune_handover)
 
     def _leaves(self, net):
         """The tuned leaves of `net`, in `fields` order (each per source or a scalar)."""
@@ -268,6 +286,8 @@ class NetworkTuningProblem(eqx.Module):
         leaves = [_get(c, p) for p in _law_fields(c)[1]]
         if self.tune_filter:
             leaves.append(net.draw_filter.omega)
+        if self.tune_handover:
+            leaves.append(net.handover.width)
         return leaves
 
     def gains(self, network=None):
@@ -303,9 +323,13 @@ class NetworkTuningProblem(eqx.Module):
             out = [_get(c, p) for p in c_paths]
             if self.tune_filter:
                 out.append(n.draw_filter.omega)
+            if self.tune_handover:
+                out.append(n.handover.width)
             return tuple(out)
 
-        return eqx.tree_at(where, self.network, tuple(cols[:, j] for j in range(m)))
+        # the handover's width is one for the network (tuned shared): a scalar
+        return eqx.tree_at(where, self.network, tuple(
+            cols[0, j] if f == "width" else cols[:, j] for j, f in enumerate(self.fields)))
 
     def _cost(self, net, profile, adjoint=None, final=False, solver=None):
         """`(cost, terms, status)` of `net` on one profile; with `final`, also the node
