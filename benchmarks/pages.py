@@ -1796,9 +1796,9 @@ TUNED_LAWS = ("paper", "droop", "remedies", "tuned")
 #: each remedy alone or in pairs, untuned (`network_tuned.py --laws`, its `REMEDIES`)
 TUNED_REMEDIES = ("filter1e3", "filter1e4", "integral", "filter-integral", "handover")
 #: the tuned law's variants (`network_tuned.py --per-source`, `--slowest 1`, `--cvar 0.75`,
-#: `--nyquist`)
+#: `--nyquist`, `--nyquist --tune-handover`)
 TUNED_VARIANTS = ("tuned", "tuned-per-source", "tuned-slowest1", "tuned-cvar0.75",
-                  "tuned-nyquist")
+                  "tuned-nyquist", "tuned-nyquist-width")
 TUNED_CASES = ("ring4", "ring4-0.05", "synthetic10", "synthetic100", "synthetic100-meshed",
                "case33bw")
 
