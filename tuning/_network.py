@@ -199,20 +199,17 @@ class NetworkTuningProblem(eqx.Module):
             reason = ej.ForwardSensitivity.refusal(solver=solver)
             if reason is not None:
                 raise ValueError(f"NetworkTuningProblem(gradient='sensitivity'): {reason}")
-        if not isinstance(tune_filter, bool):
-            raise TypeError(f"NetworkTuningProblem.tune_filter must be True or False, got "
-                            f"{tune_filter!r}")
-        if tune_filter and network.draw_filter is None:
-            raise ValueError("NetworkTuningProblem(tune_filter=True) tunes the draw filter's "
-                             "bandwidth: give the network one (network.with_draw_filter("
-                             "ej.DrawFilter(omega)))")
-        if not isinstance(tune_handover, bool):
-            raise TypeError(f"NetworkTuningProblem.tune_handover must be True or False, got "
-                            f"{tune_handover!r}")
-        if tune_handover and network.handover is None:
-            raise ValueError("NetworkTuningProblem(tune_handover=True) tunes the handover's "
-                             "width: give the network one (network.with_handover("
-                             "ej.Handover(ej.Proportional(), width)))")
+        for flag, on, part, what, how in (
+                ("tune_filter", tune_filter, network.draw_filter, "the draw filter's bandwidth",
+                 "network.with_draw_filter(ej.DrawFilter(omega))"),
+                ("tune_handover", tune_handover, network.handover, "the handover's width",
+                 "network.with_handover(ej.Handover(ej.Proportional(), width))")):
+            if not isinstance(on, bool):
+                raise TypeError(f"NetworkTuningProblem.{flag} must be True or False, got "
+                                f"{on!r}")
+            if on and part is None:
+                raise ValueError(f"NetworkTuningProblem({flag}=True) tunes {what}: give the "
+                                 f"network one ({how})")
         if tune_handover and not shared:
             raise ValueError("NetworkTuningProblem(tune_handover=True): the handover is the "
                              "network's, one width for every source; tune it with "
