@@ -273,7 +273,7 @@ class NetworkTuningProblem(eqx.Module):
     @property
     def fields(self) -> tuple[str, ...]:
         """What is tuned at each source, in order (`K1`, `K2`, or with `poles` `p1`, `p2`;
-        then `KI`, `omega` where tuned)."""
+        then `KI`, `omega`, `width` where tuned)."""
         return _tuned_fields(self.network.sources.controller, self.poles, self.tune_filter,
                              self.tune_handover)
 
