@@ -166,6 +166,32 @@ def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL, gradient=False):
     return fwd.map(n, "thread", threads), vg.map(n, "thread", threads)
 
 
+def casadi_lean(n, threads, rtol=sc.RTOL, atol=sc.ATOL):
+    """CasADi CVODES as its expert user writes it for this comparison: the closed loop's
+    three states alone (no quadratures, no MX function around the integrator), the
+    integrator itself mapped over `n` trajectories on `threads` threads; its outputs are
+    the states on the grid."""
+    import casadi as ca
+
+    x = ca.SX.sym("x", 3)
+    prof = ca.SX.sym("prof", 6)
+    gains = ca.SX.sym("gains", 2)
+    t = ca.SX.sym("t")
+    rates, _ = sc.closed_loop(t, [x[0], x[1], x[2]], [prof[k] for k in range(6)],
+                              [gains[0], gains[1]], ca)
+    dae = dict(x=x, p=ca.vertcat(prof, gains), t=t, ode=ca.vertcat(*rates))
+    opts = dict(reltol=rtol, abstol=atol, max_num_steps=100_000)
+    return ca.integrator("F", "cvodes", dae, 0.0, list(TS[1:]), opts).map(n, "thread", threads)
+
+
+def casadi_lean_forward(mapped, profs, gains=(sc.K1, sc.K2)):
+    """The capacitor voltage on the grid `(n, len(TS))` from `casadi_lean`'s map."""
+    x0 = sc.initial_state(profs).T
+    p = np.vstack([profs.T, np.tile(np.asarray(gains, float)[:, None], (1, len(profs)))])
+    xf = np.asarray(mapped(x0=x0, p=p)["xf"])  # (3, (len(TS) - 1) n), trajectory-major
+    return np.concatenate([x0[1][:, None], xf[1].reshape(len(profs), len(TS) - 1)], axis=1)
+
+
 def casadi_forward(mapped, profs, gains=(sc.K1, sc.K2), x0=None):
     x0 = sc.initial_state(profs).T if x0 is None else x0
     v, cost = mapped(x0, profs.T, np.tile(np.asarray(gains)[:, None], (1, len(profs))))

@@ -4,7 +4,7 @@ solvers and the peers over a sweep of tolerances, in one run, on held-out profil
     python benchmarks/work_precision.py [--n 10000] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8]
         [--ej-tols 1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8]
         [--solvers rodas5,rodas5-pooled,rodas5-unrolled,rodas4,rodas3p] [--lanes 64]
-        [--peers casadi,LSODA,BDF,Radau]
+        [--peers casadi-lean,casadi,LSODA,BDF,Radau]
         [--peer-n 100] [--ref-n 32] [--seed 2026] [--threads 2] [--controller default|i|pi]
         [--out benchmarks/results/work_precision.json]
 
@@ -22,8 +22,11 @@ peers, so its points must go looser to meet theirs), all with `atol = rtol / 100
   (`default_stepsize_controller`: diffrax's `PIDController` with `pcoeff=0.2,
   icoeff=0.4`), `i` (integral only, diffrax's default) or `pi` (`pcoeff=0.4,
   icoeff=0.3`, Hairer's PI constants in diffrax's form);
-- CasADi CVODES (`rlc_fblc.casadi_functions`: the hand-derived closed loop, mapped over
-  `--threads` threads), `--n` profiles;
+- CasADi CVODES in its leanest form (`casadi-lean`, `rlc_fblc.casadi_lean`: the
+  hand-derived closed loop's three states alone, the integrator itself mapped over
+  `--threads` threads) and as before (`casadi`, `rlc_fblc.casadi_functions`: with the
+  cost quadratures, through an MX function), `--n` profiles. energyjax integrates its
+  cost quadratures (and error-controls them) in either comparison;
 - SciPy `solve_ivp` (LSODA, BDF, Radau; one process, one core) on the first `--peer-n`
   profiles: its throughput is per trajectory, and so extrapolates to `--n`.
 
@@ -115,7 +118,7 @@ def main():
     ap.add_argument("--ej-tols", default="1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8")
     ap.add_argument("--solvers", default="rodas5,rodas5-pooled,rodas5-unrolled,rodas4,rodas3p")
     ap.add_argument("--lanes", type=int, default=64)
-    ap.add_argument("--peers", default="casadi,LSODA,BDF,Radau")
+    ap.add_argument("--peers", default="casadi-lean,casadi,LSODA,BDF,Radau")
     ap.add_argument("--peer-n", type=int, default=100)
     ap.add_argument("--ref-n", type=int, default=32)
     ap.add_argument("--seed", type=int, default=2026)
@@ -159,19 +162,25 @@ def main():
 
     for peer in args.peers.split(","):
         for tol in tols:
-            if peer == "casadi":
+            if peer in ("casadi", "casadi-lean"):
+                lean = peer == "casadi-lean"
+                tool = "casadi cvodes, state only" if lean else "casadi cvodes"
                 try:
-                    fwd, _ = rf.casadi_functions(args.n, args.threads, rtol=tol, atol=tol / 100)
+                    fwd = (rf.casadi_lean(args.n, args.threads, rtol=tol, atol=tol / 100) if lean
+                           else rf.casadi_functions(args.n, args.threads, rtol=tol,
+                                                    atol=tol / 100)[0])
                 except ImportError:
                     print("casadi not installed: pip install -e '.[bench]'", flush=True)
                     break
+                run = ((lambda f=fwd: (rf.casadi_lean_forward(f, profs), None)) if lean
+                       else (lambda f=fwd: rf.casadi_forward(f, profs)))
                 try:
-                    (v, _), wall = rf.timed(lambda f=fwd: rf.casadi_forward(f, profs))
+                    (v, _), wall = rf.timed(run)
                 except RuntimeError as exc:  # a failed sample aborts CasADi's whole batch
-                    add(tool="casadi cvodes", n=args.n, rtol=tol, atol=tol / 100,
+                    add(tool=tool, n=args.n, rtol=tol, atol=tol / 100,
                         wall_s=None, traj_per_s=None, error_V=None, failed=str(exc)[:200])
                     continue
-                add(tool="casadi cvodes", n=args.n, rtol=tol, atol=tol / 100, wall_s=wall,
+                add(tool=tool, n=args.n, rtol=tol, atol=tol / 100, wall_s=wall,
                     traj_per_s=args.n / wall, error_V=rf.max_error(v[: args.ref_n], ref),
                     threads=args.threads)
             else:
