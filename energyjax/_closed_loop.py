@@ -379,7 +379,8 @@ class ClosedLoop(eqx.Module):
         st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
         if "z" in y:
             out["z"] = jnp.stack([getattr(st, k).as_array() for k in _PORTS])
-        out["q"] = self.running_costs(t, x, u, u_dot, st, r)
+        if "q" in y:  # the cost quadratures (simulate(..., quadratures=True))
+            out["q"] = self.running_costs(t, x, u, u_dot, st, r)
         return out
 
     def running_costs(self, t, x, u, u_dot, st, r):

@@ -87,6 +87,9 @@ def metrics(sol, band) -> dict:
     gives one value per sample of a batch).
     """
     check_positive("band (settling band, units of y)", band)
+    if "effort" not in sol.quadratures:
+        raise ValueError("metrics: the solution has no cost quadratures (effort and wear "
+                         "are their integrals): simulate(..., quadratures=True), the default")
     out = dict(
         settling_time=settling_time(sol, band),
         peak_error=peak_error(sol),

@@ -110,6 +110,7 @@ def simulate(
     dt0=1e-6,
     max_steps: int = 100_000,
     interactions: bool = True,
+    quadratures: bool = True,
     adjoint: dfx.AbstractAdjoint | None = None,
     map_tol=1e-3,
     overshoot_band=0.0,
@@ -151,6 +152,11 @@ def simulate(
       icoeff=0.4)` over every state; `dt0` (the first step [s]; `None`: diffrax's
       selection from the vector field at `t0`), `max_steps`, `adjoint`: passed on.
     - `interactions`: integrate the interaction variables $z$ as extra states.
+    - `quadratures`: integrate the cost quadratures (`Solution.quadratures`: what
+      `metrics`' effort and wear and a tuning cost read) as extra states, error-controlled
+      with the rest. `False`: the loop's own states alone (a cheaper step, and no steps
+      taken for the integrals' sake); `Solution.quadratures` is then empty. Not with
+      `Digital(..., exact=True)`.
     - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` at the end of the step
       on which `plant.map_margin(x)` falls below this (RLC: $|i_1| < 1$ mA by
       default), and with `PORT_COLLAPSE` when `plant.port_margin(x)` does.
@@ -221,6 +227,7 @@ def simulate(
                          digital=digital, specification=specification, handover=handover)
         given = [k for k, v in loop_only.items() if v is not None]
         given += [k for k, v, d in (("interactions", interactions, True),
+                                    ("quadratures", quadratures, True),
                                     ("overshoot_band", overshoot_band, 0.0))
                   if not (isinstance(v, (bool, int, float)) and v == d)]
         if given:
@@ -243,6 +250,11 @@ def simulate(
     if y_ref is None:
         raise TypeError("simulate: y_ref (the output reference, e.g. 80.0 V for the RLC, "
                         "377.0 rad/s for the generator) is required")
+    if not isinstance(quadratures, bool):
+        raise TypeError(f"simulate: quadratures must be True or False, got {quadratures!r}")
+    if not quadratures and digital is not None and digital.exact:
+        raise NotImplementedError("simulate(..., quadratures=False): the exact sampled loop "
+                                  "(Digital(..., exact=True)) integrates its quadratures")
     exogenous = exogenous_input(exogenous)
     if batching is not None:
         return _simulate_batched(
@@ -252,7 +264,7 @@ def simulate(
             adjoint=adjoint,
             kw=dict(t0=t0, ts=ts, n_save=n_save, solver=solver,
                     stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
-                    interactions=interactions, map_tol=map_tol))
+                    interactions=interactions, quadratures=quadratures, map_tol=map_tol))
     x0 = plant.check_state(x0)
     check_finite("x0", x0)
     _check_arguments(plant, controller, model, t0=t0, t1=t1, ts=ts, n_save=n_save, dt0=dt0,
@@ -267,8 +279,8 @@ def simulate(
     args = (loop, x0, t1)
     kwargs = dict(u0=u0, t0=t0, ts=ts, n_save=n_save, solver=solver,
                   stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
-                  interactions=interactions, adjoint=adjoint, map_tol=map_tol,
-                  periods=_periods(digital, t0, t1))
+                  interactions=interactions, quadratures=quadratures, adjoint=adjoint,
+                  map_tol=map_tol, periods=_periods(digital, t0, t1))
     # Called on concrete values, inside a jit or under a gradient, the body runs as one
     # compiled program (cached): an eager `jax.grad` traced in place would compile each
     # of the solve's inner programs and their transposes apart (192 compiles, 30 s for a
@@ -414,14 +426,14 @@ _simulate_chunks = eqx.filter_jit(_chunks_body)
 
 
 def _pooled_body(per, shared, t1, *, t0, ts, n_save, solver, stepsize_controller, dt0,
-                 max_steps, interactions, map_tol, lanes):
+                 max_steps, interactions, quadratures, map_tol, lanes):
     t0, t1, ts = _grid(t0, t1, ts, n_save)
 
     def loop_of(b):
         return eqx.combine(b, shared)
 
     y0s = jax.vmap(lambda p: _initial_state(loop_of(p["loop"]), p["x0"], p["u0"], t0,
-                                            interactions))(per)
+                                            interactions, quadratures))(per)
     solver = default_solver() if solver is None else solver
     template = loop_of(jax.tree.map(lambda a: a[0], per["loop"]))
     stepsize_controller = fail_fast(_step_to_specification(
@@ -534,7 +546,7 @@ def _step_to_specification(loop, controller):
 
 
 def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_controller, dt0,
-                   max_steps, interactions, adjoint, map_tol, periods=None):
+                   max_steps, interactions, adjoint, map_tol, quadratures=True, periods=None):
     controller = loop.controller
     t0, t1, ts = _grid(t0, t1, ts, n_save)
     solver = default_solver() if solver is None else solver
@@ -555,7 +567,7 @@ def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_control
             adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
             map_tol=map_tol, events=dfx.Event(events), initial_state=_initial_state,
             periods=periods, rtol=_rtol(stepsize_controller))
-    y0 = _initial_state(loop, x0, u0, t0, interactions)
+    y0 = _initial_state(loop, x0, u0, t0, interactions, quadratures)
     kw = dict(
         solver=solver,
         controller=stepsize_controller,
@@ -626,14 +638,16 @@ def _grid(t0, t1, ts, n_save):
     return t0, t1, jnp.asarray(ts, dtype=float)
 
 
-def _initial_state(loop, x0, u0, t0, interactions):
-    """The solve's initial state: `x0`, the controller's state, zero quadratures (and
-    the actuator, and zero interaction variables)."""
+def _initial_state(loop, x0, u0, t0, interactions, quadratures=True):
+    """The solve's initial state: `x0`, the controller's state, zero quadratures (unless
+    `quadratures` is False; and the actuator, and zero interaction variables)."""
     plant = loop.plant
     if u0 is None:
         u0 = plant.steady_input(plant.output(x0), loop.load.power(t0))
     c0 = loop.controller.init_state(loop.controller_view, x0, u0)
-    y0 = {"x": x0, "c": c0, "q": jnp.zeros(len(loop.quadrature_names))}
+    y0 = {"x": x0, "c": c0}
+    if quadratures:
+        y0["q"] = jnp.zeros(len(loop.quadrature_names))
     if loop.has_actuator:
         y0["a"] = loop.initial_actuator(t0, x0, c0)
     if loop.digital is not None:
@@ -675,6 +689,8 @@ def _status(sol, rtol=0.0):
     # solution. (At 1e-9 alone, without the rtol, Rodas5 at rtol 1e-4 and looser flagged
     # nearly every sample of the benchmark scenario: its overshoot integral, zero but for
     # kinks, ended at -7e-5 among integrals summing to 3.6e3.)
+    if "q" not in sol.ys[1]:  # simulate(..., quadratures=False)
+        return status, t_end
     q = sol.ys[1]["q"][-1]
     names = _QUAD + ("limit",) * (q.shape[0] - len(_QUAD))
     negative = negative_quadratures(q, names, rtol)
@@ -758,7 +774,8 @@ def _package(loop, ts, sols, y0, t0, *, reaching, switch_time=None, reached=None
         sigma=mask(sigma),
         Qdot_m=mask(st.exogenous.Qdot),
         interactions=interactions,
-        quadratures={k: mask(ys["q"][:, i]) for i, k in enumerate(loop.quadrature_names)},
+        quadratures={} if "q" not in ys else {
+            k: mask(ys["q"][:, i]) for i, k in enumerate(loop.quadrature_names)},
         y_ref=loop.y_ref,
         status=jnp.asarray(status),
         t_final=t_final,

@@ -28,6 +28,19 @@ def test_fblc_energy_error_is_linear_second_order():
     expect = np.stack([scipy.linalg.expm(A * t) @ np.array([e[0], de[0]]) for t in np.asarray(sol.ts)])
     np.testing.assert_allclose(e, expect[:, 0], atol=1e-7 * abs(e[0]))
     np.testing.assert_allclose(de, expect[:, 1], atol=1e-6 * np.max(np.abs(de)))
+    # without the cost quadratures: the loop's states alone, the same energy dynamics, in
+    # no more steps (the error control no longer steps for the integrals' sake)
+    lean = ej.simulate(
+        ej.InverterRLC(), ref_load_tv(), ej.FeedbackLinearization(K1, K2), RLC_X0, 3.0,
+        y_ref=80.0, u0=79.0, n_save=301, stepsize_controller=TIGHT, interactions=False,
+        quadratures=False,
+    )
+    assert ej.status_name(lean.status) == "ok" and lean.quadratures == {}
+    assert int(lean.num_steps) <= int(sol.num_steps)
+    np.testing.assert_allclose(np.asarray(lean.E - lean.E_ref), expect[:, 0],
+                               atol=1e-7 * abs(e[0]))
+    with pytest.raises(ValueError, match="no cost quadratures"):
+        ej.metrics(lean, 0.8)
 
 
 def ref_load_tv():

@@ -26,6 +26,9 @@ def _simulate(**kw):
      "rtol and atol are both 0"),
     (dict(y_ref=None), TypeError, r"y_ref \(the output reference"),
     (dict(communication=ej.Sampled(1e-3)), TypeError, "belong to a network"),
+    (dict(quadratures="no"), TypeError, "quadratures must be True or False"),
+    (dict(quadratures=False, digital=ej.Digital(1e-4, exact=True)), NotImplementedError,
+     "integrates its quadratures"),
 ])
 def test_bad_strategies_and_missing_arguments_are_named(kw, error, match):
     with pytest.raises(error, match=match):
