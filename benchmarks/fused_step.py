@@ -13,7 +13,9 @@ written out, the stages kept as values (no stage array), the PI step-size contro
 `ej.default_stepsize_controller` (pcoeff 0.2, icoeff 0.4, safety 0.9, factors 0.2-10,
 the RMS norm). It computes either the three states alone (`state`) or, as `simulate`
 does, the seven cost quadratures too as passive states under the same error control
-(`quadratures`); it saves the final state only, so `simulate` runs with `n_save=2`.
+(`quadratures`); it saves the final state only, so `simulate` runs with `n_save=2`,
+with its quadratures (`energyjax`) and without (`energyjax-state`,
+`simulate(..., quadratures=False)`).
 
 Reported per chunk and variant: trace and XLA compile [s], wall (best of 3), steps (the
 chunk runs to its slowest sample: max, and the mean), µs per step per trajectory (wall /
@@ -182,12 +184,13 @@ def fused(quadratures, rtol, atol):
     return jax.jit(jax.vmap(one))
 
 
-def energyjax(rtol, atol):
+def energyjax(rtol, atol, quadratures=True):
     def one(prof):
         sol = ej.simulate(
             ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof),
             ej.FeedbackLinearization(sc.K1, sc.K2), jnp.stack([prof[0] / 79.0, 79.0]),
             sc.T1, y_ref=sc.V_REF, u0=79.0, n_save=2, interactions=False,
+            quadratures=quadratures,
             stepsize_controller=ej.default_stepsize_controller(rtol, atol))
         return sol.y[-1], sol.num_steps
 
@@ -229,6 +232,7 @@ def main():
     jax.config.update("jax_enable_x64", True)
     rows = []
     variants = {"energyjax": lambda: energyjax(args.rtol, args.atol),
+                "energyjax-state": lambda: energyjax(args.rtol, args.atol, False),
                 "fused-quadratures": lambda: fused(True, args.rtol, args.atol),
                 "fused-state": lambda: fused(False, args.rtol, args.atol)}
     for chunk in (int(c) for c in args.chunks.split(",")):

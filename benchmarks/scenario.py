@@ -49,23 +49,26 @@ def load(prof):
     )
 
 
-def simulate(prof, stepsize_controller, solver=None):
+def simulate(prof, stepsize_controller, solver=None, quadratures=True):
     """energyjax's solve of one profile: the RLC under FBLC from `initial_state`, 201
-    saves, interaction variables off; `solver` defaults to `simulate`'s."""
+    saves, interaction variables off (and with `quadratures=False` the cost integrals);
+    `solver` defaults to `simulate`'s."""
     return ej.simulate(
         ej.InverterRLC(R, L, C), load(prof), ej.FeedbackLinearization(K1, K2),
         jnp.stack([prof[0] / 79.0, 79.0]), T1, y_ref=V_REF, u0=79.0, n_save=N_SAVE,
-        interactions=False, stepsize_controller=stepsize_controller, solver=solver)
+        interactions=False, quadratures=quadratures, stepsize_controller=stepsize_controller,
+        solver=solver)
 
 
-def simulate_pooled(profs, stepsize_controller, solver=None, lanes=64, devices=None):
+def simulate_pooled(profs, stepsize_controller, solver=None, lanes=64, devices=None,
+                    quadratures=True):
     """`simulate` over a batch of profiles (leading axis) with `batching=ej.Pooled(lanes,
     devices)`: lanes refilled as profiles end."""
     profs = jnp.asarray(profs)
     x0 = jnp.stack([profs[:, 0] / 79.0, jnp.full(profs.shape[0], 79.0)], 1)
     return ej.simulate(
         ej.InverterRLC(R, L, C), load(profs), ej.FeedbackLinearization(K1, K2), x0, T1,
-        y_ref=V_REF, u0=79.0, n_save=N_SAVE, interactions=False,
+        y_ref=V_REF, u0=79.0, n_save=N_SAVE, interactions=False, quadratures=quadratures,
         stepsize_controller=stepsize_controller, solver=solver,
         batching=ej.Pooled(lanes, devices))
 

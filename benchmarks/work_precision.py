@@ -16,6 +16,8 @@ peers, so its points must go looser to meet theirs), all with `atol = rtol / 100
 
 - energyjax: `simulate` per profile, `chunked_vmap` over one XLA device per core, the
   `--solvers` in turn (`rodas5`: the default solver, a loop over its stages;
+  `rodas5-state`, `rodas5-state-pooled`: the same without the cost quadratures, the
+  state alone as the lean CasADi integrates it;
   `rodas5-pooled`: the same through `simulate(..., batching=Pooled(...))`, `--lanes` lanes per device refilled
   as profiles end; `rodas5-unrolled`: its stages unrolled; `rodas4`, unrolled; `rodas3p`), `--n`
   profiles; its step-size control `--controller`: `default`
@@ -68,7 +70,11 @@ SOLVERS = {"rodas5": ej.Rodas5,
            "rodas4": functools.partial(ej.Rodas4, unroll_stages=True),
            "rodas3p": ej.Rodas3P,
            # the default solver through `simulate(..., batching=Pooled(...))`: lanes refilled as profiles end
-           "rodas5-pooled": ej.Rodas5}
+           "rodas5-pooled": ej.Rodas5,
+           # the state alone, without the cost quadratures (`simulate(..., quadratures=False)`),
+           # in chunks and pooled
+           "rodas5-state": ej.Rodas5,
+           "rodas5-state-pooled": ej.Rodas5}
 TARGET = (1e-4, 1e-2)  # V: the accuracies the targets are stated at
 
 
@@ -80,19 +86,22 @@ def controller(kind, rtol, atol):
     return dfx.PIDController(rtol=rtol, atol=atol, norm=optx.rms_norm, pcoeff=0.4, icoeff=0.3)
 
 
-def ej_batch(solver_cls, chunk, kind="default", pooled=False, lanes=64):
+def ej_batch(solver_cls, chunk, kind="default", pooled=False, lanes=64, quadratures=True):
     """The jitted batch solve of `solver_cls`, tolerances traced (one compile); `pooled`:
-    through `simulate(..., batching=Pooled(...))` with `lanes` lanes per device."""
+    through `simulate(..., batching=Pooled(...))` with `lanes` lanes per device;
+    `quadratures=False`: the state alone."""
     if pooled:
         def batch(profs, rtol, atol):
             sol = sc.simulate_pooled(profs, controller(kind, rtol, atol),
-                                    solver_cls(passive=("q", "z")), lanes, devices="all")
+                                    solver_cls(passive=("q", "z")), lanes, devices="all",
+                                    quadratures=quadratures)
             return dict(v=sol.y, status=sol.status, steps=sol.num_steps)
 
         return jax.jit(batch)
 
     def one(prof, rtol, atol):
-        sol = sc.simulate(prof, controller(kind, rtol, atol), solver_cls(passive=("q", "z")))
+        sol = sc.simulate(prof, controller(kind, rtol, atol), solver_cls(passive=("q", "z")),
+                          quadratures=quadratures)
         return dict(v=sol.y, status=sol.status, steps=sol.num_steps)
 
     def batch(profs, rtol, atol):
@@ -147,7 +156,7 @@ def main():
         p = jnp.asarray(profs)
         start = time.perf_counter()
         fn = ej_batch(SOLVERS[name], args.chunk, args.controller, name.endswith("-pooled"),
-                      args.lanes).lower(p, ej_tols[0], ej_tols[0] / 100).compile()
+                      args.lanes, quadratures="-state" not in name).lower(p, ej_tols[0], ej_tols[0] / 100).compile()
         compile_s = time.perf_counter() - start
         jax.block_until_ready(fn(p, ej_tols[0], ej_tols[0] / 100))  # the first run is slower
         for tol in ej_tols:
