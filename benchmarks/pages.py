@@ -1880,7 +1880,7 @@ def _tuned_gains(case, what, variant="tuned"):
     def fig(doc):
         t = _tuned_row(doc, case, variant)["tuning"]
         g = t["gains"] if what == "gains" else t["initial"]
-        units = {"KI": "/s", "omega": " rad/s"}
+        units = {"KI": "/s", "omega": " rad/s", "width": " A"}
         return ", ".join(f"{n.replace('omega', 'ω')} = {num(v, 3)}{units.get(n, '')}"
                          for n, v in g.items())
     return fig
