@@ -5,6 +5,7 @@ costs that its later ones do not).
     python benchmarks/compile_time.py rodas5            # the default: a loop over stages
     python benchmarks/compile_time.py rodas5-unrolled
     python benchmarks/compile_time.py rodas5-pooled     # through simulate(..., batching=Pooled(...)), 64 lanes
+    python benchmarks/compile_time.py rodas5-state      # simulate(..., quadratures=False)
 
 Reported: the compile of `work_precision.py`'s batched solve (10 000 held-out profiles,
 chunks of 128 over one XLA device per core; in all, and its tracing to a jaxpr, lowering
@@ -38,7 +39,8 @@ def main():
     jax.config.update("jax_enable_x64", True)
     p = jnp.asarray(sc.profiles(10_000, seed=2026))
     start = time.perf_counter()
-    traced = wp.ej_batch(wp.SOLVERS[name], 128, pooled=name.endswith("-pooled")).trace(
+    traced = wp.ej_batch(wp.SOLVERS[name], 128, pooled=name.endswith("-pooled"),
+                         quadratures="-state" not in name).trace(
         p, 1e-6, 1e-8)
     trace_s = time.perf_counter() - start
     lowered = traced.lower()
