@@ -141,6 +141,36 @@ def scipy_batch(profs, method, **kw):
     return v, cost
 
 
+def casadi_jacobian():
+    """The closed loop's Jacobian d(rates)/d(i1, v1, u1), exact (CasADi's symbolic AD of
+    `scenario.closed_loop`, the same hand-derived equations), as a CasADi function of
+    `(t, x, p)` with `p` the profile and the gains."""
+    import casadi as ca
+
+    x, p, t = ca.SX.sym("x", 3), ca.SX.sym("p", 8), ca.SX.sym("t")
+    rates, _ = sc.closed_loop(t, [x[0], x[1], x[2]], [p[k] for k in range(6)], [p[6], p[7]],
+                              ca)
+    return ca.Function("J", [t, x, p], [ca.jacobian(ca.vertcat(*rates), x)])
+
+
+def scipy_lean(prof, method, jac, rtol=sc.RTOL, atol=sc.ATOL, gains=(sc.K1, sc.K2)):
+    """SciPy's `solve_ivp` in its leanest form here: the three states alone and the exact
+    Jacobian `jac` (`casadi_jacobian()`), which LSODA, BDF and Radau take."""
+    p = np.concatenate([prof, gains])
+
+    def f(t, y):
+        return sc.closed_loop(t, y, prof, gains, np)[0]
+
+    def J(t, y):
+        return np.asarray(jac(t, y, p))
+
+    sol = solve_ivp(f, (0.0, sc.T1), sc.initial_state(prof[None])[0], method=method,
+                    t_eval=TS, rtol=rtol, atol=atol, jac=J)
+    if not sol.success or sol.y.shape[1] != len(TS):
+        return np.full(len(TS), np.nan)
+    return sol.y[1]
+
+
 # -- CasADi -----------------------------------------------------------------
 def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL, gradient=False):
     import casadi as ca

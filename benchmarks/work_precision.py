@@ -4,7 +4,7 @@ solvers and the peers over a sweep of tolerances, in one run, on held-out profil
     python benchmarks/work_precision.py [--n 10000] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8]
         [--ej-tols 1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8]
         [--solvers rodas5,rodas5-pooled,rodas5-unrolled,rodas4,rodas3p] [--lanes 64]
-        [--peers casadi-lean,casadi,LSODA,BDF,Radau]
+        [--peers casadi-lean,casadi,LSODA-lean,LSODA,BDF-lean,BDF,Radau]
         [--peer-n 100] [--ref-n 32] [--seed 2026] [--threads 2] [--controller default|i|pi]
         [--out benchmarks/results/work_precision.json]
 
@@ -30,7 +30,11 @@ peers, so its points must go looser to meet theirs), all with `atol = rtol / 100
   cost quadratures, through an MX function), `--n` profiles. energyjax integrates its
   cost quadratures (and error-controls them) in either comparison;
 - SciPy `solve_ivp` (LSODA, BDF, Radau; one process, one core) on the first `--peer-n`
-  profiles: its throughput is per trajectory, and so extrapolates to `--n`.
+  profiles: its throughput is per trajectory, and so extrapolates to `--n`. With the cost
+  quadrature as a fourth state and finite-difference Jacobians (`LSODA`, ...) or in its
+  leanest form (`LSODA-lean`, `BDF-lean`, `Radau-lean`: the three states alone and the
+  exact Jacobian, `rlc_fblc.scipy_lean`, from CasADi's symbolic AD of the same
+  equations, whose import it needs).
 
 Error: the max over the first `--ref-n` profiles and the 201 save points of
 |v1 - v1_ref|, the reference being SciPy Radau at rtol = atol = 1e-10. Reported per run:
@@ -127,7 +131,7 @@ def main():
     ap.add_argument("--ej-tols", default="1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8")
     ap.add_argument("--solvers", default="rodas5,rodas5-pooled,rodas5-unrolled,rodas4,rodas3p")
     ap.add_argument("--lanes", type=int, default=64)
-    ap.add_argument("--peers", default="casadi-lean,casadi,LSODA,BDF,Radau")
+    ap.add_argument("--peers", default="casadi-lean,casadi,LSODA-lean,LSODA,BDF-lean,BDF,Radau")
     ap.add_argument("--peer-n", type=int, default=100)
     ap.add_argument("--ref-n", type=int, default=32)
     ap.add_argument("--seed", type=int, default=2026)
@@ -194,10 +198,18 @@ def main():
                     threads=args.threads)
             else:
                 m = max(args.peer_n, args.ref_n)
+                method, lean = peer.removesuffix("-lean"), peer.endswith("-lean")
+                jac = rf.casadi_jacobian() if lean else None
                 start = time.perf_counter()
-                v, _ = rf.scipy_batch(profs[:m], peer, rtol=tol, atol=tol / 100)
+                if lean:
+                    v = np.stack([rf.scipy_lean(p, method, jac, rtol=tol, atol=tol / 100)
+                                  for p in profs[:m]])
+                else:
+                    v, _ = rf.scipy_batch(profs[:m], method, rtol=tol, atol=tol / 100)
                 wall = time.perf_counter() - start
-                add(tool=f"scipy {peer}", n=m, rtol=tol, atol=tol / 100, wall_s=wall,
+                tool = (f"scipy {method}, state only, exact Jacobian" if lean
+                        else f"scipy {method}")
+                add(tool=tool, n=m, rtol=tol, atol=tol / 100, wall_s=wall,
                     traj_per_s=m / wall, error_V=rf.max_error(v[: args.ref_n], ref),
                     ok=int(np.sum(np.isfinite(v).all(axis=1))))
 
