@@ -179,14 +179,22 @@ SOLVERS = {
     "unrolled": "energyjax rodas5-unrolled",
     "rodas4": "energyjax rodas4",
     "rodas3p": "energyjax rodas3p",
+    # without the cost quadratures (simulate(..., quadratures=False)), chunks and pooled
+    "state": "energyjax rodas5-state",
+    "statepooled": "energyjax rodas5-state-pooled",
 }
 PEERS = {
     "casadi": "casadi cvodes",
     "lsoda": "scipy LSODA",
     "bdf": "scipy BDF",
     "radau": "scipy Radau",
+    # the peers in their leanest form: the three states alone (SciPy's with the exact
+    # Jacobian)
+    "casadilean": "casadi cvodes, state only",
+    "lsodalean": "scipy LSODA, state only, exact Jacobian",
+    "bdflean": "scipy BDF, state only, exact Jacobian",
 }
-PEER_TARGETS = {"casadi": 5.0, "lsoda": 100.0}
+PEER_TARGETS = {"casadi": 5.0, "lsoda": 100.0, "casadilean": 5.0, "lsodalean": 100.0}
 
 
 def interpolate(points, x):
