@@ -214,16 +214,22 @@ def interpolate(points, x):
     return None
 
 
+#: the leanest peers' targets are stated from 1e-5 V (the performance issue's range)
+LEAN_TARGET = (1e-5, 1e-2)
+
+
 def wp_ratios(doc, tool, peer):
     """energyjax `tool`'s throughput over `peer`'s at each peer error in the target
-    range, the energyjax points interpolated log-log."""
+    range (`LEAN_TARGET` for a peer in its leanest form), the energyjax points
+    interpolated log-log."""
+    lo, hi = LEAN_TARGET if "state only" in peer else TARGET
     rows = doc["rows"]
     ours = [(r["error_V"], r["traj_per_s"]) for r in rows if r["tool"] == tool]
     out = []
     for r in rows:
         if r["tool"] != peer or not r.get("traj_per_s"):
             continue
-        if not TARGET[0] <= r["error_V"] <= TARGET[1]:
+        if not lo <= r["error_V"] <= hi:
             continue
         w = interpolate(ours, r["error_V"])
         if w is not None:
@@ -276,6 +282,19 @@ def _us_per_step(*docs):
             if r["tool"].startswith("energyjax")
         ]
     )
+
+
+def _us_per_step_of(solver):
+    def fn(*docs):
+        return span([r["us_per_step_per_core"] for d in docs for r in d["rows"]
+                     if r["tool"] == SOLVERS[solver]])
+
+    fn.__doc__ = f"µs per step per trajectory per core of {SOLVERS[solver]}, over the runs."
+    return fn
+
+
+for _s in ("default", "state", "statepooled"):
+    figure(f"us_per_step_{_s}")(_us_per_step_of(_s))
 
 
 @figure("us_per_step_rodas3p")
