@@ -355,6 +355,7 @@ for _solver, _name in (
     ("rodas5", "default"),
     ("rodas5-pooled", "pooled"),
     ("rodas5-unrolled", "unrolled"),
+    ("rodas5-state", "state"),
 ):
     figure(f"compile_solve_{_name}")(_compile(_solver, "batched_solve_compile_s"))
     figure(f"compile_trace_{_name}")(_compile(_solver, "of_which_trace_s"))
@@ -363,6 +364,29 @@ for _solver, _name in (
     figure(f"compile_tuning_grad_{_name}")(
         _compile(_solver, "tuning_first_value_and_grad_s")
     )
+
+
+def _fused(chunk, variant, field):
+    def fn(doc):
+        (row,) = [r for r in doc["rows"] if (r["chunk"], r["variant"]) == (chunk, variant)]
+        if field == "us":
+            return num(row["us_per_step_per_trajectory"])
+        if field == "kernels":
+            return str(round(row["kernels_per_step"]))
+        if field == "steps":
+            return f"{row['steps_max']} ({num(row['steps_mean'], 3)})"
+        if field == "compile":
+            return fixed(row["trace_s"] + row["compile_s"])
+        raise KeyError(field)
+
+    fn.__doc__ = f"`fused_step.py`'s {variant} at a chunk of {chunk}: {field}."
+    return fn
+
+
+for _chunk in (128, 512, 2048):
+    for _variant in ("energyjax", "energyjax-state", "fused-quadratures", "fused-state"):
+        for _field in ("us", "kernels", "steps", "compile"):
+            figure(f"fused_{_chunk}_{_variant}_{_field}")(_fused(_chunk, _variant, _field))
 
 
 def _profile(log, n_save=201):
