@@ -145,12 +145,8 @@ def casadi_jacobian():
     """The closed loop's Jacobian d(rates)/d(i1, v1, u1), exact (CasADi's symbolic AD of
     `scenario.closed_loop`, the same hand-derived equations), as a CasADi function of
     `(t, x, p)` with `p` the profile and the gains."""
-    import casadi as ca
-
-    x, p, t = ca.SX.sym("x", 3), ca.SX.sym("p", 8), ca.SX.sym("t")
-    rates, _ = sc.closed_loop(t, [x[0], x[1], x[2]], [p[k] for k in range(6)], [p[6], p[7]],
-                              ca)
-    return ca.Function("J", [t, x, p], [ca.jacobian(ca.vertcat(*rates), x)])
+    ca, x, p, t, ode, _ = casadi_loop()
+    return ca.Function("J", [t, x, p], [ca.jacobian(ode, x)])
 
 
 def scipy_lean(prof, method, jac, rtol=sc.RTOL, atol=sc.ATOL, gains=(sc.K1, sc.K2)):
@@ -172,7 +168,9 @@ def scipy_lean(prof, method, jac, rtol=sc.RTOL, atol=sc.ATOL, gains=(sc.K1, sc.K
 
 
 # -- CasADi -----------------------------------------------------------------
-def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL, gradient=False):
+def casadi_loop():
+    """`(casadi, x, p, t, ode, quad)`: the hand-derived closed loop over CasADi SX, `p` the
+    profile's six parameters then the two gains, `quad` the tracking cost's integrand."""
     import casadi as ca
 
     x = ca.SX.sym("x", 3)
@@ -181,7 +179,12 @@ def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL, gradient=False):
     t = ca.SX.sym("t")
     rates, q = sc.closed_loop(t, [x[0], x[1], x[2]], [prof[k] for k in range(6)],
                               [gains[0], gains[1]], ca)
-    dae = dict(x=x, p=ca.vertcat(prof, gains), t=t, ode=ca.vertcat(*rates), quad=q)
+    return ca, x, ca.vertcat(prof, gains), t, ca.vertcat(*rates), q
+
+
+def casadi_functions(n, threads, rtol=sc.RTOL, atol=sc.ATOL, gradient=False):
+    ca, x, p, t, ode, q = casadi_loop()
+    dae = dict(x=x, p=p, t=t, ode=ode, quad=q)
     opts = dict(reltol=rtol, abstol=atol, max_num_steps=100_000)
     integ = ca.integrator("F", "cvodes", dae, 0.0, list(TS[1:]), opts)
     # Forward pass: voltages on the grid and the final tracking cost.
@@ -201,17 +204,10 @@ def casadi_lean(n, threads, rtol=sc.RTOL, atol=sc.ATOL):
     three states alone (no quadratures, no MX function around the integrator), the
     integrator itself mapped over `n` trajectories on `threads` threads; its outputs are
     the states on the grid."""
-    import casadi as ca
-
-    x = ca.SX.sym("x", 3)
-    prof = ca.SX.sym("prof", 6)
-    gains = ca.SX.sym("gains", 2)
-    t = ca.SX.sym("t")
-    rates, _ = sc.closed_loop(t, [x[0], x[1], x[2]], [prof[k] for k in range(6)],
-                              [gains[0], gains[1]], ca)
-    dae = dict(x=x, p=ca.vertcat(prof, gains), t=t, ode=ca.vertcat(*rates))
+    ca, x, p, t, ode, _ = casadi_loop()
     opts = dict(reltol=rtol, abstol=atol, max_num_steps=100_000)
-    return ca.integrator("F", "cvodes", dae, 0.0, list(TS[1:]), opts).map(n, "thread", threads)
+    return ca.integrator("F", "cvodes", dict(x=x, p=p, t=t, ode=ode), 0.0, list(TS[1:]),
+                         opts).map(n, "thread", threads)
 
 
 def casadi_lean_forward(mapped, profs, gains=(sc.K1, sc.K2)):
