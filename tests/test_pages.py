@@ -15,6 +15,8 @@ pages = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(pages)
 
 WP = "work_precision_pooled.json+work_precision_pooled_2.json"
+#: the work-precision runs with each tool in its leanest form
+LEAN = "work_precision_lean.json+work_precision_lean_2.json"
 
 
 def test_every_marked_figure_agrees_with_its_results_file():
@@ -31,9 +33,16 @@ def test_the_pages_carry_the_headline_figures():
         "casadi_ratio_default",
         "casadi_ratio_pooled",
         "lsoda_ratio_default",
-        "us_per_step",
     ):
         assert (WP, key) in marked
+    for key in (
+        "casadilean_ratio_state",
+        "casadilean_ratio_default",
+        "lsodalean_ratio_state",
+        "us_per_step_state",
+        "us_per_step_default",
+    ):
+        assert (LEAN, key) in marked
 
 
 def test_a_wrong_figure_is_reported_and_rewritten(tmp_path):
