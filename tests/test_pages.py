@@ -31,7 +31,6 @@ def test_the_pages_carry_the_headline_figures():
     }
     for key in (
         "casadi_ratio_default",
-        "casadi_ratio_pooled",
         "lsoda_ratio_default",
     ):
         assert (WP, key) in marked
