@@ -54,12 +54,15 @@ Per case:
   leaves a load with no source (`NetworkScenarios.islanded`), which no law can hold.
 
 Each case's tuning is checkpointed (`<out>.<case>.ckpt.json`) and every finished cell
-is written at once, so a killed run resumes (`--resume`) where it stopped.
+is written at once, and each cell keeps its finished chunks of samples in a folder beside
+`--out` (removed once the cell is written), so a killed run resumes (`--resume`) where it
+stopped, within a cell too.
 """
 
 import argparse
 import json
 import os
+import shutil
 import time
 
 import jax
@@ -356,7 +359,11 @@ def main():
             start = time.perf_counter()
             # the sparse solver's pattern is the law's network's (detected at its start)
             solver = law_net.sparse_solver() if args.sparse else None
-            ev = prob.evaluate(test, law_net, solver=solver)
+            # each chunk of samples is kept as it finishes, so a killed cell resumes
+            store = args.out.removesuffix(".json") + f".{case}.{name}.chunks"
+            ev = prob.evaluate(test, law_net, solver=solver, store=store,
+                               progress=lambda d, t: print(f"  {case} {name}: {d}/{t}",
+                                                           flush=True))
             row = dict(case=case, law=name, wall_s=time.perf_counter() - start,
                        git_commit=meta["git_commit"], **summarise(ev), modes=modes(law_net))
             row.update(events(test, net, row))
@@ -364,6 +371,7 @@ def main():
                 row["tuning"] = tuning
             rows.append(row)
             save()
+            shutil.rmtree(store, ignore_errors=True)
             jax.clear_caches()
             print(case, name, {k: row[k] for k in ("ran", "within_1pct", "worst_final_pct",
                                                   "mean_cost", "worst_cost")}, flush=True)

@@ -110,7 +110,7 @@ def test_the_tuner_takes_integral_action_and_the_filter_bandwidth():
         tn.NetworkTuningProblem(ej.ring4(controller=ej.VoltageDroop(0.1)))
 
 
-def test_network_tuning_gradient_in_KI_the_bandwidth_and_the_handover_matches_differences():
+def test_network_tuning_gradient_in_KI_the_bandwidth_and_the_handover_matches_differences(tmp_path):
     """Integral action, the filter and a handover (3 A wide, so that its fallback has a
     share at the source's 12 A) at the one source of a two-node network, started 0.5 V off
     on two scenarios: forward mode through the solver in K1, K2, K_I, omega and the
@@ -143,6 +143,17 @@ def test_network_tuning_gradient_in_KI_the_bandwidth_and_the_handover_matches_di
     assert np.all(ev["status"] == ej.Status.OK) and np.all(ev["final"] >= 0)
     droop = prob.evaluate(sc, two_node(ej.VoltageDroop(0.05)))
     assert np.all(np.isfinite(droop["cost"])) and not np.allclose(droop["cost"], ev["cost"])
+    # with a store each chunk is kept: a second call loads them (a resumed evaluation),
+    # and another network's evaluation is refused the folder
+    store, seen = tmp_path / "ev", []
+    kept = prob.evaluate(sc, store=store)
+    again = prob.evaluate(sc, store=store, progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(2, 2)]  # samples done, of
+    for k in ev:
+        np.testing.assert_allclose(kept[k], ev[k], rtol=1e-9)  # round-off (run_chunks)
+        np.testing.assert_array_equal(again[k], kept[k])
+    with pytest.raises(ValueError, match="fingerprint"):
+        prob.evaluate(sc, two_node(ej.VoltageDroop(0.05)), store=store)
     with pytest.raises(ValueError, match="nodes"):
         prob.evaluate(sc, ej.ring4(controller=ej.VoltageDroop(0.05)))
     with pytest.raises(TypeError, match="solver must be a diffrax solver"):  # passed on

@@ -374,12 +374,17 @@ class NetworkTuningProblem(eqx.Module):
         """`(cost, terms, status)` of one profile at parameters `theta`."""
         return self._cost(self.network_with(self.gain_map.to_gains(theta)), profile, adjoint)
 
-    def evaluate(self, profiles, network=None, *, solver=None) -> dict:
+    def evaluate(self, profiles, network=None, *, solver=None, store=None,
+                 progress=None) -> dict:
         """Per profile, `network` (default the problem's as it stands; any network of the
         same nodes whose sources run controllers, V–I droop included) under this
         problem's cost, horizon and communication; `solver` for it (default the
         problem's; a sparse solver is per network structure, so another law's network
-        takes its own, `network.sparse_solver()`). NumPy arrays:
+        takes its own, `network.sparse_solver()`). `store`: a folder that receives each
+        chunk's results as it finishes (`energyjax.run_chunks`), so a killed evaluation
+        resumes where it stopped; the folder is tied to the network, the problem's
+        settings and the profiles, and refused for another. `progress(done, total)`
+        (samples) after each chunk, with a store. NumPy arrays:
 
         - `cost`: the cost (NaN where the sample stopped);
         - `status`: its `energyjax.Status`;
@@ -403,5 +408,17 @@ class NetworkTuningProblem(eqx.Module):
             return dict(cost=jnp.where(ok, c, jnp.nan), status=st,
                         final=jnp.where(ok, dev, jnp.nan))
 
-        fn = ej.chunked_vmap(one, self.chunk_size, devices=self.devices)
-        return {k: np.asarray(v) for k, v in fn(profiles).items()}
+        if store is None:
+            fn = ej.chunked_vmap(one, self.chunk_size, devices=self.devices)
+            return {k: np.asarray(v) for k, v in fn(profiles).items()}
+        from energyjax.io import tree_digest
+        arrays, static = eqx.partition(net, eqx.is_array)
+        fingerprint = dict(
+            evaluate="NetworkTuningProblem.evaluate",
+            network=tree_digest(jax.tree.map(np.asarray, arrays), static),
+            settings=repr((self.horizon, self.band, self.effort_weight, self.rtol, self.atol,
+                           self.max_steps, self.communication,
+                           type(self.solver if solver is None else solver).__name__)))
+        out = ej.run_chunks(one, profiles, self.chunk_size, devices=self.devices,
+                            store=store, fingerprint=fingerprint, progress=progress)
+        return {k: np.array(v) for k, v in out.items()}
