@@ -65,10 +65,10 @@ def steps():
     rows, ref = {}, None
     for name, dg in configs.items():
         sol = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.5, y_ref=V, u0=u0, ts=ts,
-                          digital=dg)
+                          digital=dg, quadratures=True)
         start = time.perf_counter()
         sol = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.5, y_ref=V, u0=u0, ts=ts,
-                          digital=dg)
+                          digital=dg, quadratures=True)
         jax.block_until_ready(sol.y)
         wall = time.perf_counter() - start
         y = np.asarray(sol.y)
@@ -89,14 +89,15 @@ def agreement(periods=(2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3)):
     rows = []
     for gains in ((9949.0, 3244.0), (10.0, 10.0)):
         law = ej.FeedbackLinearization(*gains)
-        cont = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.2, y_ref=V, u0=u0, ts=ts)
+        cont = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.2, y_ref=V, u0=u0, ts=ts,
+                           quadratures=True)
         for Ts in periods:
             sols = {}
             for exact in (True, False):
                 for _ in range(2):  # the second call, compiled
                     start = time.perf_counter()
                     sols[exact] = ej.simulate(plant, ej.ConstantLoad(P), law, x0, 0.2,
-                                              y_ref=V, u0=u0, ts=ts,
+                                              quadratures=True, y_ref=V, u0=u0, ts=ts,
                                               digital=ej.Digital(Ts, exact=exact))
                     jax.block_until_ready(sols[exact].y)
                     sols[exact, "wall"] = time.perf_counter() - start

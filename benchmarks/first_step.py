@@ -30,7 +30,8 @@ def batch(dt0):
     def one(prof, rtol, atol):
         sol = ej.simulate(
             ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof), ej.FeedbackLinearization(sc.K1, sc.K2),
-            jnp.stack([prof[0] / 79.0, 79.0]), sc.T1, y_ref=sc.V_REF, u0=79.0, n_save=sc.N_SAVE,
+            jnp.stack([prof[0] / 79.0, 79.0]), sc.T1,
+            quadratures=True, y_ref=sc.V_REF, u0=79.0, n_save=sc.N_SAVE,
             interactions=False, stepsize_controller=ej.default_stepsize_controller(rtol, atol),
             dt0=dt0)
         return sol.y, sol.num_steps, sol.status

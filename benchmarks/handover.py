@@ -70,7 +70,8 @@ def main(argv=None):
 
     @jax.jit
     def solve(controller, x0, u0, load, handover):
-        return ej.simulate(plant, load, controller, x0, HORIZON, y_ref=V, u0=u0, ts=ts,
+        return ej.simulate(plant, load, controller, x0, HORIZON,
+                           quadratures=True, y_ref=V, u0=u0, ts=ts,
                            limits=limits, digital=digital, handover=handover)
 
     rows = []

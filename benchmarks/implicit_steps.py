@@ -31,7 +31,8 @@ def main():
     for name, solver in solvers.items():
         sol = ej.simulate(
             ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof), ej.FeedbackLinearization(sc.K1, sc.K2),
-            jnp.stack([prof[0] / 79.0, 79.0]), sc.T1, y_ref=sc.V_REF, u0=79.0, n_save=sc.N_SAVE,
+            jnp.stack([prof[0] / 79.0, 79.0]), sc.T1,
+            quadratures=True, y_ref=sc.V_REF, u0=79.0, n_save=sc.N_SAVE,
             interactions=False, solver=solver,
             stepsize_controller=ej.default_stepsize_controller(sc.RTOL, sc.ATOL, norm=ej.physical_norm),
         )

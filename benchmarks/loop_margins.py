@@ -77,7 +77,8 @@ def actuator_errors(controller, factors=(0.98, 1.02, 1.05)):
     out = {}
     for k in factors:
         sol = ej.simulate(InputGainRLC(k), ej.ConstantLoad(1000.0), controller, x0, 5.0,
-                          y_ref=80.0, u0=u0, model=model, ts=jnp.linspace(0.0, 5.0, 11))
+                          y_ref=80.0, u0=u0, model=model, ts=jnp.linspace(0.0, 5.0, 11),
+                          quadratures=True)
         out[f"{k:g}"] = dict(status=ej.status_name(sol.status), t_final=float(sol.t_final),
                              y_end=float(sol.y[-1]))
     return out

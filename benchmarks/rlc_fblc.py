@@ -53,7 +53,7 @@ def ej_one(prof, gains, fixed_x0=False, unroll=False, adjoint=None):
         ej.FeedbackLinearization(gains[0], gains[1]),
         x0,
         sc.T1,
-        y_ref=sc.V_REF,
+        quadratures=True, y_ref=sc.V_REF,
         u0=79.0,
         n_save=sc.N_SAVE,
         interactions=False,

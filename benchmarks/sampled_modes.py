@@ -45,7 +45,7 @@ def main(argv=None):
         for Ts in PERIODS:
             modes = ej.sampled_modes(plant, load, law, ej.Digital(Ts, law_update="euler"),
                                      y_ref=V)
-            sol = ej.simulate(plant, load, law, x0, 0.2, y_ref=V, u0=u0,
+            sol = ej.simulate(plant, load, law, x0, 0.2, quadratures=True, y_ref=V, u0=u0,
                               ts=jnp.array([0.0, 0.2]),
                               digital=ej.Digital(Ts, exact=True, law_update="euler"))
             row = dict(gains=list(gains), period=Ts,
@@ -64,7 +64,8 @@ def main(argv=None):
             for update in UPDATES:
                 modes = ej.sampled_modes(plant, ej.ConstantLoad(power), law,
                                          ej.Digital(1e-4, law_update=update), y_ref=V)
-                sol = ej.simulate(plant, ej.ConstantLoad(power), law, x0, 0.2, y_ref=V, u0=u0,
+                sol = ej.simulate(plant, ej.ConstantLoad(power), law, x0, 0.2,
+                                  quadratures=True, y_ref=V, u0=u0,
                                   ts=jnp.array([0.0, 0.2]),
                                   digital=ej.Digital(1e-4, exact=True, law_update=update))
                 row = dict(gains=list(gains), load=power, law_update=update,

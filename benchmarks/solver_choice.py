@@ -37,7 +37,7 @@ def main():
                     start = time.perf_counter()
                     sol = ej.simulate(
                         spec["plant"], load, controller, spec["x0"], spec["horizon"],
-                        y_ref=spec["y_ref"], u0=u0, n_save=2001, solver=solver,
+                        quadratures=True, y_ref=spec["y_ref"], u0=u0, n_save=2001, solver=solver,
                     )
                     jax.block_until_ready(sol.y)
                     times.append(time.perf_counter() - start)

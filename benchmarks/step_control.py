@@ -61,7 +61,7 @@ def scenario_solve(coeffs):
 def loop_solve(spec, controller, u0, coeffs):
     def one(tol):
         sol = ej.simulate(spec["plant"], spec["load"], controller, spec["x0"], spec["horizon"],
-                          y_ref=spec["y_ref"], u0=u0, n_save=2001,
+                          quadratures=True, y_ref=spec["y_ref"], u0=u0, n_save=2001,
                           stepsize_controller=pid(coeffs, tol, tol), max_steps=MAX_STEPS)
         return sol.y, sol.num_steps, sol.status
 

@@ -35,7 +35,7 @@ def batch(n_save):
         sol = ej.simulate(
             ej.InverterRLC(sc.R, sc.L, sc.C), sc.load(prof),
             ej.FeedbackLinearization(sc.K1, sc.K2), jnp.stack([prof[0] / 79.0, 79.0]),
-            sc.T1, y_ref=sc.V_REF, u0=79.0, n_save=n_save, interactions=False,
+            sc.T1, quadratures=True, y_ref=sc.V_REF, u0=79.0, n_save=n_save, interactions=False,
             stepsize_controller=ej.default_stepsize_controller(sc.RTOL, sc.ATOL))
         return sol.y, sol.num_steps
 

@@ -39,7 +39,8 @@ x0 = jnp.array([12.8, 79.0])
 out = {}
 
 def final(K, adjoint=None):
-    s = ej.simulate(plant, load, ej.FeedbackLinearization(K[0], K[1]), x0, 1.0, y_ref=80.0,
+    s = ej.simulate(plant, load, ej.FeedbackLinearization(K[0], K[1]), x0, 1.0,
+                    quadratures=True, y_ref=80.0,
                     u0=79.0, n_save=11, adjoint=adjoint)
     return s.quadratures["tracking"][-1], s.status
 
@@ -52,7 +53,7 @@ out["compile_s"] = time.perf_counter() - t
 
 x0s = x0 * (1 + 0.01 * jax.random.normal(jax.random.PRNGKey(0), (256, 1)))
 batch = jax.jit(lambda x: ej.simulate(plant, load, ej.FeedbackLinearization(10.0, 10.0), x, 5.0,
-                                      y_ref=80.0, u0=79.0, n_save=201,
+                                      quadratures=True, y_ref=80.0, u0=79.0, n_save=201,
                                       batching=ej.Chunks(64)))
 t = time.perf_counter()
 sol = jax.block_until_ready(batch(x0s))

@@ -89,7 +89,7 @@ def metrics(sol, band) -> dict:
     check_positive("band (settling band, units of y)", band)
     if "effort" not in sol.quadratures:
         raise ValueError("metrics: the solution has no cost quadratures (effort and wear "
-                         "are their integrals): simulate(..., quadratures=True), the default")
+                         "are their integrals): pass simulate(..., quadratures=True)")
     out = dict(
         settling_time=settling_time(sol, band),
         peak_error=peak_error(sol),

@@ -55,7 +55,8 @@ def _segment_field(loop):
         r, r_dot, m, m_dot = loop.signals(t)
         out = {"x": plant.vector_field(x, u, r, m)}
         st = lift(plant, x, u, r, m, jnp.zeros_like(u), r_dot, m_dot)
-        out["q"] = loop.running_costs(t, x, u, jnp.zeros_like(u), st, r)
+        if "q" in y:
+            out["q"] = loop.running_costs(t, x, u, jnp.zeros_like(u), st, r)
         if "s" in y:
             out["s"] = dg.sensor_rate(t, x, y["s"])
         return out
@@ -118,14 +119,14 @@ def _applied(loop, u):
 
 
 def solve_sampled(loop, x0, t1, *, u0, t0, ts, solver, stepsize_controller, dt0, max_steps,
-                  adjoint, map_tol, events, initial_state, periods, rtol):
+                  adjoint, map_tol, events, initial_state, periods, rtol, quadratures=True):
     """The exact sampled solve (see the module docs); returns a `Solution`."""
     del dt0, map_tol  # each piece starts with a step of its own length; events hold map_tol
     dg, controller = loop.digital, loop.controller
     t0 = jnp.asarray(t0, float)
     t1 = jnp.asarray(t1, float)
     Ts, td = dg.period, dg.delay
-    y0 = initial_state(loop, x0, u0, t0, False)
+    y0 = initial_state(loop, x0, u0, t0, False, quadratures)
     c0 = y0.pop("c")
     y0.pop("d", None)
     u_first = controller.input_and_rate(t0, dg.measured(t0, x0), c0, loop.controller_view)[0]
@@ -186,15 +187,17 @@ def _package(loop, ts, ys, cs, us, status, t_final, steps, rtol):
     finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(jnp.where(valid, v, 0.0)))
                                 for v in (us, st.E, st.p)]))
     status = jnp.where((status == Status.OK) & ~finite, Status.NONFINITE, status)
-    negative = negative_quadratures(ys["q"][-1], loop.quadrature_names, rtol)
-    status = jnp.where((status == Status.OK) & negative, Status.INACCURATE, status)
+    if "q" in ys:
+        negative = negative_quadratures(ys["q"][-1], loop.quadrature_names, rtol)
+        status = jnp.where((status == Status.OK) & negative, Status.INACCURATE, status)
     sigma = mask(loop.observed_sigma(st, o["p_ref"], o["E_ref"]))
     return Solution(
         ts=ts, x=mask(ys["x"]), c=mask(cs), u=mask(us), u_dot=mask(jnp.zeros_like(us)),
         y=mask(o["y"]), load_power=o["r"], E=mask(st.E), p=mask(st.p), Et=mask(st.Et),
         E_ref=o["E_ref"], p_ref=o["p_ref"], Et_ref=o["Et_ref"],
         sigma=sigma, Qdot_m=mask(st.exogenous.Qdot), interactions=None,
-        quadratures={k: mask(ys["q"][:, i]) for i, k in enumerate(loop.quadrature_names)},
+        quadratures={} if "q" not in ys else {
+            k: mask(ys["q"][:, i]) for i, k in enumerate(loop.quadrature_names)},
         y_ref=loop.y_ref, status=jnp.asarray(status), t_final=t_final,
         reaching_time=jnp.asarray(jnp.nan), num_steps=steps[0], num_accepted_steps=steps[1],
         num_rejected_steps=steps[2], plant_type=type(plant),
@@ -296,7 +299,7 @@ def _period_map_modes(loop, z0, t, solver, stepsize_controller):
 
     def step(w):
         z = unravel(w)
-        y = {"x": z["x"], "q": jnp.zeros(len(loop.quadrature_names))}
+        y = {"x": z["x"]}
         if "s" in z:
             y["s"] = z["s"]
         y2, c2, u_new, _, _, _ = _period_step(loop, term, solve_kw, None, t,

@@ -110,7 +110,7 @@ def simulate(
     dt0=1e-6,
     max_steps: int = 100_000,
     interactions: bool = True,
-    quadratures: bool = True,
+    quadratures: bool = False,
     adjoint: dfx.AbstractAdjoint | None = None,
     map_tol=1e-3,
     overshoot_band=0.0,
@@ -152,11 +152,12 @@ def simulate(
       icoeff=0.4)` over every state; `dt0` (the first step [s]; `None`: diffrax's
       selection from the vector field at `t0`), `max_steps`, `adjoint`: passed on.
     - `interactions`: integrate the interaction variables $z$ as extra states.
-    - `quadratures`: integrate the cost quadratures (`Solution.quadratures`: what
+    - `quadratures`: also integrate the cost quadratures (`Solution.quadratures`: what
       `metrics`' effort and wear and a tuning cost read) as extra states, error-controlled
-      with the rest. `False`: the loop's own states alone (a cheaper step, and no steps
-      taken for the integrals' sake); `Solution.quadratures` is then empty. Not with
-      `Digital(..., exact=True)`.
+      with the rest. Off by default: the loop's own states alone are a cheaper step, and
+      the solver takes no steps for the integrals' sake; `Solution.quadratures` is then
+      empty and `metrics` asks for them. (A network's cost integrals are part of its
+      state: `Network.initial_state` gives them where the sources run controllers.)
     - `map_tol`: the solve stops with `SINGULAR_CONTROL_MAP` at the end of the step
       on which `plant.map_margin(x)` falls below this (RLC: $|i_1| < 1$ mA by
       default), and with `PORT_COLLAPSE` when `plant.port_margin(x)` does.
@@ -227,12 +228,15 @@ def simulate(
                          digital=digital, specification=specification, handover=handover)
         given = [k for k, v in loop_only.items() if v is not None]
         given += [k for k, v, d in (("interactions", interactions, True),
-                                    ("quadratures", quadratures, True),
+                                    ("quadratures", quadratures, False),
                                     ("overshoot_band", overshoot_band, 0.0))
                   if not (isinstance(v, (bool, int, float)) and v == d)]
         if given:
+            why = (" (a network's cost integrals are part of its state: Network.initial_state "
+                   "gives them, \"q\", where the sources run controllers)"
+                   if "quadratures" in given else "")
             raise TypeError(f"simulate(network, y0, t1, ...): {', '.join(given)} "
-                            f"belong to a single closed loop, not to a network")
+                            f"belong to a single closed loop, not to a network{why}")
         y0 = _one_of("y0", load, "x0", x0)
         horizon = _one_of("t1", controller, "t1", t1)
         return solve_network(plant, y0, horizon, t0=t0, ts=ts, n_save=n_save, solver=solver,
@@ -252,9 +256,6 @@ def simulate(
                         "377.0 rad/s for the generator) is required")
     if not isinstance(quadratures, bool):
         raise TypeError(f"simulate: quadratures must be True or False, got {quadratures!r}")
-    if not quadratures and digital is not None and digital.exact:
-        raise NotImplementedError("simulate(..., quadratures=False): the exact sampled loop "
-                                  "(Digital(..., exact=True)) integrates its quadratures")
     exogenous = exogenous_input(exogenous)
     if batching is not None:
         return _simulate_batched(
@@ -566,7 +567,7 @@ def _simulate_body(loop, x0, t1, *, u0, t0, ts, n_save, solver, stepsize_control
             stepsize_controller=stepsize_controller, dt0=dt0, max_steps=max_steps,
             adjoint=dfx.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
             map_tol=map_tol, events=dfx.Event(events), initial_state=_initial_state,
-            periods=periods, rtol=_rtol(stepsize_controller))
+            periods=periods, rtol=_rtol(stepsize_controller), quadratures=quadratures)
     y0 = _initial_state(loop, x0, u0, t0, interactions, quadratures)
     kw = dict(
         solver=solver,

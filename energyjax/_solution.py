@@ -229,7 +229,7 @@ class Solution(eqx.Module):
       $\int t\,(y - y^{ref})^2$ (for time-weighted costs) and `overshoot`
       $\int \max(0, y - y^{ref} - b)^2$ with $b$ = `simulate`'s `overshoot_band`;
       with a `specification`, `band_excess` $\int_{t \ge t_s} \max(0, |y - y^{ref}| -
-      b)^2$; with state ratings, `limit`. Empty under `simulate(..., quadratures=False)`.
+      b)^2$; with state ratings, `limit`. Empty unless `simulate(..., quadratures=True)`.
 
     Scalars: `y_ref`; `status` (see `Status`); `t_final`, where the solve stopped
     (the failure time when `status != 0`); `reaching_time`, when exact-sign SMC first

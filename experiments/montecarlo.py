@@ -163,7 +163,7 @@ def sample_function(cfg, spec, controller):
     model = spec.plant if cfg.mismatch else None
     limits = spec.limits.exact() if cfg.applied_limits else None
 
-    kw = dict(y_ref=y_ref, ts=ts, interactions=False, max_steps=cfg.max_steps,
+    kw = dict(y_ref=y_ref, ts=ts, interactions=False, quadratures=True, max_steps=cfg.max_steps,
               stepsize_controller=ej.default_stepsize_controller(cfg.rtol, cfg.atol),
               model=model, limits=limits)
 

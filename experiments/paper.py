@@ -136,6 +136,7 @@ def _run_one(job):
         u0=u0,
         n_save=cfg.n_save,
         solver=make_solver(cfg.solver, spec["plant"]),
+        quadratures=True,  # metrics' effort and wear
     )
     sol.y.block_until_ready()
     import jax

@@ -21,6 +21,7 @@ def test_fblc_energy_error_is_linear_second_order():
     sol = ej.simulate(
         ej.InverterRLC(), ref_load_tv(), ej.FeedbackLinearization(K1, K2), RLC_X0, 3.0,
         y_ref=80.0, u0=79.0, n_save=301, stepsize_controller=TIGHT, interactions=False,
+        quadratures=True,
     )
     assert ej.status_name(sol.status) == "ok"
     e, de = np.asarray(sol.E - sol.E_ref), np.asarray(sol.p - sol.p_ref)
@@ -28,12 +29,11 @@ def test_fblc_energy_error_is_linear_second_order():
     expect = np.stack([scipy.linalg.expm(A * t) @ np.array([e[0], de[0]]) for t in np.asarray(sol.ts)])
     np.testing.assert_allclose(e, expect[:, 0], atol=1e-7 * abs(e[0]))
     np.testing.assert_allclose(de, expect[:, 1], atol=1e-6 * np.max(np.abs(de)))
-    # without the cost quadratures: the loop's states alone, the same energy dynamics, in
-    # no more steps (the error control no longer steps for the integrals' sake)
+    # without the cost quadratures (the default): the loop's states alone, the same energy
+    # dynamics, in no more steps (the error control no longer steps for the integrals' sake)
     lean = ej.simulate(
         ej.InverterRLC(), ref_load_tv(), ej.FeedbackLinearization(K1, K2), RLC_X0, 3.0,
         y_ref=80.0, u0=79.0, n_save=301, stepsize_controller=TIGHT, interactions=False,
-        quadratures=False,
     )
     assert ej.status_name(lean.status) == "ok" and lean.quadratures == {}
     assert int(lean.num_steps) <= int(sol.num_steps)
@@ -199,7 +199,7 @@ def test_gradients_fblc_gains_and_rlc_parameters():
         sol = ej.simulate(
             ej.InverterRLC(R=R, C=Cap), ej.ConstantLoad(1000.0), ej.FeedbackLinearization(K1, K2),
             RLC_X0, 0.5, y_ref=80.0, u0=79.0, n_save=11, solver=dfx.Tsit5(),
-            stepsize_controller=TIGHT, interactions=False,
+            stepsize_controller=TIGHT, interactions=False, quadratures=True
         )
         q = sol.quadratures
         return q["tracking"][-1] + 1e-3 * q["effort"][-1]
@@ -214,7 +214,7 @@ def test_gradients_smoothed_smc_gains_and_generator_parameters():
         sol = ej.simulate(
             ej.SynchronousGenerator(J=Jg), ej.ConstantLoad(1000.0),
             ej.SlidingMode(M0, M1, ej.TanhSwitch(100.0)), jnp.array([376.0, 2400.0]), 2.0,
-            y_ref=377.0, n_save=11, solver=dfx.Tsit5(), stepsize_controller=TIGHT, interactions=False,
+            y_ref=377.0, n_save=11, solver=dfx.Tsit5(), stepsize_controller=TIGHT, interactions=False, quadratures=True
         )
         return sol.quadratures["tracking"][-1] + 1e-6 * sol.quadratures["effort"][-1]
 

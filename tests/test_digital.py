@@ -140,7 +140,8 @@ def _exact_and_averaged(period, controller=FAST, t1=0.2, **kw):
 
     def one(exact):
         return ej.simulate(PLANT, ej.ConstantLoad(P), controller, X0, t1, y_ref=V, u0=U0,
-                           ts=ts, digital=ej.Digital(period, exact=exact, **kw))
+                           ts=ts, digital=ej.Digital(period, exact=exact, **kw),
+                           quadratures=True)
 
     return one(True), one(False)
 
@@ -160,11 +161,16 @@ def test_the_averaged_model_matches_the_exact_sampled_loop_at_10_kHz():
 def test_the_exact_loop_holds_and_delays_the_command():
     ts = jnp.arange(5) * 1e-4
 
-    def run(delay):
+    def run(delay, **kw):
         return ej.simulate(PLANT, ej.ConstantLoad(P), FAST, X0, 4e-4, y_ref=V, u0=U0, ts=ts,
-                           digital=ej.Digital(1e-4, delay=delay, exact=True))
+                           digital=ej.Digital(1e-4, delay=delay, exact=True), **kw)
 
     late, now = run(1e-4), run(0.0)
+    # the cost integrals only where asked; the held input and the states the same
+    costed = run(1e-4, quadratures=True)
+    assert late.quadratures == {} and set(costed.quadratures) >= {"tracking", "effort"}
+    np.testing.assert_allclose(np.asarray(costed.u), np.asarray(late.u), rtol=1e-7)
+    np.testing.assert_allclose(np.asarray(costed.x), np.asarray(late.x), rtol=1e-6)
     u_late, u_now = np.asarray(late.u), np.asarray(now.u)
     # a period's delay applies in each period the command of the one before
     assert u_late[0] == pytest.approx(float(U0)) and u_late[1] == pytest.approx(float(U0))
@@ -196,7 +202,7 @@ def test_the_exact_loop_is_differentiable_in_the_gains():
         law = ej.FeedbackLinearization(jnp.exp(log_k1), 3244.0)
         sol = ej.simulate(PLANT, ej.ConstantLoad(P), law, X0, 0.005, y_ref=V, u0=U0,
                           ts=jnp.array([0.0, 0.005]), digital=ej.Digital(1e-4, exact=True),
-                          adjoint=dfx.ForwardMode())
+                          adjoint=dfx.ForwardMode(), quadratures=True)
         return sol.quadratures["tracking"][-1]
 
     theta, h = jnp.log(9949.0), 1e-4

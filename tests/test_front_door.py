@@ -27,8 +27,6 @@ def _simulate(**kw):
     (dict(y_ref=None), TypeError, r"y_ref \(the output reference"),
     (dict(communication=ej.Sampled(1e-3)), TypeError, "belong to a network"),
     (dict(quadratures="no"), TypeError, "quadratures must be True or False"),
-    (dict(quadratures=False, digital=ej.Digital(1e-4, exact=True)), NotImplementedError,
-     "integrates its quadratures"),
 ])
 def test_bad_strategies_and_missing_arguments_are_named(kw, error, match):
     with pytest.raises(error, match=match):
@@ -45,6 +43,8 @@ def test_a_network_goes_through_the_same_door():
     y0 = net.initial_state()
     with pytest.raises(TypeError, match="y_ref, limits belong to a single closed loop"):
         ej.simulate(net, y0, 0.01, y_ref=80.0, limits=ej.Limits(u_max=100.0))
+    with pytest.raises(TypeError, match="cost integrals are part of its state"):
+        ej.simulate(net, y0, 0.01, quadratures=True)
     with pytest.raises(TypeError, match="t1 is missing"):
         ej.simulate(net, y0)
     with pytest.raises(NotImplementedError, match="use batching=ej.Chunks"):

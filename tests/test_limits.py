@@ -24,7 +24,7 @@ U_MAX = 85.0
 
 def _run(controller, limits, **kw):
     kw = dict(dict(y_ref=80.0, u0=78.0, n_save=1001), **kw)
-    return ej.simulate(RLC, LOAD, controller, X0, 0.05, limits=limits, **kw)
+    return ej.simulate(RLC, LOAD, controller, X0, 0.05, limits=limits, **kw, quadratures=True)
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +153,7 @@ def test_a_negative_integral_of_a_square_is_reported_inaccurate():
                       u0=2.216086483370959, n_save=2, interactions=False,
                       limits=gen.rated_limits(width=0.0484258),
                       stepsize_controller=dfx.PIDController(rtol=1e-8, atol=1e-8,
-                                                            norm=optx.rms_norm))
+                                                            norm=optx.rms_norm), quadratures=True)
     assert float(sol.quadratures["wear"][-1]) < 0
     assert ej.status_name(sol.status) == "inaccurate"
 
@@ -171,7 +171,7 @@ def test_a_loose_tolerance_is_not_reported_inaccurate():
     sol = ej.simulate(ej.InverterRLC(), load, ej.FeedbackLinearization(10.0, 10.0),
                       jnp.array([807.3608882052617 / 79.0, 79.0]), 10.0, y_ref=80.0, u0=79.0,
                       n_save=2, interactions=False,
-                      stepsize_controller=ej.default_stepsize_controller(1e-3, 1e-5))
+                      stepsize_controller=ej.default_stepsize_controller(1e-3, 1e-5), quadratures=True)
     q = float(sol.quadratures["overshoot"][-1])
     assert -1e-2 < q < -1e-9 * sum(abs(float(v[-1])) for v in sol.quadratures.values())
     assert ej.status_name(sol.status) == "ok"

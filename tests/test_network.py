@@ -312,7 +312,7 @@ def test_a_one_node_network_is_the_single_loop():
     ts = jnp.linspace(0.0, 3.0, 31)
     sol = ej.simulate(net, y0, 3.0, ts=ts)
     ref = ej.simulate(ej.InverterRLC(), load, ej.FeedbackLinearization(K1, K2), y0["x"][0], 3.0,
-                      y_ref=80.0, u0=y0["c"][0, 0], ts=ts, interactions=False)
+                      y_ref=80.0, u0=y0["c"][0, 0], ts=ts, interactions=False, quadratures=True)
     assert ej.status_name(ref.status) == "ok"
     np.testing.assert_allclose(sol.ys["x"][:, 0], ref.x, rtol=1e-7, atol=1e-7)
     names = ej.ClosedLoop(ej.InverterRLC(), load, ej.FeedbackLinearization(K1, K2),

@@ -37,7 +37,7 @@ def _load(prof):
 def _per_sample(profiles):
     return jax.vmap(lambda p: ej.simulate(ej.InverterRLC(), _load(p),
                                           ej.FeedbackLinearization(10.0, 10.0), X0, 10.0,
-                                          **KW))(profiles)
+                                          **KW, quadratures=True))(profiles)
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -46,7 +46,7 @@ def _batched(profiles, batching):
     x0 = jnp.broadcast_to(X0, (profiles.shape[0], 2))
     return ej.simulate(ej.InverterRLC(), _load(profiles),
                        ej.FeedbackLinearization(10.0, 10.0), x0, 10.0, batching=batching,
-                       **KW)
+                       **KW, quadratures=True)
 
 
 def test_chunked_batch_is_vmap_of_simulate():

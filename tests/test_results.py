@@ -30,7 +30,7 @@ X0 = jnp.array([[12.8, 79.0], [11.0, 78.5]])
 def sol():
     """A short run on the RLC (the cheapest loop to compile: a proportional law, Tsit5)."""
     out = ej.simulate(RLC, ej.ConstantLoad(1000.0), ej.Proportional(5.0, 0.5), X0[0], 0.05,
-                      y_ref=80.0, n_save=6, solver=dfx.Tsit5())
+                      y_ref=80.0, n_save=6, solver=dfx.Tsit5(), quadratures=True)
     assert ej.status_name(out.status) == "ok"
     return out
 

@@ -24,7 +24,7 @@ def _final(adjoint, K, x0, *, solver=None, interactions=True):
     sol = ej.simulate(PLANT, ej.SumLoad((ej.ConstantLoad(800.0), ej.SigmoidStep(400.0, 0.01, 2000.0))), ej.FeedbackLinearization(*K),
                       x0, 0.03, y_ref=80.0, ts=jnp.array([0.0, 0.015, 0.03]),
                       adjoint=adjoint, solver=solver, interactions=interactions,
-                      stepsize_controller=ej.default_stepsize_controller(1e-10, 1e-10))
+                      stepsize_controller=ej.default_stepsize_controller(1e-10, 1e-10), quadratures=True)
     out = jnp.concatenate([sol.x[-1], jnp.stack(list(sol.quadratures.values()))[:, -1],
                            sol.x[1]])
     return out, sol

@@ -19,7 +19,7 @@ def slow():
     """The paper's gains from 0.8 V below: the output leaves the band late."""
     ts = jnp.linspace(0.0, 2.0, 4001)
     return ej.simulate(PLANT, ej.ConstantLoad(P), ej.FeedbackLinearization(10.0, 10.0), X0,
-                       2.0, y_ref=V, u0=U0, ts=ts, specification=SPEC)
+                       2.0, y_ref=V, u0=U0, ts=ts, specification=SPEC, quadratures=True)
 
 
 def test_band_excess_integrates_the_miss_after_the_settling_time(slow):
@@ -43,7 +43,7 @@ def test_the_rule_is_the_monte_carlo_reports(slow):
     assert bool(ej.Specification(1.0, 0.5).met(slow))  # 0.8 V is inside ±1 V
     within = ej.Specification(0.1, 1.0)  # (9 949, 3 244) settles in 0.68 s
     ok = ej.simulate(PLANT, ej.ConstantLoad(P), ej.FeedbackLinearization(9949.0, 3244.0), X0,
-                     2.0, y_ref=V, u0=U0, ts=jnp.linspace(0.0, 2.0, 401), specification=within)
+                     2.0, y_ref=V, u0=U0, ts=jnp.linspace(0.0, 2.0, 401), specification=within, quadratures=True)
     assert bool(within.met(ok)) and float(ok.quadratures["band_excess"][-1]) == 0.0
 
 

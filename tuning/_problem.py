@@ -294,6 +294,7 @@ class TuningProblem(eqx.Module):
             stepsize_controller=ej.default_stepsize_controller(self.rtol, self.atol),
             max_steps=self.max_steps,
             interactions=False,
+            quadratures=True,  # the cost's integrals
             adjoint=adjoint,
             overshoot_band=self.weights.overshoot_band * self.scales.y,
             limits=self.limits,
