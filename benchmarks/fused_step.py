@@ -4,6 +4,7 @@ own while loop, then `vmap`ped, against energyjax's `simulate` (diffrax's loop a
 `ej.Rodas5`) on the same chunk, in one process.
 
     python benchmarks/fused_step.py [--chunks 128,512,2048] [--rtol 1e-6] [--atol 1e-8]
+        [--variants energyjax,energyjax-state,fused-quadratures,fused-state]
         [--out benchmarks/results/fused_step.json]
 
 The prototype (`solve_one`, not part of the library) is the step the performance issue
@@ -227,6 +228,8 @@ def main():
     ap.add_argument("--rtol", type=float, default=sc.RTOL)
     ap.add_argument("--atol", type=float, default=sc.ATOL)
     ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument("--variants", default="energyjax,energyjax-state,fused-quadratures,fused-state",
+                    help="which of the four to run (default all)")
     ap.add_argument("--out", default="benchmarks/results/fused_step.json")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
@@ -235,10 +238,14 @@ def main():
                 "energyjax-state": lambda: energyjax(args.rtol, args.atol, False),
                 "fused-quadratures": lambda: fused(True, args.rtol, args.atol),
                 "fused-state": lambda: fused(False, args.rtol, args.atol)}
+    if unknown := set(args.variants.split(",")) - set(variants):
+        ap.error(f"--variants: unknown {', '.join(sorted(unknown))}; expected some of "
+                 f"{', '.join(variants)}")
     for chunk in (int(c) for c in args.chunks.split(",")):
         profs = jnp.asarray(sc.profiles(chunk, seed=args.seed))
         reference = np.asarray(energyjax(1e-10, 1e-12)(profs)[0])
-        for name, make in variants.items():
+        for name in args.variants.split(","):
+            make = variants[name]
             row = dict(chunk=chunk, variant=name, **measure(make(), profs, reference))
             rows.append(row)
             print(json.dumps(row), flush=True)

@@ -275,9 +275,13 @@ class ClosedLoop(eqx.Module):
         if self.digital is not None:
             return self._digital_rates(t, y, r, m)
         if not self.has_actuator:
-            u, c_dot = self.applied_input(t, x, c)
+            # the input and its linearisation in one trace: u_dot is the linear map along
+            # (1, x_dot, c_dot), without tracing the controller a second time for it
+            t = jnp.asarray(t, dtype=float)
+            u, along, c_dot = jax.linearize(lambda t, x, c: self.applied_input(t, x, c),
+                                            t, x, c, has_aux=True)
             x_dot = self.plant.vector_field(x, u, r, m)
-            u_dot = self.input_rate(t, x, c, x_dot, c_dot)
+            u_dot = along(jnp.ones_like(t), x_dot, c_dot)
             return u, u_dot, x_dot, {"x": x_dot, "c": c_dot}
         if "a" not in y:
             raise ValueError("a loop whose limits have a rate limit needs the actuator's "
@@ -326,12 +330,12 @@ class ClosedLoop(eqx.Module):
             return self.digital_command(t, z if dg.filtered else dg.measured(t, z), c, d)
 
         z = y["s"] if dg.filtered else x
-        u, (u_c, c_dot) = command(t, z, c, d)
+        # the command and its linearisation in one trace (as in `_rates`)
+        u, along, (u_c, c_dot) = jax.linearize(command, t, z, c, d, has_aux=True)
         d_dot = dg.delay_rate(u_c, d)
         x_dot = self.plant.vector_field(x, u, r, m)
         z_dot = dg.sensor_rate(t, x, z) if dg.filtered else x_dot
-        u_dot = jax.jvp(lambda t, z, c, d: command(t, z, c, d)[0], (t, z, c, d),
-                        (jnp.ones_like(t), z_dot, c_dot, d_dot))[1]
+        u_dot = along(jnp.ones_like(t), z_dot, c_dot, d_dot)
         out = {"x": x_dot, "c": c_dot, "d": d_dot}
         if dg.filtered:
             out["s"] = z_dot
@@ -376,6 +380,8 @@ class ClosedLoop(eqx.Module):
         x = y["x"]
         r, r_dot, m, m_dot = self.signals(t)
         u, u_dot, x_dot, out = self._rates(t, y, r, m)
+        if "z" not in y and "q" not in y:  # the loop's own states alone
+            return out
         st = lift(self.plant, x, u, r, m, u_dot, r_dot, m_dot)
         if "z" in y:
             out["z"] = jnp.stack([getattr(st, k).as_array() for k in _PORTS])

@@ -144,7 +144,9 @@ def test_a_negative_integral_of_a_square_is_reported_inaccurate():
     negative wear integral (the step resolves nothing), which `simulate` reports as
     `inaccurate` instead of `ok` (it was `ok`, with a negative tuning cost). The case was
     found under integral-only step-size control, which it keeps: under the default PI
-    control the same solve resolves the wear (1.8e7, `ok`)."""
+    control the same solve resolves the wear (1.8e7, `ok`). At 1e-7 (the case was found
+    at 1e-8, where round-off now decides between this and running out of steps) the
+    wear ends near -2e9 under both of XLA's CPU emitters."""
     gen = ej.SynchronousGenerator()
     load = ej.ConstantLoad(816.3894095744779) + ej.SigmoidStep(
         699.5154439682133, 5.344492259250931, 7.891656158760237)
@@ -152,7 +154,7 @@ def test_a_negative_integral_of_a_square_is_reported_inaccurate():
                       jnp.array([374.1252562707416, 2216.086483370959]), 15.0, y_ref=377.0,
                       u0=2.216086483370959, n_save=2, interactions=False,
                       limits=gen.rated_limits(width=0.0484258),
-                      stepsize_controller=dfx.PIDController(rtol=1e-8, atol=1e-8,
+                      stepsize_controller=dfx.PIDController(rtol=1e-7, atol=1e-7,
                                                             norm=optx.rms_norm), quadratures=True)
     assert float(sol.quadratures["wear"][-1]) < 0
     assert ej.status_name(sol.status) == "inaccurate"
