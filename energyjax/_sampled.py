@@ -54,8 +54,8 @@ def _segment_field(loop):
         x = y["x"]
         r, r_dot, m, m_dot = loop.signals(t)
         out = {"x": plant.vector_field(x, u, r, m)}
-        st = lift(plant, x, u, r, m, jnp.zeros_like(u), r_dot, m_dot)
         if "q" in y:
+            st = lift(plant, x, u, r, m, jnp.zeros_like(u), r_dot, m_dot)
             out["q"] = loop.running_costs(t, x, u, jnp.zeros_like(u), st, r)
         if "s" in y:
             out["s"] = dg.sensor_rate(t, x, y["s"])
