@@ -610,6 +610,37 @@ def _tuning_step_ratio(doc):
     return span([r["ratio"] for r in doc["rows"]], suffix="×")
 
 
+def _tuning_vg(experiment):
+    def fn(doc):
+        return fixed(next(r["value_and_grad_s"] for r in doc["rows"]
+                          if r["experiment"] == experiment), 3)
+
+    fn.__doc__ = f"One tuning value and gradient [s], compiled: {experiment}."
+    return fn
+
+
+for _exp in ("rlc-constant", "rlc-timevarying", "generator"):
+    figure(f"tuning_vg_{_exp}")(_tuning_vg(_exp))
+
+
+@figure("tuning_first_vg")
+def _tuning_first_vg(doc):
+    """The first call of value and gradient (compile included) [s], over the presets."""
+    return span([r["first_call_value_and_grad_s"] for r in doc["rows"]], fmt=fixed)
+
+
+@figure("mc_rate_wall")
+def _mc_rate_wall(*docs):
+    """Monte Carlo samples/s over the whole run, compile included."""
+    return span([r["samples_per_s"] for d in docs for r in d["rows"]])
+
+
+@figure("wall")
+def _wall(doc):
+    """A run's wall time [s] (`{"wall_s": ...}`)."""
+    return fixed(doc["wall_s"])
+
+
 @figure("tuning_one_tangent_ratio")
 def _tuning_one_tangent(doc):
     return span([r["one_tangent_ratio"] for r in doc["rows"]], suffix="×")
