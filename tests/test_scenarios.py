@@ -138,20 +138,18 @@ def test_network_tuning_gradient_in_KI_the_bandwidth_and_the_handover_matches_di
     np.testing.assert_allclose(np.asarray(bg.grad), fd, rtol=1e-3,
                                atol=1e-4 * float(np.max(np.abs(fd))))
     assert np.all(np.abs(np.asarray(bg.grad)) > 0)
-    ev = prob.evaluate(sc)
+    # with a store (each chunk kept as it finishes) the same costs; a second call loads
+    # them (a resumed evaluation), and another network's evaluation is refused the folder
+    store, seen = tmp_path / "ev", []
+    ev = prob.evaluate(sc, store=store)
     np.testing.assert_allclose(ev["cost"], bg.costs, rtol=1e-9)
     assert np.all(ev["status"] == ej.Status.OK) and np.all(ev["final"] >= 0)
-    droop = prob.evaluate(sc, two_node(ej.VoltageDroop(0.05)))
-    assert np.all(np.isfinite(droop["cost"])) and not np.allclose(droop["cost"], ev["cost"])
-    # with a store each chunk is kept: a second call loads them (a resumed evaluation),
-    # and another network's evaluation is refused the folder
-    store, seen = tmp_path / "ev", []
-    kept = prob.evaluate(sc, store=store)
     again = prob.evaluate(sc, store=store, progress=lambda d, t: seen.append((d, t)))
     assert seen == [(2, 2)]  # samples done, of
     for k in ev:
-        np.testing.assert_allclose(kept[k], ev[k], rtol=1e-9)  # round-off (run_chunks)
-        np.testing.assert_array_equal(again[k], kept[k])
+        np.testing.assert_array_equal(again[k], ev[k])
+    droop = prob.evaluate(sc, two_node(ej.VoltageDroop(0.05)))  # without a store
+    assert np.all(np.isfinite(droop["cost"])) and not np.allclose(droop["cost"], ev["cost"])
     with pytest.raises(ValueError, match="fingerprint"):
         prob.evaluate(sc, two_node(ej.VoltageDroop(0.05)), store=store)
     with pytest.raises(ValueError, match="nodes"):
