@@ -248,14 +248,17 @@ class ClosedLoop(eqx.Module):
             xdot=st.xdot,
         )
 
+    def linearized_input(self, t, x, c):
+        """`(u, along, c_dot)` from one trace of the controller: `applied_input`'s input,
+        its linearisation in `(t, x, c)` (`along(dt, dx, dc)`) and the rate of the
+        controller's state."""
+        return jax.linearize(self.applied_input, jnp.asarray(t, dtype=float), x, c,
+                             has_aux=True)
+
     def input_rate(self, t, x, c, x_dot, c_dot):
-        """$\\dot u$ along the closed loop, by `jax.jvp` of the controller."""
-
-        def u_of(t, x, c):
-            return self.applied_input(t, x, c)[0]
-
-        t = jnp.asarray(t, dtype=float)
-        return jax.jvp(u_of, (t, x, c), (jnp.ones_like(t), x_dot, c_dot))[1]
+        """$\\dot u$ along the closed loop: `linearized_input` along `(1, x_dot, c_dot)`."""
+        along = self.linearized_input(t, x, c)[1]
+        return along(jnp.ones_like(jnp.asarray(t, dtype=float)), x_dot, c_dot)
 
     @property
     def has_actuator(self) -> bool:
@@ -275,13 +278,11 @@ class ClosedLoop(eqx.Module):
         if self.digital is not None:
             return self._digital_rates(t, y, r, m)
         if not self.has_actuator:
-            # the input and its linearisation in one trace: u_dot is the linear map along
-            # (1, x_dot, c_dot), without tracing the controller a second time for it
-            t = jnp.asarray(t, dtype=float)
-            u, along, c_dot = jax.linearize(lambda t, x, c: self.applied_input(t, x, c),
-                                            t, x, c, has_aux=True)
+            # u and its linearisation from one trace of the controller: u_dot is the
+            # linear map along (1, x_dot, c_dot)
+            u, along, c_dot = self.linearized_input(t, x, c)
             x_dot = self.plant.vector_field(x, u, r, m)
-            u_dot = along(jnp.ones_like(t), x_dot, c_dot)
+            u_dot = along(jnp.ones_like(jnp.asarray(t, dtype=float)), x_dot, c_dot)
             return u, u_dot, x_dot, {"x": x_dot, "c": c_dot}
         if "a" not in y:
             raise ValueError("a loop whose limits have a rate limit needs the actuator's "
