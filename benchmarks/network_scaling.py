@@ -2,7 +2,8 @@
 SciPy's BDF with a sparse Jacobian, at matched accuracy.
 
     python benchmarks/network_scaling.py [--sizes 10,100,1000] [--kinds radial,meshed]
-        [--t1 0.05] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8] [--dense-max 300] [--repeats 3]
+        [--t1 0.05] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8] [--looser-tols 1e-3,1e-2]
+        [--cores 1] [--dense-max 300] [--repeats 3]
         [--out benchmarks/results/network_scaling.json] [--solver rodas5|rodas4] [--unroll-stages]
     python benchmarks/network_scaling.py --profile 1000,radial   # where a SuperLU step goes
     python benchmarks/network_scaling.py --step 1000,meshed [--roots 0,32,64,128]
@@ -19,9 +20,14 @@ Per network, each in its own process (so that its peak memory is its own):
 - energyjax: `simulate(network, ...)` with `Network.sparse_solver()` (the Jacobian's pattern
   detected once, compressed jvps, the LU in XLA: `sparse`), from 100 nodes the same
   with SciPy's SuperLU through a host callback (`superlu`) and, up to `--dense-max`
-  nodes, the default dense Rodas5, at each tolerance (rtol = atol);
+  nodes, the default dense Rodas5, at each tolerance (rtol = atol) and at the
+  `--looser-tols` too: at a tolerance energyjax's error is smaller than BDF's, so
+  without them BDF's loosest points would have no energyjax run to be matched with;
 - SciPy: `solve_ivp(method="BDF", jac_sparsity=...)` on the same vector field (compiled
-  with jax.jit, called from NumPy), the pattern energyjax detected, each tolerance.
+  with jax.jit, called from NumPy), the pattern energyjax detected, each of `--tols`.
+Each run's process is held to `--cores` cores (default 1, `os.sched_setaffinity`),
+energyjax and SciPy alike: BDF runs on one thread, and one network's solve in XLA is
+faster on one core than spread over two (its kernels are too small to share).
 `--solver rodas4` (6 stages, order 4) and `--unroll-stages` replace energyjax's sparse
 Rodas5 (8 stages, order 5, its stages in a loop) in the `sparse` runs and in `--step`;
 the reference stays Rodas5.
@@ -63,8 +69,9 @@ def network(n, kind):
     return net, dict(y0, x=y0["x"].at[:, 1].add(-0.05))
 
 
-def one(n, kind, method, tols, t1, ref_path, repeats=1):
-    """Run one method on one network over the tolerances; print one JSON row per run."""
+def one(n, kind, method, tols, t1, ref_path, repeats=1, looser=(), cores=None):
+    """Run one method on one network over the tolerances (energyjax's also over
+    `looser`); print one JSON row per run."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -75,7 +82,8 @@ def one(n, kind, method, tols, t1, ref_path, repeats=1):
     ts = jnp.linspace(0.0, t1, 11)
     components = len(net.nodes) + len(net.line_ends)
     base = dict(n=n, kind=kind, method=method, lines=len(net.line_ends),
-                states=sum(int(np.size(v)) for v in y0.values()), components=components)
+                states=sum(int(np.size(v)) for v in y0.values()), components=components,
+                cores=cores)
     if method == "sparse":
         base.update(solver=SOLVER["name"], unroll_stages=SOLVER["unroll_stages"])
     ref = None if method == "reference" else np.load(ref_path)
@@ -94,7 +102,8 @@ def one(n, kind, method, tols, t1, ref_path, repeats=1):
         solve = jax.jit(lambda y, tol: ej.simulate(
             net, y, t1, ts=ts, stepsize_controller=ej.default_stepsize_controller(tol, tol),
             solver=solver))
-        for tol in ([REF_TOL] if method == "reference" else tols):
+        for tol in ([REF_TOL] if method == "reference" else sorted(set(tols) | set(looser),
+                                                                   reverse=True)):
             start = time.perf_counter()
             sol = jax.block_until_ready(solve(y0, tol))
             first = time.perf_counter() - start
@@ -338,6 +347,10 @@ def main():
     ap.add_argument("--kinds", default="radial,meshed")
     ap.add_argument("--t1", type=float, default=0.05)
     ap.add_argument("--tols", default="1e-4,1e-5,1e-6,1e-7,1e-8")
+    ap.add_argument("--looser-tols", default="1e-3,1e-2",
+                    help="energyjax's runs only, beside --tols (empty: none)")
+    ap.add_argument("--cores", type=int, default=1,
+                    help="cores each run's process is held to (0: all)")
     ap.add_argument("--dense-max", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3,
                     help="timed calls per run, energyjax and SciPy alike: the best is kept")
@@ -361,6 +374,7 @@ def main():
     ap.add_argument("--ref", help=argparse.SUPPRESS)
     args = ap.parse_args()
     tols = [float(s) for s in args.tols.split(",")]
+    looser = [float(s) for s in args.looser_tols.split(",") if s]
     SOLVER.update(name=args.solver, unroll_stages=args.unroll_stages)
     if args.profile:
         import jax
@@ -379,11 +393,14 @@ def main():
             step_parts(int(n), kind)
         return
     if args.one:
+        if args.cores:  # before JAX starts its thread pools
+            os.sched_setaffinity(0, set(sorted(os.sched_getaffinity(0))[:args.cores]))
         import jax
 
         jax.config.update("jax_enable_x64", True)
         n, kind, method = args.one
-        one(int(n), kind, method, tols, args.t1, args.ref, args.repeats)
+        one(int(n), kind, method, tols, args.t1, args.ref, args.repeats, looser,
+            args.cores or None)
         return
     from energyjax.io import dumps, provenance
 
@@ -404,7 +421,8 @@ def main():
             for method in methods:
                 cmd = [sys.executable, os.path.abspath(__file__), "--one", str(n), kind, method,
                        "--ref", ref, "--t1", str(args.t1), "--tols", args.tols,
-                       "--repeats", str(args.repeats), "--solver", args.solver]
+                       "--repeats", str(args.repeats), "--solver", args.solver,
+                       "--looser-tols", args.looser_tols, "--cores", str(args.cores)]
                 cmd += ["--unroll-stages"] if args.unroll_stages else []
                 out = subprocess.run(cmd, capture_output=True, text=True, check=False)
                 if out.returncode != 0:
@@ -418,7 +436,7 @@ def main():
     # The provenance before the output is opened: truncating a tracked file would make
     # the tree read as dirty.
     meta = dict(provenance(), command="python " + " ".join(sys.argv), t1=args.t1,
-                reference_tol=REF_TOL)
+                reference_tol=REF_TOL, cores=args.cores or None)
     with open(args.out, "w") as f:
         f.write(dumps(dict(meta=meta, rows=rows)))
     report(rows)

@@ -943,8 +943,42 @@ for _name, _n, _kind in (
 ):
     figure(f"net_us_sparse_{_name}")(_net_us(_n, _kind, "sparse"))
     figure(f"net_ratio_sparse_{_name}")(_net_ratio(_n, _kind, "sparse"))
-figure("net_us_dense_10")(_net_us((10,), BOTH, "dense"))
+for _n in (10, 100):
+    figure(f"net_us_dense_{_n}")(_net_us((_n,), BOTH, "dense"))
+    figure(f"net_ratio_dense_{_n}")(_net_ratio((_n,), BOTH, "dense"))
 figure("net_ratio_superlu_1000")(_net_ratio((1000,), BOTH, "superlu"))
+
+
+def _net_compile_at(n, method):
+    def fn(doc):
+        return span([max(r["compile_s"] for r in _net_rows(doc, (n,), (kind,), method))
+                     for kind in BOTH], fmt=fixed)
+
+    fn.__doc__ = f"The {method} step's compile at N = {n} [s], radial and meshed."
+    return fn
+
+
+figure("net_compile_sparse_100")(_net_compile_at(100, "sparse"))
+figure("net_compile_dense_100")(_net_compile_at(100, "dense"))
+
+
+@figure("net_detect")
+def _net_detect(doc):
+    """The sparsity pattern's detection [s], over the networks."""
+    return span([r["detect_s"] for r in doc["rows"] if r["method"] == "sparse"], fmt=fixed)
+
+
+@figure("net_scipy_njev_1000")
+def _net_njev(doc):
+    """The Jacobians SciPy's BDF evaluates per run at N = 1 000."""
+    return span([r["njev"] for r in _net_rows(doc, (1000,), BOTH, "scipy")], fmt=count)
+
+
+@figure("net_cores")
+def _net_cores(doc):
+    """The cores each run's process was held to ('both cores' where not held)."""
+    c = doc["meta"].get("cores")
+    return "both cores" if not c else ("one core" if c == 1 else f"{c} cores")
 
 
 @figure("net_superlu_over_sparse")
