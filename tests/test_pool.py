@@ -125,6 +125,26 @@ def test_pooled_solve_on_a_linear_decay_and_its_forward_derivative():
     np.testing.assert_allclose(sol.ys[0]["s"], ref.ys["s"], rtol=1e-12, atol=1e-15)
 
 
+def test_pooled_saves_where_a_step_spans_more_save_times_than_one_pass_takes():
+    # Loose steps over a fine save grid: a step covers more save times than a pass of the
+    # save loop interpolates (SAVES_PER_PASS), so the loop takes several passes; the saved
+    # values are diffeqsolve's interpolation at the same steps.
+    from energyjax._batch._pool import SAVES_PER_PASS
+
+    ts = jnp.linspace(0.0, 2.0, 61)
+    ks = jnp.array([0.1, 0.3, 2.0])
+    ctrl = dfx.PIDController(rtol=1e-4, atol=1e-6)
+    sol = pooled_solve(lambda k: (lambda t, y, args: {"s": -k * y["s"]}), ks, None,
+                       {"s": jnp.ones_like(ks)}, 0.0, 2.0, ts, solver=ej.Rodas5(),
+                       controller=ctrl, dt0=1e-3, max_steps=1_000, lanes=2)
+    ref = jax.vmap(lambda k: dfx.diffeqsolve(
+        dfx.ODETerm(lambda t, y, args: {"s": -k * y["s"]}), ej.Rodas5(), 0.0, 2.0, 1e-3,
+        {"s": 1.0}, saveat=dfx.SaveAt(ts=ts), stepsize_controller=ctrl, max_steps=1_000))(ks)
+    assert int(ref.stats["num_steps"][0]) * SAVES_PER_PASS < ts.size  # passes were needed
+    np.testing.assert_array_equal(sol.stats["num_steps"], ref.stats["num_steps"])
+    np.testing.assert_allclose(sol.ys[0]["s"], ref.ys["s"], rtol=1e-12, atol=1e-15)
+
+
 def test_a_batched_simulate_names_what_is_wrong_with_its_arguments():
     plant, fblc = ej.InverterRLC(), ej.FeedbackLinearization(10.0, 10.0)
     load = _load(PROFILES[:2])

@@ -57,6 +57,9 @@ class PooledSolution(eqx.Module):
     event_mask: dict | None
 
 
+SAVES_PER_PASS = 8  # save times interpolated per lane in one pass of a step's save loop
+
+
 def _results(values):
     """A `RESULTS` item holding the integer codes `values`."""
     return jax.tree.map(lambda _: values, RESULTS.successful)
@@ -115,6 +118,7 @@ def pooled_solve(vector_field, batched, shared, y0s, t0, t1, ts, *, solver, cont
     for _ in range(100):
         floor = eqxi.prevbefore(floor)
     controller = controller.wrap(1)
+    wide = min(SAVES_PER_PASS, n_ts)
 
     def params(b):
         return b if shared is None else eqx.combine(b, shared)
@@ -142,7 +146,7 @@ def pooled_solve(vector_field, batched, shared, y0s, t0, t1, ts, *, solver, cont
         """The lane state of sample `i` before its first step."""
         take = jax.tree.map(lambda a: a[i], first)
         zero = jnp.zeros_like(i)
-        return dict(sid=i, tprev=jnp.full(i.shape, t0), tnext=take["tnext"],
+        return dict(sid=i, p=sample(i), tprev=jnp.full(i.shape, t0), tnext=take["tnext"],
                     y=jax.tree.map(lambda a: a[i], y0s), cstate=take["cstate"],
                     sstate=take["sstate"], made_jump=jnp.zeros(i.shape, bool),
                     result=take["result"], mask=take["mask"], num_steps=zero,
@@ -200,8 +204,8 @@ def pooled_solve(vector_field, batched, shared, y0s, t0, t1, ts, *, solver, cont
         lanes_, out_, next_sid, active = carry
         t_lo, t_hi = lanes_["tprev"], lanes_["tnext"]  # the step about to be taken
         was_running = active & running(lanes_)
-        b = sample(lanes_["sid"])
-        new, keep, dense = jax.vmap(advance)(b, lanes_)
+        # each lane carries its sample's parameters (loaded with it, not gathered per step)
+        new, keep, dense = jax.vmap(advance)(lanes_["p"], lanes_)
         lanes_ = jax.tree.map(
             lambda a, o: jnp.where(was_running.reshape((-1,) + (1,) * (a.ndim - 1)), a, o),
             new, lanes_)
@@ -217,19 +221,29 @@ def pooled_solve(vector_field, batched, shared, y0s, t0, t1, ts, *, solver, cont
             return jnp.any(pending(c[0]))
 
         def save_body(c):
+            # the next `wide` save times of every lane at once (a prefix of them due, as
+            # ts increase): one pass where a loose step spans several save times
             index, ys = c
-            due = pending(index)
-            slot = jnp.minimum(index, n_ts - 1)
-            value = jax.vmap(interpolate)(t_lo, t_hi, dense, ts[slot])
-            row = jnp.where(due, lanes_["sid"], n)  # out of range: dropped
+            ks = index[:, None] + jnp.arange(wide)
+            slot = jnp.minimum(ks, n_ts - 1)
+            due = saving[:, None] & (ks < n_ts) & (ts[slot] <= t_hi[:, None])
+            value = jax.vmap(lambda a, b_, d, t: jax.vmap(
+                lambda tt: interpolate(a, b_, d, tt))(t))(t_lo, t_hi, dense, ts[slot])
+            row = jnp.where(due, lanes_["sid"][:, None], n)  # out of range: dropped
             ys = jax.tree.map(lambda o, v: o.at[row, slot].set(v, mode="drop"), ys, value)
-            return index + due, ys
+            return index + jnp.sum(due, axis=1), ys
 
         index, ys = jax.lax.while_loop(save_cond, save_body, (lanes_["save_index"], out_["ys"]))
         lanes_ = dict(lanes_, save_index=index)
 
-        # retire the samples that have ended, then refill their lanes
+        # retire the samples that have ended, then refill their lanes: only on the steps
+        # where some lane ended (about one in lanes / steps per sample), not on every step
         done = active & ~running(lanes_)
+        out_ = dict(out_, ys=ys)
+        return jax.lax.cond(jnp.any(done), retire, lambda *a: a[:4],
+                            lanes_, out_, next_sid, active, done)
+
+    def retire(lanes_, out_, next_sid, active, done):
         out_of_steps = (lanes_["tprev"] < t1) & is_successful(lanes_["result"]) & (
             lanes_["num_steps"] >= max_steps)
         result = jnp.where(out_of_steps, RESULTS.max_steps_reached._value,
@@ -240,7 +254,7 @@ def pooled_solve(vector_field, batched, shared, y0s, t0, t1, ts, *, solver, cont
             return o.at[row].set(v, mode="drop")
 
         out_ = dict(
-            ys=ys,
+            ys=out_["ys"],
             y_end=jax.tree.map(put, out_["y_end"], lanes_["y"]),
             t_end=put(out_["t_end"], lanes_["tprev"]),
             result=put(out_["result"], result),
