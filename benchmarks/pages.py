@@ -1011,6 +1011,71 @@ def _net_compile(*docs):
     )
 
 
+def _lk(batching, key):
+    def fn(doc):
+        return span([r[key] for r in doc["rows"] if r["batching"] == batching])
+
+    fn.__doc__ = f"XLA kernels {key.replace('_', ' ')}, {batching} (`loop_kernels.py`)."
+    return fn
+
+
+for _b in ("chunks", "pooled"):
+    figure(f"lk_{_b}_per_step")(_lk(_b, "kernels_per_step"))
+    figure(f"lk_{_b}_per_iteration")(_lk(_b, "kernels_per_iteration"))
+
+
+@figure("lk_lanes")
+def _lk_lanes(doc):
+    """Lanes per loop iteration, chunked and pooled."""
+    lanes = {r["batching"]: r["lanes"] for r in doc["rows"]}
+    return f"{lanes['chunks']} and {lanes['pooled']}"
+
+
+def _gp_ratios(docs):
+    return [r["ratio"] for d in docs for r in d["ratios"] if r["ratio"] is not None]
+
+
+@figure("gp_ratio")
+def _gp_ratio(*docs):
+    """energyjax's value and gradient over CasADi's, wall at CasADi's gradient error
+    (`gradient_peers.py`), at every CasADi point within energyjax's range."""
+    return span(_gp_ratios(docs), suffix="×")
+
+
+@figure("gp_outside")
+def _gp_outside(*docs):
+    """CasADi's points whose gradient error lies outside energyjax's range, per run."""
+    out = [sum(r["ratio"] is None for r in d["ratios"]) for d in docs]
+    return span(out, fmt=count)
+
+
+@figure("gp_casadi_errors")
+def _gp_casadi_errors(*docs):
+    """CasADi's largest relative gradient error over its tolerances."""
+    errs = [r["grad_rel_error"] for d in docs for r in d["rows"] if r["tool"] == "casadi"]
+    return f"{sci(min(errs))} to {sci(max(errs))}"
+
+
+@figure("gp_ej_errors")
+def _gp_ej_errors(*docs):
+    """energyjax's largest relative gradient error over its tolerances."""
+    errs = [r["grad_rel_error"] for d in docs for r in d["rows"] if r["tool"] == "energyjax"]
+    return f"{sci(min(errs))} to {sci(max(errs))}"
+
+
+@figure("gp_compile")
+def _gp_compile(*docs):
+    """The compile of energyjax's batched value and gradient [s]."""
+    return span([r["compile_s"] for d in docs for r in d["rows"] if r["tool"] == "energyjax"],
+                fmt=fixed)
+
+
+@figure("gp_n")
+def _gp_n(doc):
+    """The profiles in the batch."""
+    return count(doc["meta"]["n"])
+
+
 M0_COMMUNICATION = (
     5.4  # W/s: the SMC gain M∘ of network_communication.py (M0, M1 = 5.4, 2.9)
 )
