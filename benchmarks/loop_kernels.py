@@ -54,7 +54,7 @@ def main():
         for rtol in (float(s) for s in args.rtols.split(",")):
             out = jax.block_until_ready(fn(profs, rtol, rtol / 100))
             steps = np.asarray(out["steps"])
-            events = [e for e in trace_kernels(fn, profs, rtol, rtol / 100)]
+            events = trace_kernels(fn, profs, rtol, rtol / 100)
             if len(events) > CAP:
                 raise SystemExit(f"{name} at rtol {rtol:g}: {len(events)} events, past what "
                                  f"the profiler keeps; use a smaller --n")
