@@ -1031,35 +1031,18 @@ def _lk_lanes(doc):
     return f"{lanes['chunks']} and {lanes['pooled']}"
 
 
-def _gp_ratios(docs):
-    return [r["ratio"] for d in docs for r in d["ratios"] if r["ratio"] is not None]
-
-
 @figure("gp_ratio")
 def _gp_ratio(*docs):
     """energyjax's value and gradient over CasADi's, wall at CasADi's gradient error
     (`gradient_peers.py`), at every CasADi point within energyjax's range."""
-    return span(_gp_ratios(docs), suffix="×")
-
-
-@figure("gp_outside")
-def _gp_outside(*docs):
-    """CasADi's points whose gradient error lies outside energyjax's range, per run."""
-    out = [sum(r["ratio"] is None for r in d["ratios"]) for d in docs]
-    return span(out, fmt=count)
+    return span([r["ratio"] for d in docs for r in d["ratios"] if r["ratio"] is not None],
+                suffix="×")
 
 
 @figure("gp_casadi_errors")
 def _gp_casadi_errors(*docs):
     """CasADi's largest relative gradient error over its tolerances."""
     errs = [r["grad_rel_error"] for d in docs for r in d["rows"] if r["tool"] == "casadi"]
-    return f"{sci(min(errs))} to {sci(max(errs))}"
-
-
-@figure("gp_ej_errors")
-def _gp_ej_errors(*docs):
-    """energyjax's largest relative gradient error over its tolerances."""
-    errs = [r["grad_rel_error"] for d in docs for r in d["rows"] if r["tool"] == "energyjax"]
     return f"{sci(min(errs))} to {sci(max(errs))}"
 
 
