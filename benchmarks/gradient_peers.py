@@ -84,15 +84,6 @@ def ej_value_and_grad(chunk=128):
     return jax.jit(value_and_grad)
 
 
-def best_of(fn, repeats):
-    out, best = None, np.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - start)
-    return out, best
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n", type=int, default=512)
@@ -132,15 +123,15 @@ def main():
     compile_s = time.perf_counter() - start
     jax.block_until_ready(compiled(g, p, 1e-6, 1e-8))  # the first call is slower
     for tol in (float(s) for s in args.ej_tols.split(",")):
-        (value, grad), wall = best_of(lambda t=tol: compiled(g, p, t, t / 100), args.repeats)
+        (value, grad), wall = rf.timed(compiled, g, p, tol, tol / 100, repeat=args.repeats)
         g_err, v_err = errors(float(value), grad)
         add(tool="energyjax", rtol=tol, atol=tol / 100, n=args.n, wall_s=wall,
             value=float(value), grad=np.asarray(grad).tolist(), grad_rel_error=g_err,
             value_rel_error=v_err, compile_s=compile_s, devices=len(jax.devices()))
     for tol in (float(s) for s in args.tols.split(",")):
         vg = casadi_value_and_grad(args.n, args.threads, tol, tol / 100)
-        (value, grad), wall = best_of(lambda vg=vg: rf.casadi_value_and_grad(vg, profs),
-                                      max(1, args.repeats - 1))
+        (value, grad), wall = rf.timed(rf.casadi_value_and_grad, vg, profs,
+                                       repeat=max(1, args.repeats - 1))
         g_err, v_err = errors(value, grad)
         add(tool="casadi", rtol=tol, atol=tol / 100, n=args.n, wall_s=wall, value=value,
             grad=np.asarray(grad).tolist(), grad_rel_error=g_err, value_rel_error=v_err,
