@@ -2,7 +2,7 @@
 the quadratures and the sensitivities computed on both sides.
 
     python benchmarks/gradient_peers.py [--n 512] [--tols 1e-4,1e-5,1e-6,1e-7,1e-8]
-        [--ej-tols 1e-2,1e-3,...,1e-8] [--threads 2] [--out benchmarks/results/gradient_peers.json]
+        [--ej-tols 1e-2,1e-3,...,1e-8] [--threads N] [--out benchmarks/results/gradient_peers.json]
 
 The benchmark scenario (`scenario.py`: the RLC under FBLC, 10 s, 201 saves) on `--n`
 held-out load profiles. The quantity: the mean over the profiles of the tracking cost's
@@ -90,12 +90,14 @@ def main():
     ap.add_argument("--tols", default="1e-4,1e-5,1e-6,1e-7,1e-8", help="CasADi's rtol")
     ap.add_argument("--ej-tols", default="1e-2,1e-3,1e-4,1e-5,1e-6,1e-7,1e-8",
                     help="energyjax's rtol")
-    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="CasADi's threads (default: as many as energyjax's XLA devices)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=2027)
     ap.add_argument("--out", default="benchmarks/results/gradient_peers.json")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
+    args.threads = args.threads or len(jax.devices())  # both sides on the same cores
     profs = sc.profiles(args.n, seed=args.seed)
     gains = np.array([sc.K1, sc.K2])
     rows = []

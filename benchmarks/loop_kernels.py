@@ -8,10 +8,11 @@ The benchmark scenario (`scenario.py`), state only (`quadratures=False`), on one
 device and one core. For each rtol (atol = rtol / 100): `ej.chunked_vmap(simulate, chunk)`
 and `simulate(..., batching=ej.Pooled(lanes))`, each traced once with `jax.profiler`; a
 kernel is a complete event that XLA names (a fusion, a custom call, a copy), loops and
-conditionals left out (`network_scaling.trace_kernels`). Per iteration: the chunked loop
-runs one step of every lane of a chunk per iteration (its iterations: the sum over chunks
-of the chunk's most steps), the pooled loop one step of every lane (its iterations: the
-total steps / lanes, the tail aside). Keep `--n` small: the profiler keeps about 500 000
+conditionals left out (`network_scaling.trace_kernels`). Reported: kernels per step of a
+trajectory (all kernels / all steps), and per iteration of the loop, where the chunked
+loop's iterations are the sum over chunks of the chunk's most steps and the pooled loop's
+are estimated as the total steps / lanes (its tail, with idle lanes, makes the true count
+somewhat higher, so its figure per iteration is an upper bound). Keep `--n` small: the profiler keeps about 500 000
 events, past which the count is cut short (the script refuses such a trace).
 """
 
@@ -59,7 +60,7 @@ def main():
                 raise SystemExit(f"{name} at rtol {rtol:g}: {len(events)} events, past what "
                                  f"the profiler keeps; use a smaller --n")
             kernels = [e for e in events
-                       if not e["name"].startswith(("while", "conditional", "call"))]
+                       if not e["name"].startswith(("while", "conditional", "cond", "call"))]
             if name == "chunks":
                 iterations = sum(int(steps[i:i + args.chunk].max())
                                  for i in range(0, args.n, args.chunk))

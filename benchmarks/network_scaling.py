@@ -315,7 +315,8 @@ def trace_kernels(run, *args):
         (path,) = glob.glob(os.path.join(d, "**", "*.trace.json.gz"), recursive=True)
         with gzip.open(path) as f:
             events = json.load(f)["traceEvents"]
-    own = ("ThunkExecutor", "PjitFunction", "PjRt", "Pjrt", "$", "Slinky", "end:", "Execute")
+    own = ("ThunkExecutor", "PjitFunction", "PjRt", "Pjrt", "$", "Slinky", "end:", "Execute",
+           "ThreadpoolListener")
     return [e for e in events if e.get("ph") == "X" and not e["name"].startswith(own)
             and "Executable" not in e["name"]]
 
