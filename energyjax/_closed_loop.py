@@ -273,7 +273,7 @@ class ClosedLoop(eqx.Module):
         """`(u, u_dot, x_dot, rates of the loop's states but the cost's)`: the input the
         plant receives and its rate, with the actuator's state where the limits have a
         rate limit (then u = a, u_dot = a_dot); without, the saturated command and its
-        rate by `jax.jvp` of the controller."""
+        rate from one linearisation of the controller (`linearized_input`)."""
         x, c = y["x"], y["c"]
         if self.digital is not None:
             return self._digital_rates(t, y, r, m)

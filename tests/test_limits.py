@@ -146,7 +146,7 @@ def test_a_negative_integral_of_a_square_is_reported_inaccurate():
     found under integral-only step-size control, which it keeps: under the default PI
     control the same solve resolves the wear (1.8e7, `ok`). At 1e-7 (the case was found
     at 1e-8, where round-off now decides between this and running out of steps) the
-    wear ends near -2e9 under both of XLA's CPU emitters."""
+    wear ends negative under both of XLA's CPU emitters."""
     gen = ej.SynchronousGenerator()
     load = ej.ConstantLoad(816.3894095744779) + ej.SigmoidStep(
         699.5154439682133, 5.344492259250931, 7.891656158760237)

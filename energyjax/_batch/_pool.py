@@ -213,20 +213,20 @@ def pooled_solve(vector_field, batched, shared, y0s, t0, t1, ts, *, solver, cont
         # saves at ts inside the accepted step [tprev, tnext] just taken
         saving = was_running & keep
 
-        def pending(index):
-            at = ts[jnp.minimum(index, n_ts - 1)]
-            return saving & (index < n_ts) & (at <= t_hi)
+        def pending(ks):
+            """Whether the save times `ks` (lanes first) are due in this step, and their
+            slots."""
+            slot = jnp.minimum(ks, n_ts - 1)
+            return saving[:, None] & (ks < n_ts) & (ts[slot] <= t_hi[:, None]), slot
 
         def save_cond(c):
-            return jnp.any(pending(c[0]))
+            return jnp.any(pending(c[0][:, None])[0])
 
         def save_body(c):
             # the next `wide` save times of every lane at once (a prefix of them due, as
             # ts increase): one pass where a loose step spans several save times
             index, ys = c
-            ks = index[:, None] + jnp.arange(wide)
-            slot = jnp.minimum(ks, n_ts - 1)
-            due = saving[:, None] & (ks < n_ts) & (ts[slot] <= t_hi[:, None])
+            due, slot = pending(index[:, None] + jnp.arange(wide))
             value = jax.vmap(lambda a, b_, d, t: jax.vmap(
                 lambda tt: interpolate(a, b_, d, tt))(t))(t_lo, t_hi, dense, ts[slot])
             row = jnp.where(due, lanes_["sid"][:, None], n)  # out of range: dropped
